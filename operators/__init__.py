@@ -1,0 +1,2 @@
+"""Operators: one module per operator; they orchestrate adapters and core only."""
+classes = ()

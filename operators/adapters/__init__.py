@@ -1,0 +1,1 @@
+"""Thin Blender adapters: read the world and meshes, cast rays, write attributes."""

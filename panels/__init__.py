@@ -1,0 +1,2 @@
+"""UI panels."""
+classes = ()
