@@ -1,2 +1,4 @@
 """Operators: one module per operator; they orchestrate adapters and core only."""
-classes = ()
+from . import bake, clear, relight, toggle
+
+classes = (*bake.classes, *relight.classes, *toggle.classes, *clear.classes)

@@ -1,12 +1,47 @@
-"""Scene-level settings shown in the panels (Scene.prt_lighting)."""
+"""Settings the panels show: Scene.prt_lighting (saved with the file) and the
+bake progress on the WindowManager (never saved)."""
 import bpy
+from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
-classes = ()
+from ..core.sh import MAX_ORDER
+
+MODE_ITEMS = (
+    ('SHADOWED', "Shadowed", "Cast rays for self- and scene shadowing (Sloan 2002)"),
+    ('UNSHADOWED', "Unshadowed", "Analytic cosine transfer, no rays"),
+)
+DERING_ITEMS = (
+    ('AUTO', "Auto", "Window the lighting only when its reconstruction goes negative"),
+    ('NONE', "None", "Use the projected coefficients as they are"),
+    ('HANNING', "Hanning", "Always apply a Hanning window"),
+    ('LANCZOS', "Lanczos", "Always apply a Lanczos (sinc) window"),
+)
+
+
+class PRT_SceneSettings(bpy.types.PropertyGroup):
+    mode: EnumProperty(name="Mode", items=MODE_ITEMS, default='SHADOWED')
+    order: IntProperty(name="Order", description="SH bands 0..order-1 (order 5 = 25 coefficients)",
+                       default=5, min=1, max=MAX_ORDER, soft_max=12)
+    rays: IntProperty(name="Rays", description="Visibility rays per vertex", default=256, min=1,
+                      soft_max=4096, max=65536)
+    dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
+    seed: IntProperty(name="Seed", description="Seed of the per-vertex sample sets", default=0, min=0)
+
+
+classes = (PRT_SceneSettings,)
 
 
 def attach():
-    pass
+    bpy.types.Scene.prt_lighting = PointerProperty(type=PRT_SceneSettings)
+    bpy.types.WindowManager.prt_progress = FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0,
+                                                         subtype='FACTOR', options={'SKIP_SAVE'})
+    bpy.types.WindowManager.prt_progress_text = StringProperty(name="Progress", options={'SKIP_SAVE'})
+    bpy.types.WindowManager.prt_world_info = StringProperty(name="Projected world (JSON)",
+                                                            options={'SKIP_SAVE'})
 
 
 def detach():
-    pass
+    for owner, name in ((bpy.types.Scene, "prt_lighting"), (bpy.types.WindowManager, "prt_progress"),
+                        (bpy.types.WindowManager, "prt_progress_text"),
+                        (bpy.types.WindowManager, "prt_world_info")):
+        if hasattr(owner, name):
+            delattr(owner, name)

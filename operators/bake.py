@@ -1,0 +1,113 @@
+"""prt.bake: bake transfer on the selected meshes, then relight them.
+
+Headless (and from scripts) it runs synchronously in execute(). In the UI,
+invoke() runs the same job as a modal operator on a timer: a progress bar in the
+panel, status-bar text, Esc cancels and writes nothing, and finishing makes one
+undo step.
+"""
+import time
+import traceback
+
+import bpy
+from bpy.props import EnumProperty, IntProperty
+
+from ..core.sh import MAX_ORDER
+from .adapters import pipeline
+from .adapters.progress import Progress
+from .settings import DERING_ITEMS, MODE_ITEMS
+
+STEP_SECONDS = 0.08   # work per timer tick; keeps the UI responsive
+
+
+class PRT_OT_bake(bpy.types.Operator):
+    bl_idname = "prt.bake"
+    bl_label = "Bake PRT"
+    bl_description = "Bake spherical-harmonic transfer on the selected meshes and relight them"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    mode: EnumProperty(name="Mode", items=MODE_ITEMS, default='SHADOWED')
+    order: IntProperty(name="Order", default=5, min=1, max=MAX_ORDER, soft_max=12)
+    rays: IntProperty(name="Rays", default=256, min=1, max=pipeline.MAX_RAYS, soft_max=4096)
+    dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
+    seed: IntProperty(name="Seed", default=0, min=0)
+
+    def _make_job(self, context):
+        settings = pipeline.BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
+                                         dering=self.dering, seed=self.seed)
+        return pipeline.BakeJob(context, context.selected_objects, settings)
+
+    def _finished(self, report):
+        rays = sum(o["rays_cast"] for o in report["objects"])
+        est = max((o["error_estimate"]["total"] for o in report["objects"]), default=0.0)
+        self.report({'INFO'}, f"PRT bake: {len(report['objects'])} object(s), {rays} rays, "
+                              f"estimated error {est:.1%}")
+
+    def _fail(self, exc):
+        if not isinstance(exc, pipeline.BakeInputError):
+            traceback.print_exc()
+        self.report({'ERROR'}, f"PRT bake failed, nothing was changed: {exc}")
+        return {'CANCELLED'}
+
+    def execute(self, context):
+        progress = Progress(context, "PRT bake")
+        try:
+            report = self._make_job(context).run(progress)
+        except Exception as exc:  # report every failure; the job wrote nothing
+            return self._fail(exc)
+        finally:
+            progress.end()
+        self._finished(report)
+        return {'FINISHED'}
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            self._job = self._make_job(context)
+        except Exception as exc:
+            return self._fail(exc)
+        self._steps = self._job.steps()
+        self._progress = Progress(context, "PRT bake")
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.02, window=context.window)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def _cleanup(self, context):
+        context.window_manager.event_timer_remove(self._timer)
+        self._progress.end()
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+
+    def modal(self, context, event):
+        if event.type == 'ESC':
+            self._steps.close()
+            self._cleanup(context)
+            self.report({'WARNING'}, "PRT bake cancelled; nothing was changed")
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'RUNNING_MODAL'}
+        deadline = time.perf_counter() + STEP_SECONDS
+        try:
+            while time.perf_counter() < deadline:
+                fraction, text = next(self._steps)
+                self._progress.update(fraction, text)
+        except StopIteration:
+            try:
+                report = self._job.commit()
+            except Exception as exc:
+                self._cleanup(context)
+                return self._fail(exc)
+            self._cleanup(context)
+            self._finished(report)
+            return {'FINISHED'}
+        except Exception as exc:
+            self._cleanup(context)
+            return self._fail(exc)
+        for area in context.screen.areas:
+            if area.type in {'PROPERTIES', 'VIEW_3D', 'STATUSBAR'}:
+                area.tag_redraw()
+        return {'RUNNING_MODAL'}
+
+
+classes = (PRT_OT_bake,)

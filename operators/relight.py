@@ -1,0 +1,24 @@
+"""prt.relight: relight every baked object from its stored transfer. Never bakes."""
+import bpy
+
+from .adapters import pipeline
+
+
+class PRT_OT_relight(bpy.types.Operator):
+    bl_idname = "prt.relight"
+    bl_label = "Relight"
+    bl_description = "Recompute the relit colours of every baked object under the current world"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    def execute(self, context):
+        settings = context.scene.prt_lighting
+        try:
+            report = pipeline.relight_objects(context.scene, context.scene.objects, dering=settings.dering)
+        except pipeline.BakeInputError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Relit {len(report['objects'])} object(s)")
+        return {'FINISHED'}
+
+
+classes = (PRT_OT_relight,)

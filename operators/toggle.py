@@ -1,0 +1,43 @@
+"""prt.toggle: show the relit colours or the original ones."""
+import bpy
+
+from .adapters import storage
+
+
+def baked_objects(objects):
+    return [o for o in objects if o.type == 'MESH' and storage.is_baked(o.data)]
+
+
+class PRT_OT_toggle(bpy.types.Operator):
+    bl_idname = "prt.toggle"
+    bl_label = "Toggle Relit / Original"
+    bl_description = "Switch the displayed and rendered colours between the relit and the original ones"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    def execute(self, context):
+        objs = baked_objects(context.scene.objects)
+        if not objs:
+            self.report({'ERROR'}, "No baked mesh in the scene: bake first")
+            return {'CANCELLED'}
+        showing = storage.read_meta(objs[0].data).get("display", 'RELIT')
+        target = 'ORIGINAL' if showing == 'RELIT' else 'RELIT'
+        try:
+            for obj in objs:
+                storage.show(obj.data, target)
+        except storage.StorageError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        has_own = any(storage.read_meta(o.data).get("original_active") for o in objs)
+        for area in (context.screen.areas if context.screen else ()):
+            if area.type == 'VIEW_3D':
+                shading = area.spaces.active.shading
+                if target == 'RELIT' or has_own:
+                    shading.color_type = 'VERTEX'
+                else:
+                    shading.color_type = 'MATERIAL'
+                area.tag_redraw()
+        self.report({'INFO'}, f"Showing {target.lower()} colours")
+        return {'FINISHED'}
+
+
+classes = (PRT_OT_toggle,)

@@ -1,0 +1,68 @@
+"""Drawing shared by the panels."""
+import json
+
+from ..operators.adapters import storage
+
+
+def draw_progress(layout, context):
+    wm = context.window_manager
+    if not getattr(wm, "prt_progress_text", ""):
+        return False
+    if hasattr(layout, "progress"):
+        layout.progress(factor=wm.prt_progress, type='BAR', text=wm.prt_progress_text)
+    else:
+        layout.label(text=wm.prt_progress_text)
+    layout.label(text="Esc cancels; nothing is written until the bake ends", icon='INFO')
+    return True
+
+
+def draw_settings(layout, settings):
+    col = layout.column(align=True)
+    col.prop(settings, "mode")
+    col.prop(settings, "order")
+    row = col.row()
+    row.enabled = settings.mode == 'SHADOWED'
+    row.prop(settings, "rays")
+    col.prop(settings, "dering")
+
+
+def draw_actions(layout, context):
+    settings = context.scene.prt_lighting
+    if draw_progress(layout, context):
+        return
+    op = layout.operator("prt.bake", icon='RENDER_STILL')
+    op.mode, op.order, op.rays = settings.mode, settings.order, settings.rays
+    op.dering, op.seed = settings.dering, settings.seed
+    row = layout.row(align=True)
+    row.operator("prt.relight", icon='LIGHT_SUN')
+    row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')
+    row.operator("prt.clear", text="Clear", icon='X')
+
+
+def draw_last_bake(layout, obj):
+    if obj is None or obj.type != 'MESH' or not storage.is_baked(obj.data):
+        layout.label(text="Not baked")
+        return
+    try:
+        meta = storage.read_meta(obj.data)
+    except storage.StorageError as exc:
+        layout.label(text=str(exc), icon='ERROR')
+        return
+    last = meta.get("last_bake", {})
+    col = layout.column(align=True)
+    col.label(text=f"{meta.get('mode', '?').title()}, order {meta.get('order')}, "
+                   f"{last.get('vertices', '?')} vertices")
+    col.label(text=f"Rays cast {last.get('rays_cast', 0):,} (skipped {last.get('rays_skipped', 0):,})")
+    secs = last.get("seconds", {})
+    if secs:
+        col.label(text=f"Time {sum(v for k, v in secs.items() if not k.startswith('world_')):.2f} s")
+    est = last.get("error_estimate")
+    if est:
+        col.label(text=f"Estimated error {est['total']:.1%} "
+                       f"(noise {est['noise']:.1%}, truncation {est['truncation']:.1%})")
+    col.label(text=f"Showing {meta.get('display', 'RELIT').lower()} colours")
+
+
+def world_summary(context):
+    text = getattr(context.window_manager, "prt_world_info", "")
+    return json.loads(text) if text else None

@@ -1,0 +1,31 @@
+"""Properties > World: the lighting settings and what was projected."""
+import bpy
+
+from .common import world_summary
+
+
+class PRT_PT_world(bpy.types.Panel):
+    bl_label = "PRT Lighting"
+    bl_space_type = 'PROPERTIES'
+    bl_region_type = 'WINDOW'
+    bl_context = "world"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.prt_lighting
+        layout.prop(settings, "order")
+        layout.prop(settings, "dering")
+        info = world_summary(context)
+        if not info:
+            layout.label(text="Nothing projected yet")
+            return
+        col = layout.column(align=True)
+        col.label(text=f"Projected: {info.get('image') or info.get('kind')}")
+        if info.get("resolution"):
+            col.label(text=f"At {info['resolution'][1]}x{info['resolution'][0]}, order {info.get('order')}")
+        dering = info.get("dering") or {}
+        if "min_before" in dering:
+            col.label(text=f"Minimum {dering['min_before']:.3g} -> {dering['min_after']:.3g}")
+
+
+classes = (PRT_PT_world,)
