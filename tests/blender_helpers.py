@@ -1,0 +1,75 @@
+"""Scene builders and snapshots shared by the Blender tests."""
+import hashlib
+
+import numpy as np
+
+
+def snapshot(mesh):
+    """Everything a bake could touch on a mesh, as comparable plain data."""
+    import bpy  # noqa: F401
+    attrs = {}
+    for a in mesh.attributes:
+        n = len(a.data)
+        if a.data_type in {'FLOAT_COLOR', 'BYTE_COLOR'}:
+            buf = np.empty(n * 4, dtype=np.float32)
+            a.data.foreach_get("color", buf)
+        elif a.data_type in {'FLOAT_VECTOR'}:
+            buf = np.empty(n * 3, dtype=np.float32)
+            a.data.foreach_get("vector", buf)
+        elif a.data_type in {'FLOAT', 'INT', 'BOOLEAN'}:
+            buf = np.empty(n, dtype=np.float64)
+            a.data.foreach_get("value", buf)
+        else:
+            buf = np.zeros(0)
+        attrs[a.name] = (a.domain, a.data_type, hashlib.sha1(buf.tobytes()).hexdigest())
+    ca = mesh.color_attributes
+    return {
+        "attributes": attrs,
+        "props": {k: str(mesh[k]) for k in mesh.keys()},
+        "active_color": ca.active_color_name if ca.active_color is not None else None,
+        "render_color_index": ca.render_color_index,
+        "counts": (len(mesh.vertices), len(mesh.edges), len(mesh.polygons)),
+    }
+
+
+def constant_world(scene, rgb=(1.0, 1.0, 1.0), strength=1.0):
+    import bpy
+    world = bpy.data.worlds.new("Constant")
+    scene.world = world
+    if hasattr(world, "use_nodes") and not world.use_nodes:
+        world.use_nodes = True
+    bg = next(n for n in world.node_tree.nodes if n.type == 'BACKGROUND')
+    bg.inputs["Color"].default_value = (*rgb, 1.0)
+    bg.inputs["Strength"].default_value = strength
+    return world
+
+
+def uv_sphere(name="Sphere", segments=24, rings=12, radius=1.0, location=(0, 0, 0), color=None):
+    import bpy
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=segments, ring_count=rings, radius=radius,
+                                         location=location)
+    obj = bpy.context.object
+    obj.name = name
+    bpy.ops.object.shade_smooth()
+    if color is not None:
+        mat = bpy.data.materials.new(name + "Mat")
+        if hasattr(mat, "use_nodes") and not mat.use_nodes:
+            mat.use_nodes = True
+        bsdf = next(n for n in mat.node_tree.nodes if n.type == 'BSDF_PRINCIPLED')
+        bsdf.inputs["Base Color"].default_value = (*color, 1.0)
+        obj.data.materials.append(mat)
+    return obj
+
+
+def select_only(context, objects):
+    for o in context.scene.objects:
+        o.select_set(o in objects)
+    if objects:
+        context.view_layer.objects.active = objects[0]
+
+
+def relit_colors(mesh, name="prt_relit"):
+    attr = mesh.color_attributes[name]
+    buf = np.empty(len(attr.data) * 4, dtype=np.float32)
+    attr.data.foreach_get("color", buf)
+    return buf.reshape(-1, 4)[:, :3].astype(np.float64)

@@ -1,0 +1,163 @@
+"""The extension end to end: operators headless, storage, bad input, save/reload."""
+import numpy as np
+import pytest
+
+from blender_helpers import constant_world, relit_colors, select_only, snapshot, uv_sphere
+
+
+@pytest.fixture
+def bpy_mod(ext):
+    import bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return bpy
+
+
+def test_register_twice_and_unregister(ext, bpy_mod):
+    ext.register()
+    ext.register()
+    assert hasattr(bpy_mod.ops.prt, "bake")
+    ext.unregister()
+    assert not hasattr(bpy_mod.types.Scene, "prt_lighting")
+    ext.register()
+    assert hasattr(bpy_mod.types.Scene, "prt_lighting")
+
+
+def test_unshadowed_constant_world_is_albedo_times_constant(bpy_mod):
+    bpy = bpy_mod
+    scene = bpy.context.scene
+    constant_world(scene, (0.5, 1.0, 2.0), strength=1.5)
+    obj = uv_sphere(color=(0.2, 0.4, 0.8))
+    select_only(bpy.context, [obj])
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
+    relit = relit_colors(obj.data)
+    expected = np.array([0.2 * 0.5, 0.4 * 1.0, 0.8 * 2.0]) * 1.5
+    np.testing.assert_allclose(relit, np.broadcast_to(expected, relit.shape), rtol=1e-5)
+
+
+def test_bake_stores_transfer_and_metadata_and_keeps_user_colors_first(bpy_mod):
+    bpy = bpy_mod
+    constant_world(bpy.context.scene)
+    obj = uv_sphere()
+    own = obj.data.color_attributes.new("Paint", 'BYTE_COLOR', 'CORNER')
+    obj.data.color_attributes.active_color = own
+    select_only(bpy.context, [obj])
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=5)
+    names = [a.name for a in obj.data.color_attributes]
+    assert names[0] == "Paint" and names[1] == "prt_relit"
+    assert names[2:] == [f".prt_transfer_{i:02d}" for i in range(0, 25, 4)]
+    assert all(a.domain == 'POINT' and a.data_type == 'FLOAT_COLOR' for a in obj.data.color_attributes[1:])
+    import json
+    meta = json.loads(obj.data["_prt_lighting"])
+    assert (meta["order"], meta["mode"], meta["format_version"]) == (5, "UNSHADOWED", 1)
+    assert meta["fingerprint"] and meta["original_active"] == "Paint"
+
+
+@pytest.mark.parametrize("case", ["no_world", "missing_image", "nothing_selected", "no_mesh", "no_faces",
+                                  "bad_order"])
+def test_bad_input_errors_and_changes_nothing(bpy_mod, case, tmp_path):
+    bpy = bpy_mod
+    scene = bpy.context.scene
+    constant_world(scene)
+    obj = uv_sphere()
+    select_only(bpy.context, [obj])
+    kwargs = {"mode": 'SHADOWED', "order": 3, "rays": 16}
+    if case == "no_world":
+        scene.world = None
+    elif case == "missing_image":
+        world = scene.world
+        nt = world.node_tree
+        env = nt.nodes.new("ShaderNodeTexEnvironment")
+        img = bpy.data.images.new("gone", 8, 4, float_buffer=True)
+        img.source = 'FILE'
+        img.filepath = str(tmp_path / "does_not_exist.exr")
+        env.image = img
+        bg = next(n for n in nt.nodes if n.type == 'BACKGROUND')
+        nt.links.new(env.outputs["Color"], bg.inputs["Color"])
+    elif case == "nothing_selected":
+        select_only(bpy.context, [])
+    elif case == "no_mesh":
+        empty = bpy.data.objects.new("Empty", None)
+        scene.collection.objects.link(empty)
+        select_only(bpy.context, [empty])
+    elif case == "no_faces":
+        me = bpy.data.meshes.new("Loose")
+        me.from_pydata([(0, 0, 0), (1, 0, 0)], [(0, 1)], [])
+        loose = bpy.data.objects.new("Loose", me)
+        scene.collection.objects.link(loose)
+        obj = loose
+        select_only(bpy.context, [loose])
+    elif case == "bad_order":
+        kwargs["order"] = 64
+        kwargs["rays"] = 0
+    before = snapshot(obj.data)
+    with pytest.raises((RuntimeError, TypeError)) as info:
+        bpy.ops.prt.bake(**kwargs)
+    assert str(info.value).strip()
+    assert snapshot(obj.data) == before
+
+
+def test_save_reload_relight_without_bake(bpy_mod, tmp_path):
+    bpy = bpy_mod
+    scene = bpy.context.scene
+    constant_world(scene, (1.0, 1.0, 1.0))
+    obj = uv_sphere()
+    select_only(bpy.context, [obj])
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
+    path = str(tmp_path / "baked.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    scene = bpy.context.scene
+    bg = next(n for n in scene.world.node_tree.nodes if n.type == 'BACKGROUND')
+    bg.inputs["Strength"].default_value = 3.0
+    bpy.ops.prt.relight()
+    np.testing.assert_allclose(relit_colors(bpy.data.objects["Sphere"].data), 3.0, rtol=1e-5)
+
+
+def test_relight_refuses_stale_topology(bpy_mod):
+    bpy = bpy_mod
+    constant_world(bpy.context.scene)
+    obj = uv_sphere()
+    select_only(bpy.context, [obj])
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
+    import bmesh
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')
+    bm.to_mesh(obj.data)
+    bm.free()
+    with pytest.raises(RuntimeError, match="re-bake"):
+        bpy.ops.prt.relight()
+
+
+def test_toggle_and_clear_restore_exactly(bpy_mod):
+    bpy = bpy_mod
+    constant_world(bpy.context.scene)
+    obj = uv_sphere()
+    own = obj.data.color_attributes.new("Paint", 'FLOAT_COLOR', 'POINT')
+    obj.data.color_attributes.active_color = own
+    before = snapshot(obj.data)
+    select_only(bpy.context, [obj])
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
+    ca = obj.data.color_attributes
+    assert ca.active_color_name == "prt_relit"
+    bpy.ops.prt.toggle()
+    assert ca.active_color_name == "Paint" and ca[ca.render_color_index].name == "Paint"
+    bpy.ops.prt.toggle()
+    assert ca.active_color_name == "prt_relit" and ca[ca.render_color_index].name == "prt_relit"
+    bpy.ops.prt.clear()
+    assert snapshot(obj.data) == before
+
+
+def test_linked_duplicates_are_refused_with_a_fix(bpy_mod):
+    bpy = bpy_mod
+    scene = bpy.context.scene
+    constant_world(scene)
+    obj = uv_sphere()
+    twin = bpy.data.objects.new("Twin", obj.data)
+    scene.collection.objects.link(twin)
+    twin.location = (3, 0, 0)
+    select_only(bpy.context, [obj])
+    before = snapshot(obj.data)
+    with pytest.raises(RuntimeError, match="Make Single User"):
+        bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
+    assert snapshot(obj.data) == before
