@@ -1,0 +1,351 @@
+"""Scene geometry for ray casting, and the per-vertex bake targets.
+
+``SceneGeometry.from_depsgraph(depsgraph)`` gathers every visible mesh of an
+evaluated depsgraph (meshes with their modifiers, and the mesh that curves, text,
+metaballs, surfaces, geometry nodes and collection instances evaluate to) in world
+space, as triangles in one ``mathutils.bvhtree.BVHTree``.
+
+``SceneGeometry.target(obj)`` gives a ``BakeTarget``: world positions and unit
+normals of the object's evaluated vertices (which must match the original mesh
+one to one, since results are stored there), and ``occlusion(vertex_ids)``, the
+visibility callback of the core transfer estimator::
+
+    geo = SceneGeometry.from_depsgraph(context.evaluated_depsgraph_get())
+    tgt = geo.target(obj)
+    occluded = tgt.occlusion(ids)          # a chunk of K vertices
+    blocked = occluded(dirs)               # dirs (K, R, 3) -> (K, R) bool, True = blocked
+
+Self-hits are handled per vertex by two rules: the ray origin is lifted along the
+vertex normal by ``ray_offset`` (see there for the rule and why), and hits on the
+triangles around the vertex are ignored (the ray is cast again from just past the
+hit).
+"""
+import time
+
+import numpy as np
+from mathutils.bvhtree import BVHTree
+
+
+class GeometryError(Exception):
+    """A scene or object that cannot be baked; the message is meant for the user."""
+
+
+# --- ray origin offset ------------------------------------------------------------
+# offset(p) = max(OFFSET_RELATIVE * scene diagonal, OFFSET_ULPS * ulp32(|p|_inf));
+# see SceneGeometry.ray_offset for why.
+OFFSET_RELATIVE = 1e-5
+OFFSET_ULPS = 4.0
+# How many adjacent-triangle hits one ray may step past before it counts as blocked.
+MAX_RECASTS = 8
+
+# Modifier types that move vertices but keep their number and order.
+_VERTEX_PRESERVING_MODIFIERS = frozenset({
+    'ARMATURE', 'CAST', 'CURVE', 'DISPLACE', 'HOOK', 'LAPLACIANDEFORM', 'LATTICE',
+    'MESH_DEFORM', 'SHRINKWRAP', 'SIMPLE_DEFORM', 'SMOOTH', 'CORRECTIVE_SMOOTH',
+    'LAPLACIANSMOOTH', 'SURFACE_DEFORM', 'WARP', 'WAVE', 'VOLUME_DISPLACE',
+    'MESH_CACHE', 'DATA_TRANSFER', 'NORMAL_EDIT', 'WEIGHTED_NORMAL', 'UV_PROJECT',
+    'UV_WARP', 'VERTEX_WEIGHT_EDIT', 'VERTEX_WEIGHT_MIX', 'VERTEX_WEIGHT_PROXIMITY',
+    'TRIANGULATE', 'CLOTH', 'SOFT_BODY', 'COLLISION', 'SURFACE', 'DYNAMIC_PAINT',
+    'PARTICLE_SYSTEM',
+})
+
+
+def float32_ulp(x):
+    """The spacing of float32 numbers at |x| (elementwise), as float64."""
+    return np.spacing(np.abs(np.asarray(x, dtype=np.float64)).astype(np.float32)).astype(np.float64)
+
+
+def mesh_vertex_normals(mesh):
+    """Unit vertex normals (V, 3) float64 in the mesh's local space.
+
+    The one place where Blender versions differ: ``Mesh.vertex_normals`` exists
+    since 4.1 (5.x), older releases only have ``MeshVertex.normal``. Loose vertices
+    get whatever Blender gives them; callers zero those.
+    """
+    count = len(mesh.vertices)
+    buf = np.empty(count * 3, dtype=np.float32)
+    normals = getattr(mesh, "vertex_normals", None)
+    if normals is not None and len(normals) == count:
+        normals.foreach_get("vector", buf)
+    else:
+        mesh.vertices.foreach_get("normal", buf)
+    return buf.reshape(count, 3).astype(np.float64)
+
+
+def _mesh_arrays(mesh):
+    """Local vertex coordinates (V, 3) float64 and triangles (T, 3) int64."""
+    nv = len(mesh.vertices)
+    co = np.empty(nv * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    tris = mesh.loop_triangles
+    nt = len(tris)
+    idx = np.empty(nt * 3, dtype=np.int32)
+    if nt:
+        tris.foreach_get("vertices", idx)
+    return co.reshape(nv, 3).astype(np.float64), idx.reshape(nt, 3).astype(np.int64)
+
+
+def _to_world(matrix, co):
+    return co @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def _object_key(obj):
+    obj = getattr(obj, "original", None) or obj
+    return obj.session_uid
+
+
+class _Record:
+    """What the scene build keeps of one original (non-instanced) mesh object."""
+    __slots__ = ("name", "start", "stop", "matrix", "positions", "triangles",
+                 "normals_local", "vertex_count")
+
+    def __init__(self, name, start, stop, matrix, positions, triangles, normals_local):
+        self.name = name
+        self.start = start
+        self.stop = stop
+        self.matrix = matrix
+        self.positions = positions
+        self.triangles = triangles
+        self.normals_local = normals_local
+        self.vertex_count = len(positions)
+
+
+class SceneGeometry:
+    """All visible geometry of a depsgraph, in world space, in one BVHTree.
+
+    ``bvh`` holds triangles; a ray_cast index is a triangle index, and
+    ``polygon_range(obj)`` gives each original object's [start, stop) of them.
+    """
+
+    def __init__(self, bvh, num_polygons, bbox_min, bbox_max, records, mode, seconds):
+        self.bvh = bvh
+        self.num_polygons = num_polygons
+        self.bbox_min = bbox_min
+        self.bbox_max = bbox_max
+        self.diagonal = float(np.linalg.norm(bbox_max - bbox_min)) if num_polygons else 0.0
+        self.seconds = seconds
+        self.mode = mode
+        self._records = records
+
+    @classmethod
+    def from_depsgraph(cls, depsgraph):
+        t0 = time.perf_counter()
+        cache = {}          # evaluated mesh pointer -> (co, tris): instances share meshes
+        records = {}
+        verts, tris = [], []
+        nvert = ntri = 0
+        for inst in depsgraph.object_instances:
+            if not inst.show_self:
+                continue
+            ob = inst.object
+            # Curves, text, metaballs and surfaces also appear as instances of their
+            # evaluated MESH, so reading MESH objects alone counts everything once.
+            if ob.type != 'MESH' or ob.data is None:
+                continue
+            mesh = ob.data
+            key = (mesh.as_pointer(), len(mesh.vertices), len(mesh.loop_triangles))
+            arrays = cache.get(key)
+            if arrays is None:
+                arrays = cache[key] = _mesh_arrays(mesh)
+            co, tri = arrays
+            matrix = np.array(inst.matrix_world, dtype=np.float64)
+            world = _to_world(matrix, co)
+            if not inst.is_instance:
+                original = ob.original
+                records[_object_key(original)] = _Record(
+                    original.name, ntri, ntri + len(tri), matrix, world, tri,
+                    mesh_vertex_normals(mesh))
+            if len(tri):
+                verts.append(world)
+                tris.append(tri + nvert)
+                nvert += len(world)
+                ntri += len(tri)
+        if ntri:
+            all_verts = np.concatenate(verts)
+            all_tris = np.concatenate(tris)
+            bbox_min, bbox_max = all_verts.min(axis=0), all_verts.max(axis=0)
+            bvh = BVHTree.FromPolygons(all_verts.tolist(), all_tris.tolist(), all_triangles=True)
+        else:
+            bbox_min = bbox_max = np.zeros(3)
+            bvh = BVHTree.FromPolygons([], [], all_triangles=True)
+        return cls(bvh, ntri, bbox_min, bbox_max, records, depsgraph.mode,
+                   time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------------------
+    def ray_offset(self, positions):
+        """Distance (V,) to lift ray origins at world ``positions`` (V, 3) along the normal.
+
+        ``max(OFFSET_RELATIVE * D, OFFSET_ULPS * ulp32(|p|_inf))``, D the scene diagonal.
+
+        - The relative term makes the answer independent of the scene's scale (at
+          1e-3 or 1e3 it is the same as at 1). 1e-5 D is still about 80 float32 ULPs
+          of the scene's extent, far above the BVH's rounding, yet small enough that
+          a large ground plane (D = 140 m) costs only 1.4 mm of contact shadow; the
+          1e-4 D of the field notes would cost 1.4 cm there.
+        - The ULP term covers the BVH's float32 storage: the ray origin and the
+          vertex are each rounded by up to half a ULP per coordinate, which can move
+          the origin by up to about 1.7 ULPs along the normal, so 4 ULPs keeps it on
+          the outside. It takes over only far from the origin (|p| > ~20 D), where
+          float32 itself quantises the scene: at 1e4 it is 4 mm, at 1e5 3 cm.
+
+        Hits on the vertex's own triangles are skipped as well, so this offset only
+        has to beat rounding, not the curvature of the surface.
+        """
+        p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        return np.maximum(OFFSET_RELATIVE * self.diagonal,
+                          OFFSET_ULPS * float32_ulp(np.abs(p).max(axis=1)))
+
+    def polygon_range(self, obj):
+        """[start, stop) of ``obj``'s triangles in ``bvh``, or None if it is not there."""
+        rec = self._records.get(_object_key(obj))
+        return None if rec is None else (rec.start, rec.stop)
+
+    @property
+    def object_names(self):
+        return sorted(r.name for r in self._records.values())
+
+    def target(self, obj):
+        """The ``BakeTarget`` of an original mesh object that is in the tree."""
+        name = obj.name
+        if obj.type != 'MESH':
+            raise GeometryError(f"'{name}' is a {obj.type.lower()} object; only mesh objects can be baked")
+        rec = self._records.get(_object_key(obj))
+        if rec is None:
+            raise GeometryError(
+                f"'{name}' is not in the evaluated scene: it is hidden, disabled or not in "
+                f"this view layer. Make it visible before baking")
+        original = getattr(obj, "original", None) or obj
+        want = len(original.data.vertices)
+        if rec.vertex_count != want:
+            raise GeometryError(_topology_message(original, rec.vertex_count, want, self.mode))
+        if rec.stop == rec.start:
+            raise GeometryError(f"'{name}' has no faces: PRT bakes surfaces, so add faces "
+                                f"or pick another mesh")
+        return BakeTarget(self, rec)
+
+
+def _topology_message(obj, got, want, mode):
+    flag = "show_render" if mode == 'RENDER' else "show_viewport"
+    enabled = [m for m in obj.modifiers if getattr(m, flag, True)]
+    suspects = [m for m in enabled if m.type not in _VERTEX_PRESERVING_MODIFIERS] or enabled
+    if suspects:
+        names = ", ".join(f"'{m.name}' ({m.type.title().replace('_', ' ')})" for m in suspects)
+        which = "modifier" if len(suspects) == 1 else "modifiers"
+        return (f"'{obj.name}': the {which} {names} change the vertex count "
+                f"({want} in the mesh, {got} evaluated), but results are stored per vertex "
+                f"of the mesh. Apply the {which} (Object > Apply), or disable "
+                f"{'it' if len(suspects) == 1 else 'them'}, before baking")
+    return (f"'{obj.name}': its evaluated mesh has {got} vertices but the mesh has {want}; "
+            f"results are stored per vertex of the mesh, so make them match before baking")
+
+
+class BakeTarget:
+    """Per-vertex world positions, normals and occlusion queries of one mesh object.
+
+    ``positions`` (V, 3) float64 world, ``normals`` (V, 3) float64 unit world vertex
+    normals (zero for vertices without faces), ``offsets`` (V,) the ray-origin lift,
+    ``cast_count`` the rays cast so far (re-casts past adjacent triangles included).
+    """
+
+    def __init__(self, scene, rec):
+        self.scene = scene
+        self.object_name = rec.name
+        self.vertex_count = rec.vertex_count
+        self.positions = rec.positions
+        self.triangle_range = (rec.start, rec.stop)
+        self.cast_count = 0
+        self._bvh = scene.bvh
+        # Triangles around each vertex (global indices), as CSR.
+        tri = rec.triangles
+        flat = tri.ravel()
+        order = np.argsort(flat, kind="stable")
+        self._adj_tris = (order // 3 + rec.start).astype(np.int64)
+        counts = np.bincount(flat, minlength=self.vertex_count)
+        self._adj_ptr = np.concatenate([[0], np.cumsum(counts)])
+        self.normals = _world_normals(rec.matrix, rec.normals_local, counts > 0, rec.name)
+        self.offsets = scene.ray_offset(self.positions)
+
+    def adjacent_triangles(self, vertex):
+        """Global BVH indices of the triangles around ``vertex``."""
+        return self._adj_tris[self._adj_ptr[vertex]:self._adj_ptr[vertex + 1]]
+
+    def ray_origins(self, vertex_ids):
+        ids = np.asarray(vertex_ids, dtype=np.int64)
+        return self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
+
+    def occlusion(self, vertex_ids):
+        """A callback ``occluded(dirs (K, R, 3)) -> (K, R) bool`` for these K vertices.
+
+        True means the ray from the vertex in that direction hits scene geometry.
+        Directions need not be unit length. The origin is the vertex lifted by its
+        offset along its normal; hits on the vertex's own triangles are skipped.
+        """
+        ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
+        count = len(ids)
+        origins = self.ray_origins(ids).tolist()
+        steps = self.offsets[ids].tolist()
+        ptr, adj_tris = self._adj_ptr, self._adj_tris
+        adjacency = [frozenset(adj_tris[ptr[i]:ptr[i + 1]].tolist()) for i in ids.tolist()]
+        cast = self._bvh.ray_cast
+        recast = self._recast
+
+        def occluded(dirs):
+            dirs = np.asarray(dirs, dtype=np.float64)
+            if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
+                raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
+            rows = []
+            for o, adj, step, drow in zip(origins, adjacency, steps, dirs.tolist()):
+                rows.append([(i := cast(o, d)[2]) is not None
+                             and (i not in adj or recast(o, d, adj, step))
+                             for d in drow])
+            self.cast_count += dirs.shape[0] * dirs.shape[1]
+            return np.array(rows, dtype=bool).reshape(dirs.shape[:2])
+
+        return occluded
+
+    def _recast(self, o, d, adj, step):
+        """The ray from ``o`` hit a triangle around its vertex: go on past such hits."""
+        cast = self._bvh.ray_cast
+        norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) ** 0.5
+        ux, uy, uz = d[0] / norm, d[1] / norm, d[2] / norm
+        t = 0.0
+        for _ in range(MAX_RECASTS):
+            _loc, _nrm, idx, dist = cast((o[0] + ux * t, o[1] + uy * t, o[2] + uz * t), d)
+            self.cast_count += 1
+            if idx is None:
+                return False
+            if idx not in adj:
+                return True
+            t += dist + step
+        return True
+
+
+def _world_normals(matrix, normals_local, has_faces, name):
+    """Local vertex normals to world: inverse transpose of matrix_world, renormalised.
+
+    That map keeps outward normals outward under a mirroring (negative) scale too.
+    Vertices without faces, or with zero-length normals, get the zero vector.
+    """
+    m3 = matrix[:3, :3]
+    if abs(np.linalg.det(m3)) < 1e-300:
+        raise GeometryError(f"'{name}' has a zero scale on some axis; give it a real size before baking")
+    n = normals_local @ np.linalg.inv(m3)   # rows: (M^-T n)^T = n^T M^-1
+    length = np.linalg.norm(n, axis=1)
+    ok = has_faces & (length > 1e-12) & (np.linalg.norm(normals_local, axis=1) > 1e-6)
+    out = np.zeros_like(n)
+    out[ok] = n[ok] / length[ok, None]
+    return out
+
+
+def bare_raycast_rate(bvh, origins, dirs):
+    """Rays per second of a bare ``bvh.ray_cast`` loop over (N, 3) origins and dirs.
+
+    The baseline for benchmarks: lists are made before the clock starts.
+    """
+    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3).tolist()
+    d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3).tolist()
+    cast = bvh.ray_cast
+    t0 = time.perf_counter()
+    for a, b in zip(o, d):
+        cast(a, b)
+    return len(o) / max(time.perf_counter() - t0, 1e-12)
