@@ -17,9 +17,11 @@ Low-discrepancy set (``cosine_hemisphere``)
     azimuthal shift s2 (one random angle, uniform on [0, 2 pi)); s1 shifts the
     rings radially.  Each randomised set is still a Fibonacci lattice, and every
     single direction is exactly cosine-distributed, so estimates are unbiased.
-    (This is the cosine-weighted "spherical Fibonacci" set; measured against a
-    Hammersley set under the concentric disk map it gave the lower transfer
-    error across shadow edges, see benchmarks/bench_sampling.py.)
+    (This is the cosine-weighted "spherical Fibonacci" set.  Measured on the
+    analytic half-space occluder, order 5, 200 vertices: Fibonacci or
+    Hammersley, each under the polar or the concentric (Shirley-Chiu) disk map
+    with a random rotation, all four are within 10% of each other in transfer
+    error at 16..1024 rays; this one was the lowest from 64 rays on.)
 
 Random set (``random_cosine_hemisphere``)
     iid cosine-weighted directions (same polar map and lift of iid uniforms),
@@ -45,6 +47,8 @@ __all__ = [
     "vertex_seeds",
     "cosine_hemisphere",
     "random_cosine_hemisphere",
+    "directions_batch",
+    "SAMPLERS",
 ]
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -201,12 +205,35 @@ def _check_n(n):
     return int(n)
 
 
-def cosine_ld_batch(n, start, stop, unit_normals, seeds):
-    """Directions start..stop-1 of ``cosine_hemisphere(n, ...)`` for already
-    unit normals (no validation; used by the transfer code to generate the
-    rays batch by batch).  Bit-identical to the corresponding slice."""
-    frames = _frames_of_unit(unit_normals)
-    return _to_world(_ld_local(n, start, stop, seeds), frames)
+def _iid_local(start, stop, seeds):
+    """Samples start..stop-1 of each vertex's iid cosine-weighted stream,
+    local coordinates: (K, stop-start, 3)."""
+    slots = np.uint64(_SLOT_IID_BASE) + np.uint64(2) * np.arange(start, stop, dtype=np.uint64)
+    u1 = _to_unit(_stream(seeds[:, None], slots[None, :]))
+    u2 = _to_unit(_stream(seeds[:, None], slots[None, :] + np.uint64(1)))
+    return _lift(u1, u2)
+
+
+#: Names accepted by ``directions_batch`` (and by transfer.shadowed_transfer).
+SAMPLERS = ("low_discrepancy", "random")
+
+
+def directions_batch(sampler, n, start, stop, unit_normals, seeds):
+    """Directions start..stop-1 of the n-direction set of each vertex.
+
+    sampler: "low_discrepancy" (``cosine_hemisphere``) or "random"
+    (``random_cosine_hemisphere``).  unit_normals must already be unit (see
+    ``normalize_normals``) and seeds uint64 (K,); nothing is validated here.
+    The result is bit-identical to the same slice of the full set, which is how
+    the transfer code generates its rays batch by batch.
+    """
+    if sampler == "low_discrepancy":
+        local = _ld_local(n, start, stop, seeds)
+    elif sampler == "random":
+        local = _iid_local(start, stop, seeds)
+    else:
+        raise ValueError(f"unknown sampler {sampler!r}; expected one of {SAMPLERS}")
+    return _to_world(local, _frames_of_unit(unit_normals))
 
 
 def cosine_hemisphere(n, normals, seeds):
@@ -220,7 +247,7 @@ def cosine_hemisphere(n, normals, seeds):
     n = _check_n(n)
     unit, _ = normalize_normals(normals)
     seeds = _check_seeds(seeds, unit.shape[0])
-    return cosine_ld_batch(n, 0, n, unit, seeds)
+    return directions_batch("low_discrepancy", n, 0, n, unit, seeds)
 
 
 def random_cosine_hemisphere(n, normals, seeds):
@@ -232,7 +259,4 @@ def random_cosine_hemisphere(n, normals, seeds):
     n = _check_n(n)
     unit, _ = normalize_normals(normals)
     seeds = _check_seeds(seeds, unit.shape[0])
-    slots = _SLOT_IID_BASE + 2 * np.arange(n, dtype=np.uint64)
-    u1 = _to_unit(_stream(seeds[:, None], slots[None, :]))
-    u2 = _to_unit(_stream(seeds[:, None], slots[None, :] + np.uint64(1)))
-    return _to_world(_lift(u1, u2), _frames_of_unit(unit))
+    return directions_batch("random", n, 0, n, unit, seeds)

@@ -1,21 +1,306 @@
+"""Diffuse transfer vectors: unshadowed (analytic) and shadowed (ray-traced).
+
+A transfer vector (README, binding) is ``T_i = integral V(w) max(N.w, 0) Y_i(w) dw``
+and the relit value of a white surface is ``(T . L) / pi``.
+
+Unshadowed (V = 1)
+    By the Funk-Hecke theorem the clamped cosine about N, a zonal function,
+    projects as ``T_lm(N) = A_l Y_lm(N)`` with
+    ``A_l = 2 pi integral_0^1 t P_l(t) dt``:
+    A_0 = pi, A_1 = 2 pi / 3, and for even l >= 2
+    ``A_l = 2 pi (-1)^(l/2 + 1) c_l / ((l + 2)(l - 1))``, ``c_l = binom(l, l/2) / 2^l``,
+    zero for odd l > 1.  c_l comes from the ratio recurrence
+    ``c_l = c_(l-2) (l - 1) / l``, so no factorial is formed and any l works.
+    (The zonal coefficients of max(cos, 0) are ``A_l sqrt((2l + 1) / (4 pi))``.)
+
+Shadowed: the estimator
+    R cosine-weighted directions w_k per vertex (density cos/pi, so each ray
+    carries the weight pi / R), occluded or visible as the caller's ray caster
+    says.  With ``Tu`` the analytic unshadowed transfer, ``v`` the visible
+    fraction of the R rays and the sample sums ``S_vis = sum_k vis_k Y(w_k)``,
+    ``S_all = sum_k Y(w_k)``::
+
+        T = v Tu + (pi / R) (S_vis - v S_all)
+          = Tu - (pi / R) sum_k occ_k Y(w_k)  -  (1 - v) (Tu - (pi / R) S_all)
+
+    i.e. the control variate of the brief (analytic unshadowed transfer minus
+    the estimated occluded part) plus a correction by the sample set's own,
+    known quadrature error of the unshadowed integral, weighted by the
+    occluded fraction.  It is exact (bit for bit) where nothing occludes
+    (v = 1 gives Tu) and exactly 0 where everything occludes (v = 0), which the
+    pure control variate is not (it leaves the set's quadrature error of Tu).
+    Measured on the analytic half-space occluder (random normals and planes,
+    order 5), transfer RMS error relative to the RMS transfer:
+
+        rays   low-discrepancy: pure CV / this     iid: pure CV / this
+        64            9.5e-2 / 7.8e-2                 4.1e-1 / 2.1e-1
+        1024          9.0e-3 / 8.2e-3                 1.05e-1 / 5.1e-2
+
+    so it is never worse and halves the iid error.  The price is the SH basis
+    at every ray, not only at the occluded ones (about 0.7 us per ray at order
+    5, below the cost of a Python BVH ray cast).  The visible fraction is
+    estimated from the same rays, which makes the estimator biased by O(1/R)
+    (a regression estimator); the bias is far below the noise at every R
+    measured (see benchmarks/bench_sampling.py).
+
+Standard error of the relit value (``relit_std``)
+    Given lighting L, the relit value is ``(T . L) / pi = v mu + (1/R) sum_k h_k``
+    with ``y_k = Y(w_k) . L``, ``h_k = (vis_k - v) y_k`` and mu the analytic
+    unshadowed value, so the estimate is a mean of R per-ray terms; relit_std
+    is their sample standard deviation over sqrt(R), per channel: the iid
+    standard error.  For iid rays it is honest (measured real/predicted RMS
+    ratio about 1).  Low-discrepancy rays converge faster than iid ones, so for
+    them it is a conservative upper bound; the real RMS error is smaller by the
+    factor ``LD_STD_CALIBRATION`` (measured on the analytic occluder, it grows
+    slowly with R like the ratio of the N^-0.75 and N^-0.5 rates).  It is 0
+    where all rays are visible or all occluded, and inf for R = 1.
+
+The occlusion callback
+    ``occluded(dirs) -> bool array`` with dirs (K, b, 3) float64 unit vectors
+    and the result (K, b), True where the ray from vertex k (row k of the chunk
+    passed in) in that direction is blocked.  It is called once per batch of
+    ``ray_batch`` consecutive rays (the last batch may be shorter), so the
+    memory held is bounded by K * ray_batch, not K * R.  Rows of vertices with
+    an invalid normal (zero or not finite) are all NaN: cast nothing for them
+    (their result is ignored; they count in no ``rays_cast``); the callback is
+    not called at all when no normal is valid.  The direction of ray j of
+    vertex k is exactly ``sampling.cosine_hemisphere(R, normals, seeds)[k, j]``
+    (or ``random_cosine_hemisphere`` for sampler="random").
+
+Interreflection (not implemented; a later issue adds it)
+    Green's interreflected transfer adds, per bounce b, the light that arrives
+    along the *occluded* rays from the surface they hit::
+
+        T^(b)(v) = (pi / R) sum_k occ_k (albedo(hit_k) / pi) T^(b-1)(hit_k)
+                 = (1 / R) sum_k occ_k albedo(hit_k) T^(b-1)(hit_k)
+
+    with T^(0) the shadowed transfer of this module and T^(b-1)(hit_k) the
+    previous bounce's transfer interpolated at the hit point (barycentric over
+    the hit triangle); the total is T^(0) + T^(1) + ... .  What that estimator
+    needs from here: which rays were occluded (``ShadowedResult.occluded_mask``,
+    with ``keep_samples=True``), the ray directions (regenerated exactly from
+    (R, normals, seeds, sampler), see above) and, from the caller's ray caster,
+    the hit triangle and barycentrics of each occluded ray, which the present
+    boolean callback does not return; it will need a callback that does.  Its
+    weight is the uniform 1/R per ray (the cosine is in the sampling density)
+    and, unlike the direct part, it has no analytic control variate.
+
+Pure numpy: never imports bpy or mathutils.
+"""
+from dataclasses import dataclass
+from typing import Callable, Optional
+
 import numpy as np
-from .sh import check_order, eval_sh, band_of
-from .sampling import normalize_normals
+
+from .sampling import SAMPLERS, _check_n, _check_seeds, directions_batch, normalize_normals
+from .sh import band_of, check_order, eval_sh
+
+__all__ = [
+    "clamped_cosine_zonal",
+    "unshadowed_transfer",
+    "shadowed_transfer",
+    "ShadowedResult",
+    "LD_STD_CALIBRATION",
+]
+
+#: Measured ratio (real RMS error of the relit value) / (RMS of relit_std) for
+#: the low-discrepancy sampler, by ray count: 300 random normals, each with a
+#: random half-space occluder (w.z < h, h uniform in [-0.7, 0.7]), order 5,
+#: random lighting, 3 seeds.  Roughly 0.85 R^-0.25.  The same measurement
+#: with iid rays gives 0.97..1.03 at every R.  On real meshes (more shadow
+#: edges per hemisphere) the low-discrepancy advantage, hence this factor's
+#: distance from 1, is expected to be smaller: treat relit_std as an upper
+#: bound, and relit_std * factor as an optimistic estimate.
+LD_STD_CALIBRATION = {16: 0.44, 64: 0.29, 256: 0.20, 1024: 0.13, 4096: 0.094}
+
+#: Budget, in float64 values, for the SH basis evaluated at one block of rays.
+_BLOCK_VALUES = 2_000_000
+
 
 def clamped_cosine_zonal(order):
+    """A_l, l = 0..order-1, with ``T_lm(N) = A_l Y_lm(N)`` for the unshadowed transfer.
+
+    A_0 = pi, A_1 = 2 pi/3, A_2 = pi/4, A_3 = 0, A_4 = -pi/24, A_6 = pi/64, ...,
+    zero for odd l > 1.  Stable for any order (no factorials; not capped at
+    sh.MAX_ORDER).  Returns float64 (order,).
+    """
+    if isinstance(order, bool) or int(order) != order or int(order) < 1:
+        raise ValueError(f"order must be a positive whole number, got {order!r}")
     order = int(order)
     a = np.zeros(order)
     a[0] = np.pi
-    if order > 1: a[1] = 2*np.pi/3
-    c = 1.0
+    if order > 1:
+        a[1] = 2.0 * np.pi / 3.0
+    c = 1.0  # c_l = binom(l, l/2) / 2^l
     for l in range(2, order, 2):
         c *= (l - 1.0) / l
-        a[l] = 2*np.pi*(-1)**(l//2+1)*c/((l+2.0)*(l-1.0))
+        sign = 1.0 if (l // 2) % 2 == 1 else -1.0
+        a[l] = sign * 2.0 * np.pi * c / ((l + 2.0) * (l - 1.0))
     return a
 
+
+def _unshadowed_unit(unit, valid, order):
+    t = eval_sh(unit, order)
+    t *= clamped_cosine_zonal(order)[band_of(order)]
+    t[~valid] = 0.0
+    return t
+
+
 def unshadowed_transfer(normals, order):
+    """Analytic unshadowed transfer ``A_l Y_lm(N)``: (K, order^2) float64.
+
+    normals (K, 3) need not be unit; zero or non-finite ones give a zero row.
+    """
     order = check_order(order)
     unit, valid = normalize_normals(normals)
-    t = eval_sh(unit, order) * clamped_cosine_zonal(order)[band_of(order)]
-    t[~valid] = 0
-    return t
+    return _unshadowed_unit(unit, valid, order)
+
+
+@dataclass
+class ShadowedResult:
+    """Result of ``shadowed_transfer`` for one chunk of K vertices.
+
+    transfer           (K, n) float64 shadowed transfer vectors, n = order^2.
+    occluded_fraction  (K,) float64, occluded rays / R (0 for invalid normals).
+    rays_cast          int, rays handed to the caller's ray caster for valid
+                       normals (valid count * R).
+    valid              (K,) bool, False where the normal is zero or not finite
+                       (transfer row 0, no rays).
+    rays               R, rays per valid vertex.
+    relit_std          (K, 3) float64 iid standard error of the white relit
+                       value (T . L) / pi, if lighting was given (see the
+                       module docstring for its calibration), else None.
+    occluded_mask      (K, R) bool, which rays were occluded, if
+                       keep_samples=True (input of the future interreflection
+                       estimator), else None.
+    """
+    transfer: np.ndarray
+    occluded_fraction: np.ndarray
+    rays_cast: int
+    valid: np.ndarray
+    rays: int
+    relit_std: Optional[np.ndarray] = None
+    occluded_mask: Optional[np.ndarray] = None
+
+
+def _check_lighting(lighting, n):
+    lig = np.asarray(lighting, dtype=np.float64)
+    if lig.ndim != 2 or lig.shape[1] != 3:
+        raise ValueError(f"lighting must have shape (order^2, 3), got {lig.shape}")
+    m = lig.shape[0]
+    if int(round(np.sqrt(m))) ** 2 != m or m == 0:
+        raise ValueError(f"lighting must have a square number of rows, got {m}")
+    if not np.isfinite(lig).all():
+        raise ValueError("lighting coefficients must be finite")
+    lk = np.zeros((n, 3))
+    k = min(n, m)
+    lk[:k] = lig[:k]
+    return lk
+
+
+def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=None, *,
+                      sampler="low_discrepancy", ray_batch=256, keep_samples=False):
+    """Shadowed transfer of one chunk of K vertices by ray casting.
+
+    normals: (K, 3); order: SH order; rays: R rays per vertex; occluded: the
+    caller's ray caster (see "The occlusion callback" in the module docstring);
+    seeds: (K,) uint64 per-vertex seeds (``sampling.vertex_seeds``); lighting:
+    optional (m, 3) coefficients for ``relit_std`` (common bands only).
+    sampler: "low_discrepancy" (default) or "random" (the iid baseline).
+    ray_batch: rays per callback call; results are bit-identical for any
+    chunking of the vertices at a fixed ray_batch.
+    keep_samples: also return the (K, R) occluded mask.
+    """
+    order = check_order(order)
+    n = order * order
+    rays = _check_n(rays)
+    if sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler {sampler!r}; expected one of {SAMPLERS}")
+    ray_batch = _check_n(ray_batch)
+    unit, valid = normalize_normals(normals)
+    k_all = unit.shape[0]
+    seeds = _check_seeds(seeds, k_all)
+    lk = None if lighting is None else _check_lighting(lighting, n)
+    if lk is not None:
+        # Scale the lighting to max |coefficient| 1 for the squared sums; the
+        # standard error is scaled back at the end (no overflow for any L).
+        l_scale = float(np.max(np.abs(lk))) or 1.0
+        lk_unit = lk / l_scale
+
+    t_unsh = _unshadowed_unit(unit, valid, order)
+    idx = np.flatnonzero(valid)
+    kv = idx.size
+    unit_v, seeds_v = unit[idx], seeds[idx]
+
+    # Pass 1: cast every ray, batch by batch; keep only the occluded mask.
+    occ_v = np.zeros((kv, rays), dtype=bool)
+    for start in range(0, rays if kv else 0, ray_batch):
+        stop = min(rays, start + ray_batch)
+        dirs_v = directions_batch(sampler, rays, start, stop, unit_v, seeds_v)
+        if kv == k_all:
+            dirs_call = dirs_v
+        else:
+            dirs_call = np.full((k_all, stop - start, 3), np.nan)
+            dirs_call[idx] = dirs_v
+        occ = np.asarray(occluded(dirs_call))
+        if occ.shape != (k_all, stop - start):
+            raise ValueError(f"occluded() must return shape {(k_all, stop - start)}, got {occ.shape}")
+        occ_v[:, start:stop] = occ[idx]
+    n_vis = rays - occ_v.sum(axis=1)
+
+    # Pass 2: the basis sums, only where the rays disagree (0 < visible < R);
+    # elsewhere the estimator is exactly Tu or 0 and needs no sums.  The
+    # directions are regenerated (bit-identical), batch by batch and in row
+    # blocks; each row's arithmetic is the same whatever the block, so results
+    # do not depend on the chunking.
+    part = np.flatnonzero((n_vis > 0) & (n_vis < rays))
+    kp = part.size
+    s_all = np.zeros((kp, n))
+    s_vis = np.zeros((kp, n))
+    if lk is not None:
+        q_all = np.zeros((kp, 3))  # sum_k y_k^2
+        q_vis = np.zeros((kp, 3))  # sum_k vis_k y_k^2
+    unit_p, seeds_p = unit_v[part], seeds_v[part]
+    for start in range(0, rays if kp else 0, ray_batch):
+        stop = min(rays, start + ray_batch)
+        b = stop - start
+        rows = max(1, _BLOCK_VALUES // (b * n))
+        for r0 in range(0, kp, rows):
+            r1 = min(kp, r0 + rows)
+            dirs = directions_batch(sampler, rays, start, stop, unit_p[r0:r1], seeds_p[r0:r1])
+            y = eval_sh(dirs, order)                      # (kb, b, n)
+            vis = ~occ_v[part[r0:r1], start:stop, None]
+            s_all[r0:r1] += y.sum(axis=1)
+            s_vis[r0:r1] += (y * vis).sum(axis=1)
+            if lk is not None:
+                yl = np.einsum("krn,nc->krc", y, lk_unit)  # (kb, b, 3)
+                yl *= yl
+                q_all[r0:r1] += yl.sum(axis=1)
+                q_vis[r0:r1] += (yl * vis).sum(axis=1)
+
+    v = n_vis / float(rays)
+    transfer = t_unsh.copy()
+    transfer[idx[n_vis == 0]] = 0.0
+    vp = v[part]
+    tp = idx[part]
+    transfer[tp] = vp[:, None] * t_unsh[tp] + (np.pi / rays) * (s_vis - vp[:, None] * s_all)
+    occ_frac = np.zeros(k_all)
+    occ_frac[idx] = 1.0 - v
+
+    relit_std = None
+    if lk is not None:
+        relit_std = np.zeros((k_all, 3))
+        if rays == 1:
+            relit_std[idx] = np.inf
+        elif kp:
+            sum_h = (s_vis - vp[:, None] * s_all) @ lk_unit              # sum_k h_k
+            sum_h2 = q_vis * (1.0 - 2.0 * vp[:, None]) + (vp * vp)[:, None] * q_all
+            var = np.maximum(sum_h2 - sum_h * sum_h / rays, 0.0) / (rays - 1)
+            relit_std[tp] = np.sqrt(var / rays) * l_scale
+    mask = None
+    if keep_samples:
+        mask = np.zeros((k_all, rays), dtype=bool)
+        mask[idx] = occ_v
+    return ShadowedResult(transfer=transfer, occluded_fraction=occ_frac,
+                          rays_cast=int(kv) * rays, valid=valid, rays=rays,
+                          relit_std=relit_std, occluded_mask=mask)
