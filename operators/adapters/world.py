@@ -1,0 +1,657 @@
+"""Read the scene's world lighting: the node chain Cycles would render, as data.
+
+What is followed (anything else is refused with a WorldError that names the node)::
+
+    World Output (the one Cycles uses) . Surface
+      <- Background (Color, Strength; Strength must not be linked)
+           Color <- Environment Texture (EQUIRECTANGULAR or MIRROR_BALL)
+                      Vector <- Mapping (any number, POINT/VECTOR/TEXTURE/NORMAL)
+                                  Vector <- Texture Coordinate . Generated
+    Reroutes are transparent; muted links count as unlinked; a muted Mapping
+    passes its vector through (as Blender does); any other muted node is refused.
+
+An unlinked Background Color is a CONSTANT world; a world without a node tree
+uses ``world.color`` (strength 1); an unlinked Surface renders black.
+
+Rotation.  The Environment's ``rotation`` R is such that the world direction w
+looks the image up at R @ w (FIELD_NOTES "Mapping conventions, checked against
+Cycles").  Blender's Mapping node computes, with E = Euler(rotation, 'XYZ'):
+POINT ``E (v * s) + t``, VECTOR ``E (v * s)``, NORMAL ``normalize(E (v / s))``
+and TEXTURE ``E^T (v - t) / s``; the texture only sees a direction, so R = E,
+except TEXTURE where R = E^T, provided the scale is uniform and positive and,
+for POINT and TEXTURE, the location is zero (otherwise the looked-up direction
+depends on more than a rotation of w, and the node is refused).  Several
+Mapping nodes compose (the one nearest the texture is applied last).
+
+Colour.  Lighting is returned in Blender's scene-linear working space
+(``bpy.data.colorspace.working_space``, Linear Rec.709 by default), which is
+what Cycles renders in.  Measured in bpy 5.3:
+
+* float images (EXR, Radiance .hdr, 16-bit PNG, ...): ``image.pixels`` is
+  already scene linear; Blender converts from ``colorspace_settings`` at load
+  (a 16-bit sRGB PNG of 0.5 reads 0.214; set an EXR to ACEScg and its pixels
+  change).
+* byte images (8-bit PNG, JPEG, ...): ``image.pixels`` is the stored code value
+  / 255, *not* converted (an sRGB PNG of 128 reads 0.50196, Non-Color or not).
+  Cycles converts those to scene linear when it samples, so this module does:
+  the sRGB piecewise curve (checked against Blender's own conversion of 16-bit
+  PNGs), then the primaries' matrix to the working space.
+* EXR files read with OpenEXR give the stored values; they are converted from
+  the image's colour space by a 3x3 matrix when it is a known linear space,
+  otherwise the image goes through Blender's loader, which converts it.
+
+Alpha is dropped (Blender's environment texture has no alpha output); the
+number of texels whose alpha is below 1 is recorded in ``source``.
+"""
+import hashlib
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from ...core import hdri, projection, rotation, sh
+
+__all__ = [
+    "WorldError",
+    "Environment",
+    "read_environment",
+    "world_lighting",
+    "clear_projection_cache",
+    "exr_reader_available",
+]
+
+PROJECTIONS = ("EQUIRECTANGULAR", "MIRROR_BALL")
+
+#: Projected image coefficients, keyed by (Environment.key, order).
+_PROJECTION_CACHE = {}
+#: Entries kept in the module cache (oldest dropped first).
+CACHE_MAX_ENTRIES = 8
+
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+# Location must be exactly zero to be ignored; scales may differ by round-off.
+_SCALE_RTOL = 1e-6
+
+
+class WorldError(Exception):
+    """The world cannot be read as environment lighting; the message says why
+    and names the node, image or file involved."""
+
+
+@dataclass(eq=False)
+class Environment:
+    """The world's lighting as data.
+
+    kind:       "IMAGE" or "CONSTANT".
+    image:      (H, W, 3) float32, rows top-down, scene linear, sanitized; None
+                for CONSTANT (and, for IMAGE, until ``load_image`` when read
+                with ``load_image=False``).
+    projection: "EQUIRECTANGULAR" or "MIRROR_BALL" (how ``image`` maps to
+                directions); "EQUIRECTANGULAR" for CONSTANT.
+    color:      (3,) float64 radiance before Strength, for CONSTANT; else None.
+    rotation:   (3, 3) float64 R: world direction w looks the image up at R @ w.
+    strength:   Background Strength (radiance = image or color x strength).
+    source:     where it came from (world, node names, image, file, reader,
+                colour space, sanitize counts, notes).
+    key:        hashable identity of the image data and projection (not of
+                rotation or strength), for caching projections; None for
+                CONSTANT.
+    """
+    kind: str
+    image: Optional[np.ndarray] = None
+    projection: str = "EQUIRECTANGULAR"
+    color: Optional[np.ndarray] = None
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    strength: float = 1.0
+    source: dict = field(default_factory=dict)
+    key: Optional[tuple] = None
+    _loader: Optional[Callable] = field(default=None, repr=False)
+
+    def load_image(self):
+        """Read the image now if it was deferred; returns it."""
+        if self.image is None and self._loader is not None:
+            self._loader(self)
+            self._loader = None
+        return self.image
+
+
+# --------------------------------------------------------------------------
+# Node graph walking
+
+def _describe(node):
+    return f"'{node.name}' ({node.bl_idname})"
+
+
+def _linked_from(socket, owner):
+    """(node, from_socket) feeding an input socket, through reroutes, or None.
+
+    Muted links are treated as absent; an invalid link is refused.
+    """
+    seen = 0
+    while True:
+        links = [lk for lk in socket.links if not getattr(lk, "is_muted", False)]
+        if not links:
+            return None
+        link = links[0]
+        if not link.is_valid:
+            raise WorldError(
+                f"The link into '{socket.name}' of node '{owner.name}' is invalid "
+                f"(from node {_describe(link.from_node)}); fix or remove it")
+        node = link.from_node
+        if node.bl_idname == "NodeReroute":
+            socket, owner = node.inputs[0], node
+            seen += 1
+            if seen > 1000:
+                raise WorldError(f"Reroute loop at node '{node.name}'")
+            continue
+        return node, link.from_socket
+
+
+def _unsupported(node, role, world):
+    return WorldError(
+        f"World '{world.name}': node {_describe(node)} feeds the {role}; PRT Lighting "
+        "can only follow World Output <- Background <- Environment Texture <- "
+        "Mapping <- Texture Coordinate (Generated). Bake the world to an "
+        "equirectangular image, or simplify the node tree")
+
+
+def _find_output(tree, world):
+    """The World Output Cycles renders: target CYCLES preferred over ALL, then
+    the active one, then the first (Blender's ntreeShaderOutputNode rule)."""
+    best = None
+    for node in tree.nodes:
+        if node.bl_idname != "ShaderNodeOutputWorld":
+            continue
+        target = getattr(node, "target", "ALL")
+        if target not in ("ALL", "CYCLES"):
+            continue
+        if best is None:
+            best = node
+            continue
+        btarget = getattr(best, "target", "ALL")
+        if target == "CYCLES" and btarget == "ALL":
+            best = node
+        elif target == btarget and node.is_active_output and not best.is_active_output:
+            best = node
+    if best is None:
+        raise WorldError(
+            f"World '{world.name}' has no World Output node for Cycles "
+            "(target All or Cycles); add one and connect a Background to it")
+    return best
+
+
+def _check_texture_mapping(node):
+    """The Environment Texture's hidden legacy texture mapping must be identity."""
+    tm = getattr(node, "texture_mapping", None)
+    if tm is None:
+        return
+    identity = (
+        all(abs(x) == 0.0 for x in tm.translation)
+        and all(abs(x) == 0.0 for x in tm.rotation)
+        and all(x == 1.0 for x in tm.scale)
+        and not tm.use_min and not tm.use_max
+        and (tm.mapping_x, tm.mapping_y, tm.mapping_z) == ("X", "Y", "Z")
+    )
+    if not identity:
+        raise WorldError(
+            f"Environment Texture '{node.name}' has a non-identity built-in texture "
+            "mapping; reset it and use a Mapping node instead")
+
+
+def _input(node, identifier):
+    """An input socket by identifier, even when unavailable (``inputs[name]``
+    does not find sockets hidden by the node's mode, e.g. a Vector Mapping's
+    Location)."""
+    for sock in node.inputs:
+        if sock.identifier == identifier:
+            return sock
+    raise WorldError(f"Node {_describe(node)} has no input '{identifier}'")
+
+
+def _mapping_rotation(node, world):
+    """R of one Mapping node (direction w is looked up at R @ w), or a WorldError."""
+    socks = {name: _input(node, name) for name in ("Location", "Rotation", "Scale")}
+    for name, sock in socks.items():
+        if not sock.enabled:
+            continue
+        src = _linked_from(sock, node)
+        if src is not None:
+            raise WorldError(
+                f"World '{world.name}': the {name} of Mapping node '{node.name}' is linked "
+                f"(from {_describe(src[0])}); only constant Mapping values can be followed")
+    vtype = node.vector_type
+
+    def value(name, default):
+        sock = socks[name]
+        return np.array(sock.default_value if sock.enabled else default, dtype=np.float64)
+    euler = value("Rotation", (0.0, 0.0, 0.0))
+    scale = value("Scale", (1.0, 1.0, 1.0))
+    loc = value("Location", (0.0, 0.0, 0.0))
+    if not (np.all(np.isfinite(euler)) and np.all(np.isfinite(scale)) and np.all(np.isfinite(loc))):
+        raise WorldError(f"Mapping node '{node.name}' has non-finite values")
+    if vtype in ("POINT", "TEXTURE") and np.any(loc != 0.0):
+        raise WorldError(
+            f"Mapping node '{node.name}' ({vtype.title()}) has a non-zero Location "
+            f"{tuple(round(float(x), 6) for x in loc)}: a world texture looks up "
+            "directions, and a translated direction is not a rotation of the "
+            "environment; set Location to 0")
+    s0 = float(scale[0])
+    if not (s0 > 0.0 and np.all(np.abs(scale - s0) <= _SCALE_RTOL * abs(s0))):
+        raise WorldError(
+            f"Mapping node '{node.name}' has scale {tuple(round(float(x), 6) for x in scale)}: "
+            "only a uniform positive scale leaves directions unchanged (a non-uniform "
+            "or negative scale distorts or mirrors the environment); set Scale to 1")
+    E = rotation.euler_to_matrix(euler)
+    R = E.T if vtype == "TEXTURE" else E
+    return R, {"node": node.name, "vector_type": vtype, "rotation_euler": euler.tolist()}
+
+
+def _follow_vector(env_node, world, source):
+    """Compose the Mapping chain feeding the texture's Vector input."""
+    R = np.eye(3)
+    mappings = []
+    sock, owner = _input(env_node, "Vector"), env_node
+    while True:
+        src = _linked_from(sock, owner)
+        if src is None:
+            source["texture_coordinate"] = "unlinked (Generated)"
+            break
+        node, out = src
+        if node.bl_idname == "ShaderNodeMapping":
+            if node.mute:
+                mappings.append({"node": node.name, "muted": True})
+            else:
+                Rm, desc = _mapping_rotation(node, world)
+                R = R @ Rm          # the nearest the texture is applied last
+                mappings.append(desc)
+            sock, owner = _input(node, "Vector"), node
+            continue
+        if node.bl_idname == "ShaderNodeTexCoord" and not node.mute:
+            if out.identifier != "Generated":
+                raise WorldError(
+                    f"World '{world.name}': Texture Coordinate '{node.name}' is used through its "
+                    f"'{out.name}' output; only Generated (the view direction) can be followed")
+            source["texture_coordinate"] = node.name
+            break
+        if node.mute:
+            raise WorldError(f"World '{world.name}': node {_describe(node)} in the texture's "
+                             "vector chain is muted; unmute or remove it")
+        raise _unsupported(node, f"vector of Environment Texture '{env_node.name}'", world)
+    source["mapping"] = mappings
+    return R, mappings
+
+
+# --------------------------------------------------------------------------
+# Colour spaces
+
+def _srgb_to_linear(c):
+    c = np.asarray(c, dtype=np.float32)
+    return np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4
+                    ).astype(np.float32)
+
+
+# name -> (transfer function or None, linear primaries for the matrix).
+_LINEAR_SPACES = {
+    "Linear Rec.709": "from_rec709_linear_to_scene_linear",
+    "ACEScg": "from_acescg_to_scene_linear",
+    "ACES2065-1": "from_aces_to_scene_linear",
+    "Linear Rec.2020": "from_rec2020_linear_to_scene_linear",
+    "Linear CIE-XYZ D65": "from_xyz_d65_to_scene_linear",
+}
+_ENCODED_SPACES = {
+    "sRGB": (_srgb_to_linear, "Linear Rec.709"),
+    "sRGB Encoded AP1": (_srgb_to_linear, "ACEScg"),
+    "Gamma 2.2 Encoded Rec.709": (lambda c: np.maximum(c, 0).astype(np.float32) ** 2.2,
+                                  "Linear Rec.709"),
+}
+
+
+def _working_space():
+    import bpy
+    cs = getattr(bpy.data, "colorspace", None)
+    return getattr(cs, "working_space", "Linear Rec.709") if cs is not None else "Linear Rec.709"
+
+
+def _to_scene_linear_matrix(space):
+    """3x3 M with scene_linear = M @ rgb_in_space, or None if space is unknown."""
+    if space in ("scene_linear", _working_space()):
+        return np.eye(3)
+    fn_name = _LINEAR_SPACES.get(space)
+    if fn_name is None:
+        return None
+    import mathutils
+    fn = getattr(mathutils.Color, fn_name, None)
+    if fn is None:
+        return None
+    cols = [np.array(fn(mathutils.Color(e)), dtype=np.float64) for e in np.eye(3)]
+    M = np.stack(cols, axis=1)
+    if np.allclose(M, np.eye(3), atol=1e-6):
+        return np.eye(3)
+    return M
+
+
+def _apply_matrix(rgb, M):
+    if M is None or np.array_equal(M, np.eye(3)):
+        return rgb
+    return np.einsum("ij,hwj->hwi", M.astype(np.float32), rgb).astype(np.float32)
+
+
+def _colorspace(image):
+    cs = image.colorspace_settings
+    return cs.name, bool(getattr(cs, "is_data", False))
+
+
+def _byte_to_scene_linear(rgb, image):
+    """Code values / 255 of a byte image -> scene linear, as Cycles samples it."""
+    name, is_data = _colorspace(image)
+    if is_data or name == "Non-Color":
+        return rgb
+    M = _to_scene_linear_matrix(name)
+    if M is not None:
+        return _apply_matrix(rgb, M)
+    if name in _ENCODED_SPACES:
+        curve, prim = _ENCODED_SPACES[name]
+        return _apply_matrix(curve(rgb), _to_scene_linear_matrix(prim))
+    raise WorldError(
+        f"Image '{image.name}' is an 8-bit image in colour space '{name}', which PRT "
+        "Lighting cannot convert; use sRGB, Non-Color or a linear float image (EXR/HDR)")
+
+
+# --------------------------------------------------------------------------
+# Image readers
+
+def exr_reader_available():
+    """True when OpenEXR can be imported (otherwise EXRs use Blender's loader)."""
+    try:
+        import OpenEXR  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _read_exr_openexr(path, image):
+    """(H, W, 3) float32 scene linear from an EXR file via core.hdri, or None
+    when the image's colour space needs Blender's own conversion."""
+    name, is_data = _colorspace(image)
+    M = np.eye(3) if (is_data or name == "Non-Color") else _to_scene_linear_matrix(name)
+    if M is None:
+        return None
+    try:
+        rgb = hdri.read_exr(path)
+    except hdri.HDRIError as exc:
+        raise WorldError(f"Cannot read EXR '{path}' (image '{image.name}'): {exc}") from None
+    return _apply_matrix(np.asarray(rgb, dtype=np.float32), M)
+
+
+def _blender_pixels(image):
+    """(H, W, 3) float32 scene linear, rows top-down, through image.pixels, and
+    the number of texels whose alpha is below 1."""
+    w, h = (int(x) for x in image.size)
+    n = len(image.pixels)
+    if w * h == 0 or n == 0 or not image.has_data:
+        where = f"file '{_abspath(image)}'" if image.source == "FILE" else f"source {image.source}"
+        raise WorldError(f"Blender could not load image '{image.name}' ({where})")
+    ch = n // (w * h)
+    buf = np.empty(n, dtype=np.float32)
+    image.pixels.foreach_get(buf)
+    px = buf.reshape(h, w, ch)[::-1]            # Blender rows are bottom-up
+    if ch >= 3:
+        rgb = np.ascontiguousarray(px[..., :3])
+    else:
+        rgb = np.ascontiguousarray(np.repeat(px[..., :1], 3, axis=2))
+    alpha_below = int(np.count_nonzero(px[..., -1] < 1.0)) if ch in (2, 4) else 0
+    if not image.is_float:
+        rgb = _byte_to_scene_linear(rgb, image)
+    return rgb, alpha_below
+
+
+def _abspath(image):
+    import bpy
+    return os.path.normpath(bpy.path.abspath(image.filepath, library=image.library))
+
+
+def _is_exr_file(path):
+    try:
+        with open(path, "rb") as f:
+            return f.read(4) == _EXR_MAGIC
+    except OSError:
+        return False
+
+
+def _plan_image(image, node, world):
+    """Decide how to read the image: returns (key_part, facts, reader_fn).
+
+    reader_fn() -> (rgb, reader, alpha_below).  Nothing heavy is read here
+    unless the data only exists in memory (generated or edited images).
+    """
+    name, is_data = _colorspace(image)
+    facts = {"image": image.name, "colorspace": name, "working_space": _working_space(),
+             "image_source": image.source}
+    space_key = (name, is_data, facts["working_space"])
+    if image.source not in ("FILE", "GENERATED"):
+        raise WorldError(
+            f"Image '{image.name}' in Environment Texture '{node.name}' is a {image.source} "
+            "image; only single still images can be used as world lighting")
+
+    def blender():
+        rgb, ab = _blender_pixels(image)
+        return rgb, "blender", ab
+
+    if image.source == "GENERATED" or image.is_dirty:
+        rgb, reader, ab = blender()
+        digest = hashlib.sha1(np.ascontiguousarray(rgb).tobytes()).hexdigest()
+        facts["filepath"] = _abspath(image) if image.filepath else None
+        facts["note"] = ("generated image" if image.source == "GENERATED"
+                         else "image edited in Blender (unsaved): its pixels are used")
+        return ("pixels", image.name, digest, space_key), facts, (lambda: (rgb, reader, ab))
+
+    if image.packed_file is not None:
+        data = image.packed_file.data
+        facts["filepath"] = image.filepath or None
+        facts["packed"] = True
+        digest = hashlib.sha1(data).hexdigest()
+        return ("packed", digest, space_key), facts, blender
+
+    path = _abspath(image)
+    facts["filepath"] = path
+    if not os.path.isfile(path):
+        raise WorldError(
+            f"The image file '{path}' of image '{image.name}' (Environment Texture "
+            f"'{node.name}') does not exist; fix the path or pack the image")
+    st = os.stat(path)
+    ident = ("file", os.path.realpath(path), st.st_mtime_ns, st.st_size, space_key)
+    if _is_exr_file(path) and exr_reader_available():
+        def openexr():
+            rgb = _read_exr_openexr(path, image)
+            if rgb is None:                      # colour space only Blender converts
+                return blender()
+            return rgb, "OpenEXR", 0
+        return ident + ("OpenEXR",), facts, openexr
+    return ident + ("blender",), facts, blender
+
+
+# --------------------------------------------------------------------------
+# Public API
+
+def read_environment(scene, load_image=True):
+    """The scene world's lighting as an Environment (see module doc).
+
+    load_image=False defers reading the image (``env.image`` is None until
+    ``env.load_image()``), so a cached projection can skip it; the key and
+    every node check are computed either way.
+    """
+    world = scene.world
+    if world is None:
+        raise WorldError(f"The scene '{scene.name}' has no world: add a World in the "
+                         "World properties to light with it")
+    source = {"world": world.name}
+    tree = world.node_tree
+    if tree is None:
+        source["note"] = "the world has no node tree: world.color is used (strength 1)"
+        return _constant(world.color, 1.0, source)
+
+    out = _find_output(tree, world)
+    source["output"] = out.name
+    vol = out.inputs.get("Volume")
+    if vol is not None and _linked_from(vol, out) is not None:
+        source["warning"] = "the world volume is ignored"
+    src = _linked_from(out.inputs["Surface"], out)
+    if src is None:
+        source["note"] = f"the Surface of World Output '{out.name}' is unlinked: black world"
+        return _constant((0.0, 0.0, 0.0), 1.0, source)
+    bg = src[0]
+    if bg.bl_idname != "ShaderNodeBackground":
+        raise _unsupported(bg, f"Surface of World Output '{out.name}'", world)
+    if bg.mute:
+        raise WorldError(f"World '{world.name}': Background '{bg.name}' is muted")
+    source["background"] = bg.name
+    s_src = _linked_from(bg.inputs["Strength"], bg)
+    if s_src is not None:
+        raise WorldError(
+            f"World '{world.name}': the Strength of Background '{bg.name}' is linked from "
+            f"node {_describe(s_src[0])}; only a constant Strength can be followed")
+    strength = float(bg.inputs["Strength"].default_value)
+    if not math.isfinite(strength):
+        raise WorldError(f"Background '{bg.name}' has a non-finite Strength")
+
+    c_src = _linked_from(bg.inputs["Color"], bg)
+    if c_src is None:
+        return _constant(bg.inputs["Color"].default_value[:3], strength, source)
+    tex = c_src[0]
+    if tex.bl_idname != "ShaderNodeTexEnvironment":
+        raise _unsupported(tex, f"Color of Background '{bg.name}'", world)
+    if tex.mute:
+        raise WorldError(f"World '{world.name}': Environment Texture '{tex.name}' is muted")
+    source["environment"] = tex.name
+    if tex.projection not in PROJECTIONS:
+        raise WorldError(f"Environment Texture '{tex.name}' has projection {tex.projection}")
+    _check_texture_mapping(tex)
+    image = tex.image
+    if image is None:
+        raise WorldError(f"Environment Texture '{tex.name}' has no image")
+    R, _ = _follow_vector(tex, world, source)
+    R = rotation.check_rotation(R)
+    key_part, facts, reader = _plan_image(image, tex, world)
+    source.update(facts)
+    env = Environment(kind="IMAGE", projection=tex.projection, rotation=R,
+                      strength=strength, source=source,
+                      key=(key_part, tex.projection), _loader=_make_loader(reader))
+    if load_image:
+        env.load_image()
+    return env
+
+
+def _make_loader(reader):
+    def load(env):
+        rgb, name, alpha_below = reader()
+        clean, counts = hdri.sanitize(rgb)
+        env.image = np.ascontiguousarray(clean, dtype=np.float32)
+        env.source["reader"] = name
+        env.source["size"] = [int(env.image.shape[1]), int(env.image.shape[0])]
+        env.source["sanitized"] = dict(counts)
+        env.source["alpha_below_one"] = alpha_below
+    return load
+
+
+def _constant(rgb, strength, source):
+    rgb = np.array(rgb, dtype=np.float64).reshape(1, 1, 3)
+    clean, counts = hdri.sanitize(rgb)
+    source["sanitized"] = dict(counts)
+    return Environment(kind="CONSTANT", color=np.asarray(clean, dtype=np.float64).reshape(3),
+                       strength=float(strength), source=source)
+
+
+def clear_projection_cache():
+    _PROJECTION_CACHE.clear()
+
+
+def _cache_store(cache):
+    if cache is None or cache is True:
+        return _PROJECTION_CACHE
+    if cache is False:
+        return None
+    return cache
+
+
+def world_lighting(scene, order, dering="AUTO", cache=None):
+    """SH lighting of the scene's world: ((order², 3) float64, info).
+
+    World coefficients = D(R)^T @ c_image x Strength (README), then deringed.
+    cache: None/True = the module cache, False = none, or a dict to use.
+    The image projection (before rotation and strength) is cached under
+    (env.key, order), so turning the Mapping or changing Strength re-uses it.
+    """
+    order = sh.check_order(order)
+    t0 = time.perf_counter()
+    env = read_environment(scene, load_image=False)
+    seconds = {"capture": 0.0, "projection": 0.0}
+    hit = False
+    if env.kind == "CONSTANT":
+        seconds["capture"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        coeffs = np.asarray(projection.constant_coefficients(env.color, order),
+                            dtype=np.float64) * env.strength
+        seconds["projection"] = time.perf_counter() - t1
+        bands_used = 1
+    else:
+        store = _cache_store(cache)
+        ck = (env.key, order)
+        entry = store.get(ck) if store is not None else None
+        if entry is not None:
+            hit = True
+            c_img, meta = entry
+            env.source.update(meta)
+            seconds["capture"] = time.perf_counter() - t0
+        else:
+            env.load_image()
+            seconds["capture"] = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            if env.projection == "MIRROR_BALL":
+                c_img = projection.project_mirror_ball(env.image, order)
+            else:
+                c_img = projection.project_equirect(env.image, order)
+            c_img = np.asarray(c_img, dtype=np.float64)
+            seconds["projection"] = time.perf_counter() - t1
+            if store is not None:
+                meta = {k: env.source[k] for k in
+                        ("reader", "size", "sanitized", "alpha_below_one") if k in env.source}
+                if store is _PROJECTION_CACHE:
+                    while len(store) >= CACHE_MAX_ENTRIES:
+                        store.pop(next(iter(store)))
+                c_img.setflags(write=False)
+                store[ck] = (c_img, meta)
+        coeffs = rotation.rotate_coeffs(c_img, env.rotation.T) * env.strength
+        bands_used = order
+    from ...core import dering as _dering
+    coeffs, dinfo = _dering.dering(coeffs, dering)
+    coeffs = np.array(coeffs, dtype=np.float64)
+    if env.kind == "CONSTANT":
+        coeffs[1:] = 0.0            # a constant world has band 0 only, exactly
+    if not np.all(np.isfinite(coeffs)):
+        raise WorldError("The world lighting has non-finite coefficients")
+    src = env.source
+    mappings = src.get("mapping") or []
+    active = [m for m in mappings if not m.get("muted")]
+    info = {
+        "kind": env.kind,
+        "projection": env.projection if env.kind == "IMAGE" else None,
+        "image": src.get("image"),
+        "filepath": src.get("filepath"),
+        "reader": src.get("reader"),
+        "resolution": src.get("size"),
+        "order": order,
+        "bands_used": bands_used,
+        "rotation_euler": active[0]["rotation_euler"] if len(active) == 1 else None,
+        "rotation_matrix": env.rotation.tolist(),
+        "strength": env.strength,
+        "dering": dinfo,
+        "sanitized": src.get("sanitized"),
+        "cache_hit": hit,
+        "seconds": seconds,
+        "source": src,
+    }
+    if env.kind == "CONSTANT":
+        info["color"] = env.color.tolist()
+    return coeffs, info
