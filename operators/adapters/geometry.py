@@ -20,6 +20,7 @@ vertex normal by ``ray_offset`` (see there for the rule and why), and hits on th
 triangles around the vertex are ignored (the ray is cast again from just past the
 hit).
 """
+import math
 import time
 
 import numpy as np
@@ -31,10 +32,10 @@ class GeometryError(Exception):
 
 
 # --- ray origin offset ------------------------------------------------------------
-# offset(p) = max(OFFSET_RELATIVE * scene diagonal, OFFSET_ULPS * ulp32(|p|_inf));
+# offset(p) = max(OFFSET_RELATIVE * scene diagonal, OFFSET_ULPS * sum_i |n_i| ulp32(p_i));
 # see SceneGeometry.ray_offset for why.
 OFFSET_RELATIVE = 1e-5
-OFFSET_ULPS = 4.0
+OFFSET_ULPS = 2.0
 # How many adjacent-triangle hits one ray may step past before it counts as blocked.
 MAX_RECASTS = 8
 
@@ -172,28 +173,36 @@ class SceneGeometry:
                    time.perf_counter() - t0)
 
     # ------------------------------------------------------------------------------
-    def ray_offset(self, positions):
+    def ray_offset(self, positions, normals=None):
         """Distance (V,) to lift ray origins at world ``positions`` (V, 3) along the normal.
 
-        ``max(OFFSET_RELATIVE * D, OFFSET_ULPS * ulp32(|p|_inf))``, D the scene diagonal.
+        ``max(OFFSET_RELATIVE * D, OFFSET_ULPS * sum_i |n_i| ulp32(p_i))``, D the scene
+        diagonal, n the unit normal (without normals, the bound for the worst
+        direction, ``sqrt(3) ulp32(|p|_inf)``, stands in for the sum).
 
         - The relative term makes the answer independent of the scene's scale (at
           1e-3 or 1e3 it is the same as at 1). 1e-5 D is still about 80 float32 ULPs
           of the scene's extent, far above the BVH's rounding, yet small enough that
           a large ground plane (D = 140 m) costs only 1.4 mm of contact shadow; the
           1e-4 D of the field notes would cost 1.4 cm there.
-        - The ULP term covers the BVH's float32 storage: the ray origin and the
-          vertex are each rounded by up to half a ULP per coordinate, which can move
-          the origin by up to about 1.7 ULPs along the normal, so 4 ULPs keeps it on
-          the outside. It takes over only far from the origin (|p| > ~20 D), where
-          float32 itself quantises the scene: at 1e4 it is 4 mm, at 1e5 3 cm.
+        - The ULP term covers the BVH's float32 storage. Rounding the origin, and the
+          vertices of a neighbouring face, moves each by up to half a ULP per
+          coordinate, that is up to ``0.5 sum_i |n_i| ulp(p_i)`` along the normal;
+          OFFSET_ULPS = 2 is twice the two together. It takes over only far from the
+          origin (|p| beyond 25-50 D), where float32 itself quantises the scene:
+          at 1e4 the lift is 2-3.4 mm, at 1e5 1.6-2.7 cm (axis-aligned to diagonal
+          normals), against a float32 spacing of 1 mm and 8 mm there.
 
         Hits on the vertex's own triangles are skipped as well, so this offset only
         has to beat rounding, not the curvature of the surface.
         """
         p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-        return np.maximum(OFFSET_RELATIVE * self.diagonal,
-                          OFFSET_ULPS * float32_ulp(np.abs(p).max(axis=1)))
+        ulp = float32_ulp(p)
+        if normals is None:
+            spread = math.sqrt(3.0) * ulp.max(axis=1)
+        else:
+            spread = np.abs(np.asarray(normals, dtype=np.float64).reshape(-1, 3) * ulp).sum(axis=1)
+        return np.maximum(OFFSET_RELATIVE * self.diagonal, OFFSET_ULPS * spread)
 
     def polygon_range(self, obj):
         """[start, stop) of ``obj``'s triangles in ``bvh``, or None if it is not there."""
@@ -263,7 +272,7 @@ class BakeTarget:
         counts = np.bincount(flat, minlength=self.vertex_count)
         self._adj_ptr = np.concatenate([[0], np.cumsum(counts)])
         self.normals = _world_normals(rec.matrix, rec.normals_local, counts > 0, rec.name)
-        self.offsets = scene.ray_offset(self.positions)
+        self.offsets = scene.ray_offset(self.positions, self.normals)
 
     def adjacent_triangles(self, vertex):
         """Global BVH indices of the triangles around ``vertex``."""
