@@ -246,7 +246,8 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
         if occ.shape != (k_all, stop - start):
             raise ValueError(f"occluded() must return shape {(k_all, stop - start)}, got {occ.shape}")
         occ_v[:, start:stop] = occ[idx]
-    n_vis = rays - occ_v.sum(axis=1)
+    n_occ = occ_v.sum(axis=1)
+    n_vis = rays - n_occ
 
     # Pass 2: the basis sums, only where the rays disagree (0 < visible < R);
     # elsewhere the estimator is exactly Tu or 0 and needs no sums.  The
@@ -283,9 +284,12 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
     transfer[idx[n_vis == 0]] = 0.0
     vp = v[part]
     tp = idx[part]
-    transfer[tp] = vp[:, None] * t_unsh[tp] + (np.pi / rays) * (s_vis - vp[:, None] * s_all)
+    # iid rays: R - 1, not R, the leave-one-out form that makes the estimator
+    # unbiased (see the module docstring).  No partial rows exist when R = 1.
+    denom = float(rays - 1 if sampler == "random" else rays)
+    transfer[tp] = vp[:, None] * t_unsh[tp] + (np.pi / denom) * (s_vis - vp[:, None] * s_all)
     occ_frac = np.zeros(k_all)
-    occ_frac[idx] = 1.0 - v
+    occ_frac[idx] = n_occ / float(rays)
 
     relit_std = None
     if lk is not None:
@@ -296,7 +300,7 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
             sum_h = (s_vis - vp[:, None] * s_all) @ lk_unit              # sum_k h_k
             sum_h2 = q_vis * (1.0 - 2.0 * vp[:, None]) + (vp * vp)[:, None] * q_all
             var = np.maximum(sum_h2 - sum_h * sum_h / rays, 0.0) / (rays - 1)
-            relit_std[tp] = np.sqrt(var / rays) * l_scale
+            relit_std[tp] = np.sqrt(var / rays) * (l_scale * rays / denom)
     mask = None
     if keep_samples:
         mask = np.zeros((k_all, rays), dtype=bool)

@@ -1,0 +1,79 @@
+"""Relighting: transfer vectors . lighting coefficients -> linear RGB colours.
+
+``relight(T, L, albedo)`` is ``albedo * (T[:, :k] @ L[:k]) / pi`` with
+``k = min(T.shape[1], L.shape[0])``: transfer and lighting may have different
+orders, and only their common bands are used.  The 1/pi and an albedo of shape
+(3,) are folded into the (k, 3) lighting matrix, so the whole relight is one
+matrix product (plus one multiply for a per-vertex albedo).
+
+Precision (measured at 1M x 25 on the 2-core development machine, best of 7):
+a float32 transfer is multiplied in float32 (about 10-12 ms; error at most
+3e-7 of sum_i |T_i L_i|, i.e. relative to the size of the terms), anything else
+in float64 (about 26-32 ms; converting a float64 transfer to float32 first
+costs about as much as the float64 product itself, so it buys nothing).  The
+result is float32 either way.  The float32 path carries a value range of 3e38:
+a term |T_i L_i| beyond it would overflow (the float32 output could not hold
+such a colour anyway).
+
+Pure numpy: never imports bpy or mathutils.
+"""
+import numpy as np
+
+__all__ = ["relight", "clamp_negative"]
+
+
+def _is_square(m):
+    r = int(round(np.sqrt(m)))
+    return m > 0 and r * r == m
+
+
+def relight(transfer, lighting, albedo=1.0):
+    """Relit colours ``albedo * (T . L) / pi``: (V, 3) float32.
+
+    transfer: (V, n) transfer vectors (float32 kept as float32, else float64).
+    lighting: (m, 3) SH radiance coefficients; n and m are squares (orders).
+    albedo: scalar, (3,) or (V, 3).
+    """
+    t = np.asarray(transfer)
+    if t.ndim != 2:
+        raise ValueError(f"transfer must have shape (V, order^2), got {t.shape}")
+    if t.dtype != np.float32:
+        t = t.astype(np.float64, copy=False)
+    lig = np.asarray(lighting, dtype=np.float64)
+    if lig.ndim != 2 or lig.shape[1] != 3:
+        raise ValueError(f"lighting must have shape (order^2, 3), got {lig.shape}")
+    n, m = t.shape[1], lig.shape[0]
+    if not _is_square(n) or not _is_square(m):
+        raise ValueError(f"transfer ({n}) and lighting ({m}) coefficient counts must be squares")
+    k = min(n, m)
+
+    alb = np.asarray(albedo, dtype=np.float64)
+    per_vertex = alb.ndim == 2
+    if per_vertex:
+        if alb.shape != (t.shape[0], 3):
+            raise ValueError(f"albedo must be a scalar, (3,) or ({t.shape[0]}, 3), got {alb.shape}")
+        lk = lig[:k] / np.pi
+    else:
+        if alb.shape not in ((), (3,)):
+            raise ValueError(f"albedo must be a scalar, (3,) or ({t.shape[0]}, 3), got {alb.shape}")
+        lk = lig[:k] * (alb / np.pi)
+
+    tk = t if k == n else t[:, :k]
+    if t.dtype == np.float32:
+        out = tk @ lk.astype(np.float32)
+    else:
+        out = (tk @ lk).astype(np.float32)
+    if per_vertex:
+        out *= alb.astype(np.float32)
+    return out
+
+
+def clamp_negative(colors):
+    """Clamp negative values to 0.
+
+    Returns (clamped copy, number of values that were negative) so the caller
+    can report how much ringing was clamped.  NaN is left as it is.
+    """
+    c = np.asarray(colors)
+    count = int(np.count_nonzero(c < 0))
+    return np.maximum(c, c.dtype.type(0)), count
