@@ -133,6 +133,34 @@ def load_image(path):
     return bpy.data.images.load(str(path), check_existing=False)
 
 
+def bake_sphere(scene, segments, rings, samples, smooth=True):
+    """Cycles DIFFUSE/DIRECT vertex bake of a white UV sphere at the origin:
+    (per-vertex RGB (V, 3), vertex normals (V, 3)).  Flat shading makes a
+    uniform world bake to exactly its value (no ray enters the sphere)."""
+    import bpy
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=segments, ring_count=rings, radius=1.0)
+    obj = bpy.context.active_object
+    if smooth:
+        bpy.ops.object.shade_smooth()
+    mat = bpy.data.materials.new("White")
+    bsdf = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    bsdf.inputs["Base Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    obj.data.materials.append(mat)
+    attr = obj.data.color_attributes.new("Bake", "FLOAT_COLOR", "POINT")
+    obj.data.color_attributes.active_color = attr
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    bpy.ops.object.bake(type="DIFFUSE", pass_filter={"DIRECT"}, target="VERTEX_COLORS")
+    n = len(obj.data.vertices)
+    buf = np.empty(n * 4, np.float32)
+    attr.data.foreach_get("color", buf)
+    normals = np.empty(n * 3, np.float32)
+    obj.data.vertices.foreach_get("normal", normals)
+    return (buf.reshape(n, 4)[:, :3].astype(np.float64),
+            normals.reshape(n, 3).astype(np.float64))
+
+
 EULER = (0.4, -0.7, 1.9)
 
 
@@ -222,27 +250,7 @@ def test_rotation_convention_against_cycles_bake(clean_scene, world_mod, core, t
     _, nodes = build_world(scene, load_image(path), euler=EULER, strength=2.0)
     nodes.env.interpolation = "Closest"     # piecewise-constant texels, as summed below
 
-    bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8, radius=1.0)
-    obj = bpy.context.active_object
-    bpy.ops.object.shade_smooth()
-    mat = bpy.data.materials.new("White")
-    bsdf = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
-    bsdf.inputs["Base Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-    obj.data.materials.append(mat)
-    attr = obj.data.color_attributes.new("Bake", "FLOAT_COLOR", "POINT")
-    obj.data.color_attributes.active_color = attr
-    scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
-    scene.cycles.samples = 256
-    bpy.ops.object.bake(type="DIFFUSE", pass_filter={"DIRECT"}, target="VERTEX_COLORS")
-    n = len(obj.data.vertices)
-    buf = np.empty(n * 4, np.float32)
-    attr.data.foreach_get("color", buf)
-    cycles = buf.reshape(n, 4)[:, :3].astype(np.float64)
-    normals = np.empty(n * 3, np.float32)
-    obj.data.vertices.foreach_get("normal", normals)
-    normals = normals.reshape(n, 3).astype(np.float64)   # object at the origin, unrotated
-
+    cycles, normals = bake_sphere(scene, 16, 8, 256)
     env = world_mod.read_environment(scene)
     radiance = env.image.reshape(-1, 3).astype(np.float64) * env.strength
     dflat = d.reshape(-1, 3)
@@ -260,6 +268,33 @@ def test_rotation_convention_against_cycles_bake(clean_scene, world_mod, core, t
     print(f"Cycles vs brute force: R {err:.4f}, R^T {err_opposite:.4f}")
     assert err < 0.02
     assert err_opposite > 0.3
+
+
+@pytest.mark.parametrize("fmt, mode, code, expect", [
+    # Cycles premultiplies bytes, floor(153 * 128 / 255) = 76, then linearises.
+    ("png", "STRAIGHT", 0.6, srgb_to_linear(76 / 255)),
+    ("png", "PREMUL", 76 / 255, srgb_to_linear(76 / 255)),  # stored codes as they are
+    ("png", "CHANNEL_PACKED", 0.6, srgb_to_linear(0.6)),
+    ("exr", "STRAIGHT", 0.6, 0.3),
+    ("exr", "PREMUL", 0.6, 0.6),
+])
+def test_alpha_as_cycles_samples_it(clean_scene, world_mod, core, tmp_path, fmt, mode, code,
+                                    expect):
+    """A uniform map with alpha 0.5: the Environment's value equals a Cycles bake."""
+    img = np.concatenate([np.full((8, 16, 3), code), np.full((8, 16, 1), 0.5)], axis=2)
+    path = tmp_path / f"alpha.{fmt}"
+    if fmt == "png":
+        write_png(path, img)
+    else:
+        core.hdri.write_exr(path, img.astype(np.float32))
+    image = load_image(path)
+    image.alpha_mode = mode
+    build_world(clean_scene, image, texcoord=False)
+    env = world_mod.read_environment(clean_scene)
+    assert env.source["alpha_below_one"] == (128 if env.source["reader"] == "blender" else 0)
+    np.testing.assert_allclose(env.image, expect, rtol=5e-3)
+    cycles, _ = bake_sphere(clean_scene, 8, 4, 16, smooth=False)
+    np.testing.assert_allclose(cycles.mean(axis=0), env.image.mean(axis=(0, 1)), rtol=0.01)
 
 
 # --------------------------------------------------------------------------

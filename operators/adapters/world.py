@@ -40,8 +40,14 @@ what Cycles renders in.  Measured in bpy 5.3:
   the image's colour space by a 3x3 matrix when it is a known linear space,
   otherwise the image goes through Blender's loader, which converts it.
 
-Alpha is dropped (Blender's environment texture has no alpha output); the
-number of texels whose alpha is below 1 is recorded in ``source``.
+Alpha (the environment texture has no alpha output), measured against Cycles:
+Cycles multiplies the colour of a Straight image by alpha (byte images: the
+code values, floor(c a / 255), before linearising; EXR: the linear values) and leaves
+Premultiplied, Channel Packed and None images as stored.  This module does the
+same; the count of texels whose alpha is below 1 is recorded in ``source``.
+(Not matched: a non-linear *float* image, e.g. a 16-bit PNG, with Straight or
+Premultiplied alpha below 1, where Cycles premultiplies before linearising but
+Blender's pixels after.)
 """
 import hashlib
 import math
@@ -386,8 +392,8 @@ def _read_exr_openexr(path, image):
 
 
 def _blender_pixels(image):
-    """(H, W, 3) float32 scene linear, rows top-down, through image.pixels, and
-    the number of texels whose alpha is below 1."""
+    """(H, W, 3) float32 scene linear, rows top-down, through image.pixels, as
+    Cycles samples it, and the number of texels whose alpha is below 1."""
     w, h = (int(x) for x in image.size)
     n = len(image.pixels)
     if w * h == 0 or n == 0 or not image.has_data:
@@ -398,13 +404,28 @@ def _blender_pixels(image):
     image.pixels.foreach_get(buf)
     px = buf.reshape(h, w, ch)[::-1]            # Blender rows are bottom-up
     if ch >= 3:
-        rgb = np.ascontiguousarray(px[..., :3])
+        rgb = np.array(px[..., :3])
     else:
-        rgb = np.ascontiguousarray(np.repeat(px[..., :1], 3, axis=2))
-    alpha_below = int(np.count_nonzero(px[..., -1] < 1.0)) if ch in (2, 4) else 0
+        rgb = np.repeat(px[..., :1], 3, axis=2)
+    has_alpha = ch in (2, 4)
+    alpha_below = int(np.count_nonzero(px[..., -1] < 1.0)) if has_alpha else 0
     if not image.is_float:
+        # Byte pixels are code values / 255.  Cycles premultiplies a Straight
+        # image in bytes, floor(c * a / 255), *before* linearising (measured);
+        # a Premultiplied image's stored codes are used as they are, but
+        # Blender's pixels of it come un-premultiplied (c / a), so undo that.
+        if has_alpha and alpha_below and image.alpha_mode in ("STRAIGHT", "PREMUL"):
+            a = px[..., -1:]
+            if image.alpha_mode == "STRAIGHT":
+                c8 = np.rint(rgb * 255.0).astype(np.int32)
+                a8 = np.rint(a * 255.0).astype(np.int32)
+                rgb = ((c8 * a8) // 255).astype(np.float32) / 255.0
+            else:
+                rgb = np.rint(rgb * a * 255.0).astype(np.float32) / 255.0
         rgb = _byte_to_scene_linear(rgb, image)
-    return rgb, alpha_below
+    # Float pixels are premultiplied scene-linear values, which is what Cycles
+    # samples for linear files (measured for EXR in every alpha mode).
+    return np.ascontiguousarray(rgb, dtype=np.float32), alpha_below
 
 
 def _abspath(image):
@@ -429,7 +450,7 @@ def _plan_image(image, node, world):
     name, is_data = _colorspace(image)
     facts = {"image": image.name, "colorspace": name, "working_space": _working_space(),
              "image_source": image.source}
-    space_key = (name, is_data, facts["working_space"])
+    space_key = (name, is_data, facts["working_space"], image.alpha_mode)
     if image.source not in ("FILE", "GENERATED"):
         raise WorldError(
             f"Image '{image.name}' in Environment Texture '{node.name}' is a {image.source} "
@@ -462,7 +483,9 @@ def _plan_image(image, node, world):
             f"'{node.name}') does not exist; fix the path or pack the image")
     st = os.stat(path)
     ident = ("file", os.path.realpath(path), st.st_mtime_ns, st.st_size, space_key)
-    if _is_exr_file(path) and exr_reader_available():
+    # core.hdri.read_exr ignores alpha, which is right for Premultiplied,
+    # Channel Packed and None; a Straight EXR is multiplied by alpha by Cycles.
+    if _is_exr_file(path) and image.alpha_mode != "STRAIGHT" and exr_reader_available():
         def openexr():
             rgb = _read_exr_openexr(path, image)
             if rgb is None:                      # colour space only Blender converts
