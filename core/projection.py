@@ -52,6 +52,8 @@ __all__ = [
 _ROW_CHUNK = 64          # rows converted to float64 at a time (bounds memory)
 _POINT_CHUNK = 2048      # directions per eval_sh call: small blocks stay in cache (3-4x faster than 64k)
 
+_RIM_TEXELS = 2
+
 #: Rows per band used by required_resolution (see its docstring for the measurement).
 ROWS_PER_BAND = 16
 
@@ -133,16 +135,25 @@ def fejer_row_weights(H):
 def required_resolution(order):
     """Smallest equirect size (H, W) = (max(2L, 16 L), 2 H) that order L needs.
 
-    Exactness of the quadrature needs only H >= 2L (and W >= 2L).  But a map is
-    box-averaged down to this size before projection, and a box of width
-    pi / H attenuates band l by about 1 - (l pi / H)^2 / 24 (and mixes the
-    rows' solid angles); at H = 16 L that is below 0.2% even for the top band.
-    Measured on Blender's eight bundled HDRIs (1024 x 512) against the
-    full-resolution projection, relative coefficient error
-    ||c_down - c_full|| / ||c_full|| at 16 L rows (see the test suite and
-    benchmarks/bench_projection.py): at most about 0.03% at L = 3..10, and
-    each channel's per-band relative error stays under about 0.2%.
-    W = 2H keeps the equirect aspect (equal angular steps in theta and phi).
+    Rule and reason: the quadrature is exact for order L as soon as H >= 2L
+    (and W >= 2L).  The margin (16 rows per band, as in FIELD_NOTES' 256 x 128
+    at L = 8) is for the automatic box-average downsample in
+    project_equirect: a box of width pi / H attenuates band l by about
+    1 - (l pi / H)^2 / 24 and mixes the rows' solid angles, which at 16 L rows
+    stays below 0.2% for maps whose light is spread out.  W = 2H keeps equal
+    angular steps in theta and phi.
+
+    Measured (relative coefficient error ||c_auto - c_full|| / ||c_full||
+    against the exact projection of the full map):
+      * band-limited maps (order 5 and 10) sampled at 2048 x 1024: 0.03%;
+      * a sky gradient plus an 8-degree sun, 1024 x 512, orders 3..10: <= 0.06%;
+      * Blender's bundled HDRIs (1024 x 512), order 5 at 80 rows / order 10 at
+        160 rows: courtyard, forest, studio, sunset 0.06-0.3%; but city,
+        interior, night and sunrise (many small bright lights) 1-2%, and still
+        about 1% at 256 rows: box averaging moves a point light to the centre
+        of its coarse texel, a first-order error no margin short of the full
+        resolution removes.  Use downsample=False for such maps (it is not
+        slower, see project_equirect).
     """
     order = check_order(order)
     H = max(2 * order, ROWS_PER_BAND * order)
@@ -281,12 +292,17 @@ def project_equirect(image, order, downsample=True):
 
     image: (H, W, C) (C = 3 for RGB; any C works) or (H, W) -> (order^2,).
     Row 0 is the top (+Z).  Values must be finite (see core.hdri.sanitize).
+
     downsample=True box-averages the map first when it is at least twice
-    required_resolution(order) in both axes (by an integer factor when the
-    sizes allow), which changes the coefficients by well under 0.2%; pass
-    False for the exact quadrature of the map as given (O(H W L) either way).
-    Maps smaller than required are projected as they are (coefficients above
-    band H/2 are then aliased, but a constant map stays exact).
+    required_resolution(order) in both axes (by the largest integer factor
+    that divides both sizes, else by a fractional one); see
+    required_resolution for what that costs (<= 0.3% on maps with spread-out
+    light, 1-2% on maps lit by many point lights).  downsample=False gives
+    the exact quadrature of the map as given.  Both are O(H W L) and about
+    equally fast (measured on 4096 x 2048 at order 10: ~0.25 s either way,
+    the float64 conversion dominates), so the downsample buys no speed here.
+    Maps smaller than required are projected as they are (bands above H/2
+    then alias, but a constant map stays exact).
     """
     order = check_order(order)
     img, squeeze = _as_image(image)
@@ -362,7 +378,10 @@ def _mirrorball_samples(H, W, supersample):
     far_z = np.maximum(np.abs(z0), np.abs(z1))
     near_x = np.where(x0 * x1 <= 0, 0.0, np.minimum(np.abs(x0), np.abs(x1)))
     near_z = np.where(z0 * z1 <= 0, 0.0, np.minimum(np.abs(z0), np.abs(z1)))
-    full = (far_z[:, None] ** 2 + far_x[None, :] ** 2) <= 1.0
+    # texels near the rim (within RIM_TEXELS texels) are supersampled: there the map
+    # from (u, v) to the sphere is singular (d beta / dr ~ 1 / sqrt(1 - r^2))
+    r_in = max(0.0, 1.0 - _RIM_TEXELS * 2.0 / min(H, W))
+    full = (far_z[:, None] ** 2 + far_x[None, :] ** 2) <= r_in * r_in
     edge = ~full & ((near_z[:, None] ** 2 + near_x[None, :] ** 2) < 1.0)
     area = 16.0 / (W * H)
 
