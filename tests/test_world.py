@@ -456,9 +456,11 @@ def test_packed_exr_goes_through_blender_pixels(clean_scene, world_mod, core, tm
     image = load_image(path)
     image.pack()
     os.remove(path)
-    build_world(clean_scene, image)
+    build_world(clean_scene, image, texcoord=False)
     env = world_mod.read_environment(clean_scene)
     assert env.source["reader"] == "blender" and env.source["packed"] is True
+    assert env.source["texture_coordinate"].startswith("unlinked")
+    np.testing.assert_array_equal(env.rotation, np.eye(3))
     np.testing.assert_array_equal(env.image, img)
     assert env.key[0][0] == "packed"
 

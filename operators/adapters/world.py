@@ -58,6 +58,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ...core import dering as _dering
 from ...core import hdri, projection, rotation, sh
 
 __all__ = [
@@ -77,7 +78,7 @@ _PROJECTION_CACHE = {}
 CACHE_MAX_ENTRIES = 8
 
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
-# Location must be exactly zero to be ignored; scales may differ by round-off.
+# A Mapping's Location must be exactly zero; its scales may differ by round-off.
 _SCALE_RTOL = 1e-6
 
 
@@ -298,7 +299,7 @@ def _srgb_to_linear(c):
                     ).astype(np.float32)
 
 
-# name -> (transfer function or None, linear primaries for the matrix).
+# Linear spaces: name -> the mathutils.Color method that takes them to scene linear.
 _LINEAR_SPACES = {
     "Linear Rec.709": "from_rec709_linear_to_scene_linear",
     "ACEScg": "from_acescg_to_scene_linear",
@@ -306,6 +307,7 @@ _LINEAR_SPACES = {
     "Linear Rec.2020": "from_rec2020_linear_to_scene_linear",
     "Linear CIE-XYZ D65": "from_xyz_d65_to_scene_linear",
 }
+# Encoded spaces: name -> (decoding curve, the linear space it decodes to).
 _ENCODED_SPACES = {
     "sRGB": (_srgb_to_linear, "Linear Rec.709"),
     "sRGB Encoded AP1": (_srgb_to_linear, "ACEScg"),
@@ -475,6 +477,9 @@ def _plan_image(image, node, world):
         digest = hashlib.sha1(data).hexdigest()
         return ("packed", digest, space_key), facts, blender
 
+    if not image.filepath:
+        raise WorldError(f"Image '{image.name}' (Environment Texture '{node.name}') has no "
+                         "file path and is not packed")
     path = _abspath(image)
     facts["filepath"] = path
     if not os.path.isfile(path):
@@ -609,7 +614,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
     order = sh.check_order(order)
     t0 = time.perf_counter()
     env = read_environment(scene, load_image=False)
-    seconds = {"capture": 0.0, "projection": 0.0}
+    seconds = {"capture": 0.0, "projection": 0.0, "dering": 0.0}
     hit = False
     if env.kind == "CONSTANT":
         seconds["capture"] = time.perf_counter() - t0
@@ -647,8 +652,9 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
                 store[ck] = (c_img, meta)
         coeffs = rotation.rotate_coeffs(c_img, env.rotation.T) * env.strength
         bands_used = order
-    from ...core import dering as _dering
+    t2 = time.perf_counter()
     coeffs, dinfo = _dering.dering(coeffs, dering)
+    seconds["dering"] = time.perf_counter() - t2
     coeffs = np.array(coeffs, dtype=np.float64)
     if env.kind == "CONSTANT":
         coeffs[1:] = 0.0            # a constant world has band 0 only, exactly
