@@ -292,12 +292,13 @@ def test_downsample_refuses_to_upsample():
         downsample_area(np.ones((4, 8)), 0, 8)
 
 
-@pytest.mark.parametrize("order", [1, 2, 5, 10, 64])
+@pytest.mark.parametrize("order", [1, 2, 5, 10])
 def test_required_resolution_is_exact_and_equirect(order):
     H, W = required_resolution(order)
     assert H >= 2 * order and W == 2 * H
-    c, img = band_limited_map(H, W, min(order, 10), seed=order)
-    np.testing.assert_allclose(project_equirect(img, min(order, 10), downsample=False), c, atol=1e-10)
+    c, img = band_limited_map(H, W, order, seed=order)
+    np.testing.assert_allclose(project_equirect(img, order, downsample=False), c, atol=1e-10)
+    assert required_resolution(64) == (1024, 2048)
 
 
 def test_automatic_downsample_of_a_smooth_map_costs_under_0p2_percent():
