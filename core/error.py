@@ -34,13 +34,17 @@ def estimate(relit, noise_std=None, truncated_relit=None, full_relit=None):
     truncated_relit, full_relit: (V, 3) the same surface relit with the lighting
         cut at the bake's order and at a higher order; their difference carries the
         lighting energy beyond the order through the transfer.
-    Returns {"noise", "truncation", "total"} as relative RMS figures.
+    Returns {"noise", "truncation", "total"} as relative RMS figures; noise and
+    total are None when the noise cannot be estimated (a single ray per vertex).
     """
     level = np.sqrt(np.mean(np.asarray(relit, dtype=np.float64) ** 2))
     level = level if level > 0 else 1.0
     noise = 0.0 if noise_std is None else float(np.sqrt(np.mean(np.asarray(noise_std) ** 2)) / level)
+    if not np.isfinite(noise):
+        noise = None            # e.g. one ray per vertex: no sample variance
     trunc = 0.0
     if truncated_relit is not None and full_relit is not None:
         diff = np.asarray(full_relit, dtype=np.float64) - np.asarray(truncated_relit, dtype=np.float64)
         trunc = float(np.sqrt(np.mean(diff ** 2)) / level)
-    return {"noise": noise, "truncation": trunc, "total": float(np.hypot(noise, trunc))}
+    total = None if noise is None else float(np.hypot(noise, trunc))
+    return {"noise": noise, "truncation": trunc, "total": total}

@@ -11,7 +11,6 @@ import traceback
 import bpy
 from bpy.props import EnumProperty, IntProperty
 
-from ..core.sh import MAX_ORDER
 from .adapters import pipeline
 from .adapters.progress import Progress
 from .settings import DERING_ITEMS, MODE_ITEMS
@@ -26,8 +25,10 @@ class PRT_OT_bake(bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     mode: EnumProperty(name="Mode", items=MODE_ITEMS, default='SHADOWED')
-    order: IntProperty(name="Order", default=5, min=1, max=MAX_ORDER, soft_max=12)
-    rays: IntProperty(name="Rays", default=256, min=1, max=pipeline.MAX_RAYS, soft_max=4096)
+    # Wide hard limits: out-of-range values get a clear error from the bake's
+    # validation instead of being clamped silently.
+    order: IntProperty(name="Order", default=5, min=0, max=100000, soft_min=1, soft_max=12)
+    rays: IntProperty(name="Rays", default=256, min=0, max=10 ** 9, soft_min=1, soft_max=4096)
     dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
     seed: IntProperty(name="Seed", default=0, min=0)
 

@@ -32,12 +32,17 @@ def snapshot(mesh):
     }
 
 
+def ensure_node_tree(idblock):
+    if getattr(idblock, "node_tree", None) is None:
+        idblock.use_nodes = True
+    return idblock.node_tree
+
+
 def constant_world(scene, rgb=(1.0, 1.0, 1.0), strength=1.0):
     import bpy
     world = bpy.data.worlds.new("Constant")
     scene.world = world
-    if hasattr(world, "use_nodes") and not world.use_nodes:
-        world.use_nodes = True
+    ensure_node_tree(world)
     bg = next(n for n in world.node_tree.nodes if n.type == 'BACKGROUND')
     bg.inputs["Color"].default_value = (*rgb, 1.0)
     bg.inputs["Strength"].default_value = strength
@@ -53,8 +58,7 @@ def uv_sphere(name="Sphere", segments=24, rings=12, radius=1.0, location=(0, 0, 
     bpy.ops.object.shade_smooth()
     if color is not None:
         mat = bpy.data.materials.new(name + "Mat")
-        if hasattr(mat, "use_nodes") and not mat.use_nodes:
-            mat.use_nodes = True
+        ensure_node_tree(mat)
         bsdf = next(n for n in mat.node_tree.nodes if n.type == 'BSDF_PRINCIPLED')
         bsdf.inputs["Base Color"].default_value = (*color, 1.0)
         obj.data.materials.append(mat)

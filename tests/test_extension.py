@@ -53,7 +53,7 @@ def test_bake_stores_transfer_and_metadata_and_keeps_user_colors_first(bpy_mod):
 
 
 @pytest.mark.parametrize("case", ["no_world", "missing_image", "nothing_selected", "no_mesh", "no_faces",
-                                  "bad_order"])
+                                  "order_too_high", "order_zero", "no_rays"])
 def test_bad_input_errors_and_changes_nothing(bpy_mod, case, tmp_path):
     bpy = bpy_mod
     scene = bpy.context.scene
@@ -86,13 +86,21 @@ def test_bad_input_errors_and_changes_nothing(bpy_mod, case, tmp_path):
         scene.collection.objects.link(loose)
         obj = loose
         select_only(bpy.context, [loose])
-    elif case == "bad_order":
-        kwargs["order"] = 64
+    elif case == "order_too_high":
+        kwargs["order"] = 65
+    elif case == "order_zero":
+        kwargs["order"] = 0
+    elif case == "no_rays":
         kwargs["rays"] = 0
     before = snapshot(obj.data)
-    with pytest.raises((RuntimeError, TypeError)) as info:
+    with pytest.raises(RuntimeError) as info:
         bpy.ops.prt.bake(**kwargs)
-    assert str(info.value).strip()
+    message = str(info.value)
+    expected = {"no_world": "no world", "missing_image": "does_not_exist.exr",
+                "nothing_selected": "Nothing is selected", "no_mesh": "No mesh",
+                "no_faces": "no faces", "order_too_high": "bytes", "order_zero": "at least 1",
+                "no_rays": "Rays per vertex"}[case]
+    assert expected.lower() in message.lower(), message
     assert snapshot(obj.data) == before
 
 
@@ -122,6 +130,7 @@ def test_relight_refuses_stale_topology(bpy_mod):
     import bmesh
     bm = bmesh.new()
     bm.from_mesh(obj.data)
+    bm.verts.ensure_lookup_table()
     bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')
     bm.to_mesh(obj.data)
     bm.free()

@@ -4,6 +4,8 @@ import os
 
 import bpy
 
+from .compat import ensure_node_tree
+
 HDRIS = ("city", "courtyard", "forest", "interior", "night", "studio", "sunrise", "sunset")
 
 
@@ -22,8 +24,7 @@ def make_world(scene, image_path, rotation=(0.0, 0.0, 0.0), strength=1.0, name="
     """Texture Coordinate > Mapping > Environment Texture > Background > World Output."""
     world = bpy.data.worlds.new(name)
     scene.world = world
-    if hasattr(world, "use_nodes") and not world.use_nodes:
-        world.use_nodes = True
+    ensure_node_tree(world)
     nodes = world.node_tree.nodes
     links = world.node_tree.links
     nodes.clear()
@@ -44,8 +45,7 @@ def make_world(scene, image_path, rotation=(0.0, 0.0, 0.0), strength=1.0, name="
 
 def principled(name, color):
     mat = bpy.data.materials.new(name)
-    if hasattr(mat, "use_nodes") and not mat.use_nodes:
-        mat.use_nodes = True
+    ensure_node_tree(mat)
     bsdf = next(n for n in mat.node_tree.nodes if n.type == 'BSDF_PRINCIPLED')
     bsdf.inputs["Base Color"].default_value = (*color, 1.0)
     return mat
@@ -86,8 +86,7 @@ def render_relit_png(scene, path, resolution=(640, 400), samples=16):
     left as it was (the preview material is a view-layer override)."""
     from . import storage
     mat = bpy.data.materials.new("PRT Preview")
-    if hasattr(mat, "use_nodes") and not mat.use_nodes:
-        mat.use_nodes = True
+    ensure_node_tree(mat)
     nt = mat.node_tree
     nt.nodes.clear()
     attr = nt.nodes.new("ShaderNodeVertexColor")

@@ -20,10 +20,12 @@ vertex normal by ``ray_offset`` (see there for the rule and why), and hits on th
 triangles around the vertex are ignored (the ray is cast again from just past the
 hit).
 """
+import gc
 import math
 import time
 
 import numpy as np
+from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
 
@@ -287,34 +289,64 @@ class BakeTarget:
 
         True means the ray from the vertex in that direction hits scene geometry.
         Directions need not be unit length. The origin is the vertex lifted by its
-        offset along its normal; hits on the vertex's own triangles are skipped.
+        offset along its normal; hits on the vertex's own triangles are skipped
+        (those rays are cast again from just past each such hit).
+
+        The hot loop is one list comprehension of bare ``ray_cast`` calls on lists;
+        misses (None) become NaN in a single numpy conversion, and the self-hit
+        test is vectorised, so the per-ray cost stays close to a bare loop.
         """
         ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
         count = len(ids)
-        origins = self.ray_origins(ids).tolist()
-        steps = self.offsets[ids].tolist()
-        ptr, adj_tris = self._adj_ptr, self._adj_tris
-        adjacency = [frozenset(adj_tris[ptr[i]:ptr[i + 1]].tolist()) for i in ids.tolist()]
+        origins = [Vector(o) for o in self.ray_origins(ids).tolist()]   # parsed fastest
+        steps = self.offsets[ids]
+        # Adjacency of the chunk as sorted keys row * span + (triangle - start).
+        start, stop = self.triangle_range
+        span = max(stop - start, 1)
+        lo, hi = self._adj_ptr[ids], self._adj_ptr[ids + 1]
+        rows = np.repeat(np.arange(count), hi - lo)
+        gather = np.concatenate([np.arange(a, b) for a, b in zip(lo.tolist(), hi.tolist())]) \
+            if count else np.zeros(0, dtype=np.int64)
+        keys = np.unique(rows * span + (self._adj_tris[gather] - start))
+        adj_lists = [self._adj_tris[a:b] for a, b in zip(lo.tolist(), hi.tolist())]
         cast = self._bvh.ray_cast
-        recast = self._recast
 
         def occluded(dirs):
             dirs = np.asarray(dirs, dtype=np.float64)
             if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
                 raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
-            rows = []
-            for o, adj, step, drow in zip(origins, adjacency, steps, dirs.tolist()):
-                rows.append([(i := cast(o, d)[2]) is not None
-                             and (i not in adj or recast(o, d, adj, step))
-                             for d in drow])
-            self.cast_count += dirs.shape[0] * dirs.shape[1]
-            return np.array(rows, dtype=bool).reshape(dirs.shape[:2])
+            nrays = dirs.shape[1]
+            # The hot loop allocates a list per ray; the cyclic GC has nothing to
+            # find in them but would scan them (and every live object) repeatedly.
+            paused = gc.isenabled()
+            gc.disable()
+            try:
+                dl = dirs.tolist()
+                hits = [cast(o, d)[2] for o, row in zip(origins, dl) for d in row]
+            finally:
+                if paused:
+                    gc.enable()
+            hits = np.array(hits, dtype=np.float64).reshape(count, nrays)   # None -> NaN
+            blocked = ~np.isnan(hits)
+            self.cast_count += count * nrays
+            # Self-hits: a hit inside this object's range that is around the vertex.
+            mine = blocked & (hits >= start) & (hits < stop)
+            if mine.any() and len(keys):
+                k, r = np.nonzero(mine)
+                q = k * span + (hits[k, r].astype(np.int64) - start)
+                pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+                adjacent = keys[pos] == q
+                for kk, rr in zip(k[adjacent].tolist(), r[adjacent].tolist()):
+                    blocked[kk, rr] = self._recast(origins[kk], dl[kk][rr],
+                                                   adj_lists[kk], float(steps[kk]))
+            return blocked
 
         return occluded
 
     def _recast(self, o, d, adj, step):
-        """The ray from ``o`` hit a triangle around its vertex: go on past such hits."""
+        """The ray from ``o`` hits a triangle around its vertex: go on past such hits."""
         cast = self._bvh.ray_cast
+        adj = set(adj.tolist())
         norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) ** 0.5
         ux, uy, uz = d[0] / norm, d[1] / norm, d[2] / norm
         t = 0.0

@@ -38,9 +38,10 @@ class BakeSettings:
         try:
             check_order(self.order)
         except ValueError as exc:
-            need = self.order ** 2 * 4 * 4
-            raise BakeInputError(f"{exc} (order {self.order} stores {self.order ** 2} coefficients, "
-                                 f"{need} bytes per vertex; the maximum is {MAX_ORDER})") from exc
+            n = int(self.order) ** 2 if int(self.order) > 0 else 0
+            raise BakeInputError(f"{exc}: order {self.order} needs {n} coefficients per vertex, "
+                                 f"{n * 4} bytes stored and {n * 8 * 2} bytes of working memory "
+                                 f"per vertex") from exc
         if self.mode == 'SHADOWED' and not 1 <= int(self.rays) <= MAX_RAYS:
             raise BakeInputError(f"Rays per vertex must be between 1 and {MAX_RAYS}, got {self.rays}")
 
