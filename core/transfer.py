@@ -18,42 +18,55 @@ Shadowed: the estimator
     carries the weight pi / R), occluded or visible as the caller's ray caster
     says.  With ``Tu`` the analytic unshadowed transfer, ``v`` the visible
     fraction of the R rays and the sample sums ``S_vis = sum_k vis_k Y(w_k)``,
-    ``S_all = sum_k Y(w_k)``::
+    ``S_all = sum_k Y(w_k)``, for low-discrepancy rays::
 
         T = v Tu + (pi / R) (S_vis - v S_all)
           = Tu - (pi / R) sum_k occ_k Y(w_k)  -  (1 - v) (Tu - (pi / R) S_all)
 
     i.e. the control variate of the brief (analytic unshadowed transfer minus
-    the estimated occluded part) plus a correction by the sample set's own,
-    known quadrature error of the unshadowed integral, weighted by the
-    occluded fraction.  It is exact (bit for bit) where nothing occludes
-    (v = 1 gives Tu) and exactly 0 where everything occludes (v = 0), which the
-    pure control variate is not (it leaves the set's quadrature error of Tu).
-    Measured on the analytic half-space occluder (random normals and planes,
-    order 5), transfer RMS error relative to the RMS transfer:
+    the estimated occluded part) plus a correction by the ray set's own, known
+    quadrature error of the unshadowed integral, weighted by the occluded
+    fraction (a regression estimator with the coefficient v).  It is exact,
+    bit for bit, where nothing occludes (v = 1 gives Tu) and exactly 0 where
+    everything occludes (v = 0), which the pure control variate is not: that
+    one leaves the ray set's quadrature error of Tu.  For iid rays (sampler="random") the divisor
+    is R - 1 instead of R: that is the leave-one-out form
+    ``(pi/R) sum_k (vis_k - v_(-k)) Y(w_k) + v Tu`` with v_(-k) the visible
+    fraction of the other rays, which is exactly unbiased for independent rays.
+    For low-discrepancy rays the plain form is kept: its bias, O(1/R), measured
+    at 2-3% of its RMS error at R = 16 (4000 randomisations), is far below the
+    noise, while the leave-one-out form made it worse (those rays are not
+    independent).
 
-        rays   low-discrepancy: pure CV / this     iid: pure CV / this
-        64            9.5e-2 / 7.8e-2                 4.1e-1 / 2.1e-1
-        1024          9.0e-3 / 8.2e-3                 1.05e-1 / 5.1e-2
+    Measured (benchmarks/bench_sampling.py: 200 random normals, each under its
+    own half-space occluder, order 5, 3 seeds), transfer RMS error relative to
+    the RMS transfer coefficient, pure control variate / this estimator:
 
-    so it is never worse and halves the iid error.  The price is the SH basis
-    at every ray, not only at the occluded ones (about 0.7 us per ray at order
-    5, below the cost of a Python BVH ray cast).  The visible fraction is
-    estimated from the same rays, which makes the estimator biased by O(1/R)
-    (a regression estimator); the bias is far below the noise at every R
-    measured (see benchmarks/bench_sampling.py).
+        rays   low-discrepancy          iid
+        64     9.3e-2 / 7.5e-2      4.3e-1 / 2.3e-1
+        1024   8.9e-3 / 8.3e-3      1.04e-1 / 5.7e-2
+        4096   2.8e-3 / 2.7e-3      5.2e-2 / 2.8e-2
+
+    never worse, 10-20% better for low-discrepancy rays, half the error for
+    iid ones.  The price is the SH basis at every ray of the vertices whose
+    rays disagree (0 < v < 1), not only at the occluded rays: about 0.7-1.3 us
+    per ray in all at order 5 (measured, shared 2-core machine), below the
+    cost of a Python BVH ray cast (~2 us).  Rays are cast in a first pass and
+    the basis sums made in a second pass (the directions are regenerated,
+    bit-identical), so vertices whose rays all agree cost nothing more.
 
 Standard error of the relit value (``relit_std``)
-    Given lighting L, the relit value is ``(T . L) / pi = v mu + (1/R) sum_k h_k``
-    with ``y_k = Y(w_k) . L``, ``h_k = (vis_k - v) y_k`` and mu the analytic
-    unshadowed value, so the estimate is a mean of R per-ray terms; relit_std
-    is their sample standard deviation over sqrt(R), per channel: the iid
-    standard error.  For iid rays it is honest (measured real/predicted RMS
-    ratio about 1).  Low-discrepancy rays converge faster than iid ones, so for
-    them it is a conservative upper bound; the real RMS error is smaller by the
-    factor ``LD_STD_CALIBRATION`` (measured on the analytic occluder, it grows
-    slowly with R like the ratio of the N^-0.75 and N^-0.5 rates).  It is 0
-    where all rays are visible or all occluded, and inf for R = 1.
+    Given lighting L, the relit value is ``(T . L) / pi = v mu + (1/D) sum_k h_k``
+    with ``y_k = Y(w_k) . L``, ``h_k = (vis_k - v) y_k``, mu the analytic
+    unshadowed value and D the divisor above (R, or R - 1 for iid rays), so the
+    estimate is, up to the constant R/D, a mean of R per-ray terms; relit_std
+    is their sample standard deviation over sqrt(R), times R/D, per channel:
+    the iid standard error.  For iid rays it is honest (measured real/predicted
+    RMS ratio 0.96-1.04 at every R from 16 to 4096).  Low-discrepancy rays
+    converge faster (about R^-0.8 against R^-0.5 here), so for them it is a
+    conservative upper bound, by the factor ``LD_STD_CALIBRATION`` (0.42 at
+    16 rays, 0.20 at 256, 0.09 at 4096).  It is 0 where all rays are visible
+    or all occluded, and inf for R = 1.
 
 The occlusion callback
     ``occluded(dirs) -> bool array`` with dirs (K, b, 3) float64 unit vectors
@@ -104,14 +117,16 @@ __all__ = [
 ]
 
 #: Measured ratio (real RMS error of the relit value) / (RMS of relit_std) for
-#: the low-discrepancy sampler, by ray count: 300 random normals, each with a
+#: the low-discrepancy sampler, by ray count: random normals, each with a
 #: random half-space occluder (w.z < h, h uniform in [-0.7, 0.7]), order 5,
-#: random lighting, 3 seeds.  Roughly 0.85 R^-0.25.  The same measurement
-#: with iid rays gives 0.97..1.03 at every R.  On real meshes (more shadow
-#: edges per hemisphere) the low-discrepancy advantage, hence this factor's
-#: distance from 1, is expected to be smaller: treat relit_std as an upper
-#: bound, and relit_std * factor as an optimistic estimate.
-LD_STD_CALIBRATION = {16: 0.44, 64: 0.29, 256: 0.20, 1024: 0.13, 4096: 0.094}
+#: random lighting; mean of two runs (300 vertices x 3 seeds, and
+#: benchmarks/bench_sampling.py's 200 x 3), which differed by up to 10%.
+#: Roughly 0.85 R^-0.25.  The same measurement with iid rays gives 0.96..1.04
+#: at every R.  On real meshes (more shadow edges per hemisphere) the
+#: low-discrepancy advantage, hence this factor's distance from 1, is expected
+#: to be smaller: treat relit_std as an upper bound, and relit_std * factor as
+#: an optimistic estimate.
+LD_STD_CALIBRATION = {16: 0.42, 64: 0.30, 256: 0.20, 1024: 0.135, 4096: 0.09}
 
 #: Budget, in float64 values, for the SH basis evaluated at one block of rays.
 _BLOCK_VALUES = 2_000_000
