@@ -26,8 +26,8 @@ def load_checkout_as_extension(checkout=None, repo_module=REPO_MODULE):
     import importlib
     import tempfile
 
+    import bpy  # noqa: F401  (must come first: it provides addon_utils)
     import addon_utils
-    import bpy
 
     module_name = f"bl_ext.{repo_module}.{EXT_ID}"
     if module_name in sys.modules and addon_utils.check(module_name)[1]:

@@ -59,6 +59,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from ...core import dering as _dering
+from ...core import transfer
 from ...core import hdri, projection, rotation, sh
 
 __all__ = [
@@ -603,6 +604,26 @@ def _cache_store(cache):
     return cache
 
 
+def dering_for_diffuse(coeffs, mode):
+    """Dering judged where it matters: on the diffuse response, not the radiance.
+
+    Relit values are transfer . lighting, and the transfer is the clamped cosine
+    (shadowed or not), so ringing in the radiance itself is harmless as long as
+    the diffuse response E_lm = (A_l / pi) L_lm stays non-negative. The window
+    is found on E (AUTO windows only when E's minimum is below 0) and the same
+    per-band weights are applied to the lighting. A sun makes radiance ring
+    strongly (forest: radiance minimum -0.96) where E does not ring at all.
+    """
+    order = int(round(np.sqrt(coeffs.shape[0])))
+    kernel = transfer.clamped_cosine_zonal(order) / np.pi
+    response = _dering.apply_window(coeffs, kernel)
+    _, info = _dering.dering(response, mode)
+    info = dict(info, judged_on="diffuse response")
+    if info.get("weights") is None:
+        return np.array(coeffs, dtype=np.float64), info
+    return _dering.apply_window(coeffs, info["weights"]), info
+
+
 def world_lighting(scene, order, dering="AUTO", cache=None):
     """SH lighting of the scene's world: ((order², 3) float64, info).
 
@@ -653,7 +674,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
         coeffs = rotation.rotate_coeffs(c_img, env.rotation.T) * env.strength
         bands_used = order
     t2 = time.perf_counter()
-    coeffs, dinfo = _dering.dering(coeffs, dering)
+    coeffs, dinfo = dering_for_diffuse(coeffs, dering)
     seconds["dering"] = time.perf_counter() - t2
     coeffs = np.array(coeffs, dtype=np.float64)
     if env.kind == "CONSTANT":
