@@ -38,6 +38,8 @@ class GeometryError(Exception):
 # see SceneGeometry.ray_offset for why.
 OFFSET_RELATIVE = 1e-5
 OFFSET_ULPS = 2.0
+# BVH index of the never-hit degenerate triangle: "ray_cast(...)[2] or 0" is 0 on a miss.
+SENTINEL = 0
 # How many adjacent-triangle hits one ray may step past before it counts as blocked.
 MAX_RECASTS = 8
 
@@ -118,6 +120,9 @@ class SceneGeometry:
 
     ``bvh`` holds triangles; a ray_cast index is a triangle index, and
     ``polygon_range(obj)`` gives each original object's [start, stop) of them.
+    Index 0 (``SENTINEL``) is a degenerate triangle that is never hit, so
+    ``bvh.ray_cast(o, d)[2] or 0`` is 0 exactly on a miss; ``num_polygons``
+    counts the real triangles, 1 .. num_polygons.
     """
 
     def __init__(self, bvh, num_polygons, bbox_min, bbox_max, records, mode, seconds):
@@ -136,7 +141,7 @@ class SceneGeometry:
         cache = {}          # evaluated mesh pointer -> (co, tris): instances share meshes
         records = {}
         verts, tris = [], []
-        nvert = ntri = 0
+        nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
         for inst in depsgraph.object_instances:
             if not inst.show_self:
                 continue
@@ -163,15 +168,18 @@ class SceneGeometry:
                 tris.append(tri + nvert)
                 nvert += len(world)
                 ntri += len(tri)
-        if ntri:
+        if verts:
             all_verts = np.concatenate(verts)
-            all_tris = np.concatenate(tris)
             bbox_min, bbox_max = all_verts.min(axis=0), all_verts.max(axis=0)
-            bvh = BVHTree.FromPolygons(all_verts.tolist(), all_tris.tolist(), all_triangles=True)
         else:
+            all_verts = np.zeros((0, 3))
             bbox_min = bbox_max = np.zeros(3)
-            bvh = BVHTree.FromPolygons([], [], all_triangles=True)
-        return cls(bvh, ntri, bbox_min, bbox_max, records, depsgraph.mode,
+        # The sentinel: a triangle collapsed to one point (a bbox corner, so the
+        # tree's bounds do not grow), which no ray can hit, takes index 0.
+        all_verts = np.concatenate([all_verts, bbox_min[None]])
+        all_tris = np.concatenate([np.full((1, 3), nvert, dtype=np.int64)] + tris)
+        bvh = BVHTree.FromPolygons(all_verts.tolist(), all_tris.tolist(), all_triangles=True)
+        return cls(bvh, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
                    time.perf_counter() - t0)
 
     # ------------------------------------------------------------------------------
@@ -267,7 +275,8 @@ class BakeTarget:
         self.cast_count = 0
         self._bvh = scene.bvh
         # Triangles around each vertex (global indices), as CSR.
-        tri = rec.triangles
+        tri = self._triangles = rec.triangles
+        self._adj_sets = {}
         flat = tri.ravel()
         order = np.argsort(flat, kind="stable")
         self._adj_tris = (order // 3 + rec.start).astype(np.int64)
@@ -279,6 +288,12 @@ class BakeTarget:
     def adjacent_triangles(self, vertex):
         """Global BVH indices of the triangles around ``vertex``."""
         return self._adj_tris[self._adj_ptr[vertex]:self._adj_ptr[vertex + 1]]
+
+    def _adjacent_set(self, vertex):
+        found = self._adj_sets.get(vertex)
+        if found is None:
+            found = self._adj_sets[vertex] = frozenset(self.adjacent_triangles(vertex).tolist())
+        return found
 
     def ray_origins(self, vertex_ids):
         ids = np.asarray(vertex_ids, dtype=np.int64)
@@ -292,23 +307,18 @@ class BakeTarget:
         offset along its normal; hits on the vertex's own triangles are skipped
         (those rays are cast again from just past each such hit).
 
-        The hot loop is one list comprehension of bare ``ray_cast`` calls on lists;
-        misses (None) become NaN in a single numpy conversion, and the self-hit
-        test is vectorised, so the per-ray cost stays close to a bare loop.
+        The hot loop is one list comprehension of bare ``ray_cast`` calls on lists
+        (a miss gives the sentinel index 0), turned into an int array in one go;
+        the self-hit test is vectorised, so the per-ray cost stays close to a bare
+        loop's.
         """
         ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
         count = len(ids)
-        origins = [Vector(o) for o in self.ray_origins(ids).tolist()]   # parsed fastest
-        steps = self.offsets[ids]
-        # Adjacency of the chunk as sorted keys row * span + (triangle - start).
+        origin_arr = self.ray_origins(ids)
+        origins = [Vector(o) for o in origin_arr.tolist()]   # Vectors are parsed fastest
+        steps_arr = self.offsets[ids]
         start, stop = self.triangle_range
-        span = max(stop - start, 1)
-        lo, hi = self._adj_ptr[ids], self._adj_ptr[ids + 1]
-        rows = np.repeat(np.arange(count), hi - lo)
-        gather = np.concatenate([np.arange(a, b) for a, b in zip(lo.tolist(), hi.tolist())]) \
-            if count else np.zeros(0, dtype=np.int64)
-        keys = np.unique(rows * span + (self._adj_tris[gather] - start))
-        adj_lists = [self._adj_tris[a:b] for a, b in zip(lo.tolist(), hi.tolist())]
+        triangles = self._triangles
         cast = self._bvh.ray_cast
 
         def occluded(dirs):
@@ -322,43 +332,56 @@ class BakeTarget:
             gc.disable()
             try:
                 dl = dirs.tolist()
-                hits = [cast(o, d)[2] for o, row in zip(origins, dl) for d in row]
+                hits = [cast(o, d)[2] or 0 for o, row in zip(origins, dl) for d in row]
             finally:
                 if paused:
                     gc.enable()
-            hits = np.array(hits, dtype=np.float64).reshape(count, nrays)   # None -> NaN
-            blocked = ~np.isnan(hits)
+            hits = np.array(hits, dtype=np.int64).reshape(count, nrays)   # 0: a miss
+            blocked = hits != SENTINEL
             self.cast_count += count * nrays
-            # Self-hits: a hit inside this object's range that is around the vertex.
-            mine = blocked & (hits >= start) & (hits < stop)
-            if mine.any() and len(keys):
-                k, r = np.nonzero(mine)
-                q = k * span + (hits[k, r].astype(np.int64) - start)
-                pos = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
-                adjacent = keys[pos] == q
-                for kk, rr in zip(k[adjacent].tolist(), r[adjacent].tolist()):
-                    blocked[kk, rr] = self._recast(origins[kk], dl[kk][rr],
-                                                   adj_lists[kk], float(steps[kk]))
+            # Self-hits: a hit on one of this object's triangles that has the vertex.
+            k, r = np.nonzero((hits >= start) & (hits < stop))
+            if len(k):
+                own = (triangles[hits[k, r] - start] == ids[k, None]).any(axis=1)
+                if own.any():
+                    k, r = k[own], r[own]
+                    blocked[k, r] = self._recast_many(k, r, hits[k, r], dirs, origin_arr,
+                                                      origins, ids, steps_arr)
             return blocked
 
         return occluded
 
-    def _recast(self, o, d, adj, step):
-        """The ray from ``o`` hits a triangle around its vertex: go on past such hits."""
+    def _recast_many(self, k, r, tri, dirs, origin_arr, origins, ids, steps):
+        """Rays (k, r) of a chunk hit a triangle around their own vertex: cast them on
+        from just past it (the hit distance is found in float64 from the triangle's
+        plane, which saves casting them again from the origin)."""
+        d = dirs[k, r]
+        d = d / np.linalg.norm(d, axis=1)[:, None]
+        o = origin_arr[k]
+        v = self.positions[self._triangles[tri - self.triangle_range[0]]]   # (n, 3, 3)
+        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        dn = np.einsum("ij,ij->i", d, n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.einsum("ij,ij->i", v[:, 0] - o, n) / dn
+        t = np.where(np.isfinite(t) & (t > 0), t, 0.0) + steps[k]
         cast = self._bvh.ray_cast
-        adj = set(adj.tolist())
-        norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) ** 0.5
-        ux, uy, uz = d[0] / norm, d[1] / norm, d[2] / norm
-        t = 0.0
-        for _ in range(MAX_RECASTS):
-            _loc, _nrm, idx, dist = cast((o[0] + ux * t, o[1] + uy * t, o[2] + uz * t), d)
-            self.cast_count += 1
-            if idx is None:
-                return False
-            if idx not in adj:
-                return True
-            t += dist + step
-        return True
+        out = []
+        for kk, dd, oo, tt, step in zip(k.tolist(), d.tolist(), o.tolist(), t.tolist(),
+                                        steps[k].tolist()):
+            adj = self._adjacent_set(int(ids[kk]))
+            ux, uy, uz = dd
+            result = True                     # still inside its own faces: call it blocked
+            for _ in range(MAX_RECASTS):
+                idx, dist = cast((oo[0] + ux * tt, oo[1] + uy * tt, oo[2] + uz * tt), dd)[2:]
+                self.cast_count += 1
+                if idx is None:
+                    result = False
+                    break
+                if idx not in adj:
+                    break
+                tt += dist + step
+            out.append(result)
+        return out
 
 
 def _world_normals(matrix, normals_local, has_faces, name):
@@ -378,15 +401,16 @@ def _world_normals(matrix, normals_local, has_faces, name):
     return out
 
 
-def bare_raycast_rate(bvh, origins, dirs):
+def bare_raycast_rate(bvh, origins, dirs, clock=time.perf_counter):
     """Rays per second of a bare ``bvh.ray_cast`` loop over (N, 3) origins and dirs.
 
-    The baseline for benchmarks: lists are made before the clock starts.
+    The baseline for benchmarks: the lists are made before the clock starts.
+    ``clock`` may be ``time.process_time`` for CPU time on a busy machine.
     """
     o = np.asarray(origins, dtype=np.float64).reshape(-1, 3).tolist()
     d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3).tolist()
     cast = bvh.ray_cast
-    t0 = time.perf_counter()
+    t0 = clock()
     for a, b in zip(o, d):
         cast(a, b)
-    return len(o) / max(time.perf_counter() - t0, 1e-12)
+    return len(o) / max(clock() - t0, 1e-9)
