@@ -67,6 +67,25 @@ def cube(name, size=2.0):
     return bm_mesh(name, lambda bm: bmesh.ops.create_cube(bm, size=size))
 
 
+def geometry_nodes_cubes(ob, spacing):
+    """Give ob a Geometry Nodes modifier that replaces it with two cube *instances*
+    (not realised), on a two-point Mesh Line along +Y."""
+    ng = bpy.data.node_groups.new("TwoCubes", 'GeometryNodeTree')
+    ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
+    ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
+    nodes, links = ng.nodes, ng.links
+    out = nodes.new('NodeGroupOutput')
+    line = nodes.new('GeometryNodeMeshLine')
+    line.inputs['Count'].default_value = 2
+    line.inputs['Offset'].default_value = (0, spacing, 0)
+    box = nodes.new('GeometryNodeMeshCube')
+    iop = nodes.new('GeometryNodeInstanceOnPoints')
+    links.new(line.outputs['Mesh'], iop.inputs['Points'])
+    links.new(box.outputs['Mesh'], iop.inputs['Instance'])
+    links.new(iop.outputs['Instances'], out.inputs[0])
+    ob.modifiers.new("TwoCubes", 'NODES').node_group = ng
+
+
 def scene_geometry(G):
     return G.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
 
@@ -219,11 +238,20 @@ def test_recast_past_adjacent_faces(G, clean_scene):
     assert tgt.occlusion([0])(d)[0, 0]
 
 
-def test_occlusion_checks_shape(G, clean_scene):
+def test_occlusion_checks_shape_and_skips_nan_rows(G, clean_scene):
     ob = link("Receiver", grid_mesh("Receiver", 1.0, 3))
+    link("Lid", grid_mesh("Lid", 2.0, 2, z=1.0))
     tgt = scene_geometry(G).target(ob)
     with pytest.raises(ValueError):
         tgt.occlusion([0, 1])(np.zeros((3, 4, 3)))
+    # core.transfer sends rows of NaN for vertices it skips: nothing is cast for them.
+    dirs = np.zeros((3, 4, 3))
+    dirs[..., 2] = 1.0
+    dirs[1] = np.nan
+    dirs[2, 3] = np.nan
+    blocked = tgt.occlusion([0, 4, 8])(dirs)
+    assert blocked.tolist() == [[True] * 4, [False] * 4, [True, True, True, False]]
+    assert tgt.cast_count == 7
 
 
 # --- self-shadow acne ----------------------------------------------------------------------
@@ -247,7 +275,7 @@ def test_no_self_shadow_on_convex_objects(G, clean_scene, shape, scale, offset):
 
 # --- what casts shadows ------------------------------------------------------------------------
 
-def test_instances_modifiers_curves_and_other_objects_cast_shadows(G, clean_scene):
+def test_instances_modifiers_nodes_curves_and_other_objects_cast_shadows(G, clean_scene):
     recv = link("Receiver", grid_mesh("Receiver", 10.0, 41))   # vertices every 0.5
     # A cube with a Subdivision Surface: the limit surface pulls its corners in.
     sub = link("Subdivided", cube("Cube"), (-6, -6, 3))
@@ -275,6 +303,8 @@ def test_instances_modifiers_curves_and_other_objects_cast_shadows(G, clean_scen
     sp.points[1].co = (2, 0, 0, 1)
     link("Rod", cu, (0, 0, 3))
     link("Hidden", cube("Hidden"), (0, 6, 3)).hide_viewport = True
+    # Geometry Nodes instances: unit cubes at (-9, -2, 3) and (-9, 2, 3).
+    geometry_nodes_cubes(link("Nodes", cube("Nodes"), (-9, -2, 3)), 4.0)
 
     geo = scene_geometry(G)
     tgt = geo.target(recv)
@@ -290,6 +320,10 @@ def test_instances_modifiers_curves_and_other_objects_cast_shadows(G, clean_scen
         "curve end": ((3, 0), False),
         "hidden": ((0, 6), False),
         "open": ((0, -6), False),
+        "nodes instance 1": ((-9, -2), True),
+        "nodes instance 2": ((-9, 2), True),
+        "between nodes instances": ((-9, 0), False),
+        "nodes' own cube, replaced": ((-9, -3), False),
     }
     ids = [nearest_vertex(tgt, xy) for xy, _ in probe.values()]
     got = dict(zip(probe, up_rays(tgt, ids).tolist()))

@@ -95,8 +95,10 @@ def _to_world(matrix, co):
 
 
 def _object_key(obj):
+    """A key for the original object that survives renames."""
     obj = getattr(obj, "original", None) or obj
-    return obj.session_uid
+    uid = getattr(obj, "session_uid", None)
+    return uid if uid is not None else obj.as_pointer()
 
 
 class _Record:
@@ -250,7 +252,8 @@ def _topology_message(obj, got, want, mode):
     if suspects:
         names = ", ".join(f"'{m.name}' ({m.type.title().replace('_', ' ')})" for m in suspects)
         which = "modifier" if len(suspects) == 1 else "modifiers"
-        return (f"'{obj.name}': the {which} {names} change the vertex count "
+        verb = "changes" if len(suspects) == 1 else "change"
+        return (f"'{obj.name}': the {which} {names} {verb} the vertex count "
                 f"({want} in the mesh, {got} evaluated), but results are stored per vertex "
                 f"of the mesh. Apply the {which} (Object > Apply), or disable "
                 f"{'it' if len(suspects) == 1 else 'them'}, before baking")
@@ -303,7 +306,8 @@ class BakeTarget:
         """A callback ``occluded(dirs (K, R, 3)) -> (K, R) bool`` for these K vertices.
 
         True means the ray from the vertex in that direction hits scene geometry.
-        Directions need not be unit length. The origin is the vertex lifted by its
+        Directions need not be unit length. Non-finite directions (core.transfer
+        sends rows of NaN for vertices it skips) are not cast, and come back False. The origin is the vertex lifted by its
         offset along its normal; hits on the vertex's own triangles are skipped
         (those rays are cast again from just past each such hit).
 
@@ -326,19 +330,26 @@ class BakeTarget:
             if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
                 raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
             nrays = dirs.shape[1]
+            finite = np.isfinite(dirs).all(axis=2)
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.
             paused = gc.isenabled()
             gc.disable()
             try:
                 dl = dirs.tolist()
-                hits = [cast(o, d)[2] or 0 for o, row in zip(origins, dl) for d in row]
+                if finite.all():
+                    hits = [cast(o, d)[2] or 0 for o, row in zip(origins, dl) for d in row]
+                    self.cast_count += count * nrays
+                else:
+                    # Rows of NaN (vertices the caller skips, e.g. without a normal)
+                    # and any other non-finite direction: cast nothing, not blocked.
+                    hits = _cast_finite(cast, origins, dl, finite)
+                    self.cast_count += int(finite.sum())
             finally:
                 if paused:
                     gc.enable()
             hits = np.array(hits, dtype=np.int64).reshape(count, nrays)   # 0: a miss
             blocked = hits != SENTINEL
-            self.cast_count += count * nrays
             # Self-hits: a hit on one of this object's triangles that has the vertex.
             k, r = np.nonzero((hits >= start) & (hits < stop))
             if len(k):
@@ -382,6 +393,19 @@ class BakeTarget:
                 tt += dist + step
             out.append(result)
         return out
+
+
+def _cast_finite(cast, origins, dl, finite):
+    """Hit indices (flat list, 0 = miss) casting only the rays marked finite."""
+    hits = []
+    for o, row, ok, n_ok in zip(origins, dl, finite.tolist(), finite.sum(axis=1).tolist()):
+        if n_ok == len(row):
+            hits.extend([cast(o, d)[2] or 0 for d in row])
+        elif n_ok == 0:
+            hits.extend([0] * len(row))
+        else:
+            hits.extend([(cast(o, d)[2] or 0) if f else 0 for d, f in zip(row, ok)])
+    return hits
 
 
 def _world_normals(matrix, normals_local, has_faces, name):
