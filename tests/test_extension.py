@@ -170,3 +170,62 @@ def test_linked_duplicates_are_refused_with_a_fix(bpy_mod):
     with pytest.raises(RuntimeError, match="Make Single User"):
         bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
     assert snapshot(obj.data) == before
+
+
+def test_undo_after_bake_restores_the_mesh(bpy_mod):
+    bpy = bpy_mod
+    constant_world(bpy.context.scene)
+    obj = uv_sphere()
+    select_only(bpy.context, [obj])
+    bpy.ops.ed.undo_push(message="before bake")
+    before = snapshot(obj.data)
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
+    # In background mode Blender does not push the operator's undo step (the UI
+    # does, because of bl_options UNDO); push it here as the UI would.
+    bpy.ops.ed.undo_push(message="Bake PRT")
+    assert "prt_relit" in bpy.data.objects["Sphere"].data.color_attributes
+    bpy.ops.ed.undo()
+    assert snapshot(bpy.data.objects["Sphere"].data) == before
+
+
+def test_cancelled_job_writes_nothing(ext, bpy_mod):
+    """The modal operator's Esc closes the job's step generator before commit."""
+    bpy = bpy_mod
+    pipeline = ext.operators.adapters.pipeline
+    constant_world(bpy.context.scene)
+    obj = uv_sphere()
+    plane_me = bpy.data.meshes.new("P")
+    plane_me.from_pydata([(-2, -2, -1), (2, -2, -1), (2, 2, -1), (-2, 2, -1)], [], [(0, 1, 2, 3)])
+    plane = bpy.data.objects.new("P", plane_me)
+    bpy.context.scene.collection.objects.link(plane)
+    before = [snapshot(obj.data), snapshot(plane_me)]
+    job = pipeline.BakeJob(bpy.context, [obj, plane],
+                           pipeline.BakeSettings(mode='SHADOWED', order=3, rays=16, chunk=32))
+    steps = job.steps()
+    fractions = [next(steps)[0] for _ in range(4)]
+    assert 0.0 <= fractions[-1] < 1.0 and fractions == sorted(fractions)
+    steps.close()
+    assert [snapshot(obj.data), snapshot(plane_me)] == before
+
+
+def test_failure_mid_bake_writes_nothing(ext, bpy_mod, monkeypatch):
+    bpy = bpy_mod
+    transfer = ext.core.transfer
+    constant_world(bpy.context.scene)
+    a = uv_sphere("A")
+    b = uv_sphere("B", location=(3, 0, 0))
+    select_only(bpy.context, [a, b])
+    before = [snapshot(a.data), snapshot(b.data)]
+    real = transfer.shadowed_transfer
+    calls = {"n": 0}
+
+    def failing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 1:          # the first object succeeds, the second fails
+            raise MemoryError("simulated failure mid-bake")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(transfer, "shadowed_transfer", failing)
+    with pytest.raises(RuntimeError, match="simulated failure"):
+        bpy.ops.prt.bake(mode='SHADOWED', order=2, rays=8)
+    assert [snapshot(a.data), snapshot(b.data)] == before
