@@ -19,7 +19,7 @@ The minimum of a reconstruction is searched on an equirect grid of
 max(32, 8 L) x 2 max(32, 8 L) pixel centres (at least 16 samples per
 wavelength of band L-1 in theta, more in phi), evaluated separably, then refined
 from the six lowest grid points by a local pattern search on the sphere (step
-halved down to 1e-9 rad), so the dip it finds is located to ~1e-11 of the
+halved down to 1e-8 rad), so the dip it finds is located to ~1e-11 of the
 function's scale (an analytic dipole test checks this), not a grid value; a
 separate, deeper dip missed by the grid would need to fall between samples
 16 per wavelength apart.
@@ -39,7 +39,7 @@ __all__ = ["WINDOWS", "MODES", "window_weights", "apply_window", "reconstruction
 WINDOWS = ("SINC4", "LANCZOS", "HANNING")
 MODES = ("NONE", "AUTO", "HANNING", "LANCZOS")
 
-_BISECT_STEPS = 48
+_BISECT_STEPS = 32          # log-cut-off range ~ln(1000 L) / 2^32: ~1e-9 relative
 _REFINE_STARTS = 6
 _REFINE_STEPS = 80
 
@@ -95,24 +95,43 @@ def _tangent_frame(d):
     return t1, t2
 
 
-def _channel_minima(c2, order, refine=True):
-    """Per-channel minimum of the expansion c2 (n, C); returns (C,) float64."""
+def _channel_minima(c2, order, refine=True, seeds=None, n_starts=_REFINE_STARTS):
+    """Per-channel minimum of the expansion c2 (n, C).
+
+    Returns (minima (C,), where (C, 3) unit directions of those minima).  The
+    pattern search starts from the n_starts lowest grid points of each channel,
+    plus seeds (C, 3) if given (e.g. the previous minima, for a warm start).
+    """
     H, W = _grid_size(order)
-    vals = reconstruct_equirect(c2, H, W).reshape(H * W, -1)       # (HW, C)
-    best = vals.min(axis=0)
-    if not refine or order == 1:
-        return best
     from .projection import equirect_directions
 
-    grid = equirect_directions(H, W).reshape(-1, 3)
+    vals = reconstruct_equirect(c2, H, W).reshape(H * W, -1)       # (HW, C)
     C = c2.shape[1]
-    k = min(_REFINE_STARTS, vals.shape[0])
-    starts = np.argpartition(vals, k - 1, axis=0)[:k]              # (k, C)
-    # one pattern search per (start, channel), all advanced together
-    d = grid[starts.T.reshape(-1)]                                  # (C*k, 3)
-    chan = np.repeat(np.arange(C), k)
-    f = vals[starts.T.reshape(-1), chan]
+    grid_arg = vals.argmin(axis=0)
+    best = vals[grid_arg, np.arange(C)]
+    grid = equirect_directions(H, W).reshape(-1, 3)
+    where = grid[grid_arg]
+    if not refine or order == 1:
+        return best, where
+    k = min(n_starts, vals.shape[0])
+    if k > 0:
+        starts = np.argpartition(vals, k - 1, axis=0)[:k]          # (k, C)
+        d = grid[starts.T.reshape(-1)]                              # (C*k, 3)
+        chan = np.repeat(np.arange(C), k)
+        f = vals[starts.T.reshape(-1), chan]
+    else:
+        d, chan, f = np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty(0)
     step = np.full(d.shape[0], np.pi / H)
+    if seeds is not None:
+        # warm starts: a dip found before moves little, so start with small steps
+        seeds = np.asarray(seeds, dtype=np.float64).reshape(C, 3)
+        d = np.concatenate([d, seeds])
+        chan = np.concatenate([chan, np.arange(C)])
+        f = np.concatenate([f, np.einsum("ci,ic->c", eval_sh(seeds, order), c2)])
+        step = np.concatenate([step, np.full(C, np.pi / H / 64)])
+    if d.shape[0] == 0:
+        return best, where
+    # one pattern search per (start, channel), all advanced together
     offsets = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
     offsets[4:] *= math.sqrt(0.5)
     for _ in range(_REFINE_STEPS):
@@ -128,11 +147,15 @@ def _channel_minima(c2, order, refine=True):
         d = np.where(move[:, None], cand[np.arange(cand.shape[0]), j], d)
         f = np.where(move, fbest, f)
         step = np.where(move, step, 0.5 * step)
-        if step.max() < 1e-9:
+        if step.max() < 1e-8:
             break
-    refined = np.full(C, np.inf)
-    np.minimum.at(refined, chan, f)
-    return np.minimum(best, refined)
+    for ch in range(C):
+        sel = np.flatnonzero(chan == ch)
+        i = sel[np.argmin(f[sel])]
+        if f[i] < best[ch]:
+            best[ch] = f[i]
+            where[ch] = d[i]
+    return best, where
 
 
 def reconstruction_minimum(coeffs, refine=True):
@@ -147,7 +170,7 @@ def reconstruction_minimum(coeffs, refine=True):
     if c2.ndim != 2:
         raise ValueError(f"coefficients must be (n,) or (n, C), got shape {c.shape}")
     order = _order_of(c2.shape[0])
-    m = _channel_minima(c2, order, refine)
+    m = _channel_minima(c2, order, refine)[0]
     return float(m[0]) if squeeze else m
 
 
@@ -196,10 +219,7 @@ def dering(coeffs, mode="AUTO", window="SINC4", max_cutoff=None):
         raise ValueError("coefficients hold NaN or Inf")
     tol = _tolerance(c2)
 
-    def minima(cc):
-        return _channel_minima(cc, order, refine=True)
-
-    before = minima(c2)
+    before, where = _channel_minima(c2, order, refine=True)
     info = {"mode": mode, "window": None, "cutoff": None, "min_before": float(before.min()),
             "min_after": float(before.min()), "clamped": False, "weights": None}
 
@@ -215,7 +235,7 @@ def dering(coeffs, mode="AUTO", window="SINC4", max_cutoff=None):
     if mode in ("HANNING", "LANCZOS"):
         h = window_weights(mode, order, order)
         out = apply_window(c2, h)
-        return result(out, minima(out), mode, order, h)
+        return result(out, _channel_minima(out, order)[0], mode, order, h)
 
     # AUTO with ringing: bisection on log(cutoff); the invariant keeps `lo` safe.
     window = str(window).upper()
@@ -224,15 +244,16 @@ def dering(coeffs, mode="AUTO", window="SINC4", max_cutoff=None):
     hi = float(max_cutoff) if max_cutoff is not None else 1000.0 * order
     lo = 1.0
 
-    def trial(w, refine):
+    def trial(w, refine, seeds=None, n_starts=_REFINE_STARTS):
         h = window_weights(window, w, order)
         out = apply_window(c2, h)
-        return out, h, _channel_minima(out, order, refine)
+        m, at = _channel_minima(out, order, refine, seeds, n_starts)
+        return out, h, m, at
 
-    out_lo, h_lo, m_lo = trial(lo, True)
+    out_lo, h_lo, m_lo, _ = trial(lo, True)
     if (m_lo < -tol).any():             # even band 0 alone is negative: nothing helps
         return result(out_lo, m_lo, window, lo, h_lo)
-    out_hi, h_hi, m_hi = trial(hi, True)
+    out_hi, h_hi, m_hi, _ = trial(hi, True, where)
     if (m_hi >= -tol).all():
         return result(out_hi, m_hi, window, hi, h_hi)
 
@@ -244,26 +265,37 @@ def dering(coeffs, mode="AUTO", window="SINC4", max_cutoff=None):
             glo = mid
         else:
             ghi = mid
-    w = math.exp(glo)
-    out, h, m = trial(w, True)
+    out, h, m, at = trial(math.exp(glo), True, where)
     if (m >= -tol).all():
-        return result(out, m, window, w, h)
-    # the grid missed a dip: bisect on the refined minimum between a safe point and w
+        return result(out, m, window, math.exp(glo), h)
+    # the grid minimum sits a little above the true one: bisect on the refined
+    # minimum (warm-started at the dips just found) between a safe point and w
     ghi = glo
     glo = math.log(lo)
     for back in (1e-3, 1e-2, 1e-1, 0.3):
         g = ghi + math.log1p(-back)
         if g <= math.log(lo):
             break
-        if (trial(math.exp(g), True)[2] >= -tol).all():
-            glo = g
+        o, hh, mm, at2 = trial(math.exp(g), True, at, 0)
+        if (mm >= -tol).all():
+            glo, at = g, at2
             break
         ghi = g
-    for _ in range(24):
+    for _ in range(12):                 # the interval is usually 1e-3 wide: 2.4e-7 relative
         mid = 0.5 * (glo + ghi)
-        if (trial(math.exp(mid), True)[2] >= -tol).all():
-            glo = mid
+        o, hh, mm, at2 = trial(math.exp(mid), True, at, 0)
+        if (mm >= -tol).all():
+            glo, at = mid, at2
         else:
             ghi = mid
-    out, h, m = trial(math.exp(glo), True)
-    return result(out, m, window, math.exp(glo), h)
+    # final answer, checked with the full (cold) search; should it find a dip
+    # the warm one missed, step to stronger windows until it is clean
+    g = glo
+    for back in (0.0, 1e-3, 1e-2, 3e-2, 0.1, 0.3, 0.6):
+        g = glo + math.log1p(-back)
+        if g <= math.log(lo):
+            break
+        out, h, m, _ = trial(math.exp(g), True, at)
+        if (m >= -tol).all():
+            return result(out, m, window, math.exp(g), h)
+    return result(out_lo, m_lo, window, lo, h_lo)

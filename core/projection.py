@@ -418,15 +418,22 @@ def project_mirror_ball(image, order, downsample=True, supersample=8):
     projection MIRROR_BALL reads: u across the width, v = 1 at the top row,
     through Cycles' direction_to_mirrorball (see the module docstring).  Texels
     outside the ball are ignored.  Because the map is equal-area, each texel
-    inside the ball weighs 16 / (W H) sr, taken at its centre direction; rim
-    texels are supersampled (supersample^2 points, kept where inside the ball).
+    inside the ball weighs 16 / (W H) sr, taken at its centre direction;
+    texels within 2 texels of the rim are supersampled (supersample^2 points,
+    kept where inside the ball).
 
     downsample=True first box-averages a ball larger than 4x the equirect
     required_resolution(order) rows by an integer factor (an equal-area map, so
     a box average in the image is a solid-angle average on the sphere); rim
-    texels are averaged over their inside part only.  Measured on a 512^2 ball
-    of a band-limited function: about 1e-3 relative coefficient error at order
-    5 (see tests).
+    texels are averaged over their inside part only.
+
+    Measured relative coefficient error on balls rendered (at texel centres)
+    from random band-limited functions: 8e-4 (order 3, 128^2), 1.4e-3
+    (order 5, 256^2), 3.5e-3 (order 8, 256^2), about 3e-4 (order 5, 512^2),
+    falling about as S^-1.5: the rim, where a texel stands for a long arc of
+    the sphere near +Y, limits it.  The automatic downsample changes the
+    result by 2e-4 (order 5, 1024^2 -> 512^2) to 5e-4 (order 10, 2048^2 ->
+    1024^2).  Cost about 1 s for a 1024^2 ball at order 10 (eval_sh per texel).
     """
     order = check_order(order)
     img, squeeze = _as_image(image)
