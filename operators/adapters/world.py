@@ -660,7 +660,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
             if env.projection == "MIRROR_BALL":
                 c_img = projection.project_mirror_ball(env.image, order)
             else:
-                c_img = projection.project_equirect(env.image, order)
+                c_img = projection.project_equirect(env.image, order, downsample=False)  # exact and faster (measured)
             c_img = np.asarray(c_img, dtype=np.float64)
             seconds["projection"] = time.perf_counter() - t1
             if store is not None:
