@@ -78,6 +78,15 @@ def build_parser():
     sp.add_argument("--hdri", default="forest", help="bundled HDRI name (default: forest)")
     bake_options(sp)
     sp.set_defaults(func=cmd_demo)
+
+    sp = sub.add_parser("build", help="build the extension zips (one per platform, OpenEXR bundled); "
+                                      "from a source checkout only")
+    sp.add_argument("--out", default="dist", help="output folder for the zips (default: ./dist)")
+    sp.add_argument("--wheel-cache", help="where downloaded wheels are kept (default: build/wheels)")
+    sp.add_argument("--openexr", default=None, help="pip requirement of the bundled OpenEXR")
+    sp.add_argument("--refresh-wheels", action="store_true",
+                    help="ask the package index again even for wheels already in the cache")
+    sp.set_defaults(func=cmd_build)
     return p
 
 
@@ -191,6 +200,22 @@ def cmd_demo(args):
     report["outputs"] = {"blend": blend, "png": png}
     _write_report(os.path.join(out, "report.json"), report)
     print(f"demo: wrote {blend}, {png} and {os.path.join(out, 'report.json')}")
+    return 0
+
+
+def cmd_build(args):
+    try:
+        from .tools import extension_build
+    except ModuleNotFoundError as exc:
+        if not (exc.name or "").endswith(".tools"):
+            raise
+        raise CliError("build runs from a source checkout (python cli.py build), "
+                       "not from the installed extension") from None
+    try:
+        extension_build.build(args.out, cache_dir=args.wheel_cache, refresh=args.refresh_wheels,
+                              spec=args.openexr or extension_build.OPENEXR_SPEC)
+    except extension_build.BuildError as exc:
+        raise CliError(str(exc)) from exc
     return 0
 
 

@@ -1,0 +1,1 @@
+"""Developer tools (building the extension zips). Not shipped in the extension."""
