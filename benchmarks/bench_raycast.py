@@ -39,7 +39,7 @@ def cosine_directions(normals, rays, rng):
     return x[..., None] * t[:, None] + y[..., None] * b[:, None] + z[..., None] * normals[:, None]
 
 
-def build_scene():
+def build_scene(levels=1):
     import bmesh
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -51,7 +51,7 @@ def build_scene():
     bm.free()
     suzanne = bpy.data.objects.new("Suzanne", me)
     scene.collection.objects.link(suzanne)
-    suzanne.modifiers.new("Subdivision", 'SUBSURF').levels = 1
+    suzanne.modifiers.new("Subdivision", 'SUBSURF').levels = levels
     dg = bpy.context.evaluated_depsgraph_get()
     applied = bpy.data.meshes.new_from_object(suzanne.evaluated_get(dg))
     suzanne.modifiers.clear()
@@ -113,8 +113,14 @@ def main():
               f"{c / 1e6:.3f} M rays/s (best of {args.repeat}): bare / callback = {b / c:.3f}x "
               f"(target: within 1.25x)")
     print(f"  re-casts past adjacent faces: {casts - total} = {(casts - total) / total:.2%} of the rays")
-    print(f"  rays blocked           : {blocked:.1%}")
+    print(f"  rays blocked: {blocked:.1%}")
     print(f"  a {V}-vertex bake at {R} rays: ~{total / c:.2f} s of ray casting")
+
+    build_scene(levels=3)   # the same scene, finer: BVH build time as the mesh grows
+    dg = bpy.context.evaluated_depsgraph_get()
+    big = [G.SceneGeometry.from_depsgraph(dg) for _ in range(args.repeat)]
+    print(f"  BVH build, Suzanne subdivided 3 times: {big[0].num_polygons} triangles in "
+          f"{min(g.seconds for g in big) * 1e3:.1f} ms (best of {args.repeat})")
 
 
 if __name__ == "__main__":

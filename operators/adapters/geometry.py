@@ -280,6 +280,7 @@ class BakeTarget:
         # Triangles around each vertex (global indices), as CSR.
         tri = self._triangles = rec.triangles
         self._adj_sets = {}
+        self._tri_normals = None
         flat = tri.ravel()
         order = np.argsort(flat, kind="stable")
         self._adj_tris = (order // 3 + rec.start).astype(np.int64)
@@ -330,14 +331,17 @@ class BakeTarget:
             if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
                 raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
             nrays = dirs.shape[1]
-            finite = np.isfinite(dirs).all(axis=2)
+            # One sum tells whether all are finite (NaN and inf propagate); only
+            # then is the per-ray mask needed.
+            all_finite = bool(np.isfinite(np.add.reduce(dirs, axis=None)))
+            finite = None if all_finite else np.isfinite(dirs).all(axis=2)
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.
             paused = gc.isenabled()
             gc.disable()
             try:
                 dl = dirs.tolist()
-                if finite.all():
+                if all_finite or finite.all():
                     hits = [cast(o, d)[2] or 0 for o, row in zip(origins, dl) for d in row]
                     self.cast_count += count * nrays
                 else:
@@ -357,41 +361,54 @@ class BakeTarget:
                 if own.any():
                     k, r = k[own], r[own]
                     blocked[k, r] = self._recast_many(k, r, hits[k, r], dirs, origin_arr,
-                                                      origins, ids, steps_arr)
+                                                      ids, steps_arr)
             return blocked
 
         return occluded
 
-    def _recast_many(self, k, r, tri, dirs, origin_arr, origins, ids, steps):
+    def _triangle_normals(self):
+        """Unnormalised world normals (T, 3) of this object's triangles (lazily)."""
+        if self._tri_normals is None:
+            v = self.positions[self._triangles]
+            self._tri_normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        return self._tri_normals
+
+    def _recast_many(self, k, r, tri, dirs, origin_arr, ids, steps):
         """Rays (k, r) of a chunk hit a triangle around their own vertex: cast them on
-        from just past it (the hit distance is found in float64 from the triangle's
-        plane, which saves casting them again from the origin)."""
+        from just past it. The hit distance comes from the triangle's plane, in
+        float64, which saves casting each of them again from its origin."""
         d = dirs[k, r]
-        d = d / np.linalg.norm(d, axis=1)[:, None]
+        d /= np.sqrt((d * d).sum(axis=1))[:, None]
         o = origin_arr[k]
-        v = self.positions[self._triangles[tri - self.triangle_range[0]]]   # (n, 3, 3)
-        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-        dn = np.einsum("ij,ij->i", d, n)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.einsum("ij,ij->i", v[:, 0] - o, n) / dn
-        t = np.where(np.isfinite(t) & (t > 0), t, 0.0) + steps[k]
+        local = tri - self.triangle_range[0]
+        n = self._triangle_normals()[local]
+        dn = (d * n).sum(axis=1)
+        num = ((self.positions[self._triangles[local, 0]] - o) * n).sum(axis=1)
+        t = np.divide(num, dn, out=np.zeros_like(num), where=dn != 0)
+        step = steps[k]
+        t = np.maximum(t, 0.0) + step
         cast = self._bvh.ray_cast
+        adjacent_set = self._adjacent_set
         out = []
-        for kk, dd, oo, tt, step in zip(k.tolist(), d.tolist(), o.tolist(), t.tolist(),
-                                        steps[k].tolist()):
-            adj = self._adjacent_set(int(ids[kk]))
+        casts = 0
+        for v, dd, oo, tt, st in zip(ids[k].tolist(), d.tolist(), o.tolist(), t.tolist(),
+                                     step.tolist()):
+            adj = adjacent_set(v)
             ux, uy, uz = dd
+            ox, oy, oz = oo
             result = True                     # still inside its own faces: call it blocked
             for _ in range(MAX_RECASTS):
-                idx, dist = cast((oo[0] + ux * tt, oo[1] + uy * tt, oo[2] + uz * tt), dd)[2:]
-                self.cast_count += 1
+                hit = cast((ox + ux * tt, oy + uy * tt, oz + uz * tt), dd)
+                casts += 1
+                idx = hit[2]
                 if idx is None:
                     result = False
                     break
                 if idx not in adj:
                     break
-                tt += dist + step
+                tt += hit[3] + st
             out.append(result)
+        self.cast_count += casts
         return out
 
 
