@@ -429,6 +429,7 @@ def test_loose_vertices_get_zero_normals(G, clean_scene):
     tgt = scene_geometry(G).target(ob)
     assert tgt.vertex_count == 5
     assert np.allclose(tgt.normals[:4], [0, 0, 1]) and np.all(tgt.normals[4] == 0)
+    assert tgt.scene.diagonal == pytest.approx(math.sqrt(8))   # the loose vertex is no surface
     assert len(tgt.adjacent_triangles(4)) == 0 and len(tgt.adjacent_triangles(0)) >= 1
 
 
@@ -463,3 +464,15 @@ def test_bare_raycast_rate(G, clean_scene):
     o[:, 2] = 1.0
     d = np.tile([0.0, 0.0, -1.0], (2000, 1))
     assert G.bare_raycast_rate(geo.bvh, o, d) > 1e4
+
+
+def test_target_in_edit_mode_raises(G, clean_scene):
+    ob = link("Editing", grid_mesh("Editing", 1.0, 3))
+    bpy.context.view_layer.objects.active = ob
+    bpy.ops.object.mode_set(mode='EDIT')
+    try:
+        with pytest.raises(G.GeometryError, match="'Editing' is in Edit Mode"):
+            scene_geometry(G).target(ob)
+    finally:
+        bpy.ops.object.mode_set(mode='OBJECT')
+    assert scene_geometry(G).target(ob).vertex_count == 9

@@ -78,7 +78,8 @@ def mesh_vertex_normals(mesh):
 
 
 def _mesh_arrays(mesh):
-    """Local vertex coordinates (V, 3) float64 and triangles (T, 3) int64."""
+    """Local vertex coordinates (V, 3) float64, triangles (T, 3) int64, and the mask
+    of vertices used by a triangle (None when all are)."""
     nv = len(mesh.vertices)
     co = np.empty(nv * 3, dtype=np.float32)
     mesh.vertices.foreach_get("co", co)
@@ -87,7 +88,10 @@ def _mesh_arrays(mesh):
     idx = np.empty(nt * 3, dtype=np.int32)
     if nt:
         tris.foreach_get("vertices", idx)
-    return co.reshape(nv, 3).astype(np.float64), idx.reshape(nt, 3).astype(np.int64)
+    tri = idx.reshape(nt, 3).astype(np.int64)
+    used = np.zeros(nv, dtype=bool)
+    used[tri.ravel()] = True
+    return co.reshape(nv, 3).astype(np.float64), tri, None if used.all() else used
 
 
 def _to_world(matrix, co):
@@ -139,10 +143,13 @@ class SceneGeometry:
 
     @classmethod
     def from_depsgraph(cls, depsgraph):
+        """Every visible mesh of an evaluated depsgraph (``context.evaluated_depsgraph_get()``
+        for the viewport, or a render depsgraph), in world space, in one tree."""
         t0 = time.perf_counter()
-        cache = {}          # evaluated mesh pointer -> (co, tris): instances share meshes
+        cache = {}          # evaluated mesh pointer -> arrays: instances share meshes
         records = {}
         verts, tris = [], []
+        lows, highs = [], []
         nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
         for inst in depsgraph.object_instances:
             if not inst.show_self:
@@ -157,7 +164,7 @@ class SceneGeometry:
             arrays = cache.get(key)
             if arrays is None:
                 arrays = cache[key] = _mesh_arrays(mesh)
-            co, tri = arrays
+            co, tri, used = arrays
             matrix = np.array(inst.matrix_world, dtype=np.float64)
             world = _to_world(matrix, co)
             if not inst.is_instance:
@@ -166,13 +173,16 @@ class SceneGeometry:
                     original.name, ntri, ntri + len(tri), matrix, world, tri,
                     mesh_vertex_normals(mesh))
             if len(tri):
+                faced = world if used is None else world[used]   # loose vertices don't count
+                lows.append(faced.min(axis=0))
+                highs.append(faced.max(axis=0))
                 verts.append(world)
                 tris.append(tri + nvert)
                 nvert += len(world)
                 ntri += len(tri)
         if verts:
             all_verts = np.concatenate(verts)
-            bbox_min, bbox_max = all_verts.min(axis=0), all_verts.max(axis=0)
+            bbox_min, bbox_max = np.min(lows, axis=0), np.max(highs, axis=0)
         else:
             all_verts = np.zeros((0, 3))
             bbox_min = bbox_max = np.zeros(3)
@@ -236,6 +246,8 @@ class SceneGeometry:
                 f"'{name}' is not in the evaluated scene: it is hidden, disabled or not in "
                 f"this view layer. Make it visible before baking")
         original = getattr(obj, "original", None) or obj
+        if original.mode == 'EDIT':
+            raise GeometryError(f"'{name}' is in Edit Mode; leave Edit Mode before baking")
         want = len(original.data.vertices)
         if rec.vertex_count != want:
             raise GeometryError(_topology_message(original, rec.vertex_count, want, self.mode))
