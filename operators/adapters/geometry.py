@@ -319,10 +319,11 @@ class BakeTarget:
         """A callback ``occluded(dirs (K, R, 3)) -> (K, R) bool`` for these K vertices.
 
         True means the ray from the vertex in that direction hits scene geometry.
-        Directions need not be unit length. Non-finite directions (core.transfer
-        sends rows of NaN for vertices it skips) are not cast, and come back False. The origin is the vertex lifted by its
+        Directions need not be unit length. The origin is the vertex lifted by its
         offset along its normal; hits on the vertex's own triangles are skipped
-        (those rays are cast again from just past each such hit).
+        (those rays are cast again from just past each such hit). Non-finite
+        directions (core.transfer sends rows of NaN for the vertices it skips) are
+        not cast, and come back False.
 
         The hot loop is one list comprehension of bare ``ray_cast`` calls on lists
         (a miss gives the sentinel index 0), turned into an int array in one go;
@@ -394,11 +395,15 @@ class BakeTarget:
         o = origin_arr[k]
         local = tri - self.triangle_range[0]
         n = self._triangle_normals()[local]
+        corners = self.positions[self._triangles[local]] - o[:, None]     # (n, 3, 3)
         dn = (d * n).sum(axis=1)
-        num = ((self.positions[self._triangles[local, 0]] - o) * n).sum(axis=1)
+        num = (corners[:, 0] * n).sum(axis=1)
         t = np.divide(num, dn, out=np.zeros_like(num), where=dn != 0)
+        # The hit lies on the triangle, so no farther than its farthest corner; this
+        # bounds the ill-conditioned plane distance of a grazing ray.
+        reach = np.sqrt((corners * corners).sum(axis=2)).max(axis=1)
         step = steps[k]
-        t = np.maximum(t, 0.0) + step
+        t = np.clip(np.nan_to_num(t), 0.0, reach) + step
         cast = self._bvh.ray_cast
         adjacent_set = self._adjacent_set
         out = []
