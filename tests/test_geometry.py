@@ -476,3 +476,38 @@ def test_target_in_edit_mode_raises(G, clean_scene):
     finally:
         bpy.ops.object.mode_set(mode='OBJECT')
     assert scene_geometry(G).target(ob).vertex_count == 9
+
+
+def test_callback_matches_a_plain_reference_loop(G, clean_scene):
+    """The fast callback (sentinel, vectorised self-hit test, re-cast from the plane hit)
+    gives exactly what a plain loop gives: cast, and step past own-face hits."""
+    suzanne = link("Suzanne", bm_mesh("Suzanne", lambda bm: bmesh.ops.create_monkey(bm)))
+    link("Ground", grid_mesh("Ground", 3.0, 2, z=-0.8))
+    geo = scene_geometry(G)
+    tgt = geo.target(suzanne)
+    rng = np.random.default_rng(3)
+    ids = np.arange(0, tgt.vertex_count, 2)
+    local = fibonacci_cosine(24)
+    dirs = hemisphere(tgt.normals[ids], local)
+    dirs += rng.normal(scale=0.05, size=dirs.shape)          # de-correlate the vertices
+    got = np.concatenate([tgt.occlusion(ids[s:s + 40])(dirs[s:s + 40]) for s in range(0, len(ids), 40)])
+
+    ref = np.zeros(got.shape, dtype=bool)
+    for row, v in enumerate(ids):
+        adj = set(tgt.adjacent_triangles(v).tolist())
+        o = tgt.ray_origins([v])[0]
+        for j, d in enumerate(dirs[row]):
+            d = d / np.linalg.norm(d)
+            t, blocked = 0.0, True
+            for _ in range(G.MAX_RECASTS):
+                _, _, idx, dist = geo.bvh.ray_cast((o + d * t).tolist(), d.tolist())
+                if idx is None:
+                    blocked = False
+                    break
+                if idx not in adj:
+                    break
+                t += dist + tgt.offsets[v]
+            ref[row, j] = blocked
+    assert 0.2 < ref.mean() < 0.8
+    assert tgt.cast_count > got.size                          # some rays were re-cast
+    assert (got != ref).sum() == 0
