@@ -250,9 +250,10 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
                 mesh.color_attributes.remove(attr)
             _restore_color_state(mesh, colors)
             if added:
-                idx = next((i for i, m in enumerate(mesh.materials) if m == material), None)
-                if idx is not None:
-                    mesh.materials.pop(index=idx)
+                # The mesh had no materials.  clear(), unlike pop(), also shrinks
+                # the slot count of the objects using the mesh (measured in 5.3:
+                # after pop() the object keeps an empty slot).
+                mesh.materials.clear()
         if material is not None:
             bpy.data.materials.remove(material)
         state.restore()
