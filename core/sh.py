@@ -58,7 +58,9 @@ def eval_sh(dirs, order):
     safe = np.where(norm > 0, norm, 1.0)
     x, y, z = (d / safe[:, None]).T
     n = d.shape[0]
-    out = np.empty((n, order * order), dtype=np.float64)
+    # Fill coefficient-major (each coefficient one contiguous row), then transpose
+    # once: column writes into an (n, L^2) array are strided and several times slower.
+    out = np.empty((order * order, n), dtype=np.float64)
 
     # Q_l^m = Pbar_l^m(z) / sin(theta)^m, Pbar normalised with the CS phase;
     # C_m + i S_m = (x + i y)^m = sin(theta)^m e^{i m phi}.
@@ -70,6 +72,7 @@ def eval_sh(dirs, order):
         if m > 0:
             qmm = -np.sqrt((2.0 * m + 1.0) / (2.0 * m)) * qmm
             cm, sm = x * cm - y * sm, x * sm + y * cm
+            sqrt2_cm, sqrt2_sm = sqrt2 * cm, sqrt2 * sm
         q_prev2 = None
         q_prev = qmm
         for l in range(m, order):
@@ -84,8 +87,11 @@ def eval_sh(dirs, order):
             if l > m:
                 q_prev2, q_prev = q_prev, q
             if m == 0:
-                out[:, sh_index(l, 0)] = q
+                out[sh_index(l, 0)] = q
             else:
-                out[:, sh_index(l, m)] = sqrt2 * q * cm
-                out[:, sh_index(l, -m)] = sqrt2 * q * sm
-    return out.reshape(lead + (order * order,))
+                np.multiply(q, sqrt2_cm, out=out[sh_index(l, m)])
+                np.multiply(q, sqrt2_sm, out=out[sh_index(l, -m)])
+    zero = norm == 0
+    if zero.any():
+        out[1:, zero] = 0.0
+    return np.ascontiguousarray(out.T).reshape(lead + (order * order,))
