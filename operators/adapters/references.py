@@ -27,6 +27,18 @@ and neither uses spherical harmonics.
     with another seed.
 
 Every error figure is ``core.error.rel_rmse``.
+
+Measured (bpy 5.3.1, 2-core machine, forest HDRI; tests/test_cycles_reference.py):
+exact_reference against Cycles is 0.41% on a smooth 24x12 UV sphere (1024 spp),
+0.7% on a plane shadowed by Suzanne (512 spp) and 6.3% on unsubdivided Suzanne
+(the crease floor of FIELD_NOTES; 1.2% subdivided once).  32x64 and 64x128
+texels agree to 0.12%.  Cost: about 4096 rays per vertex at 64x128, 1-2 s for
+the 266-vertex sphere.  Cycles' own noise there: 2.3% at 64 spp, 0.4% at 1024.
+
+Albedo: with_color uses materials.vertex_albedo (the Principled Base Color), as
+the bake does.  Cycles' DIFFUSE COLOR pass is the diffuse closure weight, which a
+Principled BSDF's dielectric specular layer lowers (Base Color x 0.9626 at the
+defaults); with Specular IOR Level 0 the two agree exactly.
 """
 import math
 
