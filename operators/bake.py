@@ -13,7 +13,7 @@ from bpy.props import EnumProperty, IntProperty
 
 from .adapters import pipeline
 from .adapters.progress import Progress
-from .settings import DERING_ITEMS, MODE_ITEMS
+from .settings import DERING_ITEMS, MODE_ITEMS, remember_world
 
 STEP_SECONDS = 0.08   # work per timer tick; keeps the UI responsive
 
@@ -37,7 +37,8 @@ class PRT_OT_bake(bpy.types.Operator):
                                          dering=self.dering, seed=self.seed)
         return pipeline.BakeJob(context, context.selected_objects, settings)
 
-    def _finished(self, report):
+    def _finished(self, context, report):
+        remember_world(context, report["world"])
         rays = sum(o["rays_cast"] for o in report["objects"])
         est = max((o["error_estimate"]["total"] for o in report["objects"]), default=0.0)
         self.report({'INFO'}, f"PRT bake: {len(report['objects'])} object(s), {rays} rays, "
@@ -57,7 +58,7 @@ class PRT_OT_bake(bpy.types.Operator):
             return self._fail(exc)
         finally:
             progress.end()
-        self._finished(report)
+        self._finished(context, report)
         return {'FINISHED'}
 
     def invoke(self, context, event):
@@ -90,9 +91,11 @@ class PRT_OT_bake(bpy.types.Operator):
             return {'RUNNING_MODAL'}
         deadline = time.perf_counter() + STEP_SECONDS
         try:
-            while time.perf_counter() < deadline:
+            while True:                      # at least one step per tick
                 fraction, text = next(self._steps)
                 self._progress.update(fraction, text)
+                if time.perf_counter() >= deadline:
+                    break
         except StopIteration:
             try:
                 report = self._job.commit()
@@ -100,7 +103,7 @@ class PRT_OT_bake(bpy.types.Operator):
                 self._cleanup(context)
                 return self._fail(exc)
             self._cleanup(context)
-            self._finished(report)
+            self._finished(context, report)
             return {'FINISHED'}
         except Exception as exc:
             self._cleanup(context)

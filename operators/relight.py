@@ -2,6 +2,7 @@
 import bpy
 
 from .adapters import pipeline
+from .settings import remember_world
 
 
 class PRT_OT_relight(bpy.types.Operator):
@@ -17,6 +18,7 @@ class PRT_OT_relight(bpy.types.Operator):
         except pipeline.BakeInputError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
+        remember_world(context, report["world"])
         self.report({'INFO'}, f"Relit {len(report['objects'])} object(s)")
         return {'FINISHED'}
 

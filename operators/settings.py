@@ -30,6 +30,18 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
 classes = (PRT_SceneSettings,)
 
 
+def remember_world(context, world_info):
+    """Keep a short summary of the last projection for the World panel (not saved)."""
+    import json
+    keys = ("kind", "image", "resolution", "order", "bands_used", "strength", "reader", "sanitized")
+    summary = {k: world_info.get(k) for k in keys}
+    dering = world_info.get("dering") or {}
+    summary["dering"] = {k: dering.get(k) for k in ("mode", "window", "min_before", "min_after")}
+    wm = context.window_manager
+    if wm is not None and hasattr(wm, "prt_world_info"):
+        wm.prt_world_info = json.dumps(summary, default=str)
+
+
 def attach():
     bpy.types.Scene.prt_lighting = PointerProperty(type=PRT_SceneSettings)
     bpy.types.WindowManager.prt_progress = FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0,
