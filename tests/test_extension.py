@@ -43,9 +43,13 @@ def test_bake_stores_transfer_and_metadata_and_keeps_user_colors_first(bpy_mod):
     select_only(bpy.context, [obj])
     bpy.ops.prt.bake(mode='UNSHADOWED', order=5)
     names = [a.name for a in obj.data.color_attributes]
-    assert names[0] == "Paint" and names[1] == "prt_relit"
-    assert names[2:] == [f".prt_transfer_{i:02d}" for i in range(0, 25, 4)]
-    assert all(a.domain == 'POINT' and a.data_type == 'FLOAT_COLOR' for a in obj.data.color_attributes[1:])
+    ours = ["prt_relit"] + [f".prt_transfer_{i:02d}" for i in range(0, 25, 4)]
+    assert [n for n in names if n != "Paint"] == ours
+    # Blender 5.1+ lists in creation order (Paint first); up to 5.0 it groups by
+    # domain, so the CORNER Paint follows the POINT attributes (compat doc).
+    assert names.index("Paint") in (0, len(names) - 1)
+    assert all(a.domain == 'POINT' and a.data_type == 'FLOAT_COLOR'
+               for a in obj.data.color_attributes if a.name in ours)
     import json
     meta = json.loads(obj.data["_prt_lighting"])
     assert (meta["order"], meta["mode"], meta["format_version"]) == (5, "UNSHADOWED", 1)

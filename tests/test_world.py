@@ -14,6 +14,8 @@ import zlib
 import numpy as np
 import pytest
 
+from blender_helpers import ensure_node_tree
+
 
 # --------------------------------------------------------------------------
 # Helpers
@@ -100,7 +102,7 @@ def build_world(scene, image=None, projection="EQUIRECTANGULAR", euler=None,
     import bpy
     world = bpy.data.worlds.new(name)
     scene.world = world
-    nt = world.node_tree
+    nt = ensure_node_tree(world)
     bg = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBackground")
     bg.inputs["Strength"].default_value = strength
     nodes = types.SimpleNamespace(tree=nt, background=bg,
@@ -143,7 +145,7 @@ def bake_sphere(scene, segments, rings, samples, smooth=True):
     if smooth:
         bpy.ops.object.shade_smooth()
     mat = bpy.data.materials.new("White")
-    bsdf = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    bsdf = next(n for n in ensure_node_tree(mat).nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
     bsdf.inputs["Base Color"].default_value = (1.0, 1.0, 1.0, 1.0)
     obj.data.materials.append(mat)
     attr = obj.data.color_attributes.new("Bake", "FLOAT_COLOR", "POINT")
@@ -270,17 +272,21 @@ def test_rotation_convention_against_cycles_bake(clean_scene, world_mod, core, t
     assert err_opposite > 0.3
 
 
-@pytest.mark.parametrize("fmt, mode, code, expect", [
-    # Cycles premultiplies bytes, floor(153 * 128 / 255) = 76, then linearises.
-    ("png", "STRAIGHT", 0.6, srgb_to_linear(76 / 255)),
-    ("png", "PREMUL", 76 / 255, srgb_to_linear(76 / 255)),  # stored codes as they are
-    ("png", "CHANNEL_PACKED", 0.6, srgb_to_linear(0.6)),
-    ("exr", "STRAIGHT", 0.6, 0.3),
-    ("exr", "PREMUL", 0.6, 0.6),
+@pytest.mark.parametrize("fmt, mode, code, premultiplied, as_stored", [
+    # Premultiplied bytes: floor(153 * 128 / 255) = 76 (or 76 -> 38), then linearised.
+    ("png", "STRAIGHT", 0.6, srgb_to_linear(76 / 255), srgb_to_linear(0.6)),
+    ("png", "PREMUL", 76 / 255, srgb_to_linear(38 / 255), srgb_to_linear(76 / 255)),
+    ("png", "CHANNEL_PACKED", 0.6, None, srgb_to_linear(0.6)),
+    ("exr", "STRAIGHT", 0.6, 0.3, 0.6),
+    ("exr", "PREMUL", 0.6, None, 0.6),
 ])
-def test_alpha_as_cycles_samples_it(clean_scene, world_mod, core, tmp_path, fmt, mode, code,
-                                    expect):
-    """A uniform map with alpha 0.5: the Environment's value equals a Cycles bake."""
+def test_alpha_as_cycles_samples_it(ext, clean_scene, world_mod, core, tmp_path, fmt, mode, code,
+                                    premultiplied, as_stored):
+    """A uniform map with alpha 0.5: the Environment's value equals a Cycles bake.
+    Which modes Cycles premultiplies depends on the Blender version (compat)."""
+    compat = importlib.import_module(ext.__name__ + ".operators.adapters.compat")
+    modes = compat.cycles_premultiplied_alpha_modes(fmt == "exr")
+    expect = premultiplied if mode in modes else as_stored
     img = np.concatenate([np.full((8, 16, 3), code), np.full((8, 16, 1), 0.5)], axis=2)
     path = tmp_path / f"alpha.{fmt}"
     if fmt == "png":
@@ -488,6 +494,12 @@ def test_exr_colour_space_converted_like_blender(clean_scene, world_mod, core, t
     image.colorspace_settings.name = "ACEScg"
     build_world(clean_scene, image)
     a = world_mod.read_environment(clean_scene)
+    import mathutils
+    if not hasattr(mathutils.Color, "from_acescg_to_scene_linear"):
+        # Blender 4.2 has no ACEScg conversion in mathutils: Blender's loader reads it.
+        assert a.source["reader"] == "blender" and a.source["colorspace"] == "ACEScg"
+        assert not np.allclose(a.image, img, rtol=1e-2)
+        return
     assert a.source["reader"] == "OpenEXR" and a.source["colorspace"] == "ACEScg"
     monkeypatch.setattr(world_mod, "exr_reader_available", lambda: False)
     b = world_mod.read_environment(clean_scene)

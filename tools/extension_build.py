@@ -82,6 +82,15 @@ def blender_ext_tool():
     return tool, (tags if os.path.isfile(tags) else "")
 
 
+def platform_of_this_machine():
+    """This machine as a Blender platform name ("linux-x64", "macos-arm64", ...)."""
+    import platform
+    system = {"darwin": "macos"}.get(platform.system().lower(), platform.system().lower())
+    machine = {"x86_64": "x64", "amd64": "x64", "aarch64": "arm64"}.get(
+        platform.machine().lower(), platform.machine().lower())
+    return f"{system}-{machine}"
+
+
 def parse_wheel(filename):
     m = _WHEEL_RE.match(os.path.basename(filename))
     if m is None:

@@ -1,4 +1,22 @@
-"""The one place where Blender versions differ (4.2 LTS .. 5.x)."""
+"""The one place where Blender versions differ (4.2 LTS .. 5.x).
+
+Every difference here was found by running the same code on bpy 4.2.23, 4.5.17,
+5.0.1, 5.1.2, 5.2.4 and 5.3.1. Differences that need no code (measured, so
+nobody has to re-check them):
+
+* ``mesh.color_attributes`` lists attributes grouped by domain (POINT before
+  CORNER) up to 5.0, in creation order from 5.1. Code here looks attributes up
+  by name and never by position.
+* ``mathutils.Color`` has no ``from_acescg_to_scene_linear`` or
+  ``from_rec2020_linear_to_scene_linear`` in 4.2; images in those spaces are
+  then read through Blender's loader, which converts them itself.
+* ``World.use_nodes`` is deprecated in 5.x (see ensure_node_tree).
+"""
+import bpy
+
+
+def version():
+    return tuple(bpy.app.version)
 
 
 def ensure_node_tree(idblock):
@@ -8,3 +26,20 @@ def ensure_node_tree(idblock):
     if getattr(idblock, "node_tree", None) is None:
         idblock.use_nodes = True
     return idblock.node_tree
+
+
+def cycles_premultiplied_alpha_modes(is_float):
+    """Image alpha modes whose colour Cycles multiplies by alpha when an
+    Environment Texture samples the image.
+
+    Measured with uniform maps of alpha 0.5 against a Cycles DIFFUSE bake:
+
+    * from 5.1: byte and float images, Straight only (a byte image's codes,
+      floor(c a / 255), before linearising);
+    * 4.2 to 5.0: byte images Straight *and* Premultiplied (the stored codes
+      are multiplied again), float images never (Straight EXRs render with
+      their stored colour, although ``image.pixels`` holds it premultiplied).
+    """
+    if version() >= (5, 1, 0):
+        return frozenset({"STRAIGHT"})
+    return frozenset() if is_float else frozenset({"STRAIGHT", "PREMUL"})

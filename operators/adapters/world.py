@@ -41,15 +41,17 @@ what Cycles renders in.  Measured in bpy 5.3:
   otherwise the image goes through Blender's loader, which converts it.
 
 Alpha (the environment texture has no alpha output), measured against Cycles:
-Cycles multiplies the colour of a Straight image by alpha (byte images: the
-code values, floor(c a / 255), before linearising; EXR: the linear values) and leaves
-Premultiplied, Channel Packed and None images as stored.  This module does the
-same; the count of texels whose alpha is below 1 is recorded in ``source``.
+Cycles (5.1 and later) multiplies the colour of a Straight image by alpha (byte
+images: the code values, floor(c a / 255), before linearising; EXR: the linear
+values) and leaves Premultiplied, Channel Packed and None images as stored;
+4.2 to 5.0 differ (``compat.cycles_premultiplied_alpha_modes``).  This module
+does the same; the count of texels whose alpha is below 1 is recorded in ``source``.
 (Not matched: a non-linear *float* image, e.g. a 16-bit PNG, with Straight or
 Premultiplied alpha below 1, where Cycles premultiplies before linearising but
 Blender's pixels after.)
 """
 import hashlib
+import logging
 import math
 import os
 import time
@@ -61,6 +63,7 @@ import numpy as np
 from ...core import dering as _dering
 from ...core import transfer
 from ...core import hdri, projection, rotation, sh
+from . import compat
 
 __all__ = [
     "WorldError",
@@ -72,6 +75,10 @@ __all__ = [
 ]
 
 PROJECTIONS = ("EQUIRECTANGULAR", "MIRROR_BALL")
+
+# Which reader read the world image is logged (INFO), and a fallback from
+# OpenEXR to Blender's loader because OpenEXR cannot be imported is a WARNING.
+_log = logging.getLogger(__name__)
 
 #: Projected image coefficients, keyed by (Environment.key, order).
 _PROJECTION_CACHE = {}
@@ -412,22 +419,29 @@ def _blender_pixels(image):
         rgb = np.repeat(px[..., :1], 3, axis=2)
     has_alpha = ch in (2, 4)
     alpha_below = int(np.count_nonzero(px[..., -1] < 1.0)) if has_alpha else 0
+    premultiplied = compat.cycles_premultiplied_alpha_modes(image.is_float)
     if not image.is_float:
-        # Byte pixels are code values / 255.  Cycles premultiplies a Straight
-        # image in bytes, floor(c * a / 255), *before* linearising (measured);
-        # a Premultiplied image's stored codes are used as they are, but
-        # Blender's pixels of it come un-premultiplied (c / a), so undo that.
+        # Byte pixels are code values / 255.  Cycles premultiplies the stored
+        # codes, floor(c * a / 255), *before* linearising (measured), for the
+        # alpha modes compat names (Straight; 4.2 to 5.0 Premultiplied too).
+        # Blender's pixels of a Premultiplied image come un-premultiplied
+        # (c / a), so that is undone first to get the stored codes back.
         if has_alpha and alpha_below and image.alpha_mode in ("STRAIGHT", "PREMUL"):
             a = px[..., -1:]
-            if image.alpha_mode == "STRAIGHT":
+            if image.alpha_mode == "PREMUL":
+                rgb = np.rint(rgb * a * 255.0).astype(np.float32) / 255.0
+            if image.alpha_mode in premultiplied:
                 c8 = np.rint(rgb * 255.0).astype(np.int32)
                 a8 = np.rint(a * 255.0).astype(np.int32)
                 rgb = ((c8 * a8) // 255).astype(np.float32) / 255.0
-            else:
-                rgb = np.rint(rgb * a * 255.0).astype(np.float32) / 255.0
         rgb = _byte_to_scene_linear(rgb, image)
-    # Float pixels are premultiplied scene-linear values, which is what Cycles
-    # samples for linear files (measured for EXR in every alpha mode).
+    elif has_alpha and alpha_below and image.alpha_mode == "STRAIGHT" and "STRAIGHT" not in premultiplied:
+        # Float pixels are premultiplied scene-linear values, which is what
+        # Cycles samples from 5.1 (measured for EXR in every alpha mode); 4.2 to
+        # 5.0 render a Straight float image with its stored colour, c = pixel / a
+        # (where a is 0 Blender's pixels keep nothing of c; 0 is used).
+        a = px[..., -1:]
+        rgb = np.where(a > 0.0, rgb / np.where(a > 0.0, a, 1.0), 0.0).astype(np.float32)
     return np.ascontiguousarray(rgb, dtype=np.float32), alpha_below
 
 
@@ -490,14 +504,22 @@ def _plan_image(image, node, world):
     st = os.stat(path)
     ident = ("file", os.path.realpath(path), st.st_mtime_ns, st.st_size, space_key)
     # core.hdri.read_exr ignores alpha, which is right for Premultiplied,
-    # Channel Packed and None; a Straight EXR is multiplied by alpha by Cycles.
-    if _is_exr_file(path) and image.alpha_mode != "STRAIGHT" and exr_reader_available():
-        def openexr():
-            rgb = _read_exr_openexr(path, image)
-            if rgb is None:                      # colour space only Blender converts
-                return blender()
-            return rgb, "OpenEXR", 0
-        return ident + ("OpenEXR",), facts, openexr
+    # Channel Packed and None; a Straight EXR is multiplied by alpha by Cycles
+    # from 5.1 (compat.cycles_premultiplied_alpha_modes).
+    if _is_exr_file(path) and image.alpha_mode not in compat.cycles_premultiplied_alpha_modes(True):
+        if exr_reader_available():
+            def openexr():
+                rgb = _read_exr_openexr(path, image)
+                if rgb is None:                      # colour space only Blender converts
+                    return blender()
+                return rgb, "OpenEXR", 0
+            return ident + ("OpenEXR",), facts, openexr
+
+        def fallback():
+            _log.warning("OpenEXR cannot be imported: EXR '%s' is read through Blender's "
+                         "image loader", path)
+            return blender()
+        return ident + ("blender",), facts, fallback
     return ident + ("blender",), facts, blender
 
 
@@ -575,6 +597,8 @@ def read_environment(scene, load_image=True):
 def _make_loader(reader):
     def load(env):
         rgb, name, alpha_below = reader()
+        _log.info("World image '%s' (%s) read with %s", env.source.get("image"),
+                  env.source.get("filepath") or "no file", name)
         clean, counts = hdri.sanitize(rgb)
         env.image = np.ascontiguousarray(clean, dtype=np.float32)
         env.source["reader"] = name
