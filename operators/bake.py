@@ -11,7 +11,7 @@ import traceback
 import bpy
 from bpy.props import EnumProperty, IntProperty
 
-from .adapters import pipeline
+from .adapters import display, pipeline
 from .adapters.progress import Progress
 from .settings import DERING_ITEMS, MODE_ITEMS, remember_world
 
@@ -39,6 +39,8 @@ class PRT_OT_bake(bpy.types.Operator):
 
     def _finished(self, context, report):
         remember_world(context, report["world"])
+        baked = [context.scene.objects[o["name"]] for o in report["objects"]]
+        display.show(context, baked, 'RELIT')
         rays = sum(o["rays_cast"] for o in report["objects"])
         est = max((o["error_estimate"]["total"] for o in report["objects"]), default=0.0)
         self.report({'INFO'}, f"PRT bake: {len(report['objects'])} object(s), {rays} rays, "

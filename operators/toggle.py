@@ -1,7 +1,7 @@
 """prt.toggle: show the relit colours or the original ones."""
 import bpy
 
-from .adapters import storage
+from .adapters import display, storage
 
 
 def baked_objects(objects):
@@ -22,20 +22,10 @@ class PRT_OT_toggle(bpy.types.Operator):
         showing = storage.read_meta(objs[0].data).get("display", 'RELIT')
         target = 'ORIGINAL' if showing == 'RELIT' else 'RELIT'
         try:
-            for obj in objs:
-                storage.show(obj.data, target)
+            display.show(context, objs, target)
         except storage.StorageError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
-        has_own = any(storage.read_meta(o.data).get("original_active") for o in objs)
-        for area in (context.screen.areas if context.screen else ()):
-            if area.type == 'VIEW_3D':
-                shading = area.spaces.active.shading
-                if target == 'RELIT' or has_own:
-                    shading.color_type = 'VERTEX'
-                else:
-                    shading.color_type = 'MATERIAL'
-                area.tag_redraw()
         self.report({'INFO'}, f"Showing {target.lower()} colours")
         return {'FINISHED'}
 

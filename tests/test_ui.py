@@ -121,3 +121,15 @@ def test_modal_bake_escape_cancels_and_writes_nothing(ext, scene, monkeypatch):
     assert op.modal(scene, types.SimpleNamespace(type='ESC')) == {'CANCELLED'}
     assert snapshot(obj.data) == before
     assert any('WARNING' in k and "nothing was changed" in m for k, m in op.reports)
+
+
+def test_toggle_switches_the_solid_shading_colour(ext, scene):
+    import bpy
+    view = next(a for a in scene.screen.areas if a.type == 'VIEW_3D').spaces.active
+    view.shading.color_type = 'MATERIAL'
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
+    assert view.shading.color_type == 'VERTEX'       # the bake shows its result
+    bpy.ops.prt.toggle()        # bake shows relit; toggle -> original (the sphere has no own colours)
+    assert view.shading.color_type == 'MATERIAL'
+    bpy.ops.prt.toggle()        # -> relit
+    assert view.shading.color_type == 'VERTEX'
