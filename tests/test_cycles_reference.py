@@ -19,7 +19,7 @@ import importlib
 import numpy as np
 import pytest
 
-from blender_helpers import constant_world, relit_colors, select_only, snapshot, uv_sphere
+from blender_helpers import constant_world, ensure_node_tree, relit_colors, select_only, snapshot, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
@@ -158,24 +158,52 @@ def test_direct_color_includes_the_albedo(scene, demo, refs, rel_rmse):
     np.testing.assert_allclose(color / direct, np.broadcast_to(ALBEDO, color.shape), rtol=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "materials.material_albedo takes the Principled Base Color as the diffuse albedo, but "
-    "Cycles' DIFFUSE COLOR pass is the diffuse closure's weight, which the dielectric "
-    "specular layer scales down: measured Base Color x 0.9626 at the defaults (IOR 1.5, "
-    "Specular IOR Level 0.5, Roughness 0.5), 0.960 at Roughness 0.1, 0.986 at 1.0, exactly "
-    "1 at Specular IOR Level 0 or IOR 1; so PRT's relit colours (and the README's "
-    "'what a Cycles DIFFUSE bake (DIRECT, +COLOR) gives') are 3.9% too bright on a default "
-    "Principled material"))
-def test_default_principled_albedo_matches_cycles_color(scene, refs, rel_rmse):
-    """Constant world 1, flat-shaded sphere: Cycles DIRECT is exactly 1 and DIRECT+COLOR
-    is the diffuse albedo; PRT gives Base Color.  Measured 3.9% apart."""
+def _diffuse_bsdf(obj):
+    mat = bpy.data.materials.new("DiffuseBSDF")
+    nt = ensure_node_tree(mat)
+    nt.nodes.clear()
+    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (*ALBEDO, 1.0)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(d.outputs["BSDF"], out.inputs["Surface"])
+    obj.data.materials[0] = mat
+
+
+@pytest.mark.parametrize("material", [
+    pytest.param("default principled", marks=pytest.mark.xfail(strict=True, reason=(
+        "materials.material_albedo takes the Principled Base Color as the diffuse albedo, but "
+        "Cycles' DIFFUSE COLOR pass is the diffuse closure's weight, which the dielectric "
+        "specular layer scales down: measured Base Color x 0.9626 at the defaults (IOR 1.5, "
+        "Specular IOR Level 0.5, Roughness 0.5), 0.960 at Roughness 0.1, 0.986 at 1.0, exactly "
+        "1 at Specular IOR Level 0 or IOR 1; so PRT's relit colours (and the README's "
+        "'what a Cycles DIFFUSE bake (DIRECT, +COLOR) gives') are 3.9% too bright on a default "
+        "Principled material (measured rel_rmse 3.9%)"))),
+    pytest.param("empty slot", marks=pytest.mark.xfail(strict=True, reason=(
+        "materials.material_albedo gives white (1, 1, 1) for an empty material slot, but Cycles "
+        "renders it with its default surface: DIFFUSE COLOR measured 0.770 (= 0.8 x 0.9626), so "
+        "PRT is 30% too bright there"))),
+    pytest.param("diffuse bsdf", marks=pytest.mark.xfail(strict=True, reason=(
+        "materials.material_albedo only reads Principled BSDFs and uses white for anything "
+        "else, but Cycles' DIFFUSE COLOR of a Diffuse BSDF is its Color (measured exactly "
+        "(0.8, 0.35, 0.1) here), so PRT ignores the colour of a Diffuse BSDF material"))),
+    "principled no specular",
+])
+def test_albedo_matches_cycles_diffuse_color(scene, refs, rel_rmse, material):
+    """Constant world 1, flat-shaded sphere: Cycles DIRECT is exactly 1, so DIRECT+COLOR
+    is the diffuse albedo Cycles uses; PRT's relit colour is its albedo."""
     constant_world(scene, (1.0, 1.0, 1.0))
     obj = uv_sphere(color=ALBEDO)
     bpy.ops.object.shade_flat()
+    if material == "empty slot":
+        obj.data.materials[0] = None
+    elif material == "diffuse bsdf":
+        _diffuse_bsdf(obj)
+    elif material == "principled no specular":
+        principled(obj).inputs["Specular IOR Level"].default_value = 0.0
     color = refs.cycles_bake(scene, [obj], samples=16, with_color=True)["Sphere"]
     relit = prt([obj], 'UNSHADOWED', 3)["Sphere"]
     err = rel_rmse(relit, color)
-    print(f"default Principled: PRT vs Cycles DIRECT+COLOR {err:.4f}")
+    print(f"{material}: PRT vs Cycles DIRECT+COLOR {err:.4f}")
     assert err < 0.005
 
 
