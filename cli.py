@@ -150,11 +150,13 @@ def _bake(context, objects, args):
 
 
 def _summary(report):
+    shared = report.get("seconds", {})
+    print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s")
     for o in report["objects"]:
         est = o["error_estimate"]["total"]
-        secs = sum(v for k, v in o["seconds"].items() if not k.startswith("world_"))
+        est = "unknown" if est is None else f"{est:.1%}"
         print(f"  {o['name']}: {o['vertices']} vertices, {o['mode'].lower()} order {o['order']}, "
-              f"{o['rays_cast']} rays, {secs:.2f} s, estimated error {est:.1%}")
+              f"{o['rays_cast']} rays, {sum(o['seconds'].values()):.2f} s, estimated error {est}")
 
 
 def cmd_bake(args):

@@ -55,7 +55,7 @@ def draw_last_bake(layout, obj):
     col.label(text=f"Rays cast {last.get('rays_cast', 0):,} (skipped {last.get('rays_skipped', 0):,})")
     secs = last.get("seconds", {})
     if secs:
-        col.label(text=f"Time {sum(v for k, v in secs.items() if not k.startswith('world_')):.2f} s")
+        col.label(text=f"Time {sum(secs.values()):.2f} s (world and BVH shared by the objects baked together)")
     est = last.get("error_estimate")
     if est:
         col.label(text=f"Estimated error {est['total']:.1%} "

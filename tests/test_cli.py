@@ -225,11 +225,6 @@ def test_relight_without_a_bake_fails_clearly(small_file, tmp_path):
     assert "bake first" in proc.stderr, proc.stderr
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "pipeline.BakeJob.report() gives every object the same job-wide seconds dict "
-    "(entry['seconds'] = self.seconds), so the README's per-object 'seconds': {stage: s} "
-    "repeats the total of all objects (demo: Suzanne and Ground both 'rays': 2.17 s), "
-    "and cli._summary prints that total once per object"))
 def test_report_seconds_are_per_object(small_file, tmp_path):
     rep_path = tmp_path / "r.json"
     check_ok(run_cli(["bake", str(small_file), "--objects", "A,B", "--order", "2", "--rays", "8",

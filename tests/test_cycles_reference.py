@@ -170,22 +170,10 @@ def _diffuse_bsdf(obj):
 
 
 @pytest.mark.parametrize("material", [
-    pytest.param("default principled", marks=pytest.mark.xfail(strict=True, reason=(
-        "materials.material_albedo takes the Principled Base Color as the diffuse albedo, but "
-        "Cycles' DIFFUSE COLOR pass is the diffuse closure's weight, which the dielectric "
-        "specular layer scales down: measured Base Color x 0.9626 at the defaults (IOR 1.5, "
-        "Specular IOR Level 0.5, Roughness 0.5), 0.960 at Roughness 0.1, 0.986 at 1.0, exactly "
-        "1 at Specular IOR Level 0 or IOR 1; so PRT's relit colours (and the README's "
-        "'what a Cycles DIFFUSE bake (DIRECT, +COLOR) gives') are 3.9% too bright on a default "
-        "Principled material (measured rel_rmse 3.9%)"))),
-    pytest.param("empty slot", marks=pytest.mark.xfail(strict=True, reason=(
-        "materials.material_albedo gives white (1, 1, 1) for an empty material slot, but Cycles "
-        "renders it with its default surface: DIFFUSE COLOR measured 0.770 (= 0.8 x 0.9626), so "
-        "PRT is 30% too bright there"))),
-    pytest.param("diffuse bsdf", marks=pytest.mark.xfail(strict=True, reason=(
-        "materials.material_albedo only reads Principled BSDFs and uses white for anything "
-        "else, but Cycles' DIFFUSE COLOR of a Diffuse BSDF is its Color (measured exactly "
-        "(0.8, 0.35, 0.1) here), so PRT ignores the colour of a Diffuse BSDF material"))),
+    # Measured Cycles DIFFUSE COLOR: Base Color x 0.9626 for the default Principled
+    # (the specular layer's share, see core.microfacet), 0.770 for an empty slot
+    # (Cycles' default surface), the Color of a Diffuse BSDF.
+    "default principled", "empty slot", "diffuse bsdf", "rough principled",
     "principled no specular",
 ])
 def test_albedo_matches_cycles_diffuse_color(scene, refs, rel_rmse, material):
@@ -198,6 +186,8 @@ def test_albedo_matches_cycles_diffuse_color(scene, refs, rel_rmse, material):
         obj.data.materials[0] = None
     elif material == "diffuse bsdf":
         _diffuse_bsdf(obj)
+    elif material == "rough principled":
+        principled(obj).inputs["Roughness"].default_value = 1.0
     elif material == "principled no specular":
         principled(obj).inputs["Specular IOR Level"].default_value = 0.0
     color = refs.cycles_bake(scene, [obj], samples=16, with_color=True)["Sphere"]

@@ -27,6 +27,9 @@ def test_unshadowed_constant_world_is_albedo_times_constant(bpy_mod):
     scene = bpy.context.scene
     constant_world(scene, (0.5, 1.0, 2.0), strength=1.5)
     obj = uv_sphere(color=(0.2, 0.4, 0.8))
+    # No specular layer: the diffuse albedo is exactly the Base Color (Cycles agrees).
+    bsdf = next(n for n in obj.active_material.node_tree.nodes if n.type == 'BSDF_PRINCIPLED')
+    bsdf.inputs["Specular IOR Level"].default_value = 0.0
     select_only(bpy.context, [obj])
     bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
     relit = relit_colors(obj.data)

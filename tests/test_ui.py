@@ -73,6 +73,7 @@ def test_panels_draw_settings_actions_and_last_bake(ext, scene):
     labels = [e[1] for e in draw(panels.object_data.PRT_PT_object_data, scene) if e[0] == "label"]
     assert any("Unshadowed, order 3" in t for t in labels), labels
     assert any(t.startswith("Estimated error") for t in labels), labels
+    assert any(t.startswith("Time ") for t in labels), labels
     world_labels = [e[1] for e in draw(panels.world.PRT_PT_world, scene) if e[0] == "label"]
     assert any("CONSTANT" in t for t in world_labels), world_labels
 

@@ -1,25 +1,80 @@
 """Albedo per vertex from the objects' materials (Principled BSDF base colour)."""
 import numpy as np
 
+from ...core import microfacet
+
+
+def _input(node, name, default):
+    sock = node.inputs.get(name)
+    if sock is None:
+        return default, False
+    value = sock.default_value
+    return (value[:] if hasattr(value, "__len__") else value), sock.is_linked
+
+
+def _surface_shader(tree):
+    """The shader linked to the Surface of the material output Cycles would use."""
+    outs = [n for n in tree.nodes if n.type == 'OUTPUT_MATERIAL']
+    outs.sort(key=lambda n: (n.target not in {'ALL', 'CYCLES'}, not n.is_active_output))
+    for out in outs:
+        sock = out.inputs.get("Surface")
+        if sock is not None and sock.is_linked:
+            node = sock.links[0].from_node
+            while node.type == 'REROUTE' and node.inputs[0].is_linked:
+                node = node.inputs[0].links[0].from_node
+            return node
+    return None
+
+
+def principled_albedo(node):
+    """Diffuse albedo of a Principled BSDF as Cycles' DIFFUSE COLOR pass sees it:
+    Base Color times the diffuse closure's weight (the specular layer takes its
+    share: x0.9626 at the defaults), see core.microfacet."""
+    base, base_linked = _input(node, "Base Color", (0.8, 0.8, 0.8, 1.0))
+    values = {}
+    linked = ["Base Color"] if base_linked else []
+    for name, key, default in (("Roughness", "roughness", 0.5), ("IOR", "ior", 1.5),
+                               ("Specular IOR Level", "specular_ior_level", 0.5),
+                               ("Metallic", "metallic", 0.0), ("Transmission Weight", "transmission", 0.0)):
+        values[key], is_linked = _input(node, name, default)
+        if is_linked:
+            linked.append(name)
+    weight = microfacet.principled_diffuse_weight(**values)
+    rgb = np.ones(3) if base_linked else np.array(base[:3], dtype=np.float64)
+    note = "principled" if not linked else f"principled; linked {', '.join(linked)} read as unlinked values"
+    if base_linked:
+        note += " (white base)"
+    return rgb * weight, note
+
 
 def material_albedo(material):
-    """(rgb, note): the Principled BSDF base colour of a material, or white.
+    """(rgb, note): the diffuse albedo a Cycles Diffuse bake with COLOR would use.
 
-    A linked Base Color (a texture) cannot be read per vertex here; it counts as
-    white and the note says so.
+    An empty material slot renders with Cycles' default surface (a default
+    Principled BSDF, Base Color 0.8). A linked input (a texture) cannot be read
+    per vertex here: its unlinked value is used (white for Base Color) and the
+    note says so.
     """
     if material is None:
-        return np.ones(3), "no material"
+        return principled_default(), "empty slot: Cycles' default surface"
     tree = getattr(material, "node_tree", None)
-    if tree is None:
-        return np.array(material.diffuse_color[:3], dtype=np.float64), "viewport colour"
-    for node in tree.nodes:
-        if node.type == 'BSDF_PRINCIPLED':
-            sock = node.inputs.get("Base Color")
-            if sock.is_linked:
-                return np.ones(3), f"'{node.name}' Base Color is linked; white used"
-            return np.array(sock.default_value[:3], dtype=np.float64), "principled"
-    return np.ones(3), "no Principled BSDF; white used"
+    if tree is None or not getattr(material, "use_nodes", True):
+        return np.array(material.diffuse_color[:3], dtype=np.float64), "viewport colour (no nodes)"
+    node = _surface_shader(tree)
+    if node is None:
+        return np.zeros(3), "nothing linked to the Surface output: black"
+    if node.type == 'BSDF_PRINCIPLED':
+        return principled_albedo(node)
+    if node.type == 'BSDF_DIFFUSE':
+        color, is_linked = _input(node, "Color", (0.8, 0.8, 0.8, 1.0))
+        if is_linked:
+            return np.ones(3), f"'{node.name}' Color is linked; white used"
+        return np.array(color[:3], dtype=np.float64), "diffuse"
+    return np.ones(3), f"surface shader '{node.name}' ({node.type}) is not read; white used"
+
+
+def principled_default():
+    return np.full(3, 0.8) * microfacet.principled_diffuse_weight()
 
 
 def vertex_albedo(obj, mesh):

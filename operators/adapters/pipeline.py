@@ -10,12 +10,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...core import error as core_error
+from ...core import interreflection
 from ...core import relight as core_relight
 from ...core import sampling, transfer
 from ...core.sh import MAX_ORDER, check_order
 from . import geometry, materials, storage, world
 
-MODES = ('UNSHADOWED', 'SHADOWED')
+MODES = ('UNSHADOWED', 'SHADOWED', 'INTERREFLECTED')
+RAY_MODES = ('SHADOWED', 'INTERREFLECTED')      # modes that cast rays
 MAX_RAYS = 65536
 
 
@@ -31,6 +33,7 @@ class BakeSettings:
     dering: str = 'AUTO'
     seed: int = 0
     chunk: int = 256
+    bounces: int = 2        # INTERREFLECTED only
 
     def validate(self):
         if self.mode not in MODES:
@@ -42,8 +45,11 @@ class BakeSettings:
             raise BakeInputError(f"{exc}: order {self.order} needs {n} coefficients per vertex, "
                                  f"{n * 4} bytes stored and {n * 8 * 2} bytes of working memory "
                                  f"per vertex") from exc
-        if self.mode == 'SHADOWED' and not 1 <= int(self.rays) <= MAX_RAYS:
+        if self.mode in RAY_MODES and not 1 <= int(self.rays) <= MAX_RAYS:
             raise BakeInputError(f"Rays per vertex must be between 1 and {MAX_RAYS}, got {self.rays}")
+        if self.mode == 'INTERREFLECTED' and not 0 <= int(self.bounces) <= interreflection.MAX_BOUNCES:
+            raise BakeInputError(f"Bounces must be between 0 and {interreflection.MAX_BOUNCES}, "
+                                 f"got {self.bounces}")
 
 
 def mesh_objects(objects):
@@ -93,12 +99,14 @@ class BakeJob:
                 raise BakeInputError(f"Mesh '{obj.name}' has no faces, so it has no normals to bake")
         self.results = {}
         self.world_info = None
-        self.seconds = {}
+        self.seconds = {}           # job-wide stages, counted once (world_*, bvh_build)
+        self.object_seconds = {}    # per-object stages (rays, relight, attribute_writes)
         self.committed = False
 
     # -- steps -------------------------------------------------------------
-    def _time(self, stage, t0):
-        self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t0
+    def _time(self, stage, t0, obj=None):
+        table = self.seconds if obj is None else self.object_seconds.setdefault(obj.name, {})
+        table[stage] = table.get(stage, 0.0) + time.perf_counter() - t0
 
     def steps(self):
         """Generator of (fraction, text); the work happens between yields."""
@@ -127,6 +135,8 @@ class BakeJob:
             res = yield from self._bake_target(obj, target, done, total)
             self.results[obj.name] = res
             done += target.vertex_count
+        if s.mode == 'INTERREFLECTED':
+            yield from self._bounce_phase(targets)
         yield 1.0, "done"
 
     def _bake_target(self, obj, target, done, total):
@@ -153,12 +163,12 @@ class BakeJob:
                 rays_cast += res.rays_cast
                 yield (done + ids[-1] + 1) / total, f"baking '{obj.name}'"
             noise_std *= albedo
-        self._time("rays", t0)
+        self._time("rays", t0, obj)
 
         t0 = time.perf_counter()
         relit = core_relight.relight(coeffs, self.lighting, albedo).astype(np.float64)
         relit, clamped = core_relight.clamp_negative(relit)
-        self._time("relight", t0)
+        self._time("relight", t0, obj)
         high = truncation_order(s.order)
         full = core_relight.relight(transfer.unshadowed_transfer(normals, high), self.lighting_high, albedo)
         cut = core_relight.relight(unshadowed, self.lighting, albedo)
@@ -175,6 +185,84 @@ class BakeJob:
             },
         }
 
+    # -- interreflection (mode INTERREFLECTED) -----------------------------------
+    def _bounce_phase(self, targets):
+        """Sloan's interreflected transfer over the objects of this bake.
+
+        After the per-object (shadowed) transfer: one gather pass of ``rays``
+        hit-recording rays per vertex (geometry.BakeTarget.hits; the same
+        per-vertex seeds and directions as the shadowed rays), built once into a
+        sparse gather, then one sparse product per bounce
+        (core.interreflection).  Light bounces only off the objects baked
+        together: a ray that hits any other object, or the back of a face, brings
+        no light back (black).  Updates each object's result in place: the
+        per-channel transfer (``channels`` 1 or 3 in the metadata), the relit
+        colours and an "interreflection" entry in its report.
+        """
+        s = self.settings
+        objs = list(zip(self.objects, targets))
+        offsets = np.cumsum([0] + [t.vertex_count for _, t in objs])
+        nv_all = int(offsets[-1]) or 1
+        albedos = [materials.vertex_albedo(obj, obj.data)[0] for obj, _ in objs]
+        rays_per = np.zeros(int(offsets[-1]))
+        parts = []
+        gather_rays = 0
+        t_start = time.perf_counter()
+        for (obj, target), off in zip(objs, offsets[:-1]):
+            unit, valid = sampling.normalize_normals(target.normals)
+            seeds = sampling.vertex_seeds(s.seed, np.arange(target.vertex_count))
+            ids_all = np.flatnonzero(valid)
+            for c0 in range(0, ids_all.size, s.chunk):
+                ids = ids_all[c0:c0 + s.chunk]
+                cast = target.hits(ids)
+                for r0 in range(0, s.rays, GATHER_RAY_BATCH):
+                    r1 = min(s.rays, r0 + GATHER_RAY_BATCH)
+                    dirs = sampling.directions_batch("low_discrepancy", s.rays, r0, r1,
+                                                     unit[ids], seeds[ids])
+                    tri, loc = cast(dirs)
+                    parts.append(_gather_hits(target, off + ids, ids, dirs, tri, loc,
+                                              objs, offsets, albedos))
+                rays_per[off + ids] = s.rays
+                gather_rays += ids.size * s.rays
+                yield (off + ids[-1] + 1) / nv_all, f"bounce light: gathering on '{obj.name}'"
+        rec, cor, bar, alb = (np.concatenate([p[i] for p in parts]) if parts else
+                              np.zeros((0,) + shape) for i, shape in
+                              enumerate(((), (3,), (3,), (3,))))
+        g = interreflection.build_gather(rec, cor.astype(np.int64), bar, alb, rays_per,
+                                         int(offsets[-1]))
+        self._time("bounce_gather", t_start)
+        t0_all = np.concatenate([self.results[obj.name]["transfer"] for obj, _ in objs])
+        total = np.repeat(t0_all[:, :, None], 3, axis=2)
+        per_bounce = []
+        prev = t0_all
+        for b in range(int(s.bounces)):
+            yield 1.0, f"bounce light: bounce {b + 1} of {s.bounces}"
+            t1 = time.perf_counter()
+            prev = interreflection.gather(g, prev)
+            total += prev
+            per_bounce.append(time.perf_counter() - t1)
+        self.seconds["bounces"] = self.seconds.get("bounces", 0.0) + sum(per_bounce)
+        for (obj, target), off, albedo in zip(objs, offsets[:-1], albedos):
+            res = self.results[obj.name]
+            t1 = time.perf_counter()
+            packed, channels = interreflection.pack_channels(total[off:off + target.vertex_count])
+            relit = interreflection.relight(packed, self.lighting, albedo, channels).astype(np.float64)
+            relit, clamped = core_relight.clamp_negative(relit)
+            self._time("relight", t1, obj)
+            res["transfer"], res["relit"] = packed, relit
+            res["meta"] = {"channels": int(channels), "bounces": int(s.bounces)}
+            rep = res["report"]
+            rep["clamped_values"] = int(clamped)
+            if not rep.get("rays"):
+                rep["rays"] = int(s.rays)
+                rep["rays_skipped"] = int(max(target.vertex_count * s.rays - rep.get("rays_cast", 0), 0))
+            rep["interreflection"] = {
+                "bounces": int(s.bounces), "channels": int(channels),
+                "gather_rays": int(gather_rays), "gather_hits": int(g.rays), "gather_entries": g.nnz,
+                "seconds_gather": round(self.seconds["bounce_gather"], 6),
+                "seconds_per_bounce": [round(x, 6) for x in per_bounce],
+            }
+
     def run(self, progress=None):
         """Synchronous path (background mode, CLI, scripts)."""
         for fraction, text in self.steps():
@@ -185,7 +273,6 @@ class BakeJob:
     # -- commit ------------------------------------------------------------
     def commit(self):
         """Write every object's bake; validates all of them before writing any."""
-        t0 = time.perf_counter()
         for res in self.results.values():
             try:
                 storage.check_writable(res["object"].data, res["transfer"], res["relit"])
@@ -194,21 +281,68 @@ class BakeJob:
         s = self.settings
         for res in self.results.values():
             obj = res["object"]
+            t0 = time.perf_counter()
+            shared = {k: self.seconds[k] for k in ("world", "bvh_build") if k in self.seconds}
+            last = dict(res["report"], seconds={**shared, **self.object_seconds.get(obj.name, {})})
             meta = {"order": s.order, "mode": s.mode, "rays": res["report"]["rays"], "seed": s.seed,
-                    "dering": s.dering, "object": obj.name, "last_bake": res["report"]}
+                    "dering": s.dering, "object": obj.name, "last_bake": _jsonable(last),
+                    **res.get("meta", {})}
             storage.write_bake(obj.data, res["transfer"], res["relit"], meta)
             storage.show(obj.data, 'RELIT')
-        self._time("attribute_writes", t0)
+            self._time("attribute_writes", t0, obj)
         self.committed = True
         return self.report()
 
     def report(self):
+        """Per object: its own stages; the job-wide stages (world, BVH build) are
+        in the top-level "seconds", counted once."""
         objs = []
         for res in self.results.values():
             entry = dict(res["report"])
-            entry["seconds"] = {k: round(v, 6) for k, v in self.seconds.items()}
+            own = self.object_seconds.get(entry["name"], {})
+            entry["seconds"] = {k: round(v, 6) for k, v in own.items()}
             objs.append(entry)
-        return {"objects": objs, "world": _jsonable(self.world_info)}
+        return {"objects": objs, "seconds": {k: round(v, 6) for k, v in self.seconds.items()},
+                "world": _jsonable(self.world_info)}
+
+
+GATHER_RAY_BATCH = 256
+
+
+def _gather_hits(target, receivers, ids, dirs, tri, loc, objs, offsets, albedos):
+    """The hits of one batch of gather rays that can send light back: on a baked
+    object, on the front of a face, not on the receiver's own faces.
+    Returns (receivers (M,), corners (M, 3) global, barycentrics (M, 3), albedo (M, 3))."""
+    k, r = np.nonzero(tri != geometry.SENTINEL)
+    tri_h, loc_h, d_h = tri[k, r], loc[k, r], dirs[k, r]
+    out = ([], [], [], [])
+    for (_, other), off, alb in zip(objs, offsets[:-1], albedos):
+        a, b = other.triangle_range
+        m = (tri_h >= a) & (tri_h < b)
+        if not m.any():
+            continue
+        corners, bary, nrm = other.surface_points(tri_h[m], loc_h[m])
+        keep = (d_h[m] * nrm).sum(axis=1) < 0.0                    # front faces only
+        if other is target:
+            keep &= ~(corners == ids[k[m], None]).any(axis=1)     # never the own faces
+        corners, bary = corners[keep], bary[keep]
+        out[0].append(receivers[k[m]][keep])
+        out[1].append(corners + off)
+        out[2].append(bary)
+        out[3].append(np.einsum("mj,mjc->mc", bary, alb[corners]))
+    if not out[0]:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    return tuple(np.concatenate(x) for x in out)
+
+
+def stored_channels(meta):
+    """Colour channels of a stored transfer: 3 for a coloured interreflected bake."""
+    return int(meta.get("channels", 1) or 1)
+
+
+def relight_stored(transfer, meta, lighting, albedo):
+    """Relit colours (V, 3) float32 of a stored transfer, whatever its channels."""
+    return interreflection.relight(transfer, lighting, albedo, stored_channels(meta))
 
 
 def relight_objects(scene, objects, dering='AUTO'):
@@ -227,7 +361,8 @@ def relight_objects(scene, objects, dering='AUTO'):
         baked.append((obj, t, meta))
     if not baked:
         raise BakeInputError("No baked mesh among the objects: bake first")
-    order = max(int(np.sqrt(t.shape[1])) for _, t, _ in baked)
+    order = max(int(meta.get("order") or np.sqrt(t.shape[1] // stored_channels(meta)))
+                for _, t, meta in baked)
     t0 = time.perf_counter()
     lighting, info = world_lighting(scene, order, dering)
     t_world = time.perf_counter() - t0
@@ -236,7 +371,7 @@ def relight_objects(scene, objects, dering='AUTO'):
     for obj, t, meta in baked:
         t0 = time.perf_counter()
         albedo, _ = materials.vertex_albedo(obj, obj.data)
-        relit, clamped = core_relight.clamp_negative(core_relight.relight(t, lighting, albedo))
+        relit, clamped = core_relight.clamp_negative(relight_stored(t, meta, lighting, albedo))
         writes.append((obj, relit))
         out.append({"name": obj.name, "vertices": len(obj.data.vertices), "order": meta["order"],
                     "mode": meta["mode"], "clamped_values": int(clamped),
