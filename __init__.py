@@ -3,6 +3,7 @@ import bpy
 
 from . import operators, panels
 from .operators import settings
+from .operators.adapters import live
 
 # One class list, registered in this order and unregistered in reverse.
 classes = (*settings.classes, *operators.classes, *panels.classes)
@@ -17,6 +18,7 @@ def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     settings.attach()
+    live.register()         # live relighting handlers (depsgraph, frame change, load)
     from . import cli
     _cli_handle = bpy.utils.register_cli_command("prt", cli.main)
     register._done = True
@@ -29,6 +31,7 @@ def unregister():
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None
+    live.unregister()
     settings.detach()
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

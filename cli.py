@@ -53,7 +53,9 @@ def build_parser():
     sub = p.add_subparsers(dest="command", required=True)
 
     def bake_options(sp):
-        sp.add_argument("--mode", choices=("SHADOWED", "UNSHADOWED"), default="SHADOWED")
+        sp.add_argument("--mode", choices=("SHADOWED", "UNSHADOWED", "INTERREFLECTED"), default="SHADOWED")
+        sp.add_argument("--bounces", type=int, default=2,
+                        help="diffuse bounces between the baked objects (INTERREFLECTED), default 2")
         sp.add_argument("--order", type=int, default=5, help="SH order (bands 0..order-1), default 5")
         sp.add_argument("--rays", type=int, default=256, help="visibility rays per vertex, default 256")
         sp.add_argument("--dering", choices=("AUTO", "NONE", "HANNING", "LANCZOS"), default="AUTO")
@@ -137,7 +139,7 @@ def _write_report(path, report):
 def _settings(args):
     from .operators.adapters import pipeline
     return pipeline.BakeSettings(mode=args.mode, order=args.order, rays=args.rays,
-                                 dering=args.dering, seed=args.seed)
+                                 dering=args.dering, seed=args.seed, bounces=args.bounces)
 
 
 def _bake(context, objects, args):

@@ -1,4 +1,5 @@
 """Operators: one module per operator; they orchestrate adapters and core only."""
-from . import bake, clear, relight, toggle
+from . import bake, clear, relight, toggle, use_in_material, world_rotation
 
-classes = (*bake.classes, *relight.classes, *toggle.classes, *clear.classes)
+classes = (*bake.classes, *relight.classes, *toggle.classes, *clear.classes,
+           *use_in_material.classes, *world_rotation.classes)

@@ -31,10 +31,12 @@ class PRT_OT_bake(bpy.types.Operator):
     rays: IntProperty(name="Rays", default=256, min=0, max=10 ** 9, soft_min=1, soft_max=4096)
     dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
     seed: IntProperty(name="Seed", default=0, min=0)
+    bounces: IntProperty(name="Bounces", description="Diffuse bounces (Interreflected mode)",
+                         default=2, min=0, max=10 ** 6, soft_max=8)
 
     def _make_job(self, context):
         settings = pipeline.BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
-                                         dering=self.dering, seed=self.seed)
+                                         dering=self.dering, seed=self.seed, bounces=self.bounces)
         return pipeline.BakeJob(context, context.selected_objects, settings)
 
     def _finished(self, context, report):

@@ -1,13 +1,16 @@
 """Settings the panels show: Scene.prt_lighting (saved with the file) and the
 bake progress on the WindowManager (never saved)."""
 import bpy
-from bpy.props import EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
 
 from ..core.sh import MAX_ORDER
 
 MODE_ITEMS = (
     ('SHADOWED', "Shadowed", "Cast rays for self- and scene shadowing (Sloan 2002)"),
     ('UNSHADOWED', "Unshadowed", "Analytic cosine transfer, no rays"),
+    ('INTERREFLECTED', "Interreflected",
+     "Shadowed plus diffuse light bounced between the baked objects (Sloan 2002)"),
 )
 DERING_ITEMS = (
     ('AUTO', "Auto", "Window the lighting only when its reconstruction goes negative"),
@@ -25,6 +28,16 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
                       soft_max=4096, max=65536)
     dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
     seed: IntProperty(name="Seed", description="Seed of the per-vertex sample sets", default=0, min=0)
+    bounces: IntProperty(name="Bounces", description="Diffuse bounces between the baked objects "
+                         "(Interreflected mode; 0 = shadowed)", default=2, min=0, max=64, soft_max=8)
+    live: BoolProperty(name="Live", description="Relight the baked objects whenever the world's "
+                       "rotation, strength or image changes, and on every frame", default=False,
+                       update=lambda self, context: _live_toggled(self, context))
+
+
+def _live_toggled(settings, context):
+    from .adapters import live
+    live.set_live(settings.id_data, settings.live)
 
 
 classes = (PRT_SceneSettings,)

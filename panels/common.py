@@ -21,8 +21,10 @@ def draw_settings(layout, settings):
     col.prop(settings, "mode")
     col.prop(settings, "order")
     row = col.row()
-    row.enabled = settings.mode == 'SHADOWED'
+    row.enabled = settings.mode in ('SHADOWED', 'INTERREFLECTED')
     row.prop(settings, "rays")
+    if settings.mode == 'INTERREFLECTED':
+        col.prop(settings, "bounces")
     col.prop(settings, "dering")
 
 
@@ -33,6 +35,7 @@ def draw_actions(layout, context):
     op = layout.operator("prt.bake", icon='RENDER_STILL')
     op.mode, op.order, op.rays = settings.mode, settings.order, settings.rays
     op.dering, op.seed = settings.dering, settings.seed
+    op.bounces = settings.bounces
     row = layout.row(align=True)
     row.operator("prt.relight", icon='LIGHT_SUN')
     row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')
@@ -60,7 +63,29 @@ def draw_last_bake(layout, obj):
     if est:
         col.label(text=f"Estimated error {est['total']:.1%} "
                        f"(noise {est['noise']:.1%}, truncation {est['truncation']:.1%})")
+    inter = last.get("interreflection")
+    if inter:
+        per = inter.get("seconds_per_bounce") or []
+        col.label(text=f"{inter['bounces']} bounce(s), gather {inter.get('seconds_gather', 0):.2f} s, "
+                       f"{(sum(per) / len(per) if per else 0.0):.3f} s per bounce")
     col.label(text=f"Showing {meta.get('display', 'RELIT').lower()} colours")
+
+
+def draw_live(layout, context, add_control=False):
+    """The "Live" toggle and the "Rotate lighting" control: the Z rotation of
+    the world's Mapping node (keyframe it to animate the lighting)."""
+    from ..operators.adapters import live
+    scene = context.scene
+    col = layout.column(align=True)
+    col.prop(scene.prt_lighting, "live")
+    mapping = live.rotation_mapping(scene.world)
+    if mapping is not None:
+        col.prop(mapping.inputs["Rotation"], "default_value", index=2, text="Rotate lighting")
+    elif live.environment_texture(scene.world) is not None:
+        if add_control:
+            col.operator("prt.add_world_rotation", icon='ORIENTATION_GIMBAL')
+        else:
+            col.label(text="No Mapping node: add one in the World panel")
 
 
 def world_summary(context):

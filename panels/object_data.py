@@ -16,6 +16,7 @@ class PRT_PT_object_data(bpy.types.Panel):
 
     def draw(self, context):
         draw_actions(self.layout, context)
+        self.layout.operator("prt.use_in_material", icon='MATERIAL')
         draw_last_bake(self.layout.box(), context.object)
 
 

@@ -1,7 +1,7 @@
 """3D View sidebar tab "PRT": the one-click path."""
 import bpy
 
-from .common import draw_actions, draw_last_bake, draw_settings
+from .common import draw_actions, draw_last_bake, draw_live, draw_settings
 
 
 class PRT_PT_view3d(bpy.types.Panel):
@@ -13,6 +13,7 @@ class PRT_PT_view3d(bpy.types.Panel):
     def draw(self, context):
         draw_settings(self.layout, context.scene.prt_lighting)
         draw_actions(self.layout, context)
+        draw_live(self.layout.box(), context)
         draw_last_bake(self.layout.box(), context.object)
 
 

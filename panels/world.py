@@ -1,7 +1,7 @@
 """Properties > World: the lighting settings and what was projected."""
 import bpy
 
-from .common import world_summary
+from .common import draw_live, world_summary
 
 
 class PRT_PT_world(bpy.types.Panel):
@@ -15,6 +15,7 @@ class PRT_PT_world(bpy.types.Panel):
         settings = context.scene.prt_lighting
         layout.prop(settings, "order")
         layout.prop(settings, "dering")
+        draw_live(layout.box(), context, add_control=True)
         info = world_summary(context)
         if not info:
             layout.label(text="Nothing projected yet")

@@ -428,6 +428,119 @@ class BakeTarget:
         self.cast_count += casts
         return out
 
+    # -- hit recording (interreflection) --------------------------------------------
+    def hits(self, vertex_ids):
+        """Like ``occlusion``, but says what each ray hits (for the bounce gather).
+
+        Returns a callback ``cast(dirs (K, R, 3)) -> (triangles, locations)``:
+        triangles (K, R) int64 global BVH indices, ``SENTINEL`` (0) where the ray
+        is not blocked; locations (K, R, 3) float64 world hit points (0 on a
+        miss). The origin, self-hit and non-finite rules are those of
+        ``occlusion``, so ``triangles != SENTINEL`` is its result ray for ray; a
+        ray still inside the vertex's own faces after ``MAX_RECASTS`` reports the
+        last own triangle it hit. A separate function, so the boolean callback of
+        the shadowed bake keeps its speed.
+        """
+        ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
+        count = len(ids)
+        origin_arr = self.ray_origins(ids)
+        origins = [Vector(o) for o in origin_arr.tolist()]
+        steps_arr = self.offsets[ids]
+        start, stop = self.triangle_range
+        triangles = self._triangles
+        cast = self._bvh.ray_cast
+
+        def cast_hits(dirs):
+            dirs = np.asarray(dirs, dtype=np.float64)
+            if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
+                raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
+            nrays = dirs.shape[1]
+            finite = np.isfinite(dirs).all(axis=2)
+            length = np.sqrt((dirs * dirs).sum(axis=2))
+            ok = finite & (length > 0)
+            unit = np.where(ok[..., None], dirs / np.where(ok, length, 1.0)[..., None], 0.0)
+            paused = gc.isenabled()
+            gc.disable()
+            try:
+                ul = unit.tolist()
+                okl = ok.tolist()
+                res = [cast(o, d) if f else _MISS
+                       for o, row, frow in zip(origins, ul, okl) for d, f in zip(row, frow)]
+            finally:
+                if paused:
+                    gc.enable()
+            self.cast_count += int(ok.sum())
+            tri = np.array([r[2] or 0 for r in res], dtype=np.int64).reshape(count, nrays)
+            dist = np.array([r[3] or 0.0 for r in res], dtype=np.float64).reshape(count, nrays)
+            loc = origin_arr[:, None, :] + unit * dist[..., None]
+            k, r = np.nonzero((tri >= start) & (tri < stop))
+            if len(k):
+                own = (triangles[tri[k, r] - start] == ids[k, None]).any(axis=1)
+                if own.any():
+                    k, r = k[own], r[own]
+                    t2, l2 = self._recast_hits(k, r, tri[k, r], unit, origin_arr, ids, steps_arr)
+                    tri[k, r] = t2
+                    loc[k, r] = l2
+            loc[tri == SENTINEL] = 0.0
+            return tri, loc
+
+        return cast_hits
+
+    def _recast_hits(self, k, r, tri, unit, origin_arr, ids, steps):
+        """``_recast_many`` that keeps the hit: (triangles (n,), locations (n, 3))."""
+        d = unit[k, r]
+        o = origin_arr[k]
+        local = tri - self.triangle_range[0]
+        n = self._triangle_normals()[local]
+        corners = self.positions[self._triangles[local]] - o[:, None]
+        dn = (d * n).sum(axis=1)
+        num = (corners[:, 0] * n).sum(axis=1)
+        t = np.divide(num, dn, out=np.zeros_like(num), where=dn != 0)
+        reach = np.sqrt((corners * corners).sum(axis=2)).max(axis=1)
+        step = steps[k]
+        t = np.clip(np.nan_to_num(t), 0.0, reach) + step
+        cast = self._bvh.ray_cast
+        adjacent_set = self._adjacent_set
+        out_tri = np.array(tri, dtype=np.int64)
+        out_t = np.zeros(len(out_tri))
+        casts = 0
+        for i, (v, dd, oo, tt, st) in enumerate(zip(ids[k].tolist(), d.tolist(), o.tolist(),
+                                                     t.tolist(), step.tolist())):
+            adj = adjacent_set(v)
+            ux, uy, uz = dd
+            ox, oy, oz = oo
+            for _ in range(MAX_RECASTS):
+                hit = cast((ox + ux * tt, oy + uy * tt, oz + uz * tt), dd)
+                casts += 1
+                idx = hit[2]
+                if idx is None:
+                    out_tri[i] = SENTINEL
+                    break
+                out_tri[i] = idx
+                out_t[i] = tt + hit[3]
+                if idx not in adj:
+                    break
+                tt += hit[3] + st
+        self.cast_count += casts
+        return out_tri, o + d * out_t[:, None]
+
+    def surface_points(self, triangles, locations):
+        """Where hits land on this object: for global BVH triangle indices in
+        ``triangle_range`` and world hit points, (corner vertex ids (M, 3) of this
+        object, barycentrics (M, 3), interpolated unit vertex normal (M, 3))."""
+        from ...core.interreflection import barycentric
+        local = np.asarray(triangles, dtype=np.int64) - self.triangle_range[0]
+        corners = self._triangles[local]
+        p = self.positions[corners]
+        bary = barycentric(locations, p[:, 0], p[:, 1], p[:, 2])
+        nrm = np.einsum("mj,mjc->mc", bary, self.normals[corners])
+        length = np.sqrt((nrm * nrm).sum(axis=1))
+        nrm = np.where(length[:, None] > 0, nrm / np.where(length > 0, length, 1.0)[:, None], 0.0)
+        return corners, bary, nrm
+
+
+_MISS = (None, None, None, None)
+
 
 def _cast_finite(cast, origins, dl, finite):
     """Hit indices (flat list, 0 = miss) casting only the rays marked finite."""

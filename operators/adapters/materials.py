@@ -12,6 +12,10 @@ def _input(node, name, default):
     return (value[:] if hasattr(value, "__len__") else value), sock.is_linked
 
 
+#: Name prefix of the Mix Shader prt.use_in_material puts over the user's shader.
+RELIT_MIX = "PRT Relit Mix"
+
+
 def _surface_shader(tree):
     """The shader linked to the Surface of the material output Cycles would use."""
     outs = [n for n in tree.nodes if n.type == 'OUTPUT_MATERIAL']
@@ -20,9 +24,15 @@ def _surface_shader(tree):
         sock = out.inputs.get("Surface")
         if sock is not None and sock.is_linked:
             node = sock.links[0].from_node
-            while node.type == 'REROUTE' and node.inputs[0].is_linked:
-                node = node.inputs[0].links[0].from_node
-            return node
+            while True:
+                if node.type == 'REROUTE' and node.inputs[0].is_linked:
+                    node = node.inputs[0].links[0].from_node
+                elif (node.type == 'MIX_SHADER' and node.name.startswith(RELIT_MIX)
+                      and node.inputs[1].is_linked):
+                    # prt.use_in_material's mix: the user's shader is its first input
+                    node = node.inputs[1].links[0].from_node
+                else:
+                    return node
     return None
 
 

@@ -1,0 +1,352 @@
+"""Live relighting: baked objects follow the world as it turns, brightens or changes.
+
+With the scene's "Live" setting on (``scene.prt_lighting.live``), two
+application handlers relight every baked mesh of the scene whenever its world
+lighting changes:
+
+* ``depsgraph_update_post``: after an edit that touches a World, a node tree,
+  an Image or the Scene (the Mapping rotation, the Background Strength, another
+  image, another world), and after a Material edit (a new albedo).
+* ``frame_change_post``: every frame, from the *evaluated* world of the
+  depsgraph it is given, so keyframes (or drivers) on the Mapping rotation or
+  the Strength relight each frame, in the viewport and in an animation render
+  (whose depsgraph is not the viewport's and whose original data keep the
+  un-animated values: measured in bpy 5.3).  Blender evaluates a frame again
+  when a frame_change_post handler tags data, so the render sees the new colours.
+
+What a change costs.  The world is read without its pixels
+(``world.read_environment(load_image=False)``) and compared with what was
+last applied: nothing happens unless the rotation, strength, colour, image or
+SH order differ.  world.py caches the image projection per (image, order) and
+applies the rotation ``D(R)^T`` and the strength afterwards, so a rotation or a
+strength change costs one ``rotate_coeffs`` (no re-projection); a new image is
+projected once, and every later turn of it is again a rotation.  Each baked
+mesh keeps its transfer in memory (read from its attributes once, checked
+against the mesh's metadata string and vertex count on every use), so a relight
+is one matrix product, a clamp and one ``foreach_set`` of ``prt_relit`` per
+mesh (benchmarks/bench_live.py measures it against the bare matmul plus write).
+
+The handlers never raise: a world PRT cannot read, or a stale bake, is skipped
+and noted in ``last_event()``.  Our own writes only tag meshes, which these
+handlers ignore, so there is no update loop.  ``register()`` / ``unregister()``
+(called from the add-on's register/unregister) add and remove exactly these
+handlers, also copies left by an earlier load of this module.
+"""
+import logging
+import time
+
+import bpy
+import numpy as np
+
+from ...core import relight as core_relight
+from . import materials, pipeline, storage, world
+
+_log = logging.getLogger(__name__)
+
+#: mesh session_uid -> _Baked (transfer in memory)
+_TRANSFERS = {}
+#: object session_uid -> albedo, (3,) when uniform else (V, 3)
+_ALBEDO = {}
+#: scene session_uid -> signature of the lighting last applied
+_APPLIED = {}
+_STATE = {"busy": False, "last": None, "relights": 0}
+
+_WATCHED = ('WORLD', 'NODETREE', 'IMAGE', 'SCENE')
+
+
+class _Baked:
+    __slots__ = ("raw", "vertices", "transfer", "meta", "order", "channels")
+
+    def __init__(self, raw, vertices, transfer, meta):
+        self.raw = raw
+        self.vertices = vertices
+        self.transfer = np.ascontiguousarray(transfer)
+        self.meta = meta
+        self.channels = pipeline.stored_channels(meta)
+        self.order = int(meta.get("order") or round(np.sqrt(transfer.shape[1] // self.channels)))
+
+
+def _uid(idblock):
+    uid = getattr(idblock, "session_uid", None)
+    return uid if uid is not None else idblock.as_pointer()
+
+
+def clear_caches():
+    """Forget the in-memory transfers, albedos and what was applied."""
+    _TRANSFERS.clear()
+    _ALBEDO.clear()
+    _APPLIED.clear()
+
+
+def baked(obj):
+    """The object's stored transfer, from memory when still valid; StorageError if stale."""
+    mesh = obj.data
+    raw = mesh.get(storage.META_KEY)
+    if raw is None:
+        raise storage.StorageError(f"Mesh '{mesh.name}' has no PRT bake")
+    key = _uid(mesh)
+    nv = len(mesh.vertices)
+    entry = _TRANSFERS.get(key)
+    if entry is not None and entry.raw == raw and entry.vertices == nv:
+        return entry
+    t, meta = storage.read_transfer(mesh)
+    entry = _TRANSFERS[key] = _Baked(raw, nv, t, meta)
+    return entry
+
+
+def albedo(obj):
+    key = _uid(obj)
+    found = _ALBEDO.get(key)
+    if found is not None and (found.ndim == 1 or found.shape[0] == len(obj.data.vertices)):
+        return found
+    alb, _ = materials.vertex_albedo(obj, obj.data)
+    if len(alb) and np.all(alb == alb[:1]):
+        alb = np.array(alb[0])
+    _ALBEDO[key] = alb
+    return alb
+
+
+def baked_objects(scene):
+    return [o for o in scene.objects if o.type == 'MESH' and storage.is_baked(o.data)]
+
+
+def _signature(source, order, dering):
+    """What the relit colours depend on in the world, without reading pixels."""
+    env = world.read_environment(source, load_image=False)
+    color = None if env.color is None else np.asarray(env.color, dtype=np.float64).tobytes()
+    return (env.kind, env.key, np.asarray(env.rotation, dtype=np.float64).round(12).tobytes(),
+            float(env.strength), color, int(order), str(dering))
+
+
+class _WorldSource:
+    """A stand-in scene for world.read_environment: a name and a (possibly
+    evaluated) world."""
+    __slots__ = ("name", "world")
+
+    def __init__(self, name, world_):
+        self.name = name
+        self.world = world_
+
+
+def relight_scene(scene, force=False, source=None, reason="manual"):
+    """Relight the scene's baked meshes if the world lighting changed since the
+    last live relight (always with ``force``).  ``source``: where the world is
+    read (default the scene; the frame handler passes the evaluated world).
+    Returns the event dict (also ``last_event()``), or None when nothing was to do."""
+    objs = baked_objects(scene)
+    if not objs:
+        return None
+    t_start = time.perf_counter()
+    entries, skipped = [], []
+    for obj in objs:
+        try:
+            entries.append((obj, baked(obj)))
+        except storage.StorageError as exc:
+            skipped.append(f"{obj.name}: {exc}")
+    if not entries:
+        return _event(reason, skipped=skipped, error="no valid bake")
+    settings = getattr(scene, "prt_lighting", None)
+    dering = settings.dering if settings is not None else 'AUTO'
+    order = max(e.order for _, e in entries)
+    src = source if source is not None else scene
+    sig = _signature(src, order, dering)
+    key = _uid(scene)
+    if not force and _APPLIED.get(key) == sig:
+        return None
+    t0 = time.perf_counter()
+    lighting, info = world.world_lighting(src, order, dering)
+    t_world = time.perf_counter() - t0
+    t_relight = t_write = 0.0
+    clamped = 0
+    for obj, entry in entries:
+        t1 = time.perf_counter()
+        relit = pipeline.relight_stored(entry.transfer, entry.meta, lighting, albedo(obj))
+        relit, c = core_relight.clamp_negative(relit)
+        clamped += c
+        t2 = time.perf_counter()
+        storage.write_relit(obj.data, relit)
+        t_write += time.perf_counter() - t2
+        t_relight += t2 - t1
+    _APPLIED[key] = sig
+    _STATE["relights"] += 1
+    return _event(reason, objects=[o.name for o, _ in entries], skipped=skipped, clamped=clamped,
+                  cache_hit=bool(info.get("cache_hit")), kind=info.get("kind"),
+                  rotation_matrix=info.get("rotation_matrix"), strength=info.get("strength"),
+                  seconds={"world": t_world, "relight": t_relight, "attribute_writes": t_write,
+                           "total": time.perf_counter() - t_start})
+
+
+def _event(reason, **fields):
+    ev = dict(reason=reason, **fields)
+    _STATE["last"] = ev
+    return ev
+
+
+def last_event():
+    """What the last live relight did (or why it did nothing useful), or None."""
+    return _STATE["last"]
+
+
+def relight_count():
+    """How many live relights have written colours since the add-on was loaded."""
+    return _STATE["relights"]
+
+
+def _live(scene):
+    settings = getattr(scene, "prt_lighting", None)
+    return settings is not None and settings.live
+
+
+def _guarded(scene, **kwargs):
+    if _STATE["busy"]:
+        return None
+    _STATE["busy"] = True
+    try:
+        return relight_scene(scene, **kwargs)
+    except world.WorldError as exc:
+        return _event(kwargs.get("reason", ""), error=str(exc))
+    except Exception as exc:                      # a handler must never raise
+        _log.exception("PRT live relight failed")
+        return _event(kwargs.get("reason", ""), error=f"{type(exc).__name__}: {exc}")
+    finally:
+        _STATE["busy"] = False
+
+
+# --------------------------------------------------------------------------
+# handlers
+
+@bpy.app.handlers.persistent
+def on_depsgraph_update(scene, depsgraph=None):
+    if not _live(scene) or depsgraph is None:
+        return
+    material = depsgraph.id_type_updated('MATERIAL')
+    if material:
+        _ALBEDO.clear()
+    if material or any(depsgraph.id_type_updated(t) for t in _WATCHED):
+        _guarded(scene, force=material, reason="depsgraph")
+
+
+@bpy.app.handlers.persistent
+def on_frame_change(scene, depsgraph=None):
+    if not _live(scene):
+        return
+    source = None
+    if depsgraph is not None and scene.world is not None:
+        # The evaluated world carries this frame's animated values, also in a
+        # render, where the original data are not updated.
+        source = _WorldSource(scene.name, scene.world.evaluated_get(depsgraph))
+    _guarded(scene, source=source, reason="frame")
+
+
+@bpy.app.handlers.persistent
+def on_load(*_args):
+    clear_caches()
+
+
+_HANDLERS = (("depsgraph_update_post", on_depsgraph_update),
+             ("frame_change_post", on_frame_change),
+             ("load_post", on_load))
+
+
+def _ours(fn, name):
+    return getattr(fn, "__module__", None) == __name__ and getattr(fn, "__name__", None) == name
+
+
+def handlers_installed():
+    """{handler list name: number of this module's handlers in it}."""
+    return {lst: sum(1 for f in getattr(bpy.app.handlers, lst) if _ours(f, fn.__name__))
+            for lst, fn in _HANDLERS}
+
+
+def register():
+    unregister()
+    for lst, fn in _HANDLERS:
+        getattr(bpy.app.handlers, lst).append(fn)
+
+
+def unregister():
+    for lst, fn in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, lst)
+        for f in [f for f in handlers if _ours(f, fn.__name__)]:
+            handlers.remove(f)
+    clear_caches()
+    _STATE.update(busy=False, last=None)
+
+
+def set_live(scene, on):
+    """The Live toggle's effect: when switched on, relight once right away."""
+    _APPLIED.pop(_uid(scene), None)
+    if on:
+        return _guarded(scene, force=True, reason="live on")
+    return None
+
+
+# --------------------------------------------------------------------------
+# the "Rotate lighting" control
+
+def rotation_mapping(world_):
+    """The Mapping node nearest the world's Environment Texture (the one the
+    "Rotate lighting" control turns), or None (no such chain)."""
+    if world_ is None or world_.node_tree is None:
+        return None
+    try:
+        out = world._find_output(world_.node_tree, world_)
+        src = world._linked_from(out.inputs["Surface"], out)
+        if src is None or src[0].bl_idname != "ShaderNodeBackground":
+            return None
+        bg = src[0]
+        src = world._linked_from(bg.inputs["Color"], bg)
+        if src is None or src[0].bl_idname != "ShaderNodeTexEnvironment":
+            return None
+        tex = src[0]
+        src = world._linked_from(world._input(tex, "Vector"), tex)
+    except world.WorldError:
+        return None
+    if src is not None and src[0].bl_idname == "ShaderNodeMapping":
+        return src[0]
+    return None
+
+
+def environment_texture(world_):
+    """The Environment Texture node feeding the world's Background, or None."""
+    if world_ is None or world_.node_tree is None:
+        return None
+    try:
+        out = world._find_output(world_.node_tree, world_)
+        src = world._linked_from(out.inputs["Surface"], out)
+        if src is None or src[0].bl_idname != "ShaderNodeBackground":
+            return None
+        src = world._linked_from(src[0].inputs["Color"], src[0])
+    except world.WorldError:
+        return None
+    if src is not None and src[0].bl_idname == "ShaderNodeTexEnvironment":
+        return src[0]
+    return None
+
+
+def add_rotation_mapping(world_):
+    """Put Texture Coordinate (Generated) > Mapping in front of the world's
+    Environment Texture when it has no Mapping; returns the Mapping node.
+    Whatever fed the texture's Vector before feeds the Mapping now."""
+    found = rotation_mapping(world_)
+    if found is not None:
+        return found
+    tex = environment_texture(world_)
+    if tex is None:
+        raise world.WorldError("The world has no Environment Texture feeding its Background to rotate")
+    tree = world_.node_tree
+    vec = world._input(tex, "Vector")
+    mapping = tree.nodes.new("ShaderNodeMapping")
+    mapping.name = mapping.label = "PRT Rotation"
+    mapping.location = (tex.location.x - 200.0, tex.location.y)
+    prior = [lk.from_socket for lk in vec.links]
+    for lk in list(vec.links):
+        tree.links.remove(lk)
+    if prior:
+        tree.links.new(prior[0], mapping.inputs["Vector"])
+    else:
+        coord = tree.nodes.new("ShaderNodeTexCoord")
+        coord.location = (mapping.location.x - 200.0, mapping.location.y)
+        tree.links.new(coord.outputs["Generated"], mapping.inputs["Vector"])
+    tree.links.new(mapping.outputs["Vector"], vec)
+    return mapping
