@@ -69,9 +69,16 @@ def principled(obj):
     return next(n for n in obj.data.materials[0].node_tree.nodes if n.type == 'BSDF_PRINCIPLED')
 
 
+def no_specular(obj):
+    """Albedo exactly 1 for a white Principled (no specular layer), so that PRT's
+    relit colours compare with Cycles' DIRECT-only bakes, which exclude albedo."""
+    principled(obj).inputs["Specular IOR Level"].default_value = 0.0
+    return obj
+
+
 def white_sphere(scene, demo):
     forest(scene, demo)
-    return uv_sphere(color=(1.0, 1.0, 1.0))
+    return no_specular(uv_sphere(color=(1.0, 1.0, 1.0)))
 
 
 def colored_sphere(scene, demo, world=True):
@@ -97,7 +104,7 @@ def suzanne_over_plane(scene, demo, world=True):
     plane = bpy.context.object
     plane.name = "Ground"
     plane.data.materials.append(demo.principled("GroundMat", (1.0, 1.0, 1.0)))
-    return suz, plane
+    return no_specular(suz), no_specular(plane)
 
 
 def prt(objects, mode, order, rays=256, dering='AUTO'):
@@ -282,7 +289,7 @@ def test_prt_converges_to_the_exact_reference(scene, demo, refs, rel_rmse):
 def test_constant_world_is_analytic(scene, demo, refs, rel_rmse):
     L = np.array([0.5, 1.0, 2.0]) * 1.5
     constant_world(scene, (0.5, 1.0, 2.0), strength=1.5)
-    obj = uv_sphere(color=ALBEDO)
+    obj = no_specular(uv_sphere(color=ALBEDO))
     for shadowed in (True, False):
         np.testing.assert_allclose(refs.exact_reference(scene, [obj], shadowed=shadowed)["Sphere"],
                                    np.broadcast_to(L, (len(obj.data.vertices), 3)), rtol=1e-12)
