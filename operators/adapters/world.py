@@ -618,6 +618,7 @@ def _constant(rgb, strength, source):
 
 def clear_projection_cache():
     _PROJECTION_CACHE.clear()
+    _DERING_CACHE.clear()
 
 
 def _cache_store(cache):
@@ -643,6 +644,37 @@ def dering_for_diffuse(coeffs, mode):
     response = _dering.apply_window(coeffs, kernel)
     _, info = _dering.dering(response, mode)
     info = dict(info, judged_on="diffuse response")
+    if info.get("weights") is None:
+        return np.array(coeffs, dtype=np.float64), info
+    return _dering.apply_window(coeffs, info["weights"]), info
+
+
+#: Dering decisions for cached projections, keyed by (projection cache key, mode).
+_DERING_CACHE = {}
+
+
+def _dering_turned(c_img, coeffs, strength, mode, key):
+    """dering_for_diffuse of ``coeffs`` = D(R)^T c_img x strength, with the
+    decision made once on c_img (unturned, Strength 1) and cached.
+
+    A window scales each band, so it commutes with the SH rotation (block
+    diagonal per band) and with a positive Strength, and the minimum of the
+    reconstruction is the same for every rotation and scales with Strength: the
+    weights found for c_img are the weights for every turn and strength.  So a
+    live rotation of the world costs a rotate_coeffs, not a minimum search
+    (about 20-50 ms at order 5, measured); the result does not depend on whether
+    the projection was cached."""
+    dk = (key, str(mode).upper())
+    found = _DERING_CACHE.get(dk)
+    if found is None:
+        _, found = dering_for_diffuse(c_img, mode)
+        while len(_DERING_CACHE) >= 4 * CACHE_MAX_ENTRIES:
+            _DERING_CACHE.pop(next(iter(_DERING_CACHE)))
+        _DERING_CACHE[dk] = found
+    info = dict(found, decided_on="the unrotated image coefficients at Strength 1")
+    for k in ("min_before", "min_after"):
+        if isinstance(info.get(k), float):
+            info[k] = info[k] * strength
     if info.get("weights") is None:
         return np.array(coeffs, dtype=np.float64), info
     return _dering.apply_window(coeffs, info["weights"]), info
@@ -698,7 +730,10 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
         coeffs = rotation.rotate_coeffs(c_img, env.rotation.T) * env.strength
         bands_used = order
     t2 = time.perf_counter()
-    coeffs, dinfo = dering_for_diffuse(coeffs, dering)
+    if env.kind == "IMAGE" and store is _PROJECTION_CACHE and env.strength > 0:
+        coeffs, dinfo = _dering_turned(c_img, coeffs, env.strength, dering, ck)
+    else:
+        coeffs, dinfo = dering_for_diffuse(coeffs, dering)
     seconds["dering"] = time.perf_counter() - t2
     coeffs = np.array(coeffs, dtype=np.float64)
     if env.kind == "CONSTANT":
