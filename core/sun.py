@@ -61,7 +61,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .projection import equirect_directions, fejer_row_weights
+from .projection import equirect_uv_to_direction, fejer_row_weights
 
 __all__ = [
     "MAX_SUNS", "THRESHOLD", "MAX_RADIUS", "MIN_SHARE", "LUMA",
@@ -250,8 +250,21 @@ def _ring(part, taken, H, W):
     return ring[~taken[ring]]
 
 
+class _Directions:
+    """Pixel-centre directions of flat texel ids, computed on demand (``d[ids]``)."""
+
+    def __init__(self, H, W):
+        self.H, self.W = H, W
+
+    def __getitem__(self, ids):
+        rows, cols = np.divmod(np.asarray(ids), self.W)
+        u = (cols + 0.5) / self.W
+        v = 1.0 - (rows + 0.5) / self.H
+        return equirect_uv_to_direction(u, v)
+
+
 def _weighted_median(values, weights):
-    order = np.argsort(values, kind="stable")
+    order = np.argsort(values)
     cum = np.cumsum(weights[order])
     if cum.size == 0 or cum[-1] <= 0:
         return 0.0
@@ -294,21 +307,28 @@ def detect_suns(image, mode="AUTO", *, threshold=THRESHOLD, max_radius=MAX_RADIU
 
     lum_flat = lum.ravel()
     omega_flat = omega.ravel()
-    dirs_flat = equirect_directions(H, W).reshape(-1, 3)
     ids = np.flatnonzero(lum_flat > level)
+    dirs_flat = _Directions(H, W)
     pieces = _compact_pieces(ids, lum_flat, dirs_flat, omega_flat, level, max_radius, H, W)
     taken = np.zeros(H * W, dtype=bool)
     for part in pieces:
         taken[part] = True
-    flat = img.reshape(-1, 3).astype(np.float64)
-    global_fill = np.array([_weighted_median(flat[:, c], omega_flat) for c in range(3)])
+    flat = img.reshape(-1, 3)
+    global_fill = None
 
     found = []
     for part in pieces:
         ring = _ring(part, taken, H, W)
-        fill = np.median(flat[ring], axis=0) if ring.size else global_fill
-        filled = np.minimum(flat[part], fill[None, :])
-        excess = flat[part] - filled
+        if ring.size:
+            fill = np.median(flat[ring].astype(np.float64), axis=0)
+        else:
+            if global_fill is None:
+                global_fill = np.array([_weighted_median(flat[:, c].astype(np.float64), omega_flat)
+                                        for c in range(3)])
+            fill = global_fill
+        values = flat[part].astype(np.float64)
+        filled = np.minimum(values, fill[None, :])
+        excess = values - filled
         power = excess.T @ omega_flat[part]
         w = (excess @ LUMA) * omega_flat[part]
         if not w.sum() > 0:
