@@ -56,10 +56,25 @@ def build_parser():
         sp.add_argument("--mode", choices=("SHADOWED", "UNSHADOWED", "INTERREFLECTED"), default="SHADOWED")
         sp.add_argument("--bounces", type=int, default=2,
                         help="diffuse bounces between the baked objects (INTERREFLECTED), default 2")
-        sp.add_argument("--order", type=int, default=5, help="SH order (bands 0..order-1), default 5")
+        sp.add_argument("--order", type=_order_arg, default=5,
+                        help="SH order (bands 0..order-1), default 5; 'auto' picks the smallest "
+                             "order whose estimated error meets --tolerance")
         sp.add_argument("--rays", type=int, default=256, help="visibility rays per vertex, default 256")
         sp.add_argument("--dering", choices=("AUTO", "NONE", "HANNING", "LANCZOS"), default="AUTO")
         sp.add_argument("--seed", type=int, default=0)
+        # Leave-out and speed (README "Leave-out and speed").
+        sp.add_argument("--tolerance", type=float, default=0.05,
+                        help="--order auto: the estimated relative error to meet, default 0.05")
+        sp.add_argument("--noise-target", type=float, default=0.005,
+                        help="adaptive rays: a vertex stops casting once its estimated relit error "
+                             "is below this fraction of the object's RMS level (default 0.005; "
+                             "0 casts --rays at every vertex)")
+        sp.add_argument("--first-rays", type=int, default=32,
+                        help="rays of the first adaptive round, default 32")
+        sp.add_argument("--no-leave-out", action="store_true",
+                        help="cast rays even where nothing can occlude (no bound test)")
+        sp.add_argument("--force", action="store_true",
+                        help="bake even when nothing changed since the stored bake")
 
     sp = sub.add_parser("bake", help="bake transfer on meshes of a .blend and relight them")
     sp.add_argument("file", nargs="?", help=".blend to open (default: the file Blender has open)")
@@ -67,7 +82,22 @@ def build_parser():
     bake_options(sp)
     sp.add_argument("--output", help="where to save (default: save the input file in place)")
     sp.add_argument("--report", help="write the bake report JSON here")
+    sp.add_argument("--chunk", metavar="I/N",
+                    help="bake only share I of N (0 <= I < N) and write it to --chunk-out; "
+                         "the file is not saved (join the shares with `merge`)")
+    sp.add_argument("--chunk-out", metavar="PART", help="where --chunk writes its share (.npz)")
+    sp.add_argument("--workers", type=int, default=1,
+                    help="bake in this many processes (shares of the vertices, merged); "
+                         "the same result as one process")
     sp.set_defaults(func=cmd_bake)
+
+    sp = sub.add_parser("merge", help="join the shares of a chunked bake (bake --chunk I/N) into a .blend")
+    sp.add_argument("parts", nargs="+", metavar="PART", help="every share's part file, once each")
+    sp.add_argument("--blend", help="the .blend the shares were baked from (default: the path "
+                                    "stored in the parts)")
+    sp.add_argument("--output", help="where to save (default: save the .blend in place)")
+    sp.add_argument("--report", help="write the bake report JSON here")
+    sp.set_defaults(func=cmd_merge)
 
     sp = sub.add_parser("relight", help="relight baked meshes under the file's current world")
     sp.add_argument("file", nargs="?")
@@ -106,6 +136,15 @@ class CliError(Exception):
     pass
 
 
+def _order_arg(text):
+    if str(text).strip().lower() == "auto":
+        return "AUTO"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"order must be a whole number or 'auto', got '{text}'") from None
+
+
 def _open(path):
     import bpy
     if path:
@@ -139,7 +178,10 @@ def _write_report(path, report):
 def _settings(args):
     from .operators.adapters import pipeline
     return pipeline.BakeSettings(mode=args.mode, order=args.order, rays=args.rays,
-                                 dering=args.dering, seed=args.seed, bounces=args.bounces)
+                                 dering=args.dering, seed=args.seed, bounces=args.bounces,
+                                 tolerance=args.tolerance, noise_target=args.noise_target,
+                                 first_rays=args.first_rays, leave_out=not args.no_leave_out,
+                                 skip_unchanged=not args.force)
 
 
 def _bake(context, objects, args):
@@ -161,20 +203,189 @@ def _summary(report):
               f"{o['rays_cast']} rays, {sum(o['seconds'].values()):.2f} s, estimated error {est}")
 
 
+def _named_objects(scene, names):
+    missing = [n for n in names if n not in scene.objects]
+    if missing:
+        raise CliError(f"no object named {', '.join(missing)} in the scene")
+    return [scene.objects[n] for n in names]
+
+
 def cmd_bake(args):
     import bpy
+    if args.chunk and args.workers != 1:
+        raise CliError("--chunk bakes one share in this process; it cannot be combined with --workers")
+    if bool(args.chunk) != bool(args.chunk_out):
+        raise CliError("--chunk I/N and --chunk-out PART go together")
+    if args.workers < 1:
+        raise CliError(f"--workers must be at least 1, got {args.workers}")
     scene = _open(args.file)
     if args.objects:
-        names = [n.strip() for n in args.objects.split(",") if n.strip()]
-        missing = [n for n in names if n not in scene.objects]
-        if missing:
-            raise CliError(f"no object named {', '.join(missing)} in the scene")
-        objects = [scene.objects[n] for n in names]
+        objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
     else:
         objects = [o for o in scene.objects if o.select_get()]
-    report = _bake(bpy.context, objects, args)
+    if args.chunk:
+        return _bake_chunk(bpy.context, objects, args)
+    if args.workers > 1:
+        report = _bake_parallel(bpy.context, objects, args)
+    else:
+        report = _bake(bpy.context, objects, args)
     _summary(report)
     print(f"saved {_save(args.output)}")
+    _write_report(args.report, report)
+    return 0
+
+
+def _bake_chunk(context, objects, args):
+    """bake --chunk I/N --chunk-out PART: one share, written as a part; nothing saved."""
+    from .operators.adapters import pipeline
+    from .operators.adapters.progress import Progress
+    try:
+        share = pipeline.parse_chunk(args.chunk)
+        job = pipeline.BakeJob(context, objects, _settings(args), share=share)
+        progress = Progress(context, f"PRT bake share {share[0]}/{share[1]}")
+        for fraction, text in job.steps():
+            progress.update(fraction, text)
+        header = job.write_part(args.chunk_out)
+    except pipeline.BakeInputError as exc:
+        raise CliError(str(exc)) from exc
+    rays = sum(o["rays_cast"] for o in header["objects"])
+    print(f"share {share[0]}/{share[1]}: {rays} rays; wrote {args.chunk_out}")
+    _write_report(args.report, {"part": header})
+    return 0
+
+
+def _worker_command(blend, args, index, count, part):
+    """The command line of one worker process: `bake BLEND --chunk I/N --chunk-out PART`
+    with this bake's settings, run the way this process runs (Blender binary or the
+    bpy module with this checkout's cli.py)."""
+    import bpy
+    binary = getattr(bpy.app, "binary_path", "") or ""
+    if binary and os.path.basename(binary).lower().startswith("blender"):
+        head = [binary, "--background", blend, "--command", "prt"]
+        file_args = []
+    else:
+        head = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "cli.py")]
+        file_args = [blend]
+    return head + ["bake"] + file_args + _forwarded_options(args) + [
+        "--objects", ",".join(args.worker_objects), "--chunk", f"{index}/{count}", "--chunk-out", part]
+
+
+def _forwarded_options(args):
+    """Every option of `bake` with this run's value, except those that only concern
+    this process (the file, objects, outputs, chunking): what a worker needs to bake
+    exactly the same way, whatever options the parser has."""
+    own = {"file", "objects", "output", "report", "chunk", "chunk_out", "workers", "func", "command",
+           "help", "worker_objects"}
+    bake_parser = build_parser()._subparsers._group_actions[0].choices["bake"]
+    out = []
+    for action in bake_parser._actions:
+        if action.dest in own or not action.option_strings:
+            continue
+        value = getattr(args, action.dest, None)
+        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+            if value != action.default:
+                out.append(action.option_strings[0])
+        elif value is not None:
+            out += [action.option_strings[0], repr(value) if isinstance(value, float) else str(value)]
+    return out
+
+
+def _bake_parallel(context, objects, args):
+    """bake --workers W: this process bakes share 0 of W while W - 1 worker processes
+    bake the others (`bake --chunk I/W`), then the shares are merged here.  Under a
+    fixed seed the result is bit-identical to a bake in one process."""
+    import shutil
+    import subprocess
+    import tempfile
+    import time
+    import bpy
+    from .operators.adapters import pipeline
+    from .operators.adapters.progress import Progress
+    t_start = time.perf_counter()
+    settings = _settings(args)
+    try:
+        probe = pipeline.BakeJob(context, objects, settings)
+        if probe.all_unchanged():      # nothing to cast: relight in this process
+            return pipeline.BakeJob(context, objects, settings).run(Progress(context, "PRT bake"))
+    except pipeline.BakeInputError as exc:
+        raise CliError(str(exc)) from exc
+    args.worker_objects = [o.name for o in probe.objects]
+    count = int(args.workers)
+    folder = tempfile.mkdtemp(prefix="prt_workers_")
+    procs = []
+    try:
+        blend = os.path.join(folder, "scene.blend")
+        bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
+        parts = [os.path.join(folder, f"part_{i}.npz") for i in range(count)]
+        env = dict(os.environ)
+        for i in range(1, count):
+            log = open(os.path.join(folder, f"worker_{i}.log"), "w")
+            procs.append((subprocess.Popen(_worker_command(blend, args, i, count, parts[i]),
+                                           stdout=log, stderr=subprocess.STDOUT, env=env), log, i))
+        try:
+            job = pipeline.BakeJob(context, probe.objects, settings, share=(0, count))
+            progress = Progress(context, f"PRT bake share 0/{count}")
+            for fraction, text in job.steps():
+                progress.update(fraction, text)
+            job.write_part(parts[0])
+        except pipeline.BakeInputError as exc:
+            raise CliError(str(exc)) from exc
+        t_own = time.perf_counter() - t_start
+        failed = []
+        for proc, log, i in procs:
+            proc.wait()
+            log.close()
+            if proc.returncode != 0:
+                with open(os.path.join(folder, f"worker_{i}.log")) as f:
+                    failed.append(f"worker {i}/{count} exited with {proc.returncode}:\n{f.read()[-4000:]}")
+        if failed:
+            raise CliError("\n".join(failed))
+        t_workers = time.perf_counter() - t_start
+        try:
+            loaded = [pipeline.read_part(p) for p in parts]
+            merged = pipeline.BakeJob(context, probe.objects, pipeline.check_parts(loaded)[0], parts=loaded)
+            report = merged.run(Progress(context, "PRT merge"))
+        except pipeline.BakeInputError as exc:
+            raise CliError(str(exc)) from exc
+        report["workers"] = {"count": count, "seconds_own_share": round(t_own, 3),
+                             "seconds_all_shares": round(t_workers, 3),
+                             "seconds_total": round(time.perf_counter() - t_start, 3),
+                             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+                             "parts": [{"chunk": h["chunk"], "rays_cast": sum(o["rays_cast"] for o in h["objects"]),
+                                        "seconds": h["seconds"]} for h, _ in loaded]}
+        return report
+    finally:
+        for proc, log, _ in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            if not log.closed:
+                log.close()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def cmd_merge(args):
+    """merge PARTS... --output OUT.blend: join the shares of a chunked bake."""
+    import bpy
+    from .operators.adapters import pipeline
+    from .operators.adapters.progress import Progress
+    try:
+        loaded = [pipeline.read_part(p) for p in args.parts]
+        settings, names = pipeline.check_parts(loaded)
+    except pipeline.BakeInputError as exc:
+        raise CliError(str(exc)) from exc
+    blend = args.blend or loaded[0][0].get("blend")
+    if not blend:
+        raise CliError("the parts do not say which .blend they were baked from: give --blend")
+    scene = _open(blend)
+    objects = _named_objects(scene, names)
+    try:
+        job = pipeline.BakeJob(bpy.context, objects, settings, parts=loaded)
+        report = job.run(Progress(bpy.context, "PRT merge"))
+    except pipeline.BakeInputError as exc:
+        raise CliError(str(exc)) from exc
+    _summary(report)
+    print(f"merged {len(loaded)} part(s); saved {_save(args.output)}")
     _write_report(args.report, report)
     return 0
 

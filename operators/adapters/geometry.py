@@ -191,8 +191,13 @@ class SceneGeometry:
         all_verts = np.concatenate([all_verts, bbox_min[None]])
         all_tris = np.concatenate([np.full((1, 3), nvert, dtype=np.int64)] + tris)
         bvh = BVHTree.FromPolygons(all_verts.tolist(), all_tris.tolist(), all_triangles=True)
-        return cls(bvh, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
-                   time.perf_counter() - t0)
+        geo = cls(bvh, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
+                  time.perf_counter() - t0)
+        # What the tree holds, as arrays (world corners and triangles, sentinel left
+        # out): the bake's open-hemisphere bound test and its fingerprint read them.
+        geo.points = all_verts[:-1]
+        geo.triangles = all_tris[1:]
+        return geo
 
     # ------------------------------------------------------------------------------
     def ray_offset(self, positions, normals=None):

@@ -4,11 +4,16 @@ A BakeJob computes everything in memory, step by step (so a modal operator can
 draw progress and cancel between steps), and touches no mesh until commit().
 Operators and the CLI both drive it.
 """
+import dataclasses
+import hashlib
+import json
 import time
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
 
+from ...core import adaptive
 from ...core import error as core_error
 from ...core import interreflection
 from ...core import relight as core_relight
@@ -34,12 +39,34 @@ class BakeSettings:
     seed: int = 0
     chunk: int = 256
     bounces: int = 2        # INTERREFLECTED only
+    # Leave-out and speed (core.adaptive; README "Leave-out and speed"):
+    tolerance: float = 0.05     # order 'AUTO': the estimated error to meet
+    noise_target: float = 0.005  # adaptive rays: per-vertex relit standard error, relative to
+    #                             the object's RMS relit level; 0 casts `rays` at every vertex
+    first_rays: int = 32        # rays of the first adaptive round
+    leave_out: bool = True      # exact open-hemisphere test: analytic transfer, no rays
+    skip_unchanged: bool = True  # skip a bake whose inputs all match the stored fingerprint
+    ray_batch: int = 256        # rays per occlusion call (results depend on it: fixed)
+
+    @property
+    def auto_order(self):
+        return isinstance(self.order, str) and self.order.upper() == AUTO
 
     def validate(self):
         if self.mode not in MODES:
             raise BakeInputError(f"Unknown bake mode '{self.mode}'; use one of {', '.join(MODES)}")
+        if self.auto_order:
+            if not 0.0 < float(self.tolerance) < 1.0:
+                raise BakeInputError(f"The Auto order's tolerance must be between 0 and 1 "
+                                     f"(a relative error), got {self.tolerance}")
+        if not 0.0 <= float(self.noise_target) < 1.0:
+            raise BakeInputError(f"The noise target must be between 0 and 1 (a relative error; "
+                                 f"0 casts every ray), got {self.noise_target}")
+        if int(self.first_rays) < 2:
+            raise BakeInputError(f"The first adaptive round needs at least 2 rays, got {self.first_rays}")
         try:
-            check_order(self.order)
+            if not self.auto_order:
+                check_order(self.order)
         except ValueError as exc:
             n = int(self.order) ** 2 if int(self.order) > 0 else 0
             raise BakeInputError(f"{exc}: order {self.order} needs {n} coefficients per vertex, "
@@ -86,12 +113,34 @@ def truncation_order(order):
     return min(MAX_ORDER, max(2 * order, order + 4))
 
 
+#: ``BakeSettings.order`` for the Auto order (core.adaptive.choose_order).
+AUTO = 'AUTO'
+#: Orders the Auto order chooses from.
+AUTO_ORDERS = range(1, 17)
+#: Changes whenever a code change makes old bakes differ (part of the bake fingerprint).
+BAKE_ALGORITHM = "prt-bake-2"
+
+
 class BakeJob:
-    def __init__(self, context, objects, settings):
+    def __init__(self, context, objects, settings, share=None, parts=None):
+        """share: (I, N) to bake only share I of N (``bake --chunk I/N``; no commit,
+        see ``write_part``); parts: loaded parts (``read_part``) whose shares cover
+        every vertex, merged instead of casting rays (``merge``)."""
+        settings = dataclasses.replace(settings)
         settings.validate()
+        self.order_requested = AUTO if settings.auto_order else int(settings.order)
+        if settings.auto_order:
+            settings.order = AUTO
         self.context = context
         self.scene = context.scene
         self.settings = settings
+        self.share = None if share is None else (int(share[0]), int(share[1]))
+        self.parts = parts
+        if self.share is not None and self.parts is not None:
+            raise BakeInputError("A job either bakes a share or merges parts, not both")
+        if (self.share is not None or self.parts is not None) and settings.mode == 'INTERREFLECTED':
+            raise BakeInputError("Chunked bakes (--chunk, --workers, merge) support SHADOWED and "
+                                 "UNSHADOWED only: bounce light needs the whole scene's transfer")
         self.objects = mesh_objects(objects)
         check_shared_meshes(self.scene, self.objects)
         for obj in self.objects:
@@ -99,6 +148,10 @@ class BakeJob:
                 raise BakeInputError(f"Mesh '{obj.name}' has no faces, so it has no normals to bake")
         self.results = {}
         self.world_info = None
+        self.geometry = None
+        self._occluders = None
+        self.order_choice = None
+        self.cache_hits = {"world_projection": 0}
         self.seconds = {}           # job-wide stages, counted once (world_*, bvh_build)
         self.object_seconds = {}    # per-object stages (rays, relight, attribute_writes)
         self.committed = False
@@ -112,12 +165,8 @@ class BakeJob:
         """Generator of (fraction, text); the work happens between yields."""
         s = self.settings
         yield 0.0, "reading the world"
-        t0 = time.perf_counter()
-        self.lighting, self.world_info = world_lighting(self.scene, s.order, s.dering)
-        self.lighting_high, _ = world_lighting(self.scene, truncation_order(s.order), s.dering)
-        self._time("world", t0)
-        for stage, sec in self.world_info.get("seconds", {}).items():
-            self.seconds[f"world_{stage}"] = sec
+        if not s.auto_order:
+            self._read_world(s.order)
 
         t0 = time.perf_counter()
         depsgraph = self.context.evaluated_depsgraph_get()
@@ -126,7 +175,11 @@ class BakeJob:
             targets = [geo.target(obj) for obj in self.objects]
         except geometry.GeometryError as exc:
             raise BakeInputError(str(exc)) from exc
+        self.geometry = geo
         self._time("bvh_build", t0)
+        if s.auto_order:
+            yield 0.0, "choosing the order"
+            self._choose_order(targets)
 
         total = sum(t.vertex_count for t in targets) or 1
         done = 0
@@ -139,31 +192,210 @@ class BakeJob:
             yield from self._bounce_phase(targets)
         yield 1.0, "done"
 
+    def _read_world(self, order):
+        """The bake's lighting at ``order`` and at its truncation reference order."""
+        s = self.settings
+        t0 = time.perf_counter()
+        self.lighting, self.world_info = world_lighting(self.scene, order, s.dering)
+        self.lighting_high, info_high = world_lighting(self.scene, truncation_order(order), s.dering)
+        self._time("world", t0)
+        for stage, sec in self.world_info.get("seconds", {}).items():
+            self.seconds[f"world_{stage}"] = sec
+        self.cache_hits["world_projection"] += int(bool(self.world_info.get("cache_hit"))) + \
+            int(bool(info_high.get("cache_hit")))
+
+    def _choose_order(self, targets):
+        """Order 'AUTO': the smallest order whose estimated error meets the tolerance
+        (core.adaptive.choose_order), over all objects of the job together; then the
+        world at that order."""
+        s = self.settings
+        t0 = time.perf_counter()
+        top = max(AUTO_ORDERS)
+        raw, _ = world_lighting(self.scene, truncation_order(top), 'NONE')
+        cache = {}
+
+        def lighting_for(order):
+            if order not in cache:
+                cache[order] = world.dering_for_diffuse(raw[:order * order], s.dering)[0]
+            return cache[order]
+
+        normals = np.concatenate([t.normals for t in targets])
+        albedo = np.concatenate([np.broadcast_to(materials.vertex_albedo(o, o.data)[0],
+                                                 (t.vertex_count, 3)) for o, t in zip(self.objects, targets)])
+        noise = s.noise_target if s.mode in RAY_MODES else 0.0
+        order, choice = adaptive.choose_order(normals, lighting_for, float(s.tolerance), noise=noise,
+                                              albedo=albedo, reference=truncation_order,
+                                              orders=AUTO_ORDERS)
+        self._time("order_choice", t0)
+        s.order = int(order)
+        self.order_choice = _jsonable(choice)
+        self._read_world(s.order)
+
+    def _occluder_cells(self):
+        if self._occluders is None:
+            t0 = time.perf_counter()
+            self._occluders = adaptive.OccluderCells(self.geometry.points)
+            self._time("bound_tree", t0)
+        return self._occluders
+
+    def _scene_digest(self):
+        if getattr(self, "_scene_hash", None) is None:
+            h = hashlib.sha1()
+            for a in (self.geometry.points, self.geometry.triangles):
+                a = np.ascontiguousarray(a)
+                h.update(str(a.shape).encode())
+                h.update(a.tobytes())
+            self._scene_hash = h.hexdigest()
+        return self._scene_hash
+
+    def bake_fingerprint(self, target):
+        """What a bake of ``target`` depends on: its vertices and normals (mesh,
+        modifiers, placement), every occluder of the scene, the settings and, where
+        the result depends on the lighting (adaptive rays, Auto order), the world's
+        coefficients.  Stored in the mesh metadata; an equal fingerprint means a
+        bake now would reproduce the stored transfer."""
+        s = self.settings
+        keys = {"algorithm": BAKE_ALGORITHM, "mode": s.mode, "order": self.order_requested,
+                "order_used": s.order, "rays": int(s.rays) if s.mode in RAY_MODES else 0,
+                "seed": int(s.seed), "dering": s.dering}
+        lighting_matters = self.order_requested == AUTO
+        if s.mode in RAY_MODES:
+            keys.update(noise_target=float(s.noise_target), first_rays=int(s.first_rays),
+                        leave_out=bool(s.leave_out), ray_batch=int(s.ray_batch))
+            lighting_matters |= s.noise_target > 0
+        if self.order_requested == AUTO:
+            keys["tolerance"] = float(s.tolerance)
+        if s.mode == 'INTERREFLECTED':
+            keys["bounces"] = int(s.bounces)
+        h = hashlib.sha1(json.dumps(keys, sort_keys=True).encode())
+        for a in (target.positions, target.normals):
+            h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        if s.mode in RAY_MODES:
+            h.update(self._scene_digest().encode())
+        if lighting_matters:
+            for a in (self.lighting, self.lighting_high):
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        return h.hexdigest()
+
+    def _unchanged(self, obj, target, fingerprint, albedo, albedo_notes):
+        """The stored bake, relit now, when its fingerprint matches (else None)."""
+        s = self.settings
+        if (not s.skip_unchanged or self.share is not None or self.parts is not None
+                or s.mode == 'INTERREFLECTED' or not storage.is_baked(obj.data)):
+            return None
+        try:
+            meta = storage.read_meta(obj.data)
+            if meta.get("bake_fingerprint") != fingerprint:
+                return None
+            stored, meta = storage.read_transfer(obj.data)
+        except storage.StorageError:
+            return None
+        t0 = time.perf_counter()
+        relit = relight_stored(stored, meta, self.lighting, albedo).astype(np.float64)
+        relit, clamped = core_relight.clamp_negative(relit)
+        self._time("relight", t0, obj)
+        nv = target.vertex_count
+        last = dict(meta.get("last_bake") or {})
+        last.pop("seconds", None)
+        report = dict(last, name=obj.name, vertices=nv, order=int(meta.get("order", s.order)),
+                      mode=s.mode, rays_cast=0,
+                      rays_skipped=int(nv * s.rays) if s.mode in RAY_MODES else 0,
+                      clamped_values=int(clamped), albedo=albedo_notes, skipped=True,
+                      skip_reason="mesh, placement, occluders and settings are unchanged since "
+                                  "the stored bake (same fingerprint): relit only")
+        report["leave_out"] = dict(report.get("leave_out") or {}, vertices_skipped=nv)
+        return {"object": obj, "transfer": stored, "relit": relit, "skipped": True,
+                "fingerprint": fingerprint, "report": report}
+
+    def all_unchanged(self):
+        """True when every object's stored bake has the fingerprint a bake now would
+        have (so the bake would only relight); reads the world and the scene, casts
+        nothing.  The CLI asks before starting worker processes."""
+        s = self.settings
+        if not s.skip_unchanged or s.mode == 'INTERREFLECTED':
+            return False
+        if not all(storage.is_baked(o.data) for o in self.objects):
+            return False
+        if not s.auto_order:
+            self._read_world(s.order)
+        try:
+            geo = geometry.SceneGeometry.from_depsgraph(self.context.evaluated_depsgraph_get())
+            targets = [geo.target(obj) for obj in self.objects]
+        except geometry.GeometryError as exc:
+            raise BakeInputError(str(exc)) from exc
+        self.geometry = geo
+        if s.auto_order:
+            self._choose_order(targets)
+        for obj, target in zip(self.objects, targets):
+            try:
+                if (storage.read_meta(obj.data) or {}).get("bake_fingerprint") != self.bake_fingerprint(target):
+                    return False
+            except storage.StorageError:
+                return False
+        return True
+
+    def _share_ids(self, obj, nv):
+        """The vertex ids of this job's share of ``obj`` (all of them without one)."""
+        if self.share is None:
+            return np.arange(nv)
+        index = [o.name for o in self.objects].index(obj.name)
+        offset = sum(-(-len(o.data.vertices) // SHARE_BLOCK) for o in self.objects[:index])
+        return share_ids(nv, self.share[0], self.share[1], offset)
+
     def _bake_target(self, obj, target, done, total):
         s = self.settings
         normals = target.normals
         nv = target.vertex_count
         albedo, albedo_notes = materials.vertex_albedo(obj, obj.data)
+        fingerprint = self.bake_fingerprint(target)
+        skipped = self._unchanged(obj, target, fingerprint, albedo, albedo_notes)
+        if skipped is not None:
+            return skipped
         t0 = time.perf_counter()
-        unshadowed = transfer.unshadowed_transfer(normals, s.order)
-        rays_cast = 0
-        noise_std = None
-        if s.mode == 'UNSHADOWED':
-            coeffs = unshadowed
+        n = s.order * s.order
+        ids_all = self._share_ids(obj, nv)
+        coeffs = np.zeros((nv, n))
+        noise = np.zeros((nv, 3))
+        per_vertex = np.zeros(nv, dtype=np.int64)
+        open_ = np.zeros(nv, dtype=bool)
+        valid = np.zeros(nv, dtype=bool)
+        tol = 0.0
+        if s.mode in RAY_MODES:
+            tol = float(s.noise_target) * adaptive.relit_level(normals, s.order, self.lighting)
+        if self.parts is not None:
+            coeffs, noise, per_vertex, open_, valid = _merge_parts(self.parts, obj.name, nv, n,
+                                                                   fingerprint, s.order)
+        elif s.mode == 'UNSHADOWED':
+            coeffs[ids_all] = transfer.unshadowed_transfer(normals[ids_all], s.order)
+            valid[ids_all] = sampling.normalize_normals(normals[ids_all])[1]
         else:
-            coeffs = np.empty_like(unshadowed)
-            noise_std = np.zeros((nv, 3))
-            seeds = sampling.vertex_seeds(s.seed, np.arange(nv))
-            for start in range(0, nv, s.chunk):
-                ids = np.arange(start, min(nv, start + s.chunk))
-                res = transfer.shadowed_transfer(normals[ids], s.order, s.rays, target.occlusion(ids),
-                                                 seeds[ids], lighting=self.lighting)
-                coeffs[ids] = res.transfer
-                noise_std[ids] = res.relit_std
-                rays_cast += res.rays_cast
-                yield (done + ids[-1] + 1) / total, f"baking '{obj.name}'"
-            noise_std *= albedo
+            cells = self._occluder_cells() if s.leave_out else None
+            t_bound = 0.0
+            for start in range(0, len(ids_all), s.chunk):
+                ids = ids_all[start:start + s.chunk]
+                mask = None
+                if cells is not None:
+                    tb = time.perf_counter()
+                    mask = cells.open_hemisphere(target.positions[ids], normals[ids], target.offsets[ids])
+                    t_bound += time.perf_counter() - tb
+                res = adaptive.adaptive_transfer(
+                    normals[ids], s.order, s.rays, lambda rows, ids=ids: target.occlusion(ids[rows]),
+                    ids, s.seed, self.lighting, tol, first=s.first_rays, open_mask=mask,
+                    ray_batch=s.ray_batch)
+                coeffs[ids], noise[ids], per_vertex[ids] = res.transfer, res.noise, res.rays
+                open_[ids], valid[ids] = res.open, res.valid
+                yield (done + (start + len(ids)) * nv / max(len(ids_all), 1)) / total, \
+                    f"baking '{obj.name}'"
+            self.object_seconds.setdefault(obj.name, {})["bound_test"] = t_bound
         self._time("rays", t0, obj)
+        stats = _leave_out_stats(per_vertex[ids_all], open_[ids_all], valid[ids_all], s, tol)
+        if self.share is not None:
+            return {"object": obj, "share": True, "ids": ids_all, "transfer": coeffs[ids_all],
+                    "noise": noise[ids_all], "rays": per_vertex[ids_all], "open": open_[ids_all],
+                    "valid": valid[ids_all], "fingerprint": fingerprint,
+                    "report": {"name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
+                               "share_vertices": int(len(ids_all)), **stats}}
+        noise_std = noise * albedo if s.mode in RAY_MODES else None
 
         t0 = time.perf_counter()
         relit = core_relight.relight(coeffs, self.lighting, albedo).astype(np.float64)
@@ -171,19 +403,21 @@ class BakeJob:
         self._time("relight", t0, obj)
         high = truncation_order(s.order)
         full = core_relight.relight(transfer.unshadowed_transfer(normals, high), self.lighting_high, albedo)
-        cut = core_relight.relight(unshadowed, self.lighting, albedo)
+        cut = core_relight.relight(transfer.unshadowed_transfer(normals, s.order), self.lighting, albedo)
         estimate = core_error.estimate(relit, noise_std, cut, full)
-        rays_requested = nv * s.rays if s.mode == 'SHADOWED' else 0
-        return {
-            "object": obj, "transfer": coeffs, "relit": relit,
-            "report": {
-                "name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
-                "rays": s.rays if s.mode == 'SHADOWED' else 0,
-                "rays_cast": int(rays_cast), "rays_skipped": int(max(rays_requested - rays_cast, 0)),
-                "clamped_values": int(clamped), "albedo": albedo_notes,
-                "error_estimate": estimate,
-            },
+        report = {
+            "name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
+            "rays": s.rays if s.mode in RAY_MODES else 0,
+            "clamped_values": int(clamped), "albedo": albedo_notes,
+            "error_estimate": estimate, **stats,
         }
+        if self.order_requested == AUTO:
+            report["order_requested"] = AUTO
+            report["order_choice"] = self.order_choice
+        if self.parts is not None:
+            report["merged_parts"] = len(self.parts)
+        return {"object": obj, "transfer": coeffs, "relit": relit, "fingerprint": fingerprint,
+                "report": report}
 
     # -- interreflection (mode INTERREFLECTED) -----------------------------------
     def _bounce_phase(self, targets):
@@ -273,6 +507,8 @@ class BakeJob:
     # -- commit ------------------------------------------------------------
     def commit(self):
         """Write every object's bake; validates all of them before writing any."""
+        if self.share is not None:
+            raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
         for res in self.results.values():
             try:
                 storage.check_writable(res["object"].data, res["transfer"], res["relit"])
@@ -282,13 +518,22 @@ class BakeJob:
         for res in self.results.values():
             obj = res["object"]
             t0 = time.perf_counter()
+            if res.get("skipped"):
+                # Unchanged since the stored bake: only the relit colours are new.
+                storage.write_relit(obj.data, res["relit"])
+                storage.show(obj.data, 'RELIT')
+                self._time("attribute_writes", t0, obj)
+                continue
             shared = {k: self.seconds[k] for k in ("world", "bvh_build") if k in self.seconds}
             last = dict(res["report"], seconds={**shared, **self.object_seconds.get(obj.name, {})})
             meta = {"order": s.order, "mode": s.mode, "rays": res["report"]["rays"], "seed": s.seed,
                     "dering": s.dering, "object": obj.name, "last_bake": _jsonable(last),
+                    "order_requested": self.order_requested, "noise_target": s.noise_target,
+                    "bake_fingerprint": res.get("fingerprint"), "bake_id": uuid.uuid4().hex,
                     **res.get("meta", {})}
             storage.write_bake(obj.data, res["transfer"], res["relit"], meta)
             storage.show(obj.data, 'RELIT')
+            _remember_transfer(obj.data, meta["bake_id"], res["transfer"])
             self._time("attribute_writes", t0, obj)
         self.committed = True
         return self.report()
@@ -302,8 +547,38 @@ class BakeJob:
             own = self.object_seconds.get(entry["name"], {})
             entry["seconds"] = {k: round(v, 6) for k, v in own.items()}
             objs.append(entry)
-        return {"objects": objs, "seconds": {k: round(v, 6) for k, v in self.seconds.items()},
-                "world": _jsonable(self.world_info)}
+        rep = {"objects": objs, "seconds": {k: round(v, 6) for k, v in self.seconds.items()},
+               "world": _jsonable(self.world_info), "cache_hits": dict(self.cache_hits)}
+        if self.order_requested == AUTO:
+            rep["order_choice"] = self.order_choice
+        return rep
+
+    # -- chunks (bake --chunk I/N --chunk-out PART) -----------------------------
+    def part(self):
+        """This share's results as a part: (header dict, {name: numpy array})."""
+        if self.share is None:
+            raise BakeInputError("Only a share of a bake (--chunk I/N) makes a part")
+        s = self.settings
+        header = {"format": PART_FORMAT, "version": PART_VERSION, "chunk": list(self.share),
+                  "blend": _blend_path(), "objects": [], "settings": _settings_dict(s, self.order_requested),
+                  "order": s.order, "order_choice": self.order_choice,
+                  "seconds": {k: round(v, 6) for k, v in self.seconds.items()}}
+        arrays = {}
+        for k, res in enumerate(self.results.values()):
+            rep = res["report"]
+            header["objects"].append({"name": rep["name"], "vertices": rep["vertices"],
+                                      "fingerprint": res["fingerprint"], "rays_cast": rep["rays_cast"],
+                                      "seconds": {a: round(b, 6) for a, b in
+                                                  self.object_seconds.get(rep["name"], {}).items()}})
+            for key in ("ids", "transfer", "noise", "rays", "open", "valid"):
+                arrays[f"{key}_{k}"] = np.asarray(res[key])
+        return header, arrays
+
+    def write_part(self, path):
+        """Write this share (``bake --chunk I/N --chunk-out PATH``); returns the header."""
+        header, arrays = self.part()
+        write_part(path, header, arrays)
+        return header
 
 
 GATHER_RAY_BATCH = 256
@@ -351,13 +626,15 @@ def relight_objects(scene, objects, dering='AUTO'):
     Validates every object before writing any. Returns a report dict.
     """
     baked = []
+    hits = 0
     for obj in objects:
         if obj.type != 'MESH' or not storage.is_baked(obj.data):
             continue
         try:
-            t, meta = storage.read_transfer(obj.data)
+            t, meta, hit = cached_transfer(obj.data)
         except storage.StorageError as exc:
             raise BakeInputError(str(exc)) from exc
+        hits += hit
         baked.append((obj, t, meta))
     if not baked:
         raise BakeInputError("No baked mesh among the objects: bake first")
@@ -380,7 +657,225 @@ def relight_objects(scene, objects, dering='AUTO'):
         t0 = time.perf_counter()
         storage.write_relit(obj.data, relit)
         entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
-    return {"objects": out, "world": _jsonable(info)}
+    return {"objects": out, "world": _jsonable(info),
+            "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
+
+
+# --- the transfer kept in memory between relights --------------------------------
+
+#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
+_TRANSFER_CACHE = {}
+#: Bytes of transfer kept at most (oldest entries dropped first).
+TRANSFER_CACHE_BYTES = 1 << 30
+
+
+def _mesh_counts(mesh):
+    return (len(mesh.vertices), len(mesh.edges), len(mesh.loops), len(mesh.polygons))
+
+
+def _remember_transfer(mesh, bake_id, transfer_values):
+    t32 = np.array(transfer_values, dtype=np.float32)
+    t32.setflags(write=False)
+    key = mesh.as_pointer()
+    _TRANSFER_CACHE.pop(key, None)
+    _TRANSFER_CACHE[key] = (bake_id, _mesh_counts(mesh), t32)
+    while sum(e[2].nbytes for e in _TRANSFER_CACHE.values()) > TRANSFER_CACHE_BYTES and len(_TRANSFER_CACHE) > 1:
+        _TRANSFER_CACHE.pop(next(iter(_TRANSFER_CACHE)))
+
+
+def clear_transfer_cache():
+    _TRANSFER_CACHE.clear()
+
+
+def cached_transfer(mesh):
+    """(transfer (V, n) float32 read-only, meta, cache hit) of a baked mesh.
+
+    A relight reads the transfer from the mesh once (storage.read_transfer, which
+    checks the topology fingerprint) and then keeps it in memory, keyed by the
+    mesh's pointer; an entry is used only while the mesh's metadata carries the
+    same ``bake_id`` (every bake writes a new one, undo restores the old one) and
+    its vertex, edge, corner and face counts are unchanged.  (A topology edit that
+    keeps all four counts is caught by the full check when the file is loaded
+    again or the mesh is re-baked.)
+    """
+    meta = storage.read_meta(mesh)
+    entry = _TRANSFER_CACHE.get(mesh.as_pointer())
+    if (meta is not None and entry is not None and meta.get("bake_id") is not None
+            and entry[0] == meta.get("bake_id") and entry[1] == _mesh_counts(mesh)
+            and meta.get("format_version") == storage.FORMAT_VERSION):
+        return entry[2], meta, True
+    t, meta = storage.read_transfer(mesh)
+    if meta.get("bake_id") is not None:
+        _remember_transfer(mesh, meta["bake_id"], t)
+    return t, meta, False
+
+
+# --- shares, parts and merging -----------------------------------------------------
+
+#: Vertices per block of a share: block b of the job (numbered across its objects in
+#: order) belongs to share b mod N, so every share samples the whole scene.
+SHARE_BLOCK = 64
+PART_FORMAT = "prt-lighting-bake-part"
+PART_VERSION = 1
+
+
+def share_ids(nv, index, count, block_offset=0, block=SHARE_BLOCK):
+    """Vertex ids (sorted) of share ``index`` of ``count`` of an object with nv vertices
+    whose first block is block number ``block_offset`` of the job."""
+    index, count = int(index), int(count)
+    if not 0 <= index < count:
+        raise BakeInputError(f"Chunk {index}/{count}: the index must be in 0..{count - 1}")
+    blocks = np.arange(-(-nv // block))
+    mine = blocks[(blocks + block_offset) % count == index]
+    if not len(mine):
+        return np.zeros(0, dtype=np.int64)
+    ids = (mine[:, None] * block + np.arange(block)[None, :]).ravel()
+    return ids[ids < nv].astype(np.int64)
+
+
+def parse_chunk(text):
+    """'I/N' -> (I, N), with a clear error."""
+    try:
+        i, n = (int(x) for x in str(text).split("/"))
+    except ValueError:
+        raise BakeInputError(f"--chunk takes I/N (share I of N, counted from 0), got '{text}'") from None
+    if n < 1 or not 0 <= i < n:
+        raise BakeInputError(f"--chunk {text}: need N >= 1 and 0 <= I < N")
+    return i, n
+
+
+def _blend_path():
+    import bpy
+    return bpy.data.filepath or None
+
+
+def _settings_dict(s, order_requested):
+    return {"mode": s.mode, "order": order_requested, "rays": int(s.rays), "dering": s.dering,
+            "seed": int(s.seed), "bounces": int(s.bounces), "tolerance": float(s.tolerance),
+            "noise_target": float(s.noise_target), "first_rays": int(s.first_rays),
+            "leave_out": bool(s.leave_out), "ray_batch": int(s.ray_batch)}
+
+
+def settings_from_part(header):
+    """The BakeSettings a part was baked with."""
+    d = dict(header["settings"])
+    return BakeSettings(**d)
+
+
+def write_part(path, header, arrays):
+    """One share of a bake as an uncompressed .npz: a JSON header and, per object k,
+    ids_k (global vertex ids), transfer_k (float64), noise_k, rays_k, open_k, valid_k."""
+    import os
+    payload = {"header": np.frombuffer(json.dumps(_jsonable(header)).encode("utf-8"), dtype=np.uint8)}
+    payload.update(arrays)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.abspath(path) + ".tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, **payload)
+    os.replace(tmp, path)
+
+
+def read_part(path):
+    """(header, arrays) of a part file, with clear errors for anything else."""
+    import os
+    if not os.path.isfile(path):
+        raise BakeInputError(f"No such part file: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(bytes(z["header"]).decode("utf-8"))
+            arrays = {k: z[k] for k in z.files if k != "header"}
+    except (OSError, ValueError, KeyError) as exc:
+        raise BakeInputError(f"'{path}' is not a PRT bake part ({exc})") from exc
+    if header.get("format") != PART_FORMAT or header.get("version") != PART_VERSION:
+        raise BakeInputError(f"'{path}' is not a PRT bake part of version {PART_VERSION}")
+    header["path"] = str(path)
+    return header, arrays
+
+
+def check_parts(parts):
+    """Parts that belong together and cover every share exactly once; returns
+    (settings, object names)."""
+    if not parts:
+        raise BakeInputError("merge needs at least one part")
+    first = parts[0][0]
+    count = int(first["chunk"][1])
+    seen = {}
+    for header, _ in parts:
+        i, n = header["chunk"]
+        if n != count:
+            raise BakeInputError(f"Parts of different splits: {first['path']} is of {count} shares, "
+                                 f"{header['path']} of {n}")
+        if header["settings"] != first["settings"] or header["order"] != first["order"]:
+            raise BakeInputError(f"{header['path']} was baked with other settings than {first['path']}")
+        if [o["name"] for o in header["objects"]] != [o["name"] for o in first["objects"]] or                 [o["fingerprint"] for o in header["objects"]] != [o["fingerprint"] for o in first["objects"]]:
+            raise BakeInputError(f"{header['path']} and {first['path']} are of different scenes or objects")
+        if i in seen:
+            raise BakeInputError(f"Share {i}/{n} is given twice: {seen[i]} and {header['path']}")
+        seen[i] = header["path"]
+    missing = sorted(set(range(count)) - set(seen))
+    if missing:
+        raise BakeInputError(f"Missing shares of {count}: {', '.join(f'{m}/{count}' for m in missing)}")
+    return settings_from_part(first), [o["name"] for o in first["objects"]]
+
+
+def _merge_parts(parts, name, nv, n, fingerprint, order):
+    """Full per-vertex arrays of object ``name`` from the parts (checked)."""
+    coeffs = np.zeros((nv, n))
+    noise = np.zeros((nv, 3))
+    rays = np.zeros(nv, dtype=np.int64)
+    open_ = np.zeros(nv, dtype=bool)
+    valid = np.zeros(nv, dtype=bool)
+    covered = np.zeros(nv, dtype=np.int64)
+    for header, arrays in parts:
+        names = [o["name"] for o in header["objects"]]
+        if name not in names:
+            raise BakeInputError(f"Part {header['path']} has no object '{name}'")
+        k = names.index(name)
+        entry = header["objects"][k]
+        if entry["fingerprint"] != fingerprint or int(header["order"]) != int(order):
+            raise BakeInputError(
+                f"'{name}' changed since {header['path']} was baked (mesh, placement, occluders, "
+                f"world or settings differ): bake the parts again from this file")
+        ids = arrays[f"ids_{k}"].astype(np.int64)
+        t = arrays[f"transfer_{k}"]
+        if t.shape != (len(ids), n) or (len(ids) and (ids.min() < 0 or ids.max() >= nv)):
+            raise BakeInputError(f"Part {header['path']}: '{name}' has arrays of the wrong shape")
+        coeffs[ids] = t
+        noise[ids] = arrays[f"noise_{k}"]
+        rays[ids] = arrays[f"rays_{k}"]
+        open_[ids] = arrays[f"open_{k}"]
+        valid[ids] = arrays[f"valid_{k}"]
+        np.add.at(covered, ids, 1)
+    if not (covered == 1).all():
+        raise BakeInputError(f"The parts do not cover every vertex of '{name}' exactly once")
+    return coeffs, noise, rays, open_, valid
+
+
+def _leave_out_stats(per_vertex, open_, valid, s, tol):
+    """What was left out, counted: rays, analytic vertices, early stops."""
+    ray_mode = s.mode in RAY_MODES
+    cast = int(per_vertex.sum())
+    budget = int(len(per_vertex) * s.rays) if ray_mode else 0
+    counts = np.bincount(per_vertex) if len(per_vertex) else np.zeros(1, dtype=np.int64)
+    hist = {str(int(r)): int(c) for r, c in enumerate(counts) if c}
+    traced = valid & ~open_
+    return {
+        "rays_cast": cast,
+        "rays_skipped": max(budget - cast, 0),
+        "leave_out": {
+            "vertices_analytic": int((open_ & valid).sum()) if ray_mode else int(valid.sum()),
+            "vertices_invalid": int((~valid).sum()),
+            "vertices_traced": int(traced.sum()),
+            "vertices_stopped_early": int((traced & (per_vertex < int(s.rays))).sum()) if ray_mode else 0,
+            "rays_per_vertex": hist,
+            "mean_rays_traced": float(per_vertex[traced].mean()) if traced.any() else 0.0,
+            "noise_target": float(s.noise_target) if ray_mode else 0.0,
+            "noise_tolerance_abs": float(tol),
+            "first_rays": int(s.first_rays) if ray_mode else 0,
+            "bound_test": bool(s.leave_out) if ray_mode else False,
+        },
+    }
 
 
 def _jsonable(value):

@@ -1,0 +1,159 @@
+"""The chunk protocol as a user (or a render farm) runs it: `bake --chunk I/N
+--chunk-out PART` in separate processes, `merge PARTS... --output OUT.blend`, and
+`bake --workers N`; all give the bit-identical result of one process under a fixed
+seed.  Runs `python cli.py ...` in subprocesses; files are inspected in-process."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from blender_helpers import select_only, uv_sphere
+
+bpy = pytest.importorskip("bpy")
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CLI = os.path.join(ROOT, "cli.py")
+TIMEOUT = 600
+BAKE = ["--objects", "Ball,Ground", "--order", "4", "--rays", "96", "--seed", "5"]
+
+
+def run_cli(args, cwd):
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(cwd / "user_resources"))
+    return subprocess.run([sys.executable, CLI, *args], cwd=str(cwd), env=env, capture_output=True,
+                          text=True, timeout=TIMEOUT)
+
+
+def ok(proc):
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+@pytest.fixture(scope="module")
+def scene_file(ext, tmp_path_factory):
+    import importlib
+    demo = importlib.import_module(ext.__name__ + ".operators.adapters.demo_scene")
+    folder = tmp_path_factory.mktemp("chunks")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"), rotation=(0.0, 0.0, 0.6))
+    ball = uv_sphere("Ball", segments=16, rings=8, location=(0.0, 0.0, 1.1), color=(0.8, 0.5, 0.2))
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=14, y_subdivisions=14, size=4.0)
+    bpy.context.object.name = "Ground"
+    select_only(bpy.context, [ball])
+    path = folder / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return path
+
+
+def stored(path):
+    """{object: (transfer bytes, relit bytes)} of a saved bake."""
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    out = {}
+    for name in ("Ball", "Ground"):
+        mesh = bpy.data.objects[name].data
+        attrs = {}
+        for a in mesh.color_attributes:
+            if a.name.startswith(".prt_transfer_") or a.name == "prt_relit":
+                buf = np.empty(len(a.data) * 4, dtype=np.float32)
+                a.data.foreach_get("color", buf)
+                attrs[a.name] = buf
+        meta = json.loads(mesh["_prt_lighting"])
+        out[name] = (attrs, meta)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def single(scene_file):
+    folder = scene_file.parent
+    ok(run_cli(["bake", str(scene_file), *BAKE, "--output", str(folder / "one.blend"),
+                "--report", str(folder / "one.json")], folder))
+    return stored(folder / "one.blend"), json.loads((folder / "one.json").read_text())
+
+
+def assert_same(a, b):
+    assert a.keys() == b.keys()
+    for name in a:
+        attrs_a, meta_a = a[name]
+        attrs_b, meta_b = b[name]
+        assert sorted(attrs_a) == sorted(attrs_b)
+        for k in attrs_a:
+            assert np.array_equal(attrs_a[k], attrs_b[k]), f"{name} {k} differs"
+        assert meta_a["bake_fingerprint"] == meta_b["bake_fingerprint"]
+
+
+@pytest.mark.slow
+def test_chunks_and_merge_equal_one_process(scene_file, single, tmp_path):
+    parts = []
+    for i in range(3):
+        part = tmp_path / f"p{i}.npz"
+        proc = ok(run_cli(["bake", str(scene_file), *BAKE, "--chunk", f"{i}/3", "--chunk-out", str(part)],
+                          tmp_path))
+        assert f"share {i}/3" in proc.stdout and part.is_file()
+        parts.append(str(part))
+    before = scene_file.read_bytes()
+    out = tmp_path / "merged.blend"
+    # any order of the parts; the .blend comes from the parts' header
+    ok(run_cli(["merge", parts[2], parts[0], parts[1], "--output", str(out),
+                "--report", str(tmp_path / "m.json")], tmp_path))
+    assert scene_file.read_bytes() == before
+    assert_same(single[0], stored(out))
+    rep = json.loads((tmp_path / "m.json").read_text())
+    one = {o["name"]: o for o in single[1]["objects"]}
+    for o in rep["objects"]:
+        assert o["rays_cast"] == one[o["name"]]["rays_cast"] > 0
+        assert o["leave_out"] == one[o["name"]]["leave_out"]
+        assert o["merged_parts"] == 3
+
+
+@pytest.mark.slow
+def test_workers_equal_one_process(scene_file, single, tmp_path):
+    out = tmp_path / "par.blend"
+    ok(run_cli(["bake", str(scene_file), *BAKE, "--workers", "2", "--output", str(out),
+                "--report", str(tmp_path / "w.json")], tmp_path))
+    assert_same(single[0], stored(out))
+    rep = json.loads((tmp_path / "w.json").read_text())
+    assert rep["workers"]["count"] == 2 and len(rep["workers"]["parts"]) == 2
+    assert [o["rays_cast"] for o in rep["objects"]] == [o["rays_cast"] for o in single[1]["objects"]]
+    assert all(p["rays_cast"] > 0 for p in rep["workers"]["parts"])
+
+
+@pytest.mark.slow
+def test_merge_refuses_bad_parts(scene_file, tmp_path):
+    p0, p1 = tmp_path / "p0.npz", tmp_path / "p1.npz"
+    for i, p in enumerate((p0, p1)):
+        ok(run_cli(["bake", str(scene_file), *BAKE, "--chunk", f"{i}/2", "--chunk-out", str(p)], tmp_path))
+    proc = run_cli(["merge", str(p0), "--output", str(tmp_path / "x.blend")], tmp_path)
+    assert proc.returncode == 2 and "Missing shares of 2: 1/2" in proc.stderr
+    proc = run_cli(["merge", str(p0), str(p0), str(p1), "--output", str(tmp_path / "x.blend")], tmp_path)
+    assert proc.returncode == 2 and "given twice" in proc.stderr
+    (tmp_path / "junk.npz").write_bytes(b"not a part")
+    proc = run_cli(["merge", str(tmp_path / "junk.npz"), "--output", str(tmp_path / "x.blend")], tmp_path)
+    assert proc.returncode == 2 and "not a PRT bake part" in proc.stderr
+    # the scene changed after the shares were baked: refused, nothing saved
+    bpy.ops.wm.open_mainfile(filepath=str(scene_file))
+    bpy.data.objects["Ground"].location.z -= 0.2
+    moved = tmp_path / "moved.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(moved), check_existing=False)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    proc = run_cli(["merge", str(p0), str(p1), "--blend", str(moved), "--output", str(tmp_path / "x.blend")],
+                   tmp_path)
+    assert proc.returncode == 2 and "changed since" in proc.stderr
+    assert not (tmp_path / "x.blend").exists()
+    proc = run_cli(["bake", str(scene_file), *BAKE, "--chunk", "2/2", "--chunk-out", str(p0)], tmp_path)
+    assert proc.returncode == 2 and "0 <= I < N" in proc.stderr
+    proc = run_cli(["bake", str(scene_file), *BAKE, "--chunk", "0/2"], tmp_path)
+    assert proc.returncode == 2 and "go together" in proc.stderr
+
+
+def test_share_ids_cover_every_vertex_once(ext):
+    import importlib
+    P = importlib.import_module(ext.__name__ + ".operators.adapters.pipeline")
+    for nv, n, off in ((1, 1, 0), (1000, 3, 0), (1000, 3, 5), (130, 8, 2)):
+        ids = np.concatenate([P.share_ids(nv, i, n, off) for i in range(n)])
+        assert np.array_equal(np.sort(ids), np.arange(nv))
+    with pytest.raises(P.BakeInputError):
+        P.parse_chunk("3")
