@@ -156,6 +156,8 @@ def gather(g, t_prev):
     if g.nnz == 0:
         return out
     rec, src, w = g.receivers, g.sources, g.weights
+    if t.ndim == 3 and g.grey and np.array_equal(t[..., 0], t[..., 1]) and np.array_equal(t[..., 0], t[..., 2]):
+        t = t[..., 0]            # grey all the way: one channel is enough
     grey = t.ndim == 2 and g.grey
     # Channel by channel (one channel when neither the input nor the weights
     # depend on it), in blocks of entries: gather the source rows, weight them
