@@ -62,6 +62,11 @@ def build_parser():
         sp.add_argument("--rays", type=int, default=256, help="visibility rays per vertex, default 256")
         sp.add_argument("--dering", choices=("AUTO", "NONE", "HANNING", "LANCZOS"), default="AUTO")
         sp.add_argument("--seed", type=int, default=0)
+        sp.add_argument("--suns", default="AUTO", type=str.upper, metavar="AUTO|OFF|N",
+                        help="sun-aware PRT: take compact suns out of the SH and shadow them with "
+                             "rays (AUTO, OFF or a count 1-4), default AUTO")
+        sp.add_argument("--sun-rays", type=int, default=8,
+                        help="shadow rays per vertex and sun, jittered over its disc, default 8")
         # Leave-out and speed (README "Leave-out and speed").
         sp.add_argument("--tolerance", type=float, default=0.05,
                         help="--order auto: the estimated relative error to meet, default 0.05")
@@ -181,7 +186,8 @@ def _settings(args):
                                  dering=args.dering, seed=args.seed, bounces=args.bounces,
                                  tolerance=args.tolerance, noise_target=args.noise_target,
                                  first_rays=args.first_rays, leave_out=not args.no_leave_out,
-                                 skip_unchanged=not args.force)
+                                 skip_unchanged=not args.force,
+                                 suns=args.suns, sun_rays=args.sun_rays)
 
 
 def _bake(context, objects, args):

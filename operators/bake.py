@@ -9,7 +9,7 @@ import time
 import traceback
 
 import bpy
-from bpy.props import EnumProperty, IntProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
 from .adapters import display, pipeline
 from .adapters.progress import Progress
@@ -31,12 +31,19 @@ class PRT_OT_bake(bpy.types.Operator):
     rays: IntProperty(name="Rays", default=256, min=0, max=10 ** 9, soft_min=1, soft_max=4096)
     dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
     seed: IntProperty(name="Seed", default=0, min=0)
+    auto_order: BoolProperty(name="Auto Order", default=False,
+                             description="Bake the smallest order whose estimated error meets the tolerance")
+    tolerance: FloatProperty(name="Tolerance", default=0.05, min=0.0, max=1.0, precision=3)
+    noise_target: FloatProperty(name="Noise Target", default=0.005, min=0.0, max=1.0, precision=4)
     bounces: IntProperty(name="Bounces", description="Diffuse bounces (Interreflected mode)",
                          default=2, min=0, max=10 ** 6, soft_max=8)
 
     def _make_job(self, context):
         settings = pipeline.BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
                                          dering=self.dering, seed=self.seed, bounces=self.bounces)
+        if self.auto_order:
+            settings.order = pipeline.AUTO
+        settings.tolerance, settings.noise_target = self.tolerance, self.noise_target
         return pipeline.BakeJob(context, context.selected_objects, settings)
 
     def _finished(self, context, report):

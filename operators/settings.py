@@ -28,6 +28,15 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
                       soft_max=4096, max=65536)
     dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
     seed: IntProperty(name="Seed", description="Seed of the per-vertex sample sets", default=0, min=0)
+    auto_order: BoolProperty(name="Auto Order", default=False,
+                             description="Bake the smallest order whose estimated error meets the "
+                                         "tolerance (a constant world needs band 0 only)")
+    tolerance: FloatProperty(name="Tolerance", default=0.05, min=0.001, max=0.5, precision=3,
+                             description="Auto order: the estimated relative error to meet")
+    noise_target: FloatProperty(name="Noise Target", default=0.005, min=0.0, max=0.5, precision=4,
+                                description="Adaptive rays: a vertex stops casting once its estimated "
+                                            "error is below this fraction of the object's level "
+                                            "(0: every vertex casts all its rays)")
     bounces: IntProperty(name="Bounces", description="Diffuse bounces between the baked objects "
                          "(Interreflected mode; 0 = shadowed)", default=2, min=0, max=64, soft_max=8)
     live: BoolProperty(name="Live", description="Relight the baked objects whenever the world's "

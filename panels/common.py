@@ -19,10 +19,17 @@ def draw_progress(layout, context):
 def draw_settings(layout, settings):
     col = layout.column(align=True)
     col.prop(settings, "mode")
-    col.prop(settings, "order")
+    row = col.row(align=True)
+    sub = row.row(align=True)
+    sub.enabled = not settings.auto_order
+    sub.prop(settings, "order")
+    row.prop(settings, "auto_order", text="Auto", toggle=True)
+    if settings.auto_order:
+        col.prop(settings, "tolerance")
     row = col.row()
     row.enabled = settings.mode in ('SHADOWED', 'INTERREFLECTED')
     row.prop(settings, "rays")
+    row.prop(settings, "noise_target", text="Noise")
     if settings.mode == 'INTERREFLECTED':
         col.prop(settings, "bounces")
     col.prop(settings, "dering")
@@ -36,6 +43,8 @@ def draw_actions(layout, context):
     op.mode, op.order, op.rays = settings.mode, settings.order, settings.rays
     op.dering, op.seed = settings.dering, settings.seed
     op.bounces = settings.bounces
+    op.auto_order, op.tolerance = settings.auto_order, settings.tolerance
+    op.noise_target = settings.noise_target
     row = layout.row(align=True)
     row.operator("prt.relight", icon='LIGHT_SUN')
     row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')
@@ -56,6 +65,12 @@ def draw_last_bake(layout, obj):
     col.label(text=f"{meta.get('mode', '?').title()}, order {meta.get('order')}, "
                    f"{last.get('vertices', '?')} vertices")
     col.label(text=f"Rays cast {last.get('rays_cast', 0):,} (skipped {last.get('rays_skipped', 0):,})")
+    left = last.get("leave_out") or {}
+    if left.get("vertices_analytic"):
+        col.label(text=f"Analytic (nothing above) {left['vertices_analytic']:,} vertices")
+    if last.get("order_requested") == "AUTO":
+        col.label(text=f"Auto order {meta.get('order')} (tolerance "
+                       f"{(last.get('order_choice') or {}).get('tolerance', 0):.1%})")
     secs = last.get("seconds", {})
     if secs:
         col.label(text=f"Time {sum(secs.values()):.2f} s (world and BVH shared by the objects baked together)")

@@ -367,3 +367,15 @@ def test_relight_keeps_the_transfer_in_memory(mods):
     bm.free()
     with pytest.raises(P.BakeInputError, match="topology|re-bake|changed"):
         P.relight_objects(scene, [ball])
+
+
+def test_operator_auto_order_and_noise_target(mods):
+    constant_world(bpy.context.scene, (0.3, 0.6, 0.9))
+    ball = uv_sphere("Ball", segments=12, rings=6, location=(0, 0, 1.2))
+    bpy.ops.mesh.primitive_plane_add(size=4.0)
+    select_only(bpy.context, [ball])
+    bpy.ops.prt.bake(mode='SHADOWED', auto_order=True, tolerance=0.02, noise_target=0.01, rays=64)
+    meta = json.loads(ball.data["_prt_lighting"])
+    assert (meta["order"], meta["order_requested"]) == (1, "AUTO")
+    assert meta["noise_target"] == pytest.approx(0.01)
+    assert meta["last_bake"]["rays_cast"] < meta["last_bake"]["vertices"] * 64

@@ -158,13 +158,16 @@ def relight_scene(scene, force=False, source=None, reason="manual"):
     t_world = time.perf_counter() - t0
     t_relight = t_write = 0.0
     clamped = 0
+    suns = pipeline.SunRelight(src, order, dering)      # sun-aware bakes (adapters/suns.py)
     for obj, entry in entries:
         t1 = time.perf_counter()
-        relit = pipeline.relight_stored(entry.transfer, entry.meta, lighting, albedo(obj))
+        lig, sun_part, _ = suns.prepare(obj, entry.meta, lighting, albedo(obj))
+        relit = pipeline.relight_stored(entry.transfer, entry.meta, lig, albedo(obj)) + sun_part
         relit, c = core_relight.clamp_negative(relit)
         clamped += c
         t2 = time.perf_counter()
         storage.write_relit(obj.data, relit)
+        suns.write(obj)
         t_write += time.perf_counter() - t2
         t_relight += t2 - t1
     _APPLIED[key] = sig

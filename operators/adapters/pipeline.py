@@ -20,6 +20,8 @@ from ...core import relight as core_relight
 from ...core import sampling, transfer
 from ...core.sh import MAX_ORDER, check_order
 from . import geometry, materials, storage, world
+from . import suns as sun_shadows
+from ...core import sun as core_sun
 
 MODES = ('UNSHADOWED', 'SHADOWED', 'INTERREFLECTED')
 RAY_MODES = ('SHADOWED', 'INTERREFLECTED')      # modes that cast rays
@@ -39,6 +41,17 @@ class BakeSettings:
     seed: int = 0
     chunk: int = 256
     bounces: int = 2        # INTERREFLECTED only
+    # Sun-aware (core.sun, adapters/suns.py; README "Sun-aware PRT"):
+    suns: object = 'AUTO'   # 'AUTO', 'OFF' or a count 1..4 (core.sun.parse_mode)
+    sun_rays: int = sun_shadows.DEFAULT_RAYS   # shadow rays per vertex and sun, over its disc
+
+    @property
+    def sun_mode(self):
+        """The suns setting as core.sun.parse_mode reads it; 'OFF' for INTERREFLECTED
+        (the stored transfer then includes bounces, which the sun's direct part
+        cannot be split from)."""
+        mode = core_sun.parse_mode(self.suns)
+        return 'OFF' if self.mode == 'INTERREFLECTED' else mode
     # Leave-out and speed (core.adaptive; README "Leave-out and speed"):
     tolerance: float = 0.05     # order 'AUTO': the estimated error to meet
     noise_target: float = 0.005  # adaptive rays: per-vertex relit standard error, relative to
@@ -74,6 +87,13 @@ class BakeSettings:
                                  f"per vertex") from exc
         if self.mode in RAY_MODES and not 1 <= int(self.rays) <= MAX_RAYS:
             raise BakeInputError(f"Rays per vertex must be between 1 and {MAX_RAYS}, got {self.rays}")
+        try:
+            core_sun.parse_mode(self.suns)
+        except ValueError as exc:
+            raise BakeInputError(str(exc)) from exc
+        if isinstance(self.sun_rays, bool) or not 1 <= int(self.sun_rays) <= sun_shadows.MAX_RAYS:
+            raise BakeInputError(f"Sun rays per vertex must be between 1 and {sun_shadows.MAX_RAYS}, "
+                                 f"got {self.sun_rays}")
         if self.mode == 'INTERREFLECTED' and not 0 <= int(self.bounces) <= interreflection.MAX_BOUNCES:
             raise BakeInputError(f"Bounces must be between 0 and {interreflection.MAX_BOUNCES}, "
                                  f"got {self.bounces}")
@@ -101,9 +121,9 @@ def check_shared_meshes(scene, objects):
                 f"Make it single user first: Object > Relations > Make Single User > Object & Data")
 
 
-def world_lighting(scene, order, dering):
+def world_lighting(scene, order, dering, suns='OFF'):
     try:
-        return world.world_lighting(scene, order, dering=dering)
+        return world.world_lighting(scene, order, dering=dering, suns=suns)
     except world.WorldError as exc:
         raise BakeInputError(str(exc)) from exc
 
@@ -186,6 +206,8 @@ class BakeJob:
         for obj, target in zip(self.objects, targets):
             yield done / total, f"baking '{obj.name}'"
             res = yield from self._bake_target(obj, target, done, total)
+            if s.sun_mode != 'OFF' and "relit" in res and not res.get("share"):
+                yield from self._add_suns(obj, target, res, done, total)
             self.results[obj.name] = res
             done += target.vertex_count
         if s.mode == 'INTERREFLECTED':
@@ -196,8 +218,16 @@ class BakeJob:
         """The bake's lighting at ``order`` and at its truncation reference order."""
         s = self.settings
         t0 = time.perf_counter()
-        self.lighting, self.world_info = world_lighting(self.scene, order, s.dering)
-        self.lighting_high, info_high = world_lighting(self.scene, truncation_order(order), s.dering)
+        self.lighting, self.world_info = world_lighting(self.scene, order, s.dering, s.sun_mode)
+        self.lighting_high, info_high = world_lighting(self.scene, truncation_order(order), s.dering,
+                                                       s.sun_mode)
+        self.suns = sun_shadows.world_suns(self.world_info)
+        if self.suns:       # the plain SH lighting, for the estimate without the suns
+            self.plain_lighting, _ = world_lighting(self.scene, order, s.dering)
+            self.plain_high, _ = world_lighting(self.scene, truncation_order(order), s.dering)
+        if s.mode == 'INTERREFLECTED' and core_sun.parse_mode(s.suns) != 'OFF':
+            self.world_info["sun_note"] = ("suns stay in the SH in Interreflected mode (its transfer "
+                                           "holds the bounces, the sun's direct part cannot be split off)")
         self._time("world", t0)
         for stage, sec in self.world_info.get("seconds", {}).items():
             self.seconds[f"world_{stage}"] = sec
@@ -211,7 +241,7 @@ class BakeJob:
         s = self.settings
         t0 = time.perf_counter()
         top = max(AUTO_ORDERS)
-        raw, _ = world_lighting(self.scene, truncation_order(top), 'NONE')
+        raw, _ = world_lighting(self.scene, truncation_order(top), 'NONE', s.sun_mode)
         cache = {}
 
         def lighting_for(order):
@@ -268,6 +298,8 @@ class BakeJob:
         if s.mode == 'INTERREFLECTED':
             keys["bounces"] = int(s.bounces)
         h = hashlib.sha1(json.dumps(keys, sort_keys=True).encode())
+        if s.sun_mode != 'OFF':
+            keys["suns"], keys["sun_rays"] = str(s.sun_mode), int(s.sun_rays)
         for a in (target.positions, target.normals):
             h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
         if s.mode in RAY_MODES:
@@ -423,6 +455,76 @@ class BakeJob:
     def _bounce_phase(self, targets):
         """Sloan's interreflected transfer over the objects of this bake.
 
+    # -- suns (sun-aware bakes; adapters/suns.py, README "Sun-aware PRT") --------
+    def _add_suns(self, obj, target, res, done, total):
+        """The suns' part of one object's bake, after its transfer: per vertex and
+        sun the visible fraction of the sun's disc (``sun_rays`` jittered rays; V = 1
+        without rays in UNSHADOWED mode), the relit colours with the suns added
+        (albedo (T . L_residual + sum P_s max(N.s, 0) V_s) / pi), and in the report
+        the suns, the sun rays (also counted in rays_cast) and the error estimate
+        with the suns ("error_estimate") and without them ("error_estimate_without_suns":
+        plain SH's truncation plus "sun_band_limit", the distance between the
+        plain-SH relit colours and these)."""
+        s = self.settings
+        rep = res["report"]
+        res.setdefault("meta", {})["sun"] = sun_shadows.meta_entry(s.sun_mode, s.sun_rays, self.suns, s.mode)
+        rep["suns"] = sun_shadows.describe(self.suns)
+        if not self.suns:
+            return
+        t0 = time.perf_counter()
+        nv = target.vertex_count
+        normals = target.normals
+        shadowed = s.mode != 'UNSHADOWED'
+        cast = 0
+        vis = None
+        if res.get("skipped"):
+            vis = sun_shadows.reuse_visibility(obj.data, storage.read_meta(obj.data), self.suns,
+                                               s.sun_rays if shadowed else 0)
+        if vis is None:
+            if shadowed:
+                vis, cast = yield from sun_shadows.relabel(
+                    sun_shadows.cast_visibility(target, self.suns, s.sun_rays, s.seed),
+                    lambda f: ((done + f * nv) / total, f"sun shadows on '{obj.name}'"))
+            else:
+                vis = sun_shadows.unshadowed_visibility(target, self.suns)
+            res["sun_changed"] = True
+        self._time("sun_rays", t0, obj)
+        t0 = time.perf_counter()
+        albedo, _ = materials.vertex_albedo(obj, obj.data)
+        sh_part = core_relight.relight(res["transfer"], self.lighting, albedo).astype(np.float64)
+        relit, clamped = core_relight.clamp_negative(sh_part + sun_shadows.sun_part(normals, self.suns, vis, albedo))
+        self._time("relight", t0, obj)
+        level = sun_shadows.rms(relit)
+        noise = sun_shadows.rms(sun_shadows.sun_noise(normals, self.suns, vis,
+                                                     s.sun_rays if shadowed else 1, albedo))
+        # The estimate so far is relative to the SH part's level (its detail's, else the RMS).
+        old_level = (rep.get("error_estimate_detail") or {}).get("level") or sun_shadows.rms(res["relit"])
+        sh_only = sun_shadows.rescale_estimate(rep.get("error_estimate"), old_level, level, 0.0)
+        plain = np.maximum(core_relight.relight(res["transfer"], self.plain_lighting, albedo), 0.0)
+        high = truncation_order(s.order)
+        full = core_relight.relight(transfer.unshadowed_transfer(normals, high), self.plain_high, albedo)
+        cut = core_relight.relight(transfer.unshadowed_transfer(normals, s.order), self.plain_lighting, albedo)
+        scale = level if level > 0 else 1.0
+        band = sun_shadows.rms(plain - relit) / scale
+        trunc = sun_shadows.rms(full - cut) / scale
+        sh_noise = sh_only.get("noise") if isinstance(sh_only, dict) else None
+        rep["error_estimate_without_suns"] = {
+            "noise": sh_noise, "truncation": float(np.hypot(trunc, band)), "sun_band_limit": band,
+            "total": None if sh_noise is None else float(np.sqrt(sh_noise ** 2 + trunc ** 2 + band ** 2))}
+        rep["error_estimate"] = sun_shadows.rescale_estimate(rep.get("error_estimate"), old_level,
+                                                             level, noise)
+        if isinstance(rep.get("error_estimate_detail"), dict):
+            rep["error_estimate_detail"] = dict(rep["error_estimate_detail"], level=level,
+                                                suns="sun part added: its visibility noise in 'noise'")
+        rep["sun_rays"] = int(s.sun_rays) if shadowed else 0
+        rep["sun_rays_cast"] = int(cast)
+        rep["rays_cast"] = int(rep.get("rays_cast", 0)) + int(cast)
+        if cast:
+            rep["rays_skipped"] = int(rep.get("rays_skipped", 0)) + max(nv * len(self.suns) * int(s.sun_rays) - cast, 0)
+        rep["clamped_values"] = int(clamped)
+        res["relit"] = relit
+        res["sun"] = (vis, normals)
+
         After the per-object (shadowed) transfer: one gather pass of ``rays``
         hit-recording rays per vertex (geometry.BakeTarget.hits; the same
         per-vertex seeds and directions as the shadowed rays), built once into a
@@ -511,7 +613,7 @@ class BakeJob:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
         for res in self.results.values():
             try:
-                storage.check_writable(res["object"].data, res["transfer"], res["relit"])
+                storage.check_writable(res["object"].data, res["transfer"], res["relit"], res.get("sun"))
             except storage.StorageError as exc:
                 raise BakeInputError(str(exc)) from exc
         s = self.settings
@@ -525,13 +627,16 @@ class BakeJob:
                 self._time("attribute_writes", t0, obj)
                 continue
             shared = {k: self.seconds[k] for k in ("world", "bvh_build") if k in self.seconds}
+                if res.get("sun_changed"):          # the suns moved since (adapters/suns.py)
+                    storage.write_sun(obj.data, *res["sun"])
+                    storage.update_meta(obj.data, sun=res["meta"]["sun"])
             last = dict(res["report"], seconds={**shared, **self.object_seconds.get(obj.name, {})})
             meta = {"order": s.order, "mode": s.mode, "rays": res["report"]["rays"], "seed": s.seed,
                     "dering": s.dering, "object": obj.name, "last_bake": _jsonable(last),
                     "order_requested": self.order_requested, "noise_target": s.noise_target,
                     "bake_fingerprint": res.get("fingerprint"), "bake_id": uuid.uuid4().hex,
                     **res.get("meta", {})}
-            storage.write_bake(obj.data, res["transfer"], res["relit"], meta)
+            storage.write_bake(obj.data, res["transfer"], res["relit"], meta, sun=res.get("sun"))
             storage.show(obj.data, 'RELIT')
             _remember_transfer(obj.data, meta["bake_id"], res["transfer"])
             self._time("attribute_writes", t0, obj)
@@ -648,7 +753,9 @@ def relight_objects(scene, objects, dering='AUTO'):
     for obj, t, meta in baked:
         t0 = time.perf_counter()
         albedo, _ = materials.vertex_albedo(obj, obj.data)
-        relit, clamped = core_relight.clamp_negative(relight_stored(t, meta, lighting, albedo))
+        lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, albedo)
+        relit, clamped = core_relight.clamp_negative(relight_stored(t, meta, lig, albedo) + sun_add)
+    sun_relight = SunRelight(scene, order, dering)
         writes.append((obj, relit))
         out.append({"name": obj.name, "vertices": len(obj.data.vertices), "order": meta["order"],
                     "mode": meta["mode"], "clamped_values": int(clamped),
@@ -657,14 +764,103 @@ def relight_objects(scene, objects, dering='AUTO'):
         t0 = time.perf_counter()
         storage.write_relit(obj.data, relit)
         entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
+        if sun_entry is not None:
+            out[-1]["suns"] = sun_entry
     return {"objects": out, "world": _jsonable(info),
             "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
 
+        sun_relight.write(obj)
 
 # --- the transfer kept in memory between relights --------------------------------
 
 #: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
 _TRANSFER_CACHE = {}
+class SunRelight:
+    """The suns' part of a relight (adapters/suns.py "Relight policy").
+
+    A mesh baked sun-aware is relit with the residual lighting of the current
+    world (same sun mode as baked) plus its suns: from the stored visibility
+    when the suns are where they were at the bake, else with the sun rays cast
+    again (one BVH of the current scene for all objects, ``rays`` per vertex
+    and sun as baked, the bake's seed), and the new visibility is stored."""
+
+    def __init__(self, scene, order, dering):
+        self.scene, self.order, self.dering = scene, order, dering
+        self._lighting = {}
+        self._geometry = None
+        self.pending = {}
+
+    def _world(self, mode):
+        if mode not in self._lighting:
+            self._lighting[mode] = world_lighting(self.scene, self.order, self.dering, mode)
+        return self._lighting[mode]
+
+    def _target(self, obj):
+        import bpy
+        try:
+            if self._geometry is None:
+                self._geometry = geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+            return self._geometry.target(obj)
+        except geometry.GeometryError as exc:
+            raise BakeInputError(f"The suns moved since '{obj.name}' was baked, so its sun shadows must "
+                                 f"be cast again, which needs the object in the scene: {exc}") from exc
+
+    def prepare(self, obj, meta, lighting, albedo):
+        """(lighting to use, sun part (V, 3) or 0.0, report entry or None)."""
+        stored = sun_shadows.stored_suns(meta)
+        if stored is None or stored_channels(meta) != 1:
+            return lighting, 0.0, None
+        mode, rays, old = stored
+        lig, info = self._world(mode)
+        current = sun_shadows.world_suns(info)
+        entry = {"mode": mode, "suns": sun_shadows.describe(current), "visibility": "none",
+                 "sun_rays_cast": 0}
+        if not current:
+            return lig, 0.0, entry
+        vis = sun_shadows.reuse_visibility(obj.data, meta, current, rays)
+        normals = None
+        if vis is not None:
+            try:
+                normals = storage.read_sun(obj.data, len(current))[1].astype(np.float64)
+            except storage.StorageError:
+                vis = None
+        if vis is None:
+            t0 = time.perf_counter()
+            target = self._target(obj)
+            normals = target.normals
+            cast = 0
+            if meta.get("mode") == 'UNSHADOWED':
+                vis = sun_shadows.unshadowed_visibility(target, current)
+            else:
+                vis, cast = _generator_value(sun_shadows.cast_visibility(
+                    target, current, rays, int(meta.get("seed", 0))))
+            try:
+                storage.check_sun(obj.data, (vis, normals))
+            except storage.StorageError as exc:
+                raise BakeInputError(str(exc)) from exc
+            self.pending[obj.name] = (vis, normals, sun_shadows.meta_entry(mode, rays, current, meta.get("mode")))
+            entry.update(visibility="re-cast", sun_rays_cast=int(cast),
+                         seconds=round(time.perf_counter() - t0, 6))
+        else:
+            entry["visibility"] = "stored"
+        return lig, sun_shadows.sun_part(normals, current, vis, albedo), entry
+
+    def write(self, obj):
+        if obj.name in self.pending:
+            vis, normals, entry = self.pending.pop(obj.name)
+            storage.write_sun(obj.data, vis, normals)
+            storage.update_meta(obj.data, sun=entry)
+
+
+def _generator_value(gen):
+    """Run a generator to its end; its return value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value
+
+
 #: Bytes of transfer kept at most (oldest entries dropped first).
 TRANSFER_CACHE_BYTES = 1 << 30
 

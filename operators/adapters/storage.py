@@ -5,6 +5,11 @@
   c+3; the name gives the first index). The leading "." marks them internal.
 * Relit colours: the FLOAT_COLOR POINT attribute ``prt_relit``, created before
   the transfer attributes so it sits right after the user's own colours.
+* Suns (sun-aware bakes, core.sun): ``.prt_sun`` (FLOAT_COLOR, POINT) holds
+  the visible fraction of up to four suns (RGBA = sun 0..3, in [0, 1]; 0 where
+  the sun is below the vertex's horizon), and ``.prt_sun_normal`` the world
+  vertex normal the bake used (RGB; A = 0), so a relight can shade the suns
+  without the depsgraph.  The suns themselves are in the metadata ("sun").
 * Metadata: the ID property ``_prt_lighting`` on the mesh (underscore: hidden in
   the Custom Properties panel): format version, order, mode, rays, topology
   fingerprint, the object it was baked for, the colours that were active before,
@@ -20,6 +25,9 @@ import numpy as np
 
 TRANSFER_PREFIX = ".prt_transfer_"
 RELIT = "prt_relit"
+SUN = ".prt_sun"
+SUN_NORMAL = ".prt_sun_normal"
+MAX_SUNS = 4
 META_KEY = "_prt_lighting"
 FORMAT_VERSION = 1
 
@@ -108,8 +116,26 @@ def _rgba(values):
     return out.ravel()
 
 
-def check_writable(mesh, transfer, relit):
-    """Raise StorageError unless transfer/relit can be stored on this mesh as they are."""
+def check_sun(mesh, sun):
+    """sun = (visibility (V, S<=4) in [0, 1], normals (V, 3)), all finite."""
+    nv = len(mesh.vertices)
+    vis, normals = (np.asarray(a, dtype=np.float64) for a in sun)
+    if vis.ndim != 2 or vis.shape[0] != nv or not 1 <= vis.shape[1] <= MAX_SUNS:
+        raise StorageError(f"Mesh '{mesh.name}': sun visibility has shape {vis.shape}, expected "
+                           f"({nv}, 1..{MAX_SUNS})")
+    if normals.shape != (nv, 3):
+        raise StorageError(f"Mesh '{mesh.name}': sun normals have shape {normals.shape}, expected ({nv}, 3)")
+    if not (np.all(np.isfinite(vis)) and np.all(np.isfinite(normals))):
+        raise StorageError(f"Mesh '{mesh.name}': non-finite sun data in the bake; nothing was written")
+    if vis.size and (vis.min() < 0.0 or vis.max() > 1.0):
+        raise StorageError(f"Mesh '{mesh.name}': sun visibility outside [0, 1]; nothing was written")
+
+
+def check_writable(mesh, transfer, relit, sun=None):
+    """Raise StorageError unless transfer/relit (and the optional sun data, see
+    write_bake) can be stored on this mesh as they are."""
+    if sun is not None:
+        check_sun(mesh, sun)
     nv = len(mesh.vertices)
     if transfer.ndim != 2 or transfer.shape[0] != nv:
         raise StorageError(f"Mesh '{mesh.name}': transfer has shape {transfer.shape}, the mesh has {nv} vertices")
@@ -122,13 +148,16 @@ def check_writable(mesh, transfer, relit):
         raise StorageError(f"Mesh '{mesh.name}': values exceed float32 range; nothing was written")
 
 
-def write_bake(mesh, transfer, relit, meta):
+def write_bake(mesh, transfer, relit, meta, sun=None):
     """Store transfer (V, n), relit colours (V, 3) and metadata in one go.
 
+    sun: None (a bake without suns: any old sun attributes are removed) or
+    (visibility (V, S<=4), world normals (V, 3)) for ``.prt_sun`` and
+    ``.prt_sun_normal``.
     Call check_writable for every mesh of a bake first; this function then only
     performs writes that cannot fail on valid input.
     """
-    check_writable(mesh, transfer, relit)
+    check_writable(mesh, transfer, relit, sun)
     old = read_meta(mesh) if is_baked(mesh) else None
     if old is not None:
         active, render = old.get("original_active", ""), old.get("original_render", "")
@@ -142,6 +171,10 @@ def write_bake(mesh, transfer, relit, meta):
     t32 = transfer.astype(np.float32)
     for k, name in enumerate(names):
         _float_color_point(mesh, name).data.foreach_set("color", _rgba(t32[:, 4 * k:4 * k + 4]))
+    if sun is None:
+        _remove_sun(mesh)
+    else:
+        _write_sun_attrs(mesh, *sun)
     meta = dict(meta, format_version=FORMAT_VERSION, num_coeffs=int(transfer.shape[1]),
                 fingerprint=topology_fingerprint(mesh), original_active=active,
                 original_render=render)
@@ -180,6 +213,47 @@ def read_transfer(mesh):
     return out[:, :n], meta
 
 
+def _remove_sun(mesh):
+    for name in (SUN, SUN_NORMAL):
+        attr = mesh.color_attributes.get(name)
+        if attr is not None:
+            mesh.color_attributes.remove(attr)
+
+
+def _write_sun_attrs(mesh, visibility, normals=None):
+    state = _color_state(mesh)
+    vis = np.asarray(visibility, dtype=np.float32)
+    _float_color_point(mesh, SUN).data.foreach_set("color", _rgba(vis))
+    if normals is not None:
+        _float_color_point(mesh, SUN_NORMAL).data.foreach_set(
+            "color", _rgba(np.asarray(normals, dtype=np.float32)))
+    _set_color_state(mesh, *state)
+
+
+def read_sun(mesh, count):
+    """(visibility (V, count) float32, world normals (V, 3) float32) of a
+    sun-aware bake; StorageError when the attributes are missing."""
+    nv = len(mesh.vertices)
+    out = []
+    for name in (SUN, SUN_NORMAL):
+        attr = mesh.color_attributes.get(name)
+        if attr is None or attr.domain != 'POINT' or attr.data_type != 'FLOAT_COLOR':
+            raise StorageError(f"Mesh '{mesh.name}': sun attribute '{name}' is missing; re-bake")
+        buf = np.empty(nv * 4, dtype=np.float32)
+        attr.data.foreach_get("color", buf)
+        out.append(buf.reshape(nv, 4))
+    return out[0][:, :int(count)], out[1][:, :3]
+
+
+def write_sun(mesh, visibility, normals=None):
+    """Replace the stored sun visibility (V, S<=4) (a relight that re-cast the
+    sun rays); the mesh must already be baked with suns."""
+    normals = read_sun(mesh, 0)[1] if normals is None else normals
+    check_sun(mesh, (visibility, normals))
+    _write_sun_attrs(mesh, visibility, normals)
+    mesh.update()
+
+
 def write_relit(mesh, relit):
     """Write relit colours (V, 3) into prt_relit; the mesh must already be baked."""
     if relit.shape != (len(mesh.vertices), 3) or not np.all(np.isfinite(relit)):
@@ -215,7 +289,7 @@ def clear(mesh):
     """Remove exactly what bake and relight added, restoring the active colours."""
     meta = read_meta(mesh) if is_baked(mesh) else None
     for name in [a.name for a in mesh.color_attributes]:
-        if name.startswith(TRANSFER_PREFIX) or name == RELIT:
+        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, SUN, SUN_NORMAL):
             mesh.color_attributes.remove(mesh.color_attributes[name])
     if meta is not None:
         _set_color_state(mesh, meta.get("original_active", ""), meta.get("original_render", ""))

@@ -63,6 +63,7 @@ import numpy as np
 from ...core import dering as _dering
 from ...core import transfer
 from ...core import hdri, projection, rotation, sh
+from ...core import sun as _sun
 from . import compat
 
 __all__ = [
@@ -620,6 +621,29 @@ def clear_projection_cache():
     _PROJECTION_CACHE.clear()
     _DERING_CACHE.clear()
 
+    _SUN_CACHE.clear()
+
+
+#: Sun detections (core.sun.Detection, with the residual map), keyed by
+#: (env.key, sun mode), so the residual is projected at another order without
+#: detecting again.  Few entries: each holds a residual image.
+_SUN_CACHE = {}
+SUN_CACHE_MAX_ENTRIES = 3
+
+
+def _sun_detection(env, mode, cache):
+    """core.sun.detect_suns of the environment image, cached (see _SUN_CACHE)."""
+    store = None if cache is False else _SUN_CACHE
+    key = (env.key, mode)
+    det = store.get(key) if store is not None else None
+    if det is None:
+        det = _sun.detect_suns(env.load_image(), mode)
+        det.residual.setflags(write=False)
+        if store is not None:
+            while len(store) >= SUN_CACHE_MAX_ENTRIES:
+                store.pop(next(iter(store)))
+            store[key] = det
+    return det
 
 def _cache_store(cache):
     if cache is None or cache is True:
@@ -680,7 +704,7 @@ def _dering_turned(c_img, coeffs, strength, mode, key):
     return _dering.apply_window(coeffs, info["weights"]), info
 
 
-def world_lighting(scene, order, dering="AUTO", cache=None):
+def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     """SH lighting of the scene's world: ((order², 3) float64, info).
 
     World coefficients = D(R)^T @ c_image x Strength (README), then deringed.
@@ -688,8 +712,24 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
     The image projection (before rotation and strength) is cached under
     (env.key, order), so turning the Mapping or changing Strength re-uses it.
     """
+
+    suns: "OFF" (default), "AUTO" or a count (core.sun.parse_mode).  Otherwise
+    the compact suns of an equirect image are taken out (core.sun.detect_suns):
+    the coefficients are those of the residual map, and ``info["suns"]`` lists
+    the suns in world space (direction R^T d, power x Strength, radius,
+    share), brightest first; ``info["sun_mode"]`` is the mode used.  The
+    detection is cached by image and mode, the residual's projection by image,
+    order and mode.  Constant and mirror-ball worlds get no suns (a note says
+    why for a mirror ball).
     order = sh.check_order(order)
     t0 = time.perf_counter()
+    try:
+        sun_mode = _sun.parse_mode(suns)
+    except ValueError as exc:
+        raise WorldError(str(exc)) from None
+    suns_image = []
+    sun_note = None
+    sun_facts = None
     env = read_environment(scene, load_image=False)
     seconds = {"capture": 0.0, "projection": 0.0, "dering": 0.0}
     hit = False
@@ -702,27 +742,45 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
         bands_used = 1
     else:
         store = _cache_store(cache)
-        ck = (env.key, order)
+        if sun_mode != "OFF" and env.projection != "EQUIRECTANGULAR":
+            sun_note = "sun detection needs an equirectangular map: the sun stays in the SH"
+            sun_mode = "OFF"
+        ck = (env.key, order) if sun_mode == "OFF" else (env.key, order, "suns", sun_mode)
         entry = store.get(ck) if store is not None else None
         if entry is not None:
             hit = True
             c_img, meta = entry
-            env.source.update(meta)
+            suns_image = meta.get("_suns", [])
+            sun_facts = meta.get("_sun_facts")
+            env.source.update({k: v for k, v in meta.items() if not k.startswith("_")})
             seconds["capture"] = time.perf_counter() - t0
         else:
             env.load_image()
             seconds["capture"] = time.perf_counter() - t0
             t1 = time.perf_counter()
+            image = env.image
+            if sun_mode != "OFF":
+                t1 = time.perf_counter()
+                det = _sun_detection(env, sun_mode, cache)
+                image = det.residual
+                suns_image = det.suns
+                sun_facts = {k: det.info.get(k) for k in ("median", "level", "peak", "note")
+                             if det.info.get(k) is not None}
+                sun_facts["clusters"] = len(det.info.get("candidates", []))
+                seconds["suns"] = time.perf_counter() - t1
             if env.projection == "MIRROR_BALL":
-                c_img = projection.project_mirror_ball(env.image, order)
+                c_img = projection.project_mirror_ball(image, order)
             else:
-                c_img = projection.project_equirect(env.image, order, downsample=False)  # exact and faster (measured)
+                c_img = projection.project_equirect(image, order, downsample=False)  # exact and faster (measured)
             c_img = np.asarray(c_img, dtype=np.float64)
             seconds["projection"] = time.perf_counter() - t1
             if store is not None:
                 meta = {k: env.source[k] for k in
                         ("reader", "size", "sanitized", "alpha_below_one") if k in env.source}
                 if store is _PROJECTION_CACHE:
+                if sun_mode != "OFF":
+                    meta["_suns"] = list(suns_image)
+                    meta["_sun_facts"] = sun_facts
                     while len(store) >= CACHE_MAX_ENTRIES:
                         store.pop(next(iter(store)))
                 c_img.setflags(write=False)
@@ -764,3 +822,9 @@ def world_lighting(scene, order, dering="AUTO", cache=None):
     if env.kind == "CONSTANT":
         info["color"] = env.color.tolist()
     return coeffs, info
+    info["sun_mode"] = sun_mode
+    info["suns"] = [s.as_dict() for s in _sun.in_world(suns_image, env.rotation, env.strength)]
+    if sun_facts:
+        info["sun_detection"] = sun_facts
+    if sun_note:
+        info["sun_note"] = sun_note

@@ -1,0 +1,180 @@
+"""Sun-aware bakes and relights (core.sun): shadow rays toward each sun and the
+suns' share of the relit colour.
+
+A sun-aware bake projects the residual map (the suns taken out, see
+world.world_lighting(..., suns=...)) to SH as usual and, per vertex and sun,
+stores the visible fraction V_s of the sun's disc (``rays`` jittered rays,
+core.sun.disc_directions, through geometry.BakeTarget.occlusion; one ray is
+the centre only).  The relit colour is
+
+    albedo * (T . L_residual + sum_s P_s max(N . s, 0) V_s) / pi
+
+with N the baked world vertex normal (stored in ``.prt_sun_normal``, see
+storage).  Rays are cast only where the sun is above the vertex's horizon
+(N . s > 0); elsewhere V is 0 and nothing is cast.  An UNSHADOWED bake gets
+V = 1 (no rays): the sun's clamped cosine is then exact instead of band-limited.
+
+Relight policy: a new Strength or a new residual (the same suns, other sky)
+relights from the stored V at once.  When a sun's world direction or radius
+differs from the stored one (a turned Mapping, another map), the sun rays are
+cast again from the current scene, ``rays`` per vertex and sun as baked (cheap
+next to a bake: 8 rays against the bake's hundreds), and the new V is stored.
+"""
+import math
+
+import numpy as np
+
+from ...core import sampling
+from ...core import sun as core_sun
+
+#: Salt that separates the sun rays' per-vertex seeds from the transfer's.
+SUN_SEED_SALT = 0x5A17_5EED
+#: Default rays per vertex and sun (measured: 8 jittered rays beat 1 by up to
+#: 2% of rel_rmse under a one-texel sun at 64x128, where Cycles' bilinear
+#: footprint makes a penumbra; at 1024x512 sunrise they are within 0.1%).
+DEFAULT_RAYS = 8
+MAX_RAYS = 1024
+#: Vertices per occlusion call.
+CHUNK = 1024
+#: A sun counts as moved (its visibility is re-cast) beyond this angle (rad).
+DIRECTION_TOLERANCE = 1e-6
+RADIUS_TOLERANCE = 1e-6
+
+
+def world_suns(info):
+    """The world-space suns (core.sun.Sun) listed in a world_lighting info."""
+    return [core_sun.Sun.from_dict(d) for d in (info or {}).get("suns", [])]
+
+
+def seeds_for(seed, sun_index, vertex_ids):
+    return sampling.vertex_seeds((int(seed) ^ SUN_SEED_SALT) + 7919 * int(sun_index), vertex_ids)
+
+
+def cast_visibility(target, suns, rays, seed=0, chunk=CHUNK):
+    """Generator of progress fractions in [0, 1]; returns (V (nv, S) float64,
+    rays cast).  V is the visible fraction of each sun's disc per vertex, 0
+    where the sun is below the vertex's horizon (or the vertex has no normal)."""
+    nv = target.vertex_count
+    normals = np.asarray(target.normals, dtype=np.float64)
+    vis = np.zeros((nv, len(suns)))
+    cast = 0
+    steps = max(1, len(suns) * ((nv + chunk - 1) // chunk))
+    step = 0
+    for j, sun in enumerate(suns):
+        d = np.asarray(sun.direction, dtype=np.float64)
+        up = (normals @ d) > 0.0
+        seeds = seeds_for(seed, j, np.arange(nv))
+        for start in range(0, nv, chunk):
+            ids = np.arange(start, min(nv, start + chunk))
+            up_c = up[ids]
+            if up_c.any():
+                dirs = core_sun.disc_directions(d, sun.radius, rays, seeds[ids])
+                dirs[~up_c] = np.nan               # not cast (geometry skips non-finite rows)
+                blocked = np.asarray(target.occlusion(ids)(dirs), dtype=bool)
+                vis[ids, j] = np.where(up_c, 1.0 - blocked.mean(axis=1), 0.0)
+                cast += int(up_c.sum()) * int(rays)
+            step += 1
+            yield step / steps
+    return vis, cast
+
+
+def unshadowed_visibility(target, suns):
+    """V for an UNSHADOWED bake: 1 wherever the sun is above the horizon."""
+    normals = np.asarray(target.normals, dtype=np.float64)
+    d = np.array([s.direction for s in suns], dtype=np.float64).reshape(-1, 3)
+    return (normals @ d.T > 0.0).astype(np.float64)
+
+
+def sun_part(normals, suns, vis, albedo=1.0):
+    """albedo * sum_s P_s max(N.s, 0) V_s / pi: (V, 3) float64."""
+    return core_sun.sun_term(normals, [s.direction for s in suns], [s.power for s in suns],
+                             vis, albedo)
+
+
+def sun_noise(normals, suns, vis, rays, albedo=1.0):
+    """Standard error (V, 3) of the sun part from the binomial error of each V."""
+    std = core_sun.visibility_std(vis, rays)
+    out = np.zeros((np.asarray(normals).shape[0], 3))
+    for j, sun in enumerate(suns):
+        part = core_sun.sun_term(normals, [sun.direction], [sun.power], std[:, j:j + 1], albedo)
+        out += part * part
+    return np.sqrt(out)
+
+
+def describe(suns):
+    """The report's view of the suns: direction, share, radius, power."""
+    return [{"direction": [round(float(x), 6) for x in s.direction], "share": float(s.share),
+             "radius_degrees": float(math.degrees(s.radius)), "power": [float(x) for x in s.power],
+             "texels": int(s.texels)} for s in suns]
+
+
+def stored_suns(meta):
+    """(mode, rays, [Sun]) of a stored bake, or None when it was baked without suns."""
+    info = (meta or {}).get("sun")
+    if not info or info.get("mode", "OFF") == "OFF":
+        return None
+    return info["mode"], int(info.get("rays", DEFAULT_RAYS)), [core_sun.Sun.from_dict(d) for d in info.get("suns", [])]
+
+
+def same_suns(a, b):
+    """True when two sun lists have the same directions and radii (to tolerance)."""
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b):
+        dx, dy = np.asarray(x.direction), np.asarray(y.direction)
+        angle = 2.0 * math.asin(min(1.0, float(np.linalg.norm(dx - dy)) / 2.0))
+        if angle > DIRECTION_TOLERANCE or abs(x.radius - y.radius) > RADIUS_TOLERANCE:
+            return False
+    return True
+
+
+def meta_entry(mode, rays, suns, bake_mode):
+    return {"mode": mode, "rays": int(rays) if bake_mode != 'UNSHADOWED' else 0,
+            "suns": [s.as_dict() for s in suns]}
+
+
+def rescale_estimate(estimate, old_level, new_level, extra_noise):
+    """An error estimate relative to the SH part's level, made relative to the
+    sun-aware relit level, with the suns' visibility noise (absolute RMS) added
+    in quadrature to the noise."""
+    if not isinstance(estimate, dict):
+        return estimate
+    old = old_level if old_level > 0 else 1.0
+    new = new_level if new_level > 0 else 1.0
+    out = dict(estimate)
+    for key in ("noise", "truncation"):
+        if isinstance(out.get(key), (int, float)):
+            out[key] = float(out[key]) * old / new
+    if isinstance(out.get("noise"), (int, float)):
+        out["noise"] = float(math.hypot(out["noise"], extra_noise / new))
+    if isinstance(out.get("noise"), (int, float)) and isinstance(out.get("truncation"), (int, float)):
+        out["total"] = float(math.hypot(out["noise"], out["truncation"]))
+    return out
+
+
+def relabel(gen, fn):
+    """Yield fn(x) for each x of a generator; return its return value."""
+    while True:
+        try:
+            x = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        yield fn(x)
+
+
+def reuse_visibility(mesh, meta, suns, rays):
+    """The stored visibility (V, S) float64 when it was cast for these suns with
+    this many rays, else None."""
+    from . import storage
+    stored = stored_suns(meta)
+    if stored is None or stored[1] != int(rays) or not same_suns(stored[2], suns):
+        return None
+    try:
+        vis, _ = storage.read_sun(mesh, len(suns))
+    except storage.StorageError:
+        return None
+    return vis.astype(np.float64)
+
+
+def rms(x):
+    return float(np.sqrt(np.mean(np.square(np.asarray(x, dtype=np.float64))))) if np.size(x) else 0.0
