@@ -13,7 +13,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
 from .adapters import display, pipeline
 from .adapters.progress import Progress
-from .settings import DERING_ITEMS, MODE_ITEMS, remember_world
+from .settings import DERING_ITEMS, MODE_ITEMS, SUN_ITEMS, remember_world
 
 STEP_SECONDS = 0.08   # work per timer tick; keeps the UI responsive
 
@@ -37,10 +37,13 @@ class PRT_OT_bake(bpy.types.Operator):
     noise_target: FloatProperty(name="Noise Target", default=0.005, min=0.0, max=1.0, precision=4)
     bounces: IntProperty(name="Bounces", description="Diffuse bounces (Interreflected mode)",
                          default=2, min=0, max=10 ** 6, soft_max=8)
+    suns: EnumProperty(name="Suns", items=SUN_ITEMS, default='AUTO')
+    sun_rays: IntProperty(name="Sun Rays", default=8, min=0, max=10 ** 9, soft_min=1, soft_max=64)
 
     def _make_job(self, context):
         settings = pipeline.BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
-                                         dering=self.dering, seed=self.seed, bounces=self.bounces)
+                                         dering=self.dering, seed=self.seed, bounces=self.bounces,
+                                         suns=self.suns, sun_rays=self.sun_rays)
         if self.auto_order:
             settings.order = pipeline.AUTO
         settings.tolerance, settings.noise_target = self.tolerance, self.noise_target

@@ -12,6 +12,15 @@ MODE_ITEMS = (
     ('INTERREFLECTED', "Interreflected",
      "Shadowed plus diffuse light bounced between the baked objects (Sloan 2002)"),
 )
+SUN_ITEMS = (
+    ('AUTO', "Auto", "Take compact, very bright suns out of the SH and shadow them with rays "
+                     "(a wide bright sky stays in the SH)"),
+    ('OFF', "Off", "Everything in the SH"),
+    ('1', "1 Sun", "The brightest compact cluster"),
+    ('2', "2 Suns", "The two brightest compact clusters"),
+    ('3', "3 Suns", "The three brightest compact clusters"),
+    ('4', "4 Suns", "The four brightest compact clusters"),
+)
 DERING_ITEMS = (
     ('AUTO', "Auto", "Window the lighting only when its reconstruction goes negative"),
     ('NONE', "None", "Use the projected coefficients as they are"),
@@ -39,6 +48,10 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
                                             "(0: every vertex casts all its rays)")
     bounces: IntProperty(name="Bounces", description="Diffuse bounces between the baked objects "
                          "(Interreflected mode; 0 = shadowed)", default=2, min=0, max=64, soft_max=8)
+    suns: EnumProperty(name="Suns", items=SUN_ITEMS, default='AUTO',
+                       description="Sun-aware PRT: suns as directional lights with their own shadow rays")
+    sun_rays: IntProperty(name="Sun Rays", description="Shadow rays per vertex and sun, over its disc",
+                          default=8, min=1, max=1024, soft_max=64)
     live: BoolProperty(name="Live", description="Relight the baked objects whenever the world's "
                        "rotation, strength or image changes, and on every frame", default=False,
                        update=lambda self, context: _live_toggled(self, context))

@@ -33,6 +33,11 @@ def draw_settings(layout, settings):
     if settings.mode == 'INTERREFLECTED':
         col.prop(settings, "bounces")
     col.prop(settings, "dering")
+    row = col.row(align=True)
+    row.prop(settings, "suns")
+    sub = row.row()
+    sub.enabled = settings.suns != 'OFF' and settings.mode != 'UNSHADOWED'
+    sub.prop(settings, "sun_rays", text="Rays")
 
 
 def draw_actions(layout, context):
@@ -45,6 +50,7 @@ def draw_actions(layout, context):
     op.bounces = settings.bounces
     op.auto_order, op.tolerance = settings.auto_order, settings.tolerance
     op.noise_target = settings.noise_target
+    op.suns, op.sun_rays = settings.suns, settings.sun_rays
     row = layout.row(align=True)
     row.operator("prt.relight", icon='LIGHT_SUN')
     row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')

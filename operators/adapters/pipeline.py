@@ -297,9 +297,9 @@ class BakeJob:
             keys["tolerance"] = float(s.tolerance)
         if s.mode == 'INTERREFLECTED':
             keys["bounces"] = int(s.bounces)
-        h = hashlib.sha1(json.dumps(keys, sort_keys=True).encode())
         if s.sun_mode != 'OFF':
             keys["suns"], keys["sun_rays"] = str(s.sun_mode), int(s.sun_rays)
+        h = hashlib.sha1(json.dumps(keys, sort_keys=True).encode())
         for a in (target.positions, target.normals):
             h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
         if s.mode in RAY_MODES:
@@ -451,10 +451,6 @@ class BakeJob:
         return {"object": obj, "transfer": coeffs, "relit": relit, "fingerprint": fingerprint,
                 "report": report}
 
-    # -- interreflection (mode INTERREFLECTED) -----------------------------------
-    def _bounce_phase(self, targets):
-        """Sloan's interreflected transfer over the objects of this bake.
-
     # -- suns (sun-aware bakes; adapters/suns.py, README "Sun-aware PRT") --------
     def _add_suns(self, obj, target, res, done, total):
         """The suns' part of one object's bake, after its transfer: per vertex and
@@ -524,6 +520,10 @@ class BakeJob:
         rep["clamped_values"] = int(clamped)
         res["relit"] = relit
         res["sun"] = (vis, normals)
+
+    # -- interreflection (mode INTERREFLECTED) -----------------------------------
+    def _bounce_phase(self, targets):
+        """Sloan's interreflected transfer over the objects of this bake.
 
         After the per-object (shadowed) transfer: one gather pass of ``rays``
         hit-recording rays per vertex (geometry.BakeTarget.hits; the same
@@ -623,13 +623,13 @@ class BakeJob:
             if res.get("skipped"):
                 # Unchanged since the stored bake: only the relit colours are new.
                 storage.write_relit(obj.data, res["relit"])
+                if res.get("sun_changed"):          # the suns moved since (adapters/suns.py)
+                    storage.write_sun(obj.data, *res["sun"])
+                    storage.update_meta(obj.data, sun=res["meta"]["sun"])
                 storage.show(obj.data, 'RELIT')
                 self._time("attribute_writes", t0, obj)
                 continue
             shared = {k: self.seconds[k] for k in ("world", "bvh_build") if k in self.seconds}
-                if res.get("sun_changed"):          # the suns moved since (adapters/suns.py)
-                    storage.write_sun(obj.data, *res["sun"])
-                    storage.update_meta(obj.data, sun=res["meta"]["sun"])
             last = dict(res["report"], seconds={**shared, **self.object_seconds.get(obj.name, {})})
             meta = {"order": s.order, "mode": s.mode, "rays": res["report"]["rays"], "seed": s.seed,
                     "dering": s.dering, "object": obj.name, "last_bake": _jsonable(last),
@@ -750,31 +750,27 @@ def relight_objects(scene, objects, dering='AUTO'):
     t_world = time.perf_counter() - t0
     out = []
     writes = []
+    sun_relight = SunRelight(scene, order, dering)
     for obj, t, meta in baked:
         t0 = time.perf_counter()
         albedo, _ = materials.vertex_albedo(obj, obj.data)
         lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, albedo)
         relit, clamped = core_relight.clamp_negative(relight_stored(t, meta, lig, albedo) + sun_add)
-    sun_relight = SunRelight(scene, order, dering)
         writes.append((obj, relit))
         out.append({"name": obj.name, "vertices": len(obj.data.vertices), "order": meta["order"],
                     "mode": meta["mode"], "clamped_values": int(clamped),
                     "seconds": {"world": t_world, "relight": time.perf_counter() - t0}})
+        if sun_entry is not None:
+            out[-1]["suns"] = sun_entry
     for (obj, relit), entry in zip(writes, out):
         t0 = time.perf_counter()
         storage.write_relit(obj.data, relit)
+        sun_relight.write(obj)
         entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
-        if sun_entry is not None:
-            out[-1]["suns"] = sun_entry
     return {"objects": out, "world": _jsonable(info),
             "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
 
-        sun_relight.write(obj)
 
-# --- the transfer kept in memory between relights --------------------------------
-
-#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
-_TRANSFER_CACHE = {}
 class SunRelight:
     """The suns' part of a relight (adapters/suns.py "Relight policy").
 
@@ -861,6 +857,10 @@ def _generator_value(gen):
             return stop.value
 
 
+# --- the transfer kept in memory between relights --------------------------------
+
+#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
+_TRANSFER_CACHE = {}
 #: Bytes of transfer kept at most (oldest entries dropped first).
 TRANSFER_CACHE_BYTES = 1 << 30
 

@@ -620,7 +620,6 @@ def _constant(rgb, strength, source):
 def clear_projection_cache():
     _PROJECTION_CACHE.clear()
     _DERING_CACHE.clear()
-
     _SUN_CACHE.clear()
 
 
@@ -644,6 +643,7 @@ def _sun_detection(env, mode, cache):
                 store.pop(next(iter(store)))
             store[key] = det
     return det
+
 
 def _cache_store(cache):
     if cache is None or cache is True:
@@ -711,7 +711,6 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     cache: None/True = the module cache, False = none, or a dict to use.
     The image projection (before rotation and strength) is cached under
     (env.key, order), so turning the Mapping or changing Strength re-uses it.
-    """
 
     suns: "OFF" (default), "AUTO" or a count (core.sun.parse_mode).  Otherwise
     the compact suns of an equirect image are taken out (core.sun.detect_suns):
@@ -721,8 +720,8 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     detection is cached by image and mode, the residual's projection by image,
     order and mode.  Constant and mirror-ball worlds get no suns (a note says
     why for a mirror ball).
+    """
     order = sh.check_order(order)
-    t0 = time.perf_counter()
     try:
         sun_mode = _sun.parse_mode(suns)
     except ValueError as exc:
@@ -730,6 +729,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     suns_image = []
     sun_note = None
     sun_facts = None
+    t0 = time.perf_counter()
     env = read_environment(scene, load_image=False)
     seconds = {"capture": 0.0, "projection": 0.0, "dering": 0.0}
     hit = False
@@ -757,7 +757,6 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
         else:
             env.load_image()
             seconds["capture"] = time.perf_counter() - t0
-            t1 = time.perf_counter()
             image = env.image
             if sun_mode != "OFF":
                 t1 = time.perf_counter()
@@ -768,6 +767,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
                              if det.info.get(k) is not None}
                 sun_facts["clusters"] = len(det.info.get("candidates", []))
                 seconds["suns"] = time.perf_counter() - t1
+            t1 = time.perf_counter()
             if env.projection == "MIRROR_BALL":
                 c_img = projection.project_mirror_ball(image, order)
             else:
@@ -777,10 +777,10 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
             if store is not None:
                 meta = {k: env.source[k] for k in
                         ("reader", "size", "sanitized", "alpha_below_one") if k in env.source}
-                if store is _PROJECTION_CACHE:
                 if sun_mode != "OFF":
                     meta["_suns"] = list(suns_image)
                     meta["_sun_facts"] = sun_facts
+                if store is _PROJECTION_CACHE:
                     while len(store) >= CACHE_MAX_ENTRIES:
                         store.pop(next(iter(store)))
                 c_img.setflags(write=False)
@@ -821,10 +821,10 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     }
     if env.kind == "CONSTANT":
         info["color"] = env.color.tolist()
-    return coeffs, info
     info["sun_mode"] = sun_mode
     info["suns"] = [s.as_dict() for s in _sun.in_world(suns_image, env.rotation, env.strength)]
     if sun_facts:
         info["sun_detection"] = sun_facts
     if sun_note:
         info["sun_note"] = sun_note
+    return coeffs, info
