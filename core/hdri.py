@@ -149,29 +149,45 @@ def write_exr(path, image, half=False):
     OpenEXR.File(header, channels).write(path)
 
 
-def sanitize(image):
+#: Values cleaned per block by sanitize (bounds its temporaries to a few MB).
+_SANITIZE_BLOCK = 1 << 20
+
+
+def sanitize(image, copy=True):
     """Replace NaN, +Inf, -Inf and negative values by 0, and count them.
 
-    Returns (clean, counts): clean is a new float32 array of the input's shape
-    (the input is never modified), counts is a dict {"nan", "posinf",
-    "neginf", "negative"} of the number of *values* (channel samples, not
-    pixels) replaced.  "negative" counts finite values below 0 only; -0.0
-    becomes +0.0 and is not counted.  Values too large for float32 (from a
-    float64 input) become +Inf on conversion and are counted as "posinf".
+    Returns (clean, counts): clean is a float32 array of the input's shape,
+    counts is a dict {"nan", "posinf", "neginf", "negative"} of the number of
+    *values* (channel samples, not pixels) replaced.  "negative" counts finite
+    values below 0 only; -0.0 becomes +0.0 and is not counted.  Values too
+    large for float32 (from a float64 input) become +Inf on conversion and are
+    counted as "posinf".
+
+    copy=True (default): clean is a new array and the input is never modified.
+    copy=False: a writeable, C-contiguous float32 input is cleaned in place and
+    returned (any other input is still copied), so an 8192 x 4096 map costs no
+    second full-size array.  Either way the work goes block by block, so the
+    temporaries (masks) stay a few MB whatever the size of the image.
     """
-    with np.errstate(over="ignore", invalid="ignore"):
-        img = np.asarray(image).astype(np.float32, copy=True)
-    nan = np.isnan(img)
-    posinf = np.isposinf(img)
-    neginf = np.isneginf(img)
-    negative = img < 0  # NaN compares False; -Inf is excluded below
-    negative &= ~neginf
-    counts = {
-        "nan": int(np.count_nonzero(nan)),
-        "posinf": int(np.count_nonzero(posinf)),
-        "neginf": int(np.count_nonzero(neginf)),
-        "negative": int(np.count_nonzero(negative)),
-    }
-    bad = nan | posinf | neginf | negative | (img == 0)  # (img == 0) turns -0.0 into +0.0
-    img[bad] = 0.0
+    img = np.asarray(image)
+    in_place = (not copy and img.dtype == np.float32 and img.flags.c_contiguous
+                and img.flags.writeable)
+    if not in_place:
+        with np.errstate(over="ignore", invalid="ignore"):
+            img = img.astype(np.float32, copy=True)
+    flat = img.reshape(-1)
+    counts = {"nan": 0, "posinf": 0, "neginf": 0, "negative": 0}
+    for start in range(0, flat.size, _SANITIZE_BLOCK):
+        block = flat[start:start + _SANITIZE_BLOCK]
+        nan = np.isnan(block)
+        posinf = np.isposinf(block)
+        neginf = np.isneginf(block)
+        negative = block < 0  # NaN compares False; -Inf is excluded below
+        negative &= ~neginf
+        counts["nan"] += int(np.count_nonzero(nan))
+        counts["posinf"] += int(np.count_nonzero(posinf))
+        counts["neginf"] += int(np.count_nonzero(neginf))
+        counts["negative"] += int(np.count_nonzero(negative))
+        bad = nan | posinf | neginf | negative | (block == 0)  # (== 0) turns -0.0 into +0.0
+        block[bad] = 0.0
     return img, counts

@@ -263,6 +263,26 @@ class _Directions:
         return equirect_uv_to_direction(u, v)
 
 
+#: Image rows per block where detect_suns converts to float64.
+_ROW_BLOCK = 64
+
+
+def _weighted_median_rows(lum, omega_row):
+    """_weighted_median(lum.ravel(), row weights broadcast), bit for bit, without
+    materialising the per-texel weights or the sorted values (3 fewer full-size
+    float64 arrays)."""
+    W = lum.shape[1]
+    order = np.argsort(lum, axis=None)
+    cum = np.empty(order.size)
+    step = 1 << 20
+    for a in range(0, order.size, step):
+        cum[a:a + step] = omega_row[order[a:a + step] // W]
+    np.cumsum(cum, out=cum)
+    if cum.size == 0 or cum[-1] <= 0:
+        return 0.0
+    return float(lum.ravel()[order[np.searchsorted(cum, 0.5 * cum[-1])]])
+
+
 def _weighted_median(values, weights):
     order = np.argsort(values)
     cum = np.cumsum(weights[order])
@@ -290,17 +310,23 @@ def detect_suns(image, mode="AUTO", *, threshold=THRESHOLD, max_radius=MAX_RADIU
     if not np.isfinite(img).all():
         raise ValueError("image must be finite (sanitize it first)")
     H, W = img.shape[:2]
-    residual = np.array(img, dtype=np.float32)
     omega_row = texel_solid_angles(H, W)
     info = {"mode": mode, "resolution": [int(W), int(H)], "threshold": float(threshold),
             "max_radius": float(max_radius), "min_share": float(min_share), "candidates": []}
-    lum = np.clip(img.astype(np.float64) @ LUMA, 0.0, None)
+    # Row blocks: no full-size float64 copy of the image (an 8192 x 4096 map
+    # would need 805 MB for each; issue 6 "huge maps").
+    lum = np.empty((H, W))
+    total_rgb = np.zeros(3)
+    for r0 in range(0, H, _ROW_BLOCK):
+        blk = img[r0:r0 + _ROW_BLOCK].astype(np.float64)
+        lum[r0:r0 + _ROW_BLOCK] = np.clip(blk @ LUMA, 0.0, None)
+        total_rgb += np.einsum("hwc,h->c", np.clip(blk, 0.0, None), omega_row[r0:r0 + _ROW_BLOCK])
     omega = np.broadcast_to(omega_row[:, None], (H, W))
-    total_rgb = np.einsum("hwc,h->c", np.clip(img, 0.0, None).astype(np.float64), omega_row)
     total = float(total_rgb @ LUMA)
-    median = _weighted_median(lum.ravel(), omega.ravel())
+    median = _weighted_median_rows(lum, omega_row)
     peak = float(lum.max(initial=0.0))
     level = max(threshold * median, PEAK_FLOOR * peak)
+    residual = np.array(img, dtype=np.float32)
     info.update(median=median, peak=peak, level=level, total_power=total_rgb.tolist())
     if mode == "OFF" or total <= 0.0 or peak <= level:
         return Detection([], residual, info)

@@ -600,7 +600,8 @@ def _make_loader(reader):
         rgb, name, alpha_below = reader()
         _log.info("World image '%s' (%s) read with %s", env.source.get("image"),
                   env.source.get("filepath") or "no file", name)
-        clean, counts = hdri.sanitize(rgb)
+        # In place: the reader's array is fresh, and a huge map needs no second copy.
+        clean, counts = hdri.sanitize(rgb, copy=False)
         env.image = np.ascontiguousarray(clean, dtype=np.float32)
         env.source["reader"] = name
         env.source["size"] = [int(env.image.shape[1]), int(env.image.shape[0])]
