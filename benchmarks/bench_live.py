@@ -62,7 +62,7 @@ def bench_live(ext, grid, repeat):
     t = transfer.unshadowed_transfer(normals.reshape(nv, 3).astype(np.float64), 5)
     storage.write_bake(me, t, np.zeros((nv, 3), dtype=np.float32),
                        {"order": 5, "mode": "UNSHADOWED", "rays": 0, "seed": 0, "dering": "AUTO",
-                        "object": obj.name})
+                        "object": obj.name, "bake_id": "bench-live"})   # as a bake writes it
     del t
     scene.prt_lighting.live = True            # first live relight: reads the transfer once
 

@@ -21,14 +21,16 @@ SH order differ.  world.py caches the image projection per (image, order) and
 applies the rotation ``D(R)^T`` and the strength afterwards, so a rotation or a
 strength change costs one ``rotate_coeffs`` (no re-projection); a new image is
 projected once, and every later turn of it is again a rotation.  Each baked
-mesh keeps its transfer in memory (read from its attributes once, checked
-against the mesh's metadata string and vertex count on every use), so a relight
+mesh keeps its transfer in memory (pipeline.cached_transfer: read from its
+attributes once, checked against its bake id and counts on every use), so a relight
 is one matrix product, a clamp and one ``foreach_set`` of ``prt_relit`` per
 mesh (benchmarks/bench_live.py measures it against the bare matmul plus write).
 
 The handlers never raise: a world PRT cannot read, or a stale bake, is skipped
 and noted in ``last_event()``.  Our own writes only tag meshes, which these
-handlers ignore, so there is no update loop.  ``register()`` / ``unregister()``
+handlers ignore, so there is no update loop.  Sun-aware bakes relight with
+their suns (pipeline.SunRelight: the stored sun visibility, cast again when a
+sun moved, as prt.relight does).  ``register()`` / ``unregister()``
 (called from the add-on's register/unregister) add and remove exactly these
 handlers, also copies left by an earlier load of this module.
 """
@@ -43,8 +45,6 @@ from . import materials, pipeline, storage, world
 
 _log = logging.getLogger(__name__)
 
-#: mesh session_uid -> _Baked (transfer in memory)
-_TRANSFERS = {}
 #: object session_uid -> albedo, (3,) when uniform else (V, 3)
 _ALBEDO = {}
 #: scene session_uid -> signature of the lighting last applied
@@ -55,12 +55,10 @@ _WATCHED = ('WORLD', 'NODETREE', 'IMAGE', 'SCENE')
 
 
 class _Baked:
-    __slots__ = ("raw", "vertices", "transfer", "meta", "order", "channels")
+    __slots__ = ("transfer", "meta", "order", "channels")
 
-    def __init__(self, raw, vertices, transfer, meta):
-        self.raw = raw
-        self.vertices = vertices
-        self.transfer = np.ascontiguousarray(transfer)
+    def __init__(self, transfer, meta):
+        self.transfer = transfer
         self.meta = meta
         self.channels = pipeline.stored_channels(meta)
         self.order = int(meta.get("order") or round(np.sqrt(transfer.shape[1] // self.channels)))
@@ -72,26 +70,17 @@ def _uid(idblock):
 
 
 def clear_caches():
-    """Forget the in-memory transfers, albedos and what was applied."""
-    _TRANSFERS.clear()
+    """Forget the albedos and what was applied (the transfers are
+    pipeline.cached_transfer's, checked by bake id on every use)."""
     _ALBEDO.clear()
     _APPLIED.clear()
 
 
 def baked(obj):
-    """The object's stored transfer, from memory when still valid; StorageError if stale."""
-    mesh = obj.data
-    raw = mesh.get(storage.META_KEY)
-    if raw is None:
-        raise storage.StorageError(f"Mesh '{mesh.name}' has no PRT bake")
-    key = _uid(mesh)
-    nv = len(mesh.vertices)
-    entry = _TRANSFERS.get(key)
-    if entry is not None and entry.raw == raw and entry.vertices == nv:
-        return entry
-    t, meta = storage.read_transfer(mesh)
-    entry = _TRANSFERS[key] = _Baked(raw, nv, t, meta)
-    return entry
+    """The object's stored transfer (pipeline.cached_transfer: in memory while the
+    bake id and the mesh's counts are unchanged); StorageError if stale."""
+    t, meta, _ = pipeline.cached_transfer(obj.data)
+    return _Baked(t, meta)
 
 
 def albedo(obj):
