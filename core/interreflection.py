@@ -51,6 +51,7 @@ __all__ = [
     "Gather",
     "build_gather",
     "gather",
+    "iter_gather",
     "interreflect",
     "barycentric",
     "pack_channels",
@@ -148,6 +149,18 @@ def build_gather(receivers, corners, bary, hit_albedo, rays, n_vertices):
 def gather(g, t_prev):
     """One bounce: ``T^b`` (V, n, 3) from ``T^(b-1)``, (V, n) (the same in every
     channel, e.g. the shadowed transfer) or (V, n, 3)."""
+    steps = iter_gather(g, t_prev)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def iter_gather(g, t_prev):
+    """``gather`` as a generator: yields the fraction done after each block of
+    entries (so a modal bake can draw progress and stay responsive) and returns
+    the bounce (``result = yield from iter_gather(...)``)."""
     t = np.asarray(t_prev, dtype=np.float64)
     if t.ndim not in (2, 3) or t.shape[0] != g.n_vertices or (t.ndim == 3 and t.shape[2] != 3):
         raise ValueError(f"transfer must be ({g.n_vertices}, n) or ({g.n_vertices}, n, 3), got {t.shape}")
@@ -163,16 +176,19 @@ def gather(g, t_prev):
     # depend on it), in blocks of entries: gather the source rows, weight them
     # and sum the runs of equal receivers (they are sorted).
     block = max(1, _BLOCK_VALUES // n)
-    for c in range(1 if grey else 3):
+    channels = 1 if grey else 3
+    blocks = -(-g.nnz // block)
+    for c in range(channels):
         tc = t if t.ndim == 2 else np.ascontiguousarray(t[:, :, c])
         acc = np.zeros((g.n_vertices, n))
-        for s0 in range(0, g.nnz, block):
+        for i, s0 in enumerate(range(0, g.nnz, block)):
             s1 = min(g.nnz, s0 + block)
             r = rec[s0:s1]
             contrib = tc[src[s0:s1]]
             contrib *= w[s0:s1, c:c + 1]
             starts = np.flatnonzero(np.concatenate([[True], r[1:] != r[:-1]]))
             acc[r[starts]] += np.add.reduceat(contrib, starts, axis=0)
+            yield (c * blocks + i + 1) / (channels * blocks)
         if grey:
             out[:] = acc[:, :, None]
         else:

@@ -548,8 +548,8 @@ class BakeJob:
             unit, valid = sampling.normalize_normals(target.normals)
             seeds = sampling.vertex_seeds(s.seed, np.arange(target.vertex_count))
             ids_all = np.flatnonzero(valid)
-            for c0 in range(0, ids_all.size, s.chunk):
-                ids = ids_all[c0:c0 + s.chunk]
+            for c0 in range(0, ids_all.size, GATHER_CHUNK):
+                ids = ids_all[c0:c0 + GATHER_CHUNK]
                 cast = target.hits(ids)
                 for r0 in range(0, s.rays, GATHER_RAY_BATCH):
                     r1 = min(s.rays, r0 + GATHER_RAY_BATCH)
@@ -572,9 +572,17 @@ class BakeJob:
         per_bounce = []
         prev = t0_all
         for b in range(int(s.bounces)):
-            yield 1.0, f"bounce light: bounce {b + 1} of {s.bounces}"
             t1 = time.perf_counter()
-            prev = interreflection.gather(g, prev)
+            steps = interreflection.iter_gather(g, prev)
+            while True:
+                try:
+                    fraction = next(steps)
+                except StopIteration as done:
+                    prev = done.value
+                    break
+                spent = time.perf_counter() - t1
+                yield fraction, f"bounce light: bounce {b + 1} of {s.bounces}"
+                t1 = time.perf_counter() - spent          # the time outside this generator is not ours
             total += prev
             per_bounce.append(time.perf_counter() - t1)
         self.seconds["bounces"] = self.seconds.get("bounces", 0.0) + sum(per_bounce)
@@ -586,7 +594,7 @@ class BakeJob:
             relit, clamped = core_relight.clamp_negative(relit)
             self._time("relight", t1, obj)
             res["transfer"], res["relit"] = packed, relit
-            res["meta"] = {"channels": int(channels), "bounces": int(s.bounces)}
+            res.setdefault("meta", {}).update(channels=int(channels), bounces=int(s.bounces))
             rep = res["report"]
             rep["clamped_values"] = int(clamped)
             if not rep.get("rays"):
@@ -687,6 +695,7 @@ class BakeJob:
 
 
 GATHER_RAY_BATCH = 256
+GATHER_CHUNK = 64           # vertices per step of the gather (a step stays well under 0.1 s)
 
 
 def _gather_hits(target, receivers, ids, dirs, tri, loc, objs, offsets, albedos):
