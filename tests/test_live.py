@@ -362,3 +362,21 @@ def test_render_animation_shows_the_relit_colours(ext, mods, tmp_path):
         np.testing.assert_allclose(px, np.broadcast_to(want[0], px.shape), rtol=1e-4)
         seen.append(want[0])
     assert min(np.abs(seen[i] - seen[j]).max() for i in range(3) for j in range(i + 1, 3)) > 1e-2
+
+
+def test_panels_show_live_and_rotate_lighting(ext, mods, live_scene):
+    from test_ui import draw
+    ctx = bpy.context
+    for panel in (ext.panels.world.PRT_PT_world, ext.panels.view3d.PRT_PT_view3d):
+        log = draw(panel, ctx)
+        props = [e[1] for e in log if e[0] == "prop"]
+        assert "live" in props and "default_value" in props, (panel, props)
+    log = draw(ext.panels.object_data.PRT_PT_object_data, ctx)
+    assert "prt.use_in_material" in [e[1] for e in log if e[0] == "operator"]
+    # Without a Mapping node the World panel offers to add one.
+    tree = live_scene["scene"].world.node_tree
+    tree.nodes.remove(live_scene["mapping"])
+    log = draw(ext.panels.world.PRT_PT_world, ctx)
+    assert "prt.add_world_rotation" in [e[1] for e in log if e[0] == "operator"]
+    assert "prt.add_world_rotation" not in [e[1] for e in draw(ext.panels.view3d.PRT_PT_view3d, ctx)
+                                            if e[0] == "operator"]
