@@ -207,6 +207,12 @@ def _summary(report):
         est = "unknown" if est is None else f"{est:.1%}"
         print(f"  {o['name']}: {o['vertices']} vertices, {o['mode'].lower()} order {o['order']}, "
               f"{o['rays_cast']} rays, {sum(o['seconds'].values()):.2f} s, estimated error {est}")
+    _print_warnings(report)
+
+
+def _print_warnings(report):
+    for warning in report.get("warnings", ()):
+        print(f"WARNING: {warning}", flush=True)
 
 
 def _named_objects(scene, names):
@@ -403,6 +409,7 @@ def cmd_relight(args):
         report = pipeline.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
     except pipeline.BakeInputError as exc:
         raise CliError(str(exc)) from exc
+    _print_warnings(report)
     print(f"relit {len(report['objects'])} object(s); saved {_save(args.output)}")
     _write_report(args.report, report)
     return 0

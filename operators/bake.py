@@ -57,6 +57,8 @@ class PRT_OT_bake(bpy.types.Operator):
         est = max((o["error_estimate"]["total"] for o in report["objects"]), default=0.0)
         self.report({'INFO'}, f"PRT bake: {len(report['objects'])} object(s), {rays} rays, "
                               f"estimated error {est:.1%}")
+        for warning in report.get("warnings", ()):
+            self.report({'WARNING'}, f"PRT bake: {warning}")
 
     def _fail(self, exc):
         if not isinstance(exc, pipeline.BakeInputError):

@@ -20,6 +20,8 @@ class PRT_OT_relight(bpy.types.Operator):
             return {'CANCELLED'}
         remember_world(context, report["world"])
         self.report({'INFO'}, f"Relit {len(report['objects'])} object(s)")
+        for warning in report.get("warnings", ()):
+            self.report({'WARNING'}, f"PRT relight: {warning}")
         return {'FINISHED'}
 
 

@@ -664,6 +664,7 @@ class BakeJob:
                "world": _jsonable(self.world_info), "cache_hits": dict(self.cache_hits)}
         if self.order_requested == AUTO:
             rep["order_choice"] = self.order_choice
+        rep["warnings"] = report_warnings(rep)
         return rep
 
     # -- chunks (bake --chunk I/N --chunk-out PART) -----------------------------
@@ -776,8 +777,10 @@ def relight_objects(scene, objects, dering='AUTO'):
         storage.write_relit(obj.data, relit)
         sun_relight.write(obj)
         entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
-    return {"objects": out, "world": _jsonable(info),
-            "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
+    rep = {"objects": out, "world": _jsonable(info),
+           "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
+    rep["warnings"] = report_warnings(rep)
+    return rep
 
 
 class SunRelight:
@@ -1081,6 +1084,34 @@ def _leave_out_stats(per_vertex, open_, valid, s, tol):
             "bound_test": bool(s.leave_out) if ray_mode else False,
         },
     }
+
+
+_SANITIZED_LABELS = (("nan", "NaN"), ("posinf", "+Inf"), ("neginf", "-Inf"), ("negative", "negative"))
+
+
+def report_warnings(report):
+    """What a bake or relight report must tell the user, as sentences (issue 6):
+    world texels replaced by 0 while reading (NaN, +Inf, -Inf, negative: the
+    counts), relit values clamped at 0 (ringing: the count), and vertices without
+    a normal (loose or degenerate geometry: they get zero transfer, so black).
+    The operators report each as a WARNING, the CLI prints them."""
+    out = []
+    world_info = report.get("world") or {}
+    counts = world_info.get("sanitized") or {}
+    bad = [(int(counts.get(key) or 0), label) for key, label in _SANITIZED_LABELS]
+    if any(n for n, _ in bad):
+        what = ", ".join(f"{n} {label}" for n, label in bad if n)
+        where = f"image '{world_info['image']}'" if world_info.get("image") else "colour"
+        out.append(f"World {where}: {what} texel value(s) replaced by 0")
+    for o in report.get("objects", []):
+        if o.get("clamped_values"):
+            out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "
+                       f"clamped to 0")
+        invalid = int((o.get("leave_out") or {}).get("vertices_invalid") or 0)
+        if invalid:
+            out.append(f"'{o['name']}': {invalid} vertex(es) without a normal (loose or degenerate "
+                       f"geometry) have zero transfer and stay black")
+    return out
 
 
 def _jsonable(value):

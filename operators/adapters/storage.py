@@ -141,11 +141,17 @@ def check_writable(mesh, transfer, relit, sun=None):
         raise StorageError(f"Mesh '{mesh.name}': transfer has shape {transfer.shape}, the mesh has {nv} vertices")
     if relit.shape != (nv, 3):
         raise StorageError(f"Mesh '{mesh.name}': relit colours have shape {relit.shape}, expected ({nv}, 3)")
-    if not np.all(np.isfinite(transfer)) or not np.all(np.isfinite(relit)):
-        raise StorageError(f"Mesh '{mesh.name}': non-finite values in the bake; nothing was written")
     big = np.finfo(np.float32).max
+    if not np.all(np.isfinite(transfer)) or not np.all(np.isfinite(relit)):
+        if np.all(np.isfinite(transfer)) and not np.isnan(relit).any():
+            # relit colours overflowed float32 (+-Inf, no NaN): a world too bright to store
+            raise StorageError(f"Mesh '{mesh.name}': the relit colours exceed the float32 range "
+                               f"({big:.3g}) of colour attributes: the world is too bright, lower its "
+                               f"Strength; nothing was written")
+        raise StorageError(f"Mesh '{mesh.name}': non-finite values in the bake; nothing was written")
     if np.abs(transfer).max(initial=0.0) > big or np.abs(relit).max(initial=0.0) > big:
-        raise StorageError(f"Mesh '{mesh.name}': values exceed float32 range; nothing was written")
+        raise StorageError(f"Mesh '{mesh.name}': values exceed float32 range ({big:.3g}); "
+                           f"the world is too bright, lower its Strength; nothing was written")
 
 
 def write_bake(mesh, transfer, relit, meta, sun=None):
