@@ -108,10 +108,11 @@ def _object_key(obj):
 class _Record:
     """What the scene build keeps of one original (non-instanced) mesh object."""
     __slots__ = ("name", "start", "stop", "matrix", "positions", "triangles",
-                 "normals_local", "vertex_count")
+                 "normals_local", "vertex_count", "edges")
 
-    def __init__(self, name, start, stop, matrix, positions, triangles, normals_local):
+    def __init__(self, name, start, stop, matrix, positions, triangles, normals_local, edges=None):
         self.name = name
+        self.edges = edges          # evaluated edges (E, 2), kept only when modifiers are on
         self.start = start
         self.stop = stop
         self.matrix = matrix
@@ -171,7 +172,8 @@ class SceneGeometry:
                 original = ob.original
                 records[_object_key(original)] = _Record(
                     original.name, ntri, ntri + len(tri), matrix, world, tri,
-                    mesh_vertex_normals(mesh))
+                    mesh_vertex_normals(mesh),
+                    _edge_pairs(mesh) if _enabled_modifiers(original, depsgraph.mode) else None)
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
                 lows.append(faced.min(axis=0))
@@ -256,10 +258,57 @@ class SceneGeometry:
         want = len(original.data.vertices)
         if rec.vertex_count != want:
             raise GeometryError(_topology_message(original, rec.vertex_count, want, self.mode))
+        if rec.edges is not None and not _same_vertices(original.data, rec.edges):
+            raise GeometryError(_reorder_message(original, self.mode))
         if rec.stop == rec.start:
             raise GeometryError(f"'{name}' has no faces: PRT bakes surfaces, so add faces "
                                 f"or pick another mesh")
         return BakeTarget(self, rec)
+
+
+def _enabled_modifiers(obj, mode):
+    flag = "show_render" if mode == 'RENDER' else "show_viewport"
+    return [m for m in obj.modifiers if getattr(m, flag, True)]
+
+
+def _edge_pairs(mesh):
+    """Edges (E, 2) int64 of a mesh, as vertex index pairs."""
+    ne = len(mesh.edges)
+    ev = np.empty(2 * ne, dtype=np.int32)
+    if ne:
+        mesh.edges.foreach_get("vertices", ev)
+    return ev.reshape(ne, 2).astype(np.int64)
+
+
+def _same_vertices(mesh, evaluated_edges):
+    """Whether evaluated vertex i is still vertex i of the mesh, judged by the edges:
+    every edge of the mesh must be an edge of the evaluated mesh (deforming
+    modifiers keep them all; Triangulate adds diagonals; a modifier that reorders
+    or reconnects the vertices, e.g. Geometry Nodes' Sort Elements, does not)."""
+    mine = _edge_pairs(mesh)
+    if mine.shape == evaluated_edges.shape and np.array_equal(mine, evaluated_edges):
+        return True
+    nv = max(len(mesh.vertices), 1)
+
+    def keys(e):
+        return np.minimum(e[:, 0], e[:, 1]) * nv + np.maximum(e[:, 0], e[:, 1])
+    return bool(np.isin(keys(mine), keys(evaluated_edges)).all())
+
+
+def _suspect_names(obj, mode):
+    enabled = _enabled_modifiers(obj, mode)
+    suspects = [m for m in enabled if m.type not in _VERTEX_PRESERVING_MODIFIERS] or enabled
+    return suspects, ", ".join(f"'{m.name}' ({m.type.title().replace('_', ' ')})" for m in suspects)
+
+
+def _reorder_message(obj, mode):
+    suspects, names = _suspect_names(obj, mode)
+    one = len(suspects) == 1
+    return (f"'{obj.name}': the {'modifier' if one else 'modifiers'} {names} "
+            f"{'keeps' if one else 'keep'} the vertex count but not the vertices themselves "
+            f"(their order or connectivity changes), so the results cannot be stored per vertex "
+            f"of the mesh. Apply the {'modifier' if one else 'modifiers'} (Object > Apply), or "
+            f"disable {'it' if one else 'them'}, before baking")
 
 
 def _topology_message(obj, got, want, mode):
