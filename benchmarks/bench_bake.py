@@ -152,19 +152,33 @@ def section_rays(M, budget=1024):
             out = np.zeros((n, ORDER * ORDER))
             for a in range(0, n, 256):
                 sub = ids[a:a + 256]
-                mask = cells.open_hemisphere(tgt.positions[sub], tgt.normals[sub], tgt.offsets[sub]) \
-                    if leave_out else None
+                mask = bound = None
+                if leave_out:       # as pipeline.BakeJob._adaptive_chunk does
+                    pos, nrm, lift = tgt.positions[sub], tgt.normals[sub], tgt.offsets[sub]
+                    mask = cells.open_hemisphere(pos, nrm, lift)
+                    bound = np.ones(len(sub))
+                    rest = np.flatnonzero(~mask)
+                    if len(rest):
+                        bound[rest] = cells.occluded_fraction_bound(pos[rest], nrm[rest], lift[rest],
+                                                                    cap=1.0 / first)
                 res = A.adaptive_transfer(tgt.normals[sub], ORDER, rays,
                                           lambda r, sub=sub, tgt=tgt: tgt.occlusion(sub[r]), sub, seed,
-                                          lighting, tol, first=first, open_mask=mask, sampler=sampler)
+                                          lighting, tol, first=first, open_mask=mask,
+                                          occluded_bound=bound, sampler=sampler)
                 out[sub] = res.transfer
                 cast += res.rays_cast
             relit.append(out @ lighting / np.pi)
         return np.concatenate(relit), cast
 
     t0 = time.perf_counter()
-    ref, _ = bake(4096, seed=99)
-    ref2, _ = bake(4096, seed=98)
+    cache = os.path.join(tempfile.gettempdir(), "prt_bench_bake_reference.npz")
+    if os.path.isfile(cache):
+        z = np.load(cache)
+        ref, ref2 = z["ref"], z["ref2"]
+    else:
+        ref, _ = bake(4096, seed=99)
+        ref2, _ = bake(4096, seed=98)
+        np.savez(cache, ref=ref, ref2=ref2)
     print(f"  reference: {time.perf_counter() - t0:.0f} s for two; its own error (seed 98 vs 99, "
           f"divide by sqrt 2 for one): {E.rel_rmse(ref2, ref):.2e}")
     curves = {}

@@ -192,6 +192,92 @@ class OccluderCells:
         return blocked
 
 
+    def occluded_fraction_bound(self, positions, normals, lift, cap=0.25, block=256):
+        """(K,) float: an upper bound on the cosine-weighted fraction of each vertex's
+        hemisphere that the occluders can cover (0 where the hemisphere is open).
+
+        Walks the same tree: a box wholly below the ray plane adds nothing; a box
+        wholly above, or a leaf with a point above, adds the cosine-weighted
+        fraction of the cone its bounding sphere subtends,
+        ``2 (1 - cos a) max(0, cos(max(t - a, 0)))`` (a the sphere's half-angle,
+        t its angle from the normal; the cap's solid angle times the largest
+        cosine on it, over pi), and 1 when the vertex is inside the sphere.  The
+        sum is a union bound; vertices reaching ``cap`` stop early and get 1.
+        """
+        p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        unit, valid = normalize_normals(normals)
+        k = len(p)
+        out = np.ones(k)
+        if not self.count:
+            out[valid] = 0.0
+            return out
+        thr = 0.5 * np.broadcast_to(np.asarray(lift, dtype=np.float64), (k,)) - self.margin
+        idx = np.flatnonzero(valid & (thr > 0))
+        for b0 in range(0, len(idx), block):
+            sel = idx[b0:b0 + block]
+            out[sel] = self._fraction(unit[sel], p[sel], thr[sel], cap)
+        return out
+
+    def _fraction(self, n, p, thr, cap):
+        m = len(n)
+        base = np.einsum("ij,ij->i", n, p) + thr
+        total = np.zeros(m)
+        v = np.arange(m)
+        node = np.zeros(m, dtype=np.int64)
+        absn = np.abs(n)
+        last = len(self.levels) - 1
+
+        def add(vv, center, radius):
+            d_vec = center - p[vv]
+            d = np.sqrt(np.einsum("ij,ij->i", d_vec, d_vec))
+            inside = d <= radius
+            sin_a = np.where(inside, 1.0, radius / np.where(inside, 1.0, d))
+            cos_a = np.sqrt(np.maximum(0.0, 1.0 - sin_a * sin_a))
+            cos_t = np.einsum("ij,ij->i", d_vec, n[vv]) / np.where(d > 0, d, 1.0)
+            t = np.arccos(np.clip(cos_t, -1.0, 1.0))
+            a = np.arcsin(np.clip(sin_a, 0.0, 1.0))
+            f = 2.0 * (1.0 - cos_a) * np.maximum(0.0, np.cos(np.maximum(t - a, 0.0)))
+            f = np.where(inside, 1.0, np.minimum(f, 1.0))
+            np.add.at(total, vv, f)
+
+        for depth, (center, half) in enumerate(self.levels):
+            if not len(v):
+                break
+            c = center[node]
+            mid = np.einsum("ij,ij->i", n[v], c)
+            reach = np.einsum("ij,ij->i", absn[v], half[node])
+            b = base[v]
+            above = (mid + reach) > b
+            whole = (mid - reach) > b
+            radius = np.sqrt(np.einsum("ij,ij->i", half[node], half[node]))
+            # A box wholly above counts as its bounding sphere once that sphere is
+            # small as seen from the vertex (half-angle below ~17 degrees);
+            # nearer, its children give a tighter bound.
+            dist = np.sqrt(np.einsum("ij,ij->i", c - p[v], c - p[v]))
+            small = whole & (radius < 0.3 * dist)
+            if small.any():
+                add(v[small], c[small], radius[small])
+            cut = above & ~small
+            if depth == last:
+                if cut.any():
+                    vv, nn = v[cut], node[cut]
+                    pts = self.points.reshape(-1, self.leaf, 3)[nn]
+                    up = np.einsum("rlj,rj->rl", pts, n[vv]) > base[vv, None]
+                    hit = up.any(axis=1)
+                    if hit.any():      # the sphere of the points above the plane only
+                        pts, up = pts[hit], up[hit, :, None]
+                        lo = np.where(up, pts, np.inf).min(axis=1)
+                        hi = np.where(up, pts, -np.inf).max(axis=1)
+                        add(vv[hit], 0.5 * (lo + hi), 0.5 * np.sqrt(((hi - lo) ** 2).sum(axis=1)))
+                break
+            keep = cut & (total[v] < cap)
+            v, node = v[keep], node[keep]
+            v = np.repeat(v, 2)
+            node = np.repeat(2 * node, 2) + np.tile(np.array([0, 1]), len(node))
+        total = np.where(total >= cap, 1.0, total)
+        return np.minimum(total, 1.0)
+
+
 def _morton(q):
     """30-bit Morton codes of (P, 3) uint64 grid coordinates below 1024."""
     def spread(x):
@@ -273,6 +359,8 @@ class AdaptiveResult:
     open         (K,) bool, exact open hemisphere (bound test): analytic, no rays.
     valid        (K,) bool, the normal is usable (else transfer 0, no rays).
     rays_cast    int, sum of ``rays``.
+    miss         (K, 3) float64, estimated error of vertices whose rays all agreed
+                 (what they may have missed, see ``adaptive_transfer``); 0 elsewhere.
     """
     transfer: np.ndarray
     noise: np.ndarray
@@ -280,11 +368,12 @@ class AdaptiveResult:
     open: np.ndarray
     valid: np.ndarray
     rays_cast: int
+    miss: Optional[np.ndarray] = None
 
 
 def adaptive_transfer(normals, order, rays, occluded_for: Callable, vertex_ids, seed, lighting,
-                      tol=0.0, *, first=32, growth=4, open_mask=None, sampler="low_discrepancy",
-                      ray_batch=256):
+                      tol=0.0, *, first=32, growth=4, open_mask=None, occluded_bound=None,
+                      sampler="low_discrepancy", ray_batch=256):
     """Shadowed transfer of K vertices with the adaptive schedule (module docstring).
 
     normals (K, 3); order; rays: per-vertex budget; occluded_for(rows) -> the
@@ -294,14 +383,27 @@ def adaptive_transfer(normals, order, rays, occluded_for: Callable, vertex_ids, 
     vertex once its estimated relit standard error (each channel) is at most
     tol (absolute, in relit units); tol <= 0 casts the full budget in one round.
     open_mask (K,) bool: vertices known open (analytic, no rays).
+    occluded_bound (K,) float: an upper bound on the cosine-weighted fraction of
+    the hemisphere the occluders can cover (``OccluderCells.occluded_fraction_bound``);
+    it sharpens the estimate of what agreeing rays may have missed.
+
+    What agreeing rays may have missed: N stratified rays that all escape (or all
+    are blocked) can miss an occluder (or a gap) of up to about 1/N of the cosine
+    lobe, and an occluder no larger than ``occluded_bound``.  Such a vertex carries
+    the estimate ``mu * min(1/N, bound)`` (``miss``; mu its unshadowed white relit
+    value, per channel; for all-blocked vertices the bound is 1/N), and it takes
+    part in the stopping rule like the noise, so a first round that agrees is not
+    enough where something large enough might hide between the rays.
     """
     unit, valid = normalize_normals(normals)
     k = len(unit)
     ids = np.asarray(vertex_ids, dtype=np.int64)
     n = int(order) ** 2
     # Exactly what core.transfer gives a vertex none of whose rays is blocked.
-    transfer = unshadowed_transfer(np.asarray(normals, dtype=np.float64), order)
+    unshadowed = unshadowed_transfer(np.asarray(normals, dtype=np.float64), order)
+    transfer = unshadowed.copy()
     noise = np.zeros((k, 3))
+    miss = np.zeros((k, 3))
     per_vertex = np.zeros(k, dtype=np.int64)
     open_ = np.zeros(k, dtype=bool) if open_mask is None else np.asarray(open_mask, dtype=bool) & valid
     active = np.flatnonzero(valid & ~open_)
@@ -312,6 +414,16 @@ def adaptive_transfer(normals, order, rays, occluded_for: Callable, vertex_ids, 
         acc_t = np.zeros((active.size, n))
         acc_w = np.zeros(active.size)
         acc_v = np.zeros((active.size, 3))
+        n_occ = np.zeros(active.size, dtype=np.int64)
+        if lighting is not None:
+            lk = np.zeros((n, 3))
+            lig = np.asarray(lighting, dtype=np.float64)
+            lk[:min(n, len(lig))] = lig[:min(n, len(lig))]
+            mu = np.abs(transfer[active] @ lk) / np.pi
+        else:
+            mu = np.zeros((active.size, 3))
+        bound = (np.ones(active.size) if occluded_bound is None
+                 else np.asarray(occluded_bound, dtype=np.float64)[active])
         live = np.arange(active.size)          # positions in `active` still casting
         for j, rj in enumerate(schedule):
             rows = active[live]
@@ -329,17 +441,29 @@ def adaptive_transfer(normals, order, rays, occluded_for: Callable, vertex_ids, 
             acc_t[live] += w * res.transfer
             acc_w[live] += w
             acc_v[live] += (w * w) * (std * std)
+            n_occ[live] += np.rint(res.occluded_fraction * rj).astype(np.int64)
             if j > 0:
                 transfer[rows] = acc_t[live] / acc_w[live, None]
                 noise[rows] = np.sqrt(acc_v[live]) / acc_w[live, None]
+            # What agreeing rays may have missed (see the docstring).
+            cast = per_vertex[rows]
+            clear = n_occ[live] == 0
+            agree = clear | (n_occ[live] == cast)
+            frac = np.where(clear, np.minimum(1.0 / cast, bound[live]), 1.0 / cast)
+            miss[rows] = np.where(agree[:, None], mu[live] * frac[:, None], 0.0)
             if j + 1 == len(schedule):
                 break
-            est = noise[rows].max(axis=1)
+            est = np.maximum(noise[rows], miss[rows]).max(axis=1)
             live = live[~(est <= tol)]
             if not live.size:
                 break
+        # Rays that all agree give Tu or 0 in every round: keep them exact, whatever
+        # the pooling arithmetic would round them to.
+        clear = active[n_occ == 0]
+        transfer[clear] = unshadowed[clear]
+        transfer[active[n_occ == per_vertex[active]]] = 0.0
     return AdaptiveResult(transfer=transfer, noise=noise, rays=per_vertex, open=open_,
-                          valid=valid, rays_cast=int(per_vertex.sum()))
+                          valid=valid, rays_cast=int(per_vertex.sum()), miss=miss)
 
 
 def relit_level(normals, order, lighting):

@@ -117,9 +117,17 @@ def test_adaptive_spends_rays_on_shadow_edges_and_meets_the_target(halfspace):
     normals, h, lighting, ref = halfspace
     ids = np.arange(len(normals))
     level = A.relit_level(normals, 5, lighting)
-    res = A.adaptive_transfer(normals, 5, 1024, _occ_for(h), ids, 11, lighting, 0.003 * level)
-    # agreeing first rounds stop at once: open and fully covered vertices cast 32 rays
-    assert (res.rays[:120] == 32).all()
+    bound = np.ones(len(ids))
+    bound[:40] = 0.0                 # known to be unoccludable (what the bound test says)
+    res = A.adaptive_transfer(normals, 5, 1024, _occ_for(h), ids, 11, lighting, 0.003 * level,
+                              occluded_bound=bound)
+    # agreeing rounds stop once nothing large enough can hide between the rays: at
+    # once where the bound says nothing can occlude, else once mu / N meets the target
+    assert (res.rays[:40] == 32).all() and (res.miss[:40] == 0).all()
+    mu = np.abs(unshadowed_transfer(normals, 5) @ lighting / np.pi).max(axis=1)
+    need = np.array([next(n for n in (32, 128, 512, 1024) if m / n <= 0.003 * level or n == 1024)
+                     for m in mu])
+    assert np.array_equal(res.rays[40:120], need[40:120])
     assert np.array_equal(res.transfer[:80], unshadowed_transfer(normals[:80], 5))
     assert np.all(res.transfer[80:120] == 0.0)
     edge = res.rays[120:]
@@ -263,7 +271,7 @@ def test_adaptive_rays_on_a_mesh(mods):
     job_rays = _ground_rays(mods, ball, ground)
     co = np.array([v.co[:] for v in ground.data.vertices])
     r = np.hypot(co[:, 0], co[:, 1])
-    assert job_rays[r < 1.5].mean() > 2 * job_rays[r > 2.5].mean()
+    assert job_rays[r < 1.5].mean() > 1.5 * job_rays[r > 2.5].mean()
 
 
 def _ground_rays(mods, ball, ground):

@@ -374,6 +374,30 @@ class BakeJob:
         offset = sum(-(-len(o.data.vertices) // SHARE_BLOCK) for o in self.objects[:index])
         return share_ids(nv, self.share[0], self.share[1], offset)
 
+    def _adaptive_chunk(self, target, ids, order, seed, tol):
+        """The shadowed transfer of vertices ``ids`` of ``target``: the exact
+        open-hemisphere test and the occluder bound (leave-out), then adaptive
+        rounds (core.adaptive).  Returns (AdaptiveResult, seconds of bound tests)."""
+        s = self.settings
+        cells = self._occluder_cells() if s.leave_out else None
+        mask = bound = None
+        t_bound = 0.0
+        if cells is not None:
+            tb = time.perf_counter()
+            pos, nrm, lift = target.positions[ids], target.normals[ids], target.offsets[ids]
+            mask = cells.open_hemisphere(pos, nrm, lift)
+            bound = np.ones(len(ids))
+            rest = np.flatnonzero(~mask)
+            if len(rest) and s.noise_target > 0:
+                bound[rest] = cells.occluded_fraction_bound(pos[rest], nrm[rest], lift[rest],
+                                                            cap=1.0 / max(int(s.first_rays), 1))
+            t_bound = time.perf_counter() - tb
+        res = adaptive.adaptive_transfer(
+            target.normals[ids], order, s.rays, lambda rows: target.occlusion(ids[rows]), ids, seed,
+            self.lighting, tol, first=s.first_rays, open_mask=mask, occluded_bound=bound,
+            ray_batch=s.ray_batch)
+        return res, t_bound
+
     def _bake_target(self, obj, target, done, total):
         s = self.settings
         normals = target.normals
@@ -388,6 +412,7 @@ class BakeJob:
         ids_all = self._share_ids(obj, nv)
         coeffs = np.zeros((nv, n))
         noise = np.zeros((nv, 3))
+        miss = np.zeros((nv, 3))
         per_vertex = np.zeros(nv, dtype=np.int64)
         open_ = np.zeros(nv, dtype=bool)
         valid = np.zeros(nv, dtype=bool)
@@ -395,27 +420,19 @@ class BakeJob:
         if s.mode in RAY_MODES:
             tol = float(s.noise_target) * adaptive.relit_level(normals, s.order, self.lighting)
         if self.parts is not None:
-            coeffs, noise, per_vertex, open_, valid = _merge_parts(self.parts, obj.name, nv, n,
-                                                                   fingerprint, s.order)
+            coeffs, noise, miss, per_vertex, open_, valid = _merge_parts(self.parts, obj.name, nv, n,
+                                                                         fingerprint, s.order)
         elif s.mode == 'UNSHADOWED':
             coeffs[ids_all] = transfer.unshadowed_transfer(normals[ids_all], s.order)
             valid[ids_all] = sampling.normalize_normals(normals[ids_all])[1]
         else:
-            cells = self._occluder_cells() if s.leave_out else None
             t_bound = 0.0
             for start in range(0, len(ids_all), s.chunk):
                 ids = ids_all[start:start + s.chunk]
-                mask = None
-                if cells is not None:
-                    tb = time.perf_counter()
-                    mask = cells.open_hemisphere(target.positions[ids], normals[ids], target.offsets[ids])
-                    t_bound += time.perf_counter() - tb
-                res = adaptive.adaptive_transfer(
-                    normals[ids], s.order, s.rays, lambda rows, ids=ids: target.occlusion(ids[rows]),
-                    ids, s.seed, self.lighting, tol, first=s.first_rays, open_mask=mask,
-                    ray_batch=s.ray_batch)
+                res, tb = self._adaptive_chunk(target, ids, s.order, s.seed, tol)
+                t_bound += tb
                 coeffs[ids], noise[ids], per_vertex[ids] = res.transfer, res.noise, res.rays
-                open_[ids], valid[ids] = res.open, res.valid
+                miss[ids], open_[ids], valid[ids] = res.miss, res.open, res.valid
                 yield (done + (start + len(ids)) * nv / max(len(ids_all), 1)) / total, \
                     f"baking '{obj.name}'"
             self.object_seconds.setdefault(obj.name, {})["bound_test"] = t_bound
@@ -423,11 +440,14 @@ class BakeJob:
         stats = _leave_out_stats(per_vertex[ids_all], open_[ids_all], valid[ids_all], s, tol)
         if self.share is not None:
             return {"object": obj, "share": True, "ids": ids_all, "transfer": coeffs[ids_all],
-                    "noise": noise[ids_all], "rays": per_vertex[ids_all], "open": open_[ids_all],
+                    "noise": noise[ids_all], "miss": miss[ids_all], "rays": per_vertex[ids_all],
+                    "open": open_[ids_all],
                     "valid": valid[ids_all], "fingerprint": fingerprint,
                     "report": {"name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
                                "share_vertices": int(len(ids_all)), **stats}}
-        noise_std = noise * albedo if s.mode in RAY_MODES else None
+        # The estimate's Monte Carlo part: the noise and what agreeing rays may have
+        # missed (core.adaptive.adaptive_transfer), per vertex.
+        noise_std = np.sqrt(noise * noise + miss * miss) * albedo if s.mode in RAY_MODES else None
 
         t0 = time.perf_counter()
         relit = core_relight.relight(coeffs, self.lighting, albedo).astype(np.float64)
@@ -684,7 +704,7 @@ class BakeJob:
                                       "fingerprint": res["fingerprint"], "rays_cast": rep["rays_cast"],
                                       "seconds": {a: round(b, 6) for a, b in
                                                   self.object_seconds.get(rep["name"], {}).items()}})
-            for key in ("ids", "transfer", "noise", "rays", "open", "valid"):
+            for key in ("ids", "transfer", "noise", "miss", "rays", "open", "valid"):
                 arrays[f"{key}_{k}"] = np.asarray(res[key])
         return header, arrays
 
@@ -972,7 +992,7 @@ def settings_from_part(header):
 
 def write_part(path, header, arrays):
     """One share of a bake as an uncompressed .npz: a JSON header and, per object k,
-    ids_k (global vertex ids), transfer_k (float64), noise_k, rays_k, open_k, valid_k."""
+    ids_k (global vertex ids), transfer_k (float64), noise_k, miss_k, rays_k, open_k, valid_k."""
     import os
     payload = {"header": np.frombuffer(json.dumps(_jsonable(header)).encode("utf-8"), dtype=np.uint8)}
     payload.update(arrays)
@@ -1031,6 +1051,7 @@ def _merge_parts(parts, name, nv, n, fingerprint, order):
     """Full per-vertex arrays of object ``name`` from the parts (checked)."""
     coeffs = np.zeros((nv, n))
     noise = np.zeros((nv, 3))
+    miss = np.zeros((nv, 3))
     rays = np.zeros(nv, dtype=np.int64)
     open_ = np.zeros(nv, dtype=bool)
     valid = np.zeros(nv, dtype=bool)
@@ -1051,13 +1072,14 @@ def _merge_parts(parts, name, nv, n, fingerprint, order):
             raise BakeInputError(f"Part {header['path']}: '{name}' has arrays of the wrong shape")
         coeffs[ids] = t
         noise[ids] = arrays[f"noise_{k}"]
+        miss[ids] = arrays[f"miss_{k}"]
         rays[ids] = arrays[f"rays_{k}"]
         open_[ids] = arrays[f"open_{k}"]
         valid[ids] = arrays[f"valid_{k}"]
         np.add.at(covered, ids, 1)
     if not (covered == 1).all():
         raise BakeInputError(f"The parts do not cover every vertex of '{name}' exactly once")
-    return coeffs, noise, rays, open_, valid
+    return coeffs, noise, miss, rays, open_, valid
 
 
 def _leave_out_stats(per_vertex, open_, valid, s, tol):
