@@ -455,4 +455,13 @@ if __name__ == "__main__":
     os.environ.setdefault("BLENDER_USER_RESOURCES",
                           __import__("tempfile").mkdtemp(prefix="prt_user_"))
     ext = load_checkout_as_extension()
-    sys.exit(ext.cli.main(args))
+    # compat.exit_process: the bpy module before 5.0 crashes or hangs at exit.
+    compat = __import__("importlib").import_module(ext.__name__ + ".operators.adapters.compat")
+    try:
+        rc = ext.cli.main(args)
+    except SystemExit as exc:                   # argparse: --help, usage errors
+        rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except BaseException:
+        __import__("traceback").print_exc()
+        rc = 1
+    compat.exit_process(rc)
