@@ -28,3 +28,21 @@ def clean_scene(ext):
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     yield bpy.context.scene
+
+
+_SESSION = {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _SESSION["exitstatus"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """The bpy module before 5.0 crashes (4.2) or hangs (4.5) at interpreter exit
+    once the extension registered its callbacks (operators/adapters/compat.py):
+    there, end the run here with pytest's own exit status."""
+    compat = next((m for name, m in list(sys.modules.items())
+                   if name.endswith(".prt_lighting.operators.adapters.compat")), None)
+    if compat is not None and "exitstatus" in _SESSION and compat.crashes_at_exit():
+        compat.exit_process(_SESSION["exitstatus"])

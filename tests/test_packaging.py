@@ -206,6 +206,9 @@ out["openexr_file"] = OpenEXR.__file__
 cli = importlib.import_module(name + ".cli")
 out["cli_build_rc"] = cli.main(["build", "--out", os.path.join(work, "nope")])
 print("PROBE " + json.dumps(out))
+# The bpy module before 5.0 crashes or hangs at exit after add-ons registered
+# callbacks; the installed extension's compat module knows.
+importlib.import_module(name + ".operators.adapters.compat").exit_process(0)
 '''
 
 

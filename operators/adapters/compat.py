@@ -11,7 +11,16 @@ nobody has to re-check them):
   ``from_rec2020_linear_to_scene_linear`` in 4.2; images in those spaces are
   then read through Blender's loader, which converts them itself.
 * ``World.use_nodes`` is deprecated in 5.x (see ensure_node_tree).
+* bpy *as a Python module* (not Blender itself) before 5.0 fails in its own
+  exit code once a property with a Python ``update`` callback was registered
+  (even if unregistered again), or while a Python function is in
+  ``bpy.app.handlers`` or ``bpy.app.timers``: 4.2.23 dies with SIGSEGV, 4.5.17
+  hangs; 5.0 and later exit cleanly. ``exit_process`` is the way out of a
+  script or test run for that reason.
 """
+import os
+import sys
+
 import bpy
 
 
@@ -43,3 +52,25 @@ def cycles_premultiplied_alpha_modes(is_float):
     if version() >= (5, 1, 0):
         return frozenset({"STRAIGHT"})
     return frozenset() if is_float else frozenset({"STRAIGHT", "PREMUL"})
+
+
+def crashes_at_exit():
+    """True where this bpy module segfaults at interpreter exit after add-ons
+    registered Python callbacks (see module doc): the bpy module before 5.0."""
+    return not bpy.app.binary_path and version() < (5, 0, 0)
+
+
+def exit_process(code):
+    """End a script run with exit status code: sys.exit, except where the bpy
+    module would crash at exit, where stdout and stderr are flushed and the
+    process ends without interpreter finalisation (nothing of ours is pending
+    then: files are written and closed by the time a command returns)."""
+    code = int(code or 0)
+    if crashes_at_exit():
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:
+                pass
+        os._exit(code)
+    sys.exit(code)
