@@ -133,7 +133,8 @@ class SceneGeometry:
     """
 
     def __init__(self, bvh, num_polygons, bbox_min, bbox_max, records, mode, seconds):
-        self.bvh = bvh
+        self._bvh = bvh
+        self._bvh_source = None     # (corners, triangles) until the tree is first needed
         self.num_polygons = num_polygons
         self.bbox_min = bbox_min
         self.bbox_max = bbox_max
@@ -192,14 +193,27 @@ class SceneGeometry:
         # tree's bounds do not grow), which no ray can hit, takes index 0.
         all_verts = np.concatenate([all_verts, bbox_min[None]])
         all_tris = np.concatenate([np.full((1, 3), nvert, dtype=np.int64)] + tris)
-        bvh = BVHTree.FromPolygons(all_verts.tolist(), all_tris.tolist(), all_triangles=True)
-        geo = cls(bvh, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
+        # The tree is built on first use (``bvh``): an UNSHADOWED bake casts no ray and
+        # never pays for it (1M vertices: about 3 s and 0.5 GB of Python lists).
+        geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
                   time.perf_counter() - t0)
+        geo._bvh_source = (all_verts, all_tris)
         # What the tree holds, as arrays (world corners and triangles, sentinel left
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
         geo.points = all_verts[:-1]
         geo.triangles = all_tris[1:]
         return geo
+
+    @property
+    def bvh(self):
+        """The scene's BVHTree (built from the gathered triangles on first access)."""
+        if self._bvh is None and self._bvh_source is not None:
+            t0 = time.perf_counter()
+            verts, tris = self._bvh_source
+            self._bvh = BVHTree.FromPolygons(verts.tolist(), tris.tolist(), all_triangles=True)
+            self._bvh_source = None
+            self.seconds += time.perf_counter() - t0
+        return self._bvh
 
     # ------------------------------------------------------------------------------
     def ray_offset(self, positions, normals=None):
@@ -342,7 +356,6 @@ class BakeTarget:
         self.positions = rec.positions
         self.triangle_range = (rec.start, rec.stop)
         self.cast_count = 0
-        self._bvh = scene.bvh
         # Triangles around each vertex (global indices), as CSR.
         tri = self._triangles = rec.triangles
         self._adj_sets = {}
@@ -354,6 +367,10 @@ class BakeTarget:
         self._adj_ptr = np.concatenate([[0], np.cumsum(counts)])
         self.normals = _world_normals(rec.matrix, rec.normals_local, counts > 0, rec.name)
         self.offsets = scene.ray_offset(self.positions, self.normals)
+
+    @property
+    def _bvh(self):
+        return self.scene.bvh
 
     def adjacent_triangles(self, vertex):
         """Global BVH indices of the triangles around ``vertex``."""

@@ -195,6 +195,8 @@ class BakeJob:
             targets = [geo.target(obj) for obj in self.objects]
         except geometry.GeometryError as exc:
             raise BakeInputError(str(exc)) from exc
+        if s.mode in RAY_MODES:
+            geo.bvh             # built here, so "bvh_build" times it (UNSHADOWED needs none)
         self.geometry = geo
         self._time("bvh_build", t0)
         if s.auto_order:

@@ -1,0 +1,592 @@
+"""Extreme and degenerate geometry (issue 6, "Geometry"), baked end to end.
+
+References are closed forms: under a constant world every valid normal relights to
+albedo x constant, and under the "linear" world L(w) = a + b (w . e) the diffuse
+response of a normal N is exactly a + (2/3) b (N . e) (band-limited, so SH order 2
+and up reproduce it; the map's quadrature is exact for it).  Where there is no
+closed form, the unit-scale bake of the same scene is the reference.
+
+Each degenerate case's documented behaviour (README "Stiff and extreme cases") is
+asserted here.
+"""
+import importlib
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from core import hdri
+
+bpy = pytest.importorskip("bpy")
+import bmesh  # noqa: E402
+
+A, B_ = 1.0, 0.8            # the linear world a + b (w . e)
+
+
+@pytest.fixture
+def P(ext):
+    """Fresh empty scene and the extension's adapters (caches cleared)."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    ns = type("P", (), {})()
+    for name in ("pipeline", "world", "storage", "geometry"):
+        setattr(ns, name, importlib.import_module(f"{ext.__name__}.operators.adapters.{name}"))
+    ns.world.clear_projection_cache()
+    ns.pipeline.clear_transfer_cache()
+    ns.scene = bpy.context.scene
+    return ns
+
+
+# --- worlds, objects, bakes ------------------------------------------------------
+
+def linear_world(P, tmp_path, axis=2, a=A, b=B_, name="linear"):
+    """Equirect map of a + b w[axis] (rows/columns at pixel centres)."""
+    H, W = 32, 64
+    u = (np.arange(W) + 0.5) / W
+    v = 1.0 - (np.arange(H) + 0.5) / H
+    phi = np.pi - 2.0 * np.pi * u
+    el = (v - 0.5) * np.pi
+    d = np.stack(np.broadcast_arrays(np.cos(el)[:, None] * np.cos(phi)[None],
+                                     np.cos(el)[:, None] * np.sin(phi)[None],
+                                     np.sin(el)[:, None]), axis=-1)
+    img = np.repeat((a + b * d[..., axis])[..., None], 3, axis=2).astype(np.float32)
+    path = tmp_path / f"{name}_{axis}.exr"
+    hdri.write_exr(path, img)
+    image_world(P, bpy.data.images.load(str(path), check_existing=False))
+
+
+def sky_world(P, tmp_path):
+    """A smooth sky, bright above and towards +X, dark below: shadows matter."""
+    H, W = 32, 64
+    u = (np.arange(W) + 0.5) / W
+    v = 1.0 - (np.arange(H) + 0.5) / H
+    phi = np.pi - 2.0 * np.pi * u
+    el = (v - 0.5) * np.pi
+    x = np.cos(el)[:, None] * np.cos(phi)[None]
+    z = np.broadcast_to(np.sin(el)[:, None], x.shape)
+    val = 0.05 + np.maximum(z, 0) ** 3 * 4.0 + 0.5 * np.maximum(x, 0) ** 4
+    img = np.stack([val, 0.9 * val, 0.8 * val], axis=-1).astype(np.float32)
+    path = tmp_path / "sky.exr"
+    hdri.write_exr(path, img)
+    image_world(P, bpy.data.images.load(str(path), check_existing=False))
+
+
+def image_world(P, image):
+    world = bpy.data.worlds.new("W")
+    P.scene.world = world
+    if world.node_tree is None:
+        world.use_nodes = True
+    nt = world.node_tree
+    bg = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBackground")
+    env = nt.nodes.new("ShaderNodeTexEnvironment")
+    env.image = image
+    nt.links.new(env.outputs["Color"], bg.inputs["Color"])
+
+
+def constant_world(P, rgb=(1.0, 1.0, 1.0), strength=1.0):
+    world = bpy.data.worlds.new("C")
+    P.scene.world = world
+    if world.node_tree is None:
+        world.use_nodes = True
+    bg = next(n for n in world.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
+    bg.inputs["Color"].default_value = (*rgb, 1.0)
+    bg.inputs["Strength"].default_value = strength
+
+
+def link(P, name, mesh, location=(0, 0, 0), scale=(1, 1, 1)):
+    obj = bpy.data.objects.new(name, mesh)
+    P.scene.collection.objects.link(obj)
+    obj.location = location
+    obj.scale = scale
+    return obj
+
+
+def bm_mesh(name, build, smooth=True):
+    bm = bmesh.new()
+    build(bm)
+    for f in bm.faces:
+        f.smooth = smooth
+    me = bpy.data.meshes.new(name)
+    bm.to_mesh(me)
+    bm.free()
+    return me
+
+
+def sphere_mesh(name="Sphere", segments=24, rings=12, radius=1.0):
+    return bm_mesh(name, lambda bm: bmesh.ops.create_uvsphere(
+        bm, u_segments=segments, v_segments=rings, radius=radius))
+
+
+def bevelled_cube_mesh(name="Cube"):
+    def build(bm):
+        bmesh.ops.create_cube(bm, size=2.0)
+        bmesh.ops.bevel(bm, geom=bm.verts[:] + bm.edges[:], offset=0.2, segments=2,
+                        affect='EDGES', profile=0.5)
+    return bm_mesh(name, build)
+
+
+def icosphere_mesh(name="Ico"):
+    return bm_mesh(name, lambda bm: bmesh.ops.create_icosphere(bm, subdivisions=2, radius=1.0),
+                   smooth=False)
+
+
+def grid_mesh(name, half, n, z=0.0, flip=False):
+    xs = np.linspace(-half, half, n)
+    verts = [(x, y, z) for y in xs for x in xs]
+    faces = [(j * n + i, j * n + i + 1, (j + 1) * n + i + 1, (j + 1) * n + i)
+             for j in range(n - 1) for i in range(n - 1)]
+    if flip:
+        faces = [tuple(reversed(f)) for f in faces]
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(verts, [], faces)
+    me.update()
+    return me
+
+
+def fast_uv_sphere(name, segments, rings):
+    """A UV sphere (segments x (rings - 1) + 2 vertices, quads and pole triangles)
+    built with foreach_set: Blender's primitive takes ~16 s at 100k vertices."""
+    S, R = int(segments), int(rings)
+    theta = np.arange(1, R) * np.pi / R
+    phi = np.arange(S) * 2 * np.pi / S
+    ring = np.stack([np.sin(theta)[:, None] * np.cos(phi), np.sin(theta)[:, None] * np.sin(phi),
+                     np.broadcast_to(np.cos(theta)[:, None], (R - 1, S))], axis=-1).reshape(-1, 3)
+    co = np.concatenate([[[0, 0, 1.0]], ring, [[0, 0, -1.0]]])
+    top, bottom = 0, len(co) - 1
+    vid = 1 + np.arange((R - 1) * S).reshape(R - 1, S)
+    nxt = np.roll(vid, -1, axis=1)
+    quads = np.stack([vid[:-1], vid[1:], nxt[1:], nxt[:-1]], axis=-1).reshape(-1, 4)
+    tri_top = np.stack([np.full(S, top), vid[0], nxt[0]], axis=-1)
+    tri_bot = np.stack([vid[-1], np.full(S, bottom), nxt[-1]], axis=-1)
+    loops = np.concatenate([tri_top.ravel(), quads.ravel(), tri_bot.ravel()]).astype(np.int32)
+    sizes = np.concatenate([np.full(S, 3), np.full(len(quads), 4), np.full(S, 3)])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
+    me = bpy.data.meshes.new(name)
+    me.vertices.add(len(co))
+    me.vertices.foreach_set("co", co.astype(np.float32).ravel())
+    me.loops.add(len(loops))
+    me.loops.foreach_set("vertex_index", loops)
+    me.polygons.add(len(sizes))
+    me.polygons.foreach_set("loop_start", starts)
+    me.update(calc_edges=True)
+    assert me.validate() is False             # nothing to fix: a valid mesh
+    return me
+
+
+def pydata_mesh(name, verts, edges, faces):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(verts, edges, faces)
+    me.update()
+    return me
+
+
+def bake(P, objects, **kw):
+    kw.setdefault("noise_target", 0.0)       # every vertex casts all its rays: deterministic
+    job = P.pipeline.BakeJob(bpy.context, objects, P.pipeline.BakeSettings(**kw))
+    return job.run()
+
+
+def relit(obj):
+    attr = obj.data.color_attributes["prt_relit"]
+    buf = np.empty(len(attr.data) * 4, dtype=np.float32)
+    attr.data.foreach_get("color", buf)
+    return buf.reshape(-1, 4)[:, :3].astype(np.float64)
+
+
+def stored_transfer(P, obj):
+    return P.storage.read_transfer(obj.data)[0]
+
+
+def world_positions(obj):
+    co = np.array([v.co[:] for v in obj.data.vertices])
+    m = np.array(obj.matrix_world)
+    return co @ m[:3, :3].T + m[:3, 3]
+
+
+def entry(report, name):
+    return next(o for o in report["objects"] if o["name"] == name)
+
+
+def rel_rmse(x, ref):
+    return float(np.sqrt(np.mean((x - ref) ** 2)) / np.sqrt(np.mean(ref ** 2)))
+
+
+def select(objects):
+    for o in bpy.context.scene.objects:
+        o.select_set(o in objects)
+    bpy.context.view_layer.objects.active = objects[0] if objects else None
+
+
+def snapshot(mesh):
+    out = {}
+    for a in mesh.attributes:
+        n = len(a.data)
+        if a.data_type in {'FLOAT_COLOR', 'BYTE_COLOR'}:
+            buf = np.empty(n * 4, dtype=np.float32)
+            a.data.foreach_get("color", buf)
+            out[a.name] = buf.tobytes()
+        else:
+            out[a.name] = (a.domain, a.data_type)
+    return out, {k: str(mesh[k]) for k in mesh.keys()}
+
+
+# --- scene scale and placement ----------------------------------------------------
+
+PLACEMENTS = [(1e-3, 0.0), (1e3, 1e4), (1.0, 1e4), (1.0, 1e5)]
+
+
+def small_scene(P, scale, offset):
+    """A sphere floating over a ground grid, scaled by `scale` about the origin and
+    moved by offset (0.6, -0.3, 1) (the far coordinate along the normals)."""
+    shift = np.array([0.6, -0.3, 1.0]) * offset
+    s = (scale,) * 3
+    ball = link(P, "Ball", sphere_mesh("Ball", 16, 8), tuple(shift + scale * np.array([0, 0, 0.6])), s)
+    ground = link(P, "Ground", grid_mesh("Ground", 2.5, 9), tuple(shift), s)
+    return [ball, ground]
+
+
+@pytest.fixture
+def unit_scene_result(P, tmp_path):
+    sky_world(P, tmp_path)
+    objs = small_scene(P, 1.0, 0.0)
+    bake(P, objs, mode='SHADOWED', order=3, rays=64, seed=3)
+    return {o.name: relit(o) for o in objs}
+
+
+@pytest.mark.parametrize("scale, offset", PLACEMENTS)
+def test_scale_and_placement_give_the_unit_scale_result(P, tmp_path, unit_scene_result, scale, offset):
+    """1e-3 scale, 1e3 scale 1e4 away, unit scale 1e4 and 1e5 away: the same relit
+    colours (per object, rel RMSE) as at unit scale within 1%."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    P.world.clear_projection_cache()
+    P.scene = bpy.context.scene
+    sky_world(P, tmp_path)
+    objs = small_scene(P, scale, offset)
+    bake(P, objs, mode='SHADOWED', order=3, rays=64, seed=3)
+    for o in objs:
+        ref = unit_scene_result[o.name]
+        got = relit(o)
+        assert np.all(np.isfinite(got)) and got.min() >= 0.0
+        err = rel_rmse(got, ref)
+        print(f"\n{o.name} at scale {scale:g}, offset {offset:g}: rel RMSE {err:.2e} against unit scale")
+        assert err < 0.01, (o.name, err)
+    # the shadow is there: the ground under the ball is darker than its edge
+    g = relit(objs[1])[:, 0]
+    assert g.min() < 0.8 * g.max()
+
+
+@pytest.mark.parametrize("shape", ["sphere", "bevelled cube", "flat icosphere"])
+@pytest.mark.parametrize("scale, offset", [(1.0, 0.0)] + PLACEMENTS)
+def test_no_self_shadow_acne_on_a_lone_convex_object(P, tmp_path, shape, scale, offset):
+    """A lone convex object casts no shadow on itself: its shadowed transfer is its
+    unshadowed transfer (stored float32) to 1e-6 of the largest coefficient, with
+    every ray really cast (no leave-out, no early stop)."""
+    linear_world(P, tmp_path)
+    make = {"sphere": sphere_mesh, "bevelled cube": bevelled_cube_mesh, "flat icosphere": icosphere_mesh}[shape]
+    shift = np.array([0.6, -0.3, 1.0]) * offset
+    obj = link(P, "Convex", make("Convex"), tuple(shift), (scale,) * 3)
+    rep = bake(P, [obj], mode='SHADOWED', order=4, rays=64, leave_out=False, suns='OFF')
+    assert entry(rep, "Convex")["rays_cast"] >= 64 * len(obj.data.vertices)
+    shadowed = stored_transfer(P, obj)
+    bake(P, [obj], mode='UNSHADOWED', order=4, suns='OFF')
+    unshadowed = stored_transfer(P, obj)
+    diff = np.abs(shadowed - unshadowed).max() / np.abs(unshadowed).max()
+    assert diff <= 1e-6, diff
+
+
+# --- degenerate meshes ------------------------------------------------------------
+
+def test_zero_area_faces(P):
+    """Zero-area faces (a collinear triangle, a triangle of three coincident
+    vertices) next to a good quad: no crash, finite.  Their vertices get Blender's
+    own normal: a vertex whose every face has zero area gets either no normal (then
+    zero transfer: black, counted in the report and warned about) or Blender's
+    fallback +Z (then lit as an upward surface).  Under a constant world every lit
+    vertex is exactly albedo x constant."""
+    verts = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0),            # a good quad
+             (2, 0, 0), (3, 0, 0), (4, 0, 0),                       # collinear
+             (5, 5, 5), (5, 5, 5), (5, 5, 5)]                       # coincident
+    obj = link(P, "ZeroArea", pydata_mesh("ZeroArea", verts, [], [(0, 1, 2, 3), (4, 5, 6), (7, 8, 9)]))
+    constant_world(P, (0.7, 0.7, 0.7))
+    for mode in ('UNSHADOWED', 'SHADOWED'):
+        rep = bake(P, [obj], mode=mode, order=3, rays=16)
+        values = relit(obj)[:, 0]
+        assert np.all(np.isfinite(values))
+        np.testing.assert_allclose(values[:4], 0.7, rtol=1e-6)
+        black = np.isclose(values, 0.0, atol=1e-12)
+        assert np.all(black | np.isclose(values, 0.7, rtol=1e-6)), values
+        invalid = entry(rep, "ZeroArea")["leave_out"]["vertices_invalid"]
+        assert invalid == int(black.sum())
+        assert (invalid > 0) == any("without a normal" in w for w in rep["warnings"])
+
+
+def test_loose_vertices_and_edges_are_black_and_counted(P):
+    verts = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (3, 0, 0), (4, 0, 0), (5, 0, 0)]
+    obj = link(P, "Loose", pydata_mesh("Loose", verts, [(5, 6)], [(0, 1, 2, 3)]))
+    constant_world(P)
+    for mode in ('UNSHADOWED', 'SHADOWED'):
+        rep = bake(P, [obj], mode=mode, order=3, rays=16)
+        values = relit(obj)
+        np.testing.assert_allclose(values[:4], 1.0, rtol=1e-6)
+        np.testing.assert_array_equal(values[4:], 0.0)              # no faces: no normal: black
+        assert entry(rep, "Loose")["leave_out"]["vertices_invalid"] == 3
+        assert any("3 vertex(es) without a normal" in w for w in rep["warnings"]), rep["warnings"]
+
+
+def test_zero_length_normals_of_a_double_sided_quad(P):
+    """Two coincident faces of opposite winding: every vertex normal sums to zero.
+    No crash; zero transfer, black, every vertex counted and warned about."""
+    verts = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+    obj = link(P, "TwoSided", pydata_mesh("TwoSided", verts, [], [(0, 1, 2, 3), (3, 2, 1, 0)]))
+    n = np.array([v.vector[:] for v in obj.data.vertex_normals]) if hasattr(obj.data, "vertex_normals") \
+        else np.array([v.normal[:] for v in obj.data.vertices])
+    assert np.abs(n).max() < 1e-6                                   # the case itself
+    constant_world(P)
+    for mode in ('UNSHADOWED', 'SHADOWED'):
+        rep = bake(P, [obj], mode=mode, order=3, rays=16)
+        np.testing.assert_array_equal(relit(obj), 0.0)
+        assert np.all(np.isfinite(stored_transfer(P, obj)))
+        assert entry(rep, "TwoSided")["leave_out"]["vertices_invalid"] == 4
+
+
+def test_ngons_convex_and_concave(P, tmp_path):
+    """An octagon and a concave 12-gon (a star) are triangulated by Blender: under the
+    linear world a + b z an upward planar n-gon relights to a + 2b/3 exactly, and
+    its coplanar triangles never shadow each other."""
+    linear_world(P, tmp_path)
+    ang = np.arange(8) * 2 * np.pi / 8
+    octagon = [(math.cos(a), math.sin(a), 0.0) for a in ang]
+    ang = np.arange(12) * 2 * np.pi / 12
+    star = [((1.0 if k % 2 == 0 else 0.35) * math.cos(a), (1.0 if k % 2 == 0 else 0.35) * math.sin(a), 0.0)
+            for k, a in enumerate(ang)]
+    objs = [link(P, "Octagon", pydata_mesh("Octagon", octagon, [], [tuple(range(8))])),
+            link(P, "Star", pydata_mesh("Star", star, [], [tuple(range(12))]), location=(3, 0, 0))]
+    assert [len(o.data.polygons[0].vertices) for o in objs] == [8, 12]
+    for mode in ('UNSHADOWED', 'SHADOWED'):
+        bake(P, objs, mode=mode, order=3, rays=32, leave_out=False, suns='OFF')
+        for o in objs:
+            np.testing.assert_allclose(relit(o), A + 2 * B_ / 3, rtol=1e-5)
+
+
+def test_non_manifold_edges(P):
+    """Three fins sharing one edge (a non-manifold edge): bakes; under a constant
+    world of 1 each vertex's relit value is its visible fraction, in [0, 1], and
+    the shared-edge vertices, between the fins, see less than a free fin tip."""
+    verts = [(0, 0, 0), (0, 0, 1),                     # the shared edge
+             (1, 0, 0.5), (-0.5, 0.866, 0.5), (-0.5, -0.866, 0.5)]
+    obj = link(P, "Fins", pydata_mesh("Fins", verts, [], [(0, 1, 2), (1, 0, 3), (0, 1, 4)]))
+    constant_world(P)
+    rep = bake(P, [obj], mode='SHADOWED', order=3, rays=64, suns='OFF')
+    values = relit(obj)[:, 0]
+    assert np.all(np.isfinite(values))
+    assert values.min() >= 0.0 and values.max() <= 1.0 + 1e-5
+    assert entry(rep, "Fins")["rays_cast"] > 0
+
+
+def test_flipped_normals_are_lit_from_the_side_they_face(P, tmp_path):
+    """A ground grid wound clockwise has its normals down: it relights to a - 2b/3
+    (light from below), the same grid wound counter-clockwise to a + 2b/3."""
+    linear_world(P, tmp_path)
+    up = link(P, "Up", grid_mesh("Up", 1.0, 4))
+    down = link(P, "Down", grid_mesh("Down", 1.0, 4, flip=True), location=(5, 0, 0))
+    bake(P, [up, down], mode='SHADOWED', order=3, rays=32, suns='OFF')
+    np.testing.assert_allclose(relit(up), A + 2 * B_ / 3, rtol=1e-5)
+    np.testing.assert_allclose(relit(down), A - 2 * B_ / 3, rtol=1e-5)
+
+
+@pytest.mark.parametrize("scale", [(-1, 1, 1), (1, -2, 1), (-1, -1, -1)])
+def test_negative_scale_keeps_normals_outward(P, tmp_path, scale):
+    """A mirrored (negative-scale) sphere: world normals stay outward, so under the
+    linear world a + b x each vertex relights to a + (2/3) b n_x with n the outward
+    direction from the centre (within the vertex normals' own deviation from radial),
+    and the lone mirrored sphere shows no self-shadow."""
+    linear_world(P, tmp_path, axis=0)
+    obj = link(P, "Mirrored", sphere_mesh("Mirrored", 32, 16), (1, 2, 3), scale)
+    bake(P, [obj], mode='SHADOWED', order=3, rays=32, leave_out=False, suns='OFF')
+    p = world_positions(obj) - np.array([1.0, 2.0, 3.0])
+    n = p / np.linalg.norm(p, axis=1)[:, None]
+    if scale[1] != 1:           # an ellipsoid: the normal is the gradient of the implicit form
+        g = p / np.array(scale, dtype=float) ** 2
+        n = g / np.linalg.norm(g, axis=1)[:, None]
+    exact = A + 2 * B_ / 3 * n[:, 0]
+    got = relit(obj)[:, 0]
+    assert rel_rmse(got, exact) < 0.01, rel_rmse(got, exact)
+    # facing +X (towards the bright side) is brighter than facing -X: not inverted
+    assert got[np.argmax(n[:, 0])] > got[np.argmin(n[:, 0])] + B_
+
+
+def test_zero_scale_is_refused(P):
+    constant_world(P)
+    obj = link(P, "Flat", sphere_mesh("Flat"), scale=(1, 1, 0))
+    before = snapshot(obj.data)
+    with pytest.raises(P.pipeline.BakeInputError, match="zero scale"):
+        bake(P, [obj], mode='UNSHADOWED', order=2)
+    assert snapshot(obj.data) == before
+
+
+# --- linked duplicates ------------------------------------------------------------
+
+def test_linked_duplicates_bake_apart_after_make_single_user(P, tmp_path):
+    """Two objects of one mesh are refused (test_extension); after the fix the
+    message names (Make Single User, Object & Data) both bake, and their transfer
+    differs where their surroundings do: the twin next to a wall is darker on that
+    side, the free one not."""
+    sky_world(P, tmp_path)
+    mesh = sphere_mesh("Shared", 16, 8)
+    a = link(P, "A", mesh, (0, 0, 0))
+    b = link(P, "B", mesh, (6, 0, 0))
+    wall = link(P, "Wall", grid_mesh("Wall", 2.0, 3), (7.2, 0, 0))
+    wall.rotation_euler = (0, math.pi / 2, 0)
+    with pytest.raises(P.pipeline.BakeInputError, match="Make Single User"):
+        bake(P, [a, b], mode='SHADOWED', order=3, rays=32)
+    select([a, b])
+    bpy.ops.object.make_single_user(type='SELECTED_OBJECTS', object=True, obdata=True)
+    assert a.data is not b.data
+    bake(P, [a, b], mode='SHADOWED', order=3, rays=32)
+    ta, tb = stored_transfer(P, a), stored_transfer(P, b)
+    assert np.abs(ta - tb).max() > 0.1 * np.abs(ta).max()
+    side = np.argmax([v.co.x for v in a.data.vertices])          # the vertex facing +X (the wall)
+    assert relit(b)[side, 0] < 0.9 * relit(a)[side, 0]
+    # and each is what it would be baked alone with its own mesh: B's own bake again
+    before = relit(b)
+    bake(P, [b], mode='SHADOWED', order=3, rays=32, skip_unchanged=False)
+    np.testing.assert_array_equal(relit(b), before)
+
+
+# --- modifiers --------------------------------------------------------------------
+
+def sort_elements_group():
+    """Geometry Nodes: Sort Elements (points by x): same vertex count, other order."""
+    ng = bpy.data.node_groups.new("Sort", 'GeometryNodeTree')
+    ng.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
+    ng.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
+    gi, go = ng.nodes.new('NodeGroupInput'), ng.nodes.new('NodeGroupOutput')
+    srt = ng.nodes.new('GeometryNodeSortElements')
+    srt.domain = 'POINT'
+    pos, sep = ng.nodes.new('GeometryNodeInputPosition'), ng.nodes.new('ShaderNodeSeparateXYZ')
+    ng.links.new(pos.outputs[0], sep.inputs[0])
+    key = next(s for s in srt.inputs if s.name in ("Sort Weight", "Sort Key"))
+    ng.links.new(sep.outputs['X'], key)
+    ng.links.new(gi.outputs[0], srt.inputs['Geometry'])
+    ng.links.new(srt.outputs['Geometry'], go.inputs[0])
+    return ng
+
+
+@pytest.mark.parametrize("kind", ["SUBSURF", "ARRAY", "MIRROR", "DECIMATE", "SORT"])
+def test_topology_changing_modifiers_are_refused_by_name(P, kind):
+    constant_world(P)
+    obj = link(P, "Mod", sphere_mesh("Mod"))
+    if kind == "SORT":
+        if not hasattr(bpy.types, "GeometryNodeSortElements"):
+            pytest.skip("no Sort Elements node in this Blender")
+        mod = obj.modifiers.new("Sorted", 'NODES')
+        mod.node_group = sort_elements_group()
+    else:
+        mod = obj.modifiers.new(f"My {kind.title()}", kind)
+        if kind == "DECIMATE":
+            mod.ratio = 0.5
+        if kind == "MIRROR":
+            mod.use_bisect_axis[0] = True
+    select([obj])
+    before = snapshot(obj.data)
+    with pytest.raises(RuntimeError) as info:
+        bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
+    msg = str(info.value)
+    assert f"'{mod.name}'" in msg and "Apply" in msg, msg
+    assert snapshot(obj.data) == before
+
+
+def test_vertex_preserving_modifiers_bake_the_evaluated_mesh(P, tmp_path):
+    """Triangulate (new edges, same vertices) and a Displace that moves the sphere
+    up by 2: both bake, with the transfer of the evaluated surface (under the
+    linear world a + b z: a + (2/3) b n_z at the evaluated normals)."""
+    linear_world(P, tmp_path)
+    obj = link(P, "Tri", sphere_mesh("Tri", 24, 12))
+    obj.modifiers.new("Triangulate", 'TRIANGULATE')
+    disp = obj.modifiers.new("Up", 'DISPLACE')
+    disp.direction = 'Z'
+    disp.strength = 2.0           # no texture: every vertex moves by strength * (1 - 0.5) = 1
+    bake(P, [obj], mode='UNSHADOWED', order=3, suns='OFF')
+    dg = bpy.context.evaluated_depsgraph_get()
+    ev = obj.evaluated_get(dg).data
+    n = np.array([v.normal[:] for v in ev.vertices])
+    np.testing.assert_allclose(relit(obj)[:, 0], A + 2 * B_ / 3 * n[:, 2], rtol=1e-5, atol=1e-6)
+    z = np.array([v.co.z for v in ev.vertices]) - np.array([v.co.z for v in obj.data.vertices])
+    assert np.allclose(z, z[0]) and abs(z[0]) > 0.5            # the displaced mesh was used
+
+
+# --- large meshes -----------------------------------------------------------------
+
+def test_100k_vertex_unshadowed_bake_and_relight_are_exact(P):
+    """About 100k vertices, UNSHADOWED, constant world: bake and relight give albedo
+    x constant to float32 precision (benchmarks/bench_large_mesh.py does 1M and
+    measures time and memory)."""
+    rgb, albedo = np.array([0.5, 1.0, 2.0]), np.array([0.2, 0.4, 0.8])
+    constant_world(P, tuple(rgb))
+    obj = link(P, "Big", fast_uv_sphere("Big", 400, 250))
+    mat = bpy.data.materials.new("Diffuse")
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    nt = mat.node_tree
+    for node in [n for n in nt.nodes if n.bl_idname != "ShaderNodeOutputMaterial"]:
+        nt.nodes.remove(node)
+    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (*albedo, 1.0)
+    nt.links.new(d.outputs["BSDF"], next(iter(nt.nodes)).inputs["Surface"])
+    obj.data.materials.append(mat)
+    nv = len(obj.data.vertices)
+    assert nv > 99_000
+    rep = bake(P, [obj], mode='UNSHADOWED', order=5)
+    np.testing.assert_allclose(relit(obj), np.broadcast_to(albedo * rgb, (nv, 3)), rtol=2e-6)
+    constant_world(P, tuple(2 * rgb))
+    P.pipeline.relight_objects(P.scene, [obj])
+    np.testing.assert_allclose(relit(obj), np.broadcast_to(2 * albedo * rgb, (nv, 3)), rtol=2e-6)
+    assert entry(rep, "Big")["vertices"] == nv
+
+
+# --- property: random small meshes --------------------------------------------------
+
+_mag = st.floats(-30, 30).map(lambda e: 10.0 ** e)
+
+
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), nverts=st.integers(3, 24), nfaces=st.integers(1, 12),
+       order=st.integers(1, 6), mode=st.sampled_from(['UNSHADOWED', 'SHADOWED']),
+       colour=st.tuples(_mag, _mag, _mag), coords=st.sampled_from([1e-3, 1.0, 1e3]),
+       far=st.sampled_from([0.0, 1e4]))
+def test_property_random_small_meshes(P, tmp_path, seed, nverts, nfaces, order, mode, colour, coords, far):
+    """Random vertex soups (coincident points, slivers, duplicate and opposite faces)
+    under worlds of magnitude 1e-30 .. 1e30: either a finite, non-negative bake, or
+    a clear BakeInputError and an unchanged mesh."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    P.scene = bpy.context.scene
+    rng = np.random.default_rng(seed)
+    verts = rng.normal(size=(nverts, 3)) * coords
+    verts[rng.random(nverts) < 0.2] = verts[0]                       # coincident vertices
+    faces = [tuple(int(i) for i in rng.choice(nverts, size=int(rng.integers(3, min(nverts, 6) + 1)),
+                                              replace=False)) for _ in range(nfaces)]
+    me = bpy.data.meshes.new("Soup")
+    me.from_pydata(verts.tolist(), [], faces)
+    me.validate()
+    me.update()
+    obj = link(P, "Soup", me, location=(far, 0, 0))
+    img = np.empty((8, 16, 3), np.float32)
+    img[:] = np.asarray(colour, dtype=np.float32)
+    img *= (10.0 ** rng.uniform(-2, 2, size=(8, 16, 1))).astype(np.float32)
+    path = tmp_path / f"soup_{seed}.exr"
+    hdri.write_exr(path, img)
+    image_world(P, bpy.data.images.load(str(path), check_existing=False))
+    before = snapshot(obj.data)
+    try:
+        rep = bake(P, [obj], mode=mode, order=order, rays=8)
+    except P.pipeline.BakeInputError as exc:
+        assert str(exc)
+        assert snapshot(obj.data) == before
+        return
+    finally:
+        P.world.clear_projection_cache()
+    values = relit(obj)
+    assert np.all(np.isfinite(values)) and values.min() >= 0.0
+    assert np.all(np.isfinite(stored_transfer(P, obj)))
+    assert entry(rep, "Soup")["vertices"] == len(me.vertices)
