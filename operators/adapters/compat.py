@@ -54,6 +54,14 @@ def cycles_premultiplied_alpha_modes(is_float):
     return frozenset() if is_float else frozenset({"STRAIGHT", "PREMUL"})
 
 
+def cycles_default_surface_is_principled():
+    """What an empty material slot renders with in Cycles: a default Principled
+    BSDF (Base Color 0.8, so DIFFUSE COLOR 0.770) from 5.0, a plain diffuse 0.8
+    before (measured DIRECT+COLOR bakes: 0.800 on 4.2.23 and 4.5.17, 0.770 on
+    5.0.1 to 5.3.1)."""
+    return version() >= (5, 0, 0)
+
+
 def crashes_at_exit():
     """True where this bpy module segfaults at interpreter exit after add-ons
     registered Python callbacks (see module doc): the bpy module before 5.0."""

@@ -2,6 +2,7 @@
 import numpy as np
 
 from ...core import microfacet
+from . import compat
 
 
 def _input(node, name, default):
@@ -61,11 +62,13 @@ def material_albedo(material):
     """(rgb, note): the diffuse albedo a Cycles Diffuse bake with COLOR would use.
 
     An empty material slot renders with Cycles' default surface (a default
-    Principled BSDF, Base Color 0.8). A linked input (a texture) cannot be read
+    Principled BSDF, Base Color 0.8; before Blender 5.0 a diffuse 0.8, see compat). A linked input (a texture) cannot be read
     per vertex here: its unlinked value is used (white for Base Color) and the
     note says so.
     """
     if material is None:
+        if not compat.cycles_default_surface_is_principled():
+            return np.full(3, 0.8), "empty slot: Cycles' default surface (diffuse 0.8)"
         return principled_default(), "empty slot: Cycles' default surface"
     tree = getattr(material, "node_tree", None)
     if tree is None or not getattr(material, "use_nodes", True):
