@@ -124,6 +124,33 @@ def build_parser():
     sp.add_argument("--refresh-wheels", action="store_true",
                     help="ask the package index again even for wheels already in the cache")
     sp.set_defaults(func=cmd_build)
+
+    sp = sub.add_parser("benchmark", help="error against run time: PRT bakes on a grid of orders and rays, "
+                                          "and Cycles bakes, against an independent reference")
+    sp.add_argument("file", nargs="?", help=".blend to open (default: the file Blender has open, "
+                                            "else the built-in demo scene)")
+    sp.add_argument("--objects", help="comma-separated object names (default: the selected meshes; "
+                                      "the demo: Suzanne and Ground)")
+    sp.add_argument("--orders", default="2,3,5,8", help="SH orders, default 2,3,5,8")
+    sp.add_argument("--rays", default="16,64,256", help="rays per vertex (the budget), default 16,64,256")
+    sp.add_argument("--reference", default="exact", metavar="exact|cycles:N",
+                    help="exact (brute force per texel, no SH) or a Cycles bake at N samples; default exact")
+    sp.add_argument("--resolution", default="64x128", metavar="HxW",
+                    help="texels of the exact reference (and its own-error check at half), default 64x128")
+    sp.add_argument("--cycles-samples", default="16,64,256",
+                    help="Cycles bakes on the same axes, samples each (default 16,64,256; 'none' for none)")
+    sp.add_argument("--modes", default="SHADOWED", help="bake modes, comma-separated, default SHADOWED")
+    sp.add_argument("--suns", default="OFF", type=str.upper,
+                    help="sun-aware rows: comma-separated values of bake --suns (OFF, AUTO, N); "
+                         "default OFF (plain SH; other values add SHADOWED+SUNS rows)")
+    sp.add_argument("--bake-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="any other BakeSettings field for every PRT bake (e.g. noise_target=0)")
+    sp.add_argument("--hdri", default="forest", help="bundled HDRI of the demo scene (default: forest)")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--no-reference-noise", action="store_true",
+                    help="skip measuring the reference's own error")
+    sp.add_argument("--out", default="benchmark", help="output folder (default: ./benchmark)")
+    sp.set_defaults(func=cmd_benchmark)
     return p
 
 
@@ -444,6 +471,61 @@ def cmd_build(args):
                               spec=args.openexr or extension_build.OPENEXR_SPEC)
     except extension_build.BuildError as exc:
         raise CliError(str(exc)) from exc
+    return 0
+
+
+def _option_value(text):
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def cmd_benchmark(args):
+    """benchmark: writes OUT/benchmark.csv, benchmark.json and error_vs_time.png."""
+    import bpy
+    from .operators.adapters import benchmark, pipeline, references
+    try:
+        orders = benchmark.parse_int_list(args.orders, "orders")
+        rays = benchmark.parse_int_list(args.rays, "rays")
+        cycles = ([] if args.cycles_samples.strip().lower() in ("", "none", "0")
+                  else benchmark.parse_int_list(args.cycles_samples, "cycles-samples"))
+        reference = benchmark.parse_reference(args.reference)
+        resolution = benchmark.parse_resolution(args.resolution)
+    except benchmark.BenchmarkError as exc:
+        raise CliError(str(exc)) from exc
+    modes = [m.strip().upper() for m in args.modes.split(",") if m.strip()]
+    suns = [v.strip() for v in args.suns.split(",") if v.strip()] or ["OFF"]
+    options = {}
+    for item in args.bake_option:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise CliError(f"--bake-option needs KEY=VALUE, got '{item}'")
+        options[key.strip()] = _option_value(value)
+    if args.file or bpy.data.filepath:      # a file given, or the one Blender has open
+        scene = _open(args.file)
+        if args.objects:
+            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+        else:
+            objects = [o for o in scene.objects if o.select_get() and o.type == 'MESH']
+    else:
+        from .operators.adapters import demo_scene
+        scene, objects = demo_scene.build(hdri=args.hdri)
+        if args.objects:
+            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+    try:
+        doc = benchmark.run(bpy.context, objects, os.path.abspath(args.out), orders=orders, rays=rays,
+                            reference=reference, resolution=resolution, cycles_samples=cycles,
+                            modes=modes, suns=suns, seed=args.seed, bake_options=options,
+                            reference_noise_check=not args.no_reference_noise)
+    except (benchmark.BenchmarkError, pipeline.BakeInputError, references.ReferenceInputError) as exc:
+        raise CliError(str(exc)) from exc
+    print(benchmark.table(doc["rows"]))
     return 0
 
 

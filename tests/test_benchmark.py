@@ -157,7 +157,20 @@ def test_png_is_a_real_plot_with_axes(bench):
     assert (sat > 0.3).mean() > 0.002
 
 
+def test_the_open_file_without_a_file_argument(ext, bench, tmp_path):
+    """As `blender small.blend -c prt benchmark ...`: the open file, its selected meshes."""
+    bpy.ops.wm.open_mainfile(filepath=str(bench["out"].parent / "small.blend"))
+    out = tmp_path / "open"
+    code = ext.cli.main(["benchmark", "--orders", "2", "--rays", "8", "--resolution", "8x16",
+                         "--cycles-samples", "none", "--no-reference-noise", "--out", str(out)])
+    assert code == 0
+    doc = json.loads((out / "benchmark.json").read_text())
+    assert doc["scene"]["file"].endswith("small.blend")
+    assert [o["name"] for o in doc["scene"]["objects"]] == ["Ground"]     # selected when saved
+
+
 def test_demo_scene_without_a_file(ext, tmp_path):
+    bpy.ops.wm.read_homefile(use_empty=True)            # no file open: the demo scene
     out = tmp_path / "demo"
     code = ext.cli.main(["benchmark", "--orders", "2", "--rays", "8", "--resolution", "8x16",
                          "--cycles-samples", "none", "--no-reference-noise", "--out", str(out)])

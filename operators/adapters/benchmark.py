@@ -2,12 +2,13 @@
 bakes at a few sample counts, each timed and measured against one independent
 reference (README "Error against run time").
 
-``run(scene, objects, out_dir, orders, rays, reference, ...)`` writes
+``run(context, objects, out_dir, orders, rays, reference, ...)`` writes
 
 - ``benchmark.csv``: one row per bake: ``order, rays, mode, seconds, relight_ms,
   rays_cast, rel_rmse, max_rel_err, error_estimate`` and a few more columns
   (``estimate_noise``, ``estimate_truncation``, ``estimate_seconds``,
-  ``dot_ms``, ``samples``); Cycles rows have mode ``CYCLES``, order 0 and their
+  ``dot_ms``, ``samples``, and ``rel_rmse_vs_cycles``, the error against the
+  run's most-sampled Cycles bake: a second, independent reference); Cycles rows have mode ``CYCLES``, order 0 and their
   samples in ``rays``/``samples``, and their ``relight_ms`` is the bake itself
   (Cycles has to bake again for every change of lighting);
 - ``benchmark.json``: the same rows with per-object errors and the stage
@@ -48,7 +49,7 @@ from . import pipeline, references
 
 CSV_COLUMNS = ("order", "rays", "mode", "seconds", "relight_ms", "rays_cast", "rel_rmse",
                "max_rel_err", "error_estimate", "estimate_noise", "estimate_truncation",
-               "estimate_seconds", "dot_ms", "samples")
+               "estimate_seconds", "dot_ms", "samples", "rel_rmse_vs_cycles")
 DEFAULT_ORDERS = (2, 3, 5, 8)
 DEFAULT_RAYS = (16, 64, 256)
 DEFAULT_CYCLES_SAMPLES = (16, 64, 256)
@@ -242,6 +243,7 @@ def prt_row(context, scene, objects, ref, mode, order, rays, seed=0, suns="OFF",
         "estimate_rays": int(sum((o.get("error_estimate_detail") or {}).get("rays_cast", 0) for o in objs)),
         "settings": {k: (v if isinstance(v, (int, float, str, bool)) or v is None else str(v))
                      for k, v in dataclasses.asdict(settings).items()},
+        "_values": {n: np.array(v, dtype=np.float64) for n, v in relit.items()},
     }
 
 
@@ -254,7 +256,8 @@ def cycles_row(scene, objects, ref, samples, seed=0):
     return {"order": 0, "rays": int(samples), "mode": "CYCLES", "seconds": seconds,
             "relight_ms": 1000.0 * seconds, "rays_cast": 0, "rel_rmse": rmse, "max_rel_err": mx,
             "error_estimate": None, "estimate_noise": None, "estimate_truncation": None,
-            "estimate_seconds": 0.0, "dot_ms": None, "samples": int(samples), "objects": per}
+            "estimate_seconds": 0.0, "dot_ms": None, "samples": int(samples), "objects": per,
+            "_values": vals}
 
 
 def reference_values(scene, objects, kind, samples, resolution, seed=0):
@@ -379,14 +382,16 @@ def plot(path, rows, title=None):
 
 def table(rows):
     """The rows as a Markdown table (the README's)."""
-    head = "| mode | order | rays | bake s | rays cast | rel RMSE | max err | estimate | relight ms |"
-    out = [head, "|" + "---|" * 9]
+    head = ("| mode | order | rays | bake s | rays cast | rel RMSE | max err | estimate | "
+            "vs Cycles | relight ms |")
+    out = [head, "|" + "---|" * 10]
     for r in rows:
         est = "" if r.get("error_estimate") is None else f"{r['error_estimate']:.1%}"
         rays = f"{r['samples']} spp" if r["mode"] == "CYCLES" else (r["rays"] or "")
+        vs = "" if r.get("rel_rmse_vs_cycles") is None else f"{r['rel_rmse_vs_cycles']:.1%}"
         out.append(f"| {r['mode'].lower()} | {r['order'] or ''} | {rays} | {r['seconds']:.2f} | "
                    f"{r['rays_cast']:,} | {r['rel_rmse']:.1%} | {r['max_rel_err']:.0%} | {est} | "
-                   f"{r['relight_ms']:.0f} |")
+                   f"{vs} | {r['relight_ms']:.0f} |")
     return "\n".join(out)
 
 
@@ -436,6 +441,18 @@ def run(context, objects, out_dir, orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS, ref
         row = cycles_row(scene, objects, ref, n, seed)
         rows.append(row)
         log(f"  cycles {n} spp: {row['seconds']:.2f} s, error {row['rel_rmse']:.2%}")
+
+    # The second reference: every bake against the most-sampled Cycles bake of the run.
+    cyc_rows = [r for r in rows if r["mode"] == "CYCLES"]
+    top = max(cyc_rows, key=lambda r: r["samples"]) if cyc_rows else None
+    names = [o.name for o in objects]
+    top_values = None if top is None else _stack(top["_values"], names)
+    for r in rows:
+        values = r.pop("_values")
+        r["rel_rmse_vs_cycles"] = (None if top is None or r is top
+                                   else core_error.rel_rmse(_stack(values, names), top_values))
+    if top is not None:
+        doc["second_reference"] = f"rel_rmse_vs_cycles: against the Cycles bake at {top['samples']} spp"
 
     csv_path = os.path.join(out_dir, "benchmark.csv")
     json_path = os.path.join(out_dir, "benchmark.json")

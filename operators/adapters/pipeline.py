@@ -231,8 +231,9 @@ class BakeJob:
             self.world_info["sun_note"] = ("suns stay in the SH in Interreflected mode (its transfer "
                                            "holds the bounces, the sun's direct part cannot be split off)")
         self._time("world", t0)
-        for stage, sec in self.world_info.get("seconds", {}).items():
-            self.seconds[f"world_{stage}"] = sec
+        for info in (self.world_info, info_high):     # both projections: the stages add up to "world"
+            for stage, sec in info.get("seconds", {}).items():
+                self.seconds[f"world_{stage}"] = self.seconds.get(f"world_{stage}", 0.0) + sec
         self.cache_hits["world_projection"] += int(bool(self.world_info.get("cache_hit"))) + \
             int(bool(info_high.get("cache_hit")))
 
@@ -455,15 +456,18 @@ class BakeJob:
         relit = core_relight.relight(coeffs, self.lighting, albedo).astype(np.float64)
         relit, clamped = core_relight.clamp_negative(relit)
         self._time("relight", t0, obj)
-        high = truncation_order(s.order)
-        full = core_relight.relight(transfer.unshadowed_transfer(normals, high), self.lighting_high, albedo)
-        cut = core_relight.relight(transfer.unshadowed_transfer(normals, s.order), self.lighting, albedo)
-        estimate = core_error.estimate(relit, noise_std, cut, full)
+        t0 = time.perf_counter()
+        estimate, estimate_detail = estimate_error(
+            bake_estimator(self, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
+            relit, self.lighting, estimate_lighting(self, s.order), noise_std, seed=s.seed)
+        if s.mode == 'INTERREFLECTED':
+            estimate_detail["covers"] = "direct light only (before the bounces)"
+        self._time("error_estimate", t0, obj)
         report = {
             "name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
             "rays": s.rays if s.mode in RAY_MODES else 0,
             "clamped_values": int(clamped), "albedo": albedo_notes,
-            "error_estimate": estimate, **stats,
+            "error_estimate": estimate, "error_estimate_detail": estimate_detail, **stats,
         }
         if self.order_requested == AUTO:
             report["order_requested"] = AUTO
@@ -1154,3 +1158,148 @@ def _jsonable(value):
     if value is None or isinstance(value, (str, int, float, bool)):
         return value
     return str(value)
+
+
+# -- the bake's error estimate (issue 5) ------------------------------------------
+
+#: Vertices per object in the error estimate's random subset, and the number of
+#: independent randomisations of the bake's estimator cast there (so the
+#: estimate costs about ESTIMATE_VERTICES * ESTIMATE_REPLICATES * rays rays per
+#: object, reported apart from the bake's own).
+ESTIMATE_VERTICES = 64
+ESTIMATE_REPLICATES = 4
+#: Vertices (a random sample) for the analytic, unshadowed part of the truncation.
+ESTIMATE_ANALYTIC_VERTICES = 20000
+
+
+def _estimate_seed(seed, replicate):
+    """A 64-bit seed of replicate r, independent of the bake's own seed streams."""
+    return int(sampling.vertex_seeds(int(seed) ^ 0x5EED0E57, np.array([1 << 40 | int(replicate)]))[0])
+
+
+def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, noise_std=None,
+                   seed=0, vertices=ESTIMATE_VERTICES, replicates=ESTIMATE_REPLICATES,
+                   analytic_vertices=ESTIMATE_ANALYTIC_VERTICES):
+    """The bake's predicted error against the exact integral, for one object.
+
+    estimator(ids, order, seed) -> (transfer (len(ids), order^2), noise (len(ids), 3)
+        white relit standard error or None, rays cast): the bake's own estimator
+        (rays, sampler, adaptive rule, leave-out) for the global vertex ids, at any
+        order, with its per-vertex randomisation drawn from ``seed``; None for an
+        analytic (UNSHADOWED) bake.
+    normals (V, 3), albedo (V, 3), relit (V, 3): the object's bake as stored.
+    lighting: the bake's (order^2, 3) lighting (deringed); lighting_full: the same
+        world at the reference order H (truncation_order), not deringed.
+    noise_std: (V, 3) the bake's own per-vertex standard errors (with albedo), or None.
+
+    Method (core.error.replicate_error / combine): ``replicates`` independent
+    randomisations of the bake's estimator on ``vertices`` random vertices, at
+    order H; the spread gives the noise, the mean the truncation carried through
+    the shadowed transfer; the analytic transfer over all vertices is the
+    control variate of the truncation, the bake's standard errors the ratio
+    estimator of the noise.  The subset is stratified (core.error.mix): about
+    three quarters from the vertices whose own standard error is > 0 (shadow
+    edges), the rest from the others, each stratum weighted by its size.
+    Measured (tests/test_error_estimate.py, 6 estimate seeds on Suzanne over a
+    plane under forest, sunrise and a constant world, orders 3-8, 16-256 rays):
+    estimate / error against the exact reference 0.66-1.25.  Returns (estimate {"noise", "truncation", "total"},
+    detail {"method", "level", "reference_order", "vertices", "replicates",
+    "rays_cast", "seconds"}).
+    """
+    t0 = time.perf_counter()
+    unit, valid = sampling.normalize_normals(normals)
+    ids_valid = np.flatnonzero(valid)
+    order_full = int(round(np.sqrt(np.asarray(lighting_full).shape[0])))
+    albedo = np.broadcast_to(np.asarray(albedo, dtype=np.float64), (len(unit), 3))
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5EED])
+    detail = {"method": "analytic", "reference_order": order_full, "vertices": 0,
+              "replicates": 0, "rays_cast": 0}
+    if not len(ids_valid):
+        detail.update(level=0.0, seconds=time.perf_counter() - t0)
+        return {"noise": 0.0, "truncation": 0.0, "total": 0.0}, detail
+    relit_v = np.asarray(relit, dtype=np.float64)[ids_valid]
+    bake_ms = float(np.mean(relit_v ** 2))
+    pick = ids_valid
+    if len(pick) > analytic_vertices:
+        pick = np.sort(rng.choice(ids_valid, size=analytic_vertices, replace=False))
+    control_ms = core_error.unshadowed_truncation_ms(unit[pick], lighting, lighting_full, albedo[pick])
+    if estimator is None:
+        # Analytic bake: the truncation over (a sample of) every vertex is the estimate.
+        from ...core.relight import relight
+        tu = transfer.unshadowed_transfer(unit[pick], order_full)
+        ref_ms = float(np.mean(relight(tu, lighting_full, albedo[pick]).astype(np.float64) ** 2))
+        b_ms = float(np.mean(np.maximum(relight(tu[:, :len(lighting)], lighting, albedo[pick]), 0.0)
+                             .astype(np.float64) ** 2))
+        sub = {"noise": 0.0, "truncation": control_ms, "reference": ref_ms, "bake": b_ms}
+        est = core_error.combine(sub, bake_ms)
+        detail["vertices"] = int(len(pick))
+    else:
+        # Two strata: vertices whose own standard error is > 0 (their rays disagree:
+        # shadow edges, where noise and shadowed truncation live) and the rest (open
+        # or fully blocked, mostly analytic); most of the subset goes to the first.
+        std_all = None if noise_std is None else np.asarray(noise_std, dtype=np.float64)
+        noisy = np.zeros(len(unit), dtype=bool)
+        if std_all is not None:
+            noisy[ids_valid] = np.nan_to_num(std_all[ids_valid], posinf=1.0).max(axis=1) > 0
+        strata = [ids_valid[noisy[ids_valid]], ids_valid[~noisy[ids_valid]]]
+        vertices = int(vertices)
+        quiet_n = min(len(strata[1]), max(vertices // 4, vertices - len(strata[0])))
+        take = [min(len(strata[0]), vertices - quiet_n), quiet_n]
+        picks = [np.sort(rng.choice(ids, size=k, replace=False)) if k < len(ids) else ids
+                 for ids, k in zip(strata, take)]
+        sub_ids = np.concatenate(picks)
+        reps, noises, rays = [], [], 0
+        for r in range(int(replicates)):
+            t, nz, cast = estimator(sub_ids, order_full, _estimate_seed(seed, r))
+            reps.append(np.asarray(t, dtype=np.float64))
+            noises.append(None if nz is None else np.asarray(nz, dtype=np.float64) * albedo[sub_ids])
+            rays += int(cast)
+        have_std = std_all is not None and all(nz is not None for nz in noises)
+        reps = np.stack(reps)
+        noises = np.stack(noises) if have_std else None
+        control = transfer.unshadowed_transfer(unit[sub_ids], order_full)
+        parts, weights, start = [], [], 0
+        for stratum, ids in zip(strata, picks):
+            rows = slice(start, start + len(ids))
+            start += len(ids)
+            if len(ids):
+                parts.append(core_error.replicate_error(
+                    reps[:, rows], lighting, lighting_full, albedo[ids], control=control[rows],
+                    noise_std=None if noises is None else noises[:, rows]))
+                weights.append(len(stratum))
+        sub = core_error.mix(parts, weights)
+        std_ms = None
+        if have_std:
+            std_ms = float(np.mean(std_all[ids_valid] ** 2))
+        est = core_error.combine(sub, bake_ms, control_ms, std_ms)
+        detail.update(method="replicates", vertices=int(len(sub_ids)), replicates=int(replicates),
+                      rays_cast=int(rays), strata={"noisy": [int(len(strata[0])), int(len(picks[0]))],
+                                                  "quiet": [int(len(strata[1])), int(len(picks[1]))]})
+    level = est.pop("level")
+    detail.update(level=level, seconds=time.perf_counter() - t0)
+    return est, detail
+
+
+def estimate_lighting(job, order):
+    """The reference lighting of the estimate: the bake's world (suns taken out as
+    the bake takes them out) at truncation_order(order), not deringed; cached on
+    the job."""
+    cache = job.__dict__.setdefault("_estimate_lighting", {})
+    suns = getattr(job.settings, "sun_mode", 'OFF')
+    key = (int(order), str(suns))
+    if key not in cache:
+        cache[key] = world_lighting(job.scene, truncation_order(order), 'NONE', suns)[0]
+    return cache[key]
+
+
+def bake_estimator(job, target, tol):
+    """The bake's own shadowed estimator, as ``estimate_error`` wants it: the same
+    call as the bake's ray loop (BakeJob._adaptive_chunk: bound tests, leave-out,
+    adaptive rounds), at any order and seed; the standard error it returns is the
+    bake's (noise and what agreeing rays may have missed, in quadrature)."""
+    def estimator(ids, order, seed):
+        res, _ = job._adaptive_chunk(target, ids, order, seed, tol)
+        miss = getattr(res, "miss", None)
+        noise = res.noise if miss is None else np.sqrt(res.noise * res.noise + miss * miss)
+        return res.transfer, noise, res.rays_cast
+    return estimator
