@@ -78,8 +78,11 @@ __all__ = [
 PROJECTIONS = ("EQUIRECTANGULAR", "MIRROR_BALL")
 
 # Which reader read the world image is logged (INFO), and a fallback from
-# OpenEXR to Blender's loader because OpenEXR cannot be imported is a WARNING.
+# OpenEXR to Blender's loader because OpenEXR cannot be imported is a WARNING
+# (once per file; INFO after that).
 _log = logging.getLogger(__name__)
+#: EXR paths already warned about (the warning is given once per file and session).
+_FALLBACK_WARNED = set()
 
 #: Projected image coefficients, keyed by (Environment.key, order).
 _PROJECTION_CACHE = {}
@@ -517,8 +520,10 @@ def _plan_image(image, node, world):
             return ident + ("OpenEXR",), facts, openexr
 
         def fallback():
-            _log.warning("OpenEXR cannot be imported: EXR '%s' is read through Blender's "
-                         "image loader", path)
+            level = logging.INFO if path in _FALLBACK_WARNED else logging.WARNING
+            _FALLBACK_WARNED.add(path)
+            _log.log(level, "OpenEXR cannot be imported: EXR '%s' is read through Blender's "
+                     "image loader", path)
             return blender()
         return ident + ("blender",), facts, fallback
     return ident + ("blender",), facts, blender
