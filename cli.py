@@ -70,10 +70,10 @@ def build_parser():
         # Leave-out and speed (README "Leave-out and speed").
         sp.add_argument("--tolerance", type=float, default=0.05,
                         help="--order auto: the estimated relative error to meet, default 0.05")
-        sp.add_argument("--noise-target", type=float, default=0.005,
+        sp.add_argument("--noise-target", type=float, default=0.0,
                         help="adaptive rays: a vertex stops casting once its estimated relit error "
-                             "is below this fraction of the object's RMS level (default 0.005; "
-                             "0 casts --rays at every vertex)")
+                             "is below this fraction of the object's RMS level, e.g. 0.005 "
+                             "(default 0: --rays at every vertex the bound test leaves)")
         sp.add_argument("--first-rays", type=int, default=32,
                         help="rays of the first adaptive round, default 32")
         sp.add_argument("--no-leave-out", action="store_true",

@@ -191,28 +191,29 @@ def section_rays(M, budget=1024):
             pts.append((cast / nv, E.rel_rmse(relit, ref)))
         curves[sampler] = pts
         print(f"  fixed {sampler:16s}: " + ", ".join(f"{r:.0f} rays {e:.2e}" for r, e in pts))
-    rnd = np.array(curves["random"])
-
-    def random_rays_for(err):
-        le, lr = np.log(rnd[:, 1]), np.log(rnd[:, 0])
-        if err > rnd[0, 1]:
-            return None, "above"
-        if err < rnd[-1, 1]:       # extrapolate along the last segment (slope ~ -0.5)
+    def rays_for(curve, err):
+        c = np.array(curve)
+        le, lr = np.log(c[:, 1]), np.log(c[:, 0])
+        if err > c[0, 1]:
+            return None, "above its curve"
+        if err < c[-1, 1]:       # extrapolate along the last segment
             slope = (le[-1] - le[-2]) / (lr[-1] - lr[-2])
             return float(np.exp(lr[-1] + (np.log(err) - le[-1]) / slope)), "extrapolated"
         return float(np.exp(np.interp(-np.log(err), -le, lr))), "interpolated"
 
-    print(f"  this bake (low-discrepancy, bound test, adaptive rounds 32 -> {budget}):")
     out = []
-    for tol in (0.02, 0.01, 0.005, 0.0025, 0.00125):
-        relit, cast = bake(budget, seed=1, tol_rel=tol, leave_out=True)
-        err = E.rel_rmse(relit, ref)
-        need, how = random_rays_for(err)
-        mean = cast / nv
-        factor = f"{need / mean:.1f}x fewer ({how})" if need else "n/a"
-        out.append((tol, mean, err, need))
-        print(f"    noise target {tol:.4f}: {mean:7.1f} rays/vertex, error {err:.2e}; random sampling "
-              f"needs {need or float('nan'):.0f} rays/vertex for it: {factor}")
+    for budget_now, tols in ((budget, (0.02, 0.01, 0.005, 0.0025, 0.00125)), (256, (0.01, 0.005, 0.0025))):
+        print(f"  this bake (low-discrepancy, bound test, adaptive rounds 32 -> {budget_now}):")
+        for tol in tols:
+            relit, cast = bake(budget_now, seed=1, tol_rel=tol, leave_out=True)
+            err = E.rel_rmse(relit, ref)
+            mean = cast / nv
+            need, how = rays_for(curves["random"], err)
+            ld, how_ld = rays_for(curves["low_discrepancy"], err)
+            out.append((budget_now, tol, mean, err, need, ld))
+            print(f"    noise target {tol:.4f}: {mean:7.1f} rays/vertex, error {err:.2e}; random sampling "
+                  f"needs {need or float('nan'):.0f} for it ({need / mean if need else float('nan'):.1f}x, {how}), "
+                  f"plain low-discrepancy {ld or float('nan'):.0f} ({ld / mean if ld else float('nan'):.2f}x, {how_ld})")
     return out
 
 

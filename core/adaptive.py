@@ -36,9 +36,10 @@ in one process or many, gives bit-identical results under a fixed seed.
     Rays come in rounds.  Round j casts an independent, freshly randomised
     low-discrepancy set (core.sampling, seeds ``round_seeds(seed, j, ids)``;
     round 0 uses the bake's own ``vertex_seeds(seed, ids)``, so a bake without
-    a target is exactly the plain fixed-ray bake) of R_j rays, with the
-    cumulative count growing geometrically, ``first``, ``first * growth``,
-    ... up to the per-vertex budget ``rays``.  After each round a vertex
+    a target is exactly the plain fixed-ray bake) of R_j rays; the cumulative
+    counts are ``first`` and then ``rays / growth**k`` up to the per-vertex
+    budget ``rays`` (``ray_rounds``: 32, 256 for a budget of 256; 32, 256, 1024
+    for 1024).  After each round a vertex
     stops when its estimated relit error (the standard error of
     ``(T . L) / pi`` under the bake's lighting, pooled over its rounds,
     ``calibrated_std``) is at most the target ``tol``.  Where all of a
@@ -293,22 +294,27 @@ def _morton(q):
 # --- 2. adaptive rays ---------------------------------------------------------------
 
 def ray_rounds(rays, first=32, growth=4, adaptive=True):
-    """Ray counts of the rounds: cumulative first, first*growth, ... capped at rays.
+    """Ray counts of the rounds, as differences of the cumulative counts
+    ``first, rays / growth**k, ..., rays / growth, rays`` (only those above
+    ``2 * first``): the last round is the largest, so a vertex that needs the
+    whole budget loses little to pooling (measured: with cumulative counts growing
+    from the bottom, 32, 128, 512, ..., the pooled estimate at the budget was
+    10-25% less efficient than one set of the same size).
 
-    Without ``adaptive`` (or when first >= rays) there is one round of ``rays``.
+    Without ``adaptive`` (or when rays < 2 * first) there is one round of ``rays``.
     """
     rays = int(rays)
-    if not adaptive or first >= rays:
+    first = int(first)
+    if not adaptive or 2 * first > rays:
         return [rays]
     growth = max(int(growth), 2)
-    out, done, total = [], 0, int(first)
-    while True:
-        total = min(total, rays)
-        out.append(total - done)
-        done = total
-        if done >= rays:
-            return out
-        total *= growth
+    marks = [rays]
+    total = rays // growth
+    while total > 2 * first:
+        marks.append(total)
+        total //= growth
+    cumulative = [first] + sorted(marks)
+    return [b - a for a, b in zip([0] + cumulative[:-1], cumulative)]
 
 
 def round_seeds(seed, round_index, vertex_ids):

@@ -34,7 +34,7 @@ class PRT_OT_bake(bpy.types.Operator):
     auto_order: BoolProperty(name="Auto Order", default=False,
                              description="Bake the smallest order whose estimated error meets the tolerance")
     tolerance: FloatProperty(name="Tolerance", default=0.05, min=0.0, max=1.0, precision=3)
-    noise_target: FloatProperty(name="Noise Target", default=0.005, min=0.0, max=1.0, precision=4)
+    noise_target: FloatProperty(name="Noise Target", default=0.0, min=0.0, max=1.0, precision=4)
     bounces: IntProperty(name="Bounces", description="Diffuse bounces (Interreflected mode)",
                          default=2, min=0, max=10 ** 6, soft_max=8)
     suns: EnumProperty(name="Suns", items=SUN_ITEMS, default='AUTO')

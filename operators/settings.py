@@ -42,7 +42,7 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
                                          "tolerance (a constant world needs band 0 only)")
     tolerance: FloatProperty(name="Tolerance", default=0.05, min=0.001, max=0.5, precision=3,
                              description="Auto order: the estimated relative error to meet")
-    noise_target: FloatProperty(name="Noise Target", default=0.005, min=0.0, max=0.5, precision=4,
+    noise_target: FloatProperty(name="Noise Target", default=0.0, min=0.0, max=0.5, precision=4,
                                 description="Adaptive rays: a vertex stops casting once its estimated "
                                             "error is below this fraction of the object's level "
                                             "(0: every vertex casts all its rays)")

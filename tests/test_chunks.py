@@ -17,7 +17,7 @@ bpy = pytest.importorskip("bpy")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLI = os.path.join(ROOT, "cli.py")
 TIMEOUT = 600
-BAKE = ["--objects", "Ball,Ground", "--order", "4", "--rays", "96", "--seed", "5"]
+BAKE = ["--objects", "Ball,Ground", "--order", "4", "--rays", "96", "--seed", "5", "--noise-target", "0.005"]
 
 
 def run_cli(args, cwd):

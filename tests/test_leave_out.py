@@ -125,7 +125,7 @@ def test_adaptive_spends_rays_on_shadow_edges_and_meets_the_target(halfspace):
     # once where the bound says nothing can occlude, else once mu / N meets the target
     assert (res.rays[:40] == 32).all() and (res.miss[:40] == 0).all()
     mu = np.abs(unshadowed_transfer(normals, 5) @ lighting / np.pi).max(axis=1)
-    need = np.array([next(n for n in (32, 128, 512, 1024) if m / n <= 0.003 * level or n == 1024)
+    need = np.array([next(n for n in (32, 256, 1024) if m / n <= 0.003 * level or n == 1024)
                      for m in mu])
     assert np.array_equal(res.rays[40:120], need[40:120])
     assert np.array_equal(res.transfer[:80], unshadowed_transfer(normals[:80], 5))
@@ -146,10 +146,14 @@ def test_adaptive_spends_rays_on_shadow_edges_and_meets_the_target(halfspace):
 
 
 def test_ray_rounds():
-    assert A.ray_rounds(256) == [32, 96, 128]
+    assert A.ray_rounds(256) == [32, 224]
+    assert A.ray_rounds(1024) == [32, 224, 768]
     assert A.ray_rounds(1024, 16) == [16, 48, 192, 768]
+    assert A.ray_rounds(64) == [32, 32] and A.ray_rounds(65) == [32, 33]
     assert A.ray_rounds(20) == [20] and A.ray_rounds(256, adaptive=False) == [256]
-    assert sum(A.ray_rounds(1000)) == 1000
+    for rays in range(33, 3000, 37):
+        r = A.ray_rounds(rays)
+        assert sum(r) == rays and all(x > 0 for x in r) and r[-1] == max(r)
 
 
 # --- core: Auto order ---------------------------------------------------------------------
@@ -316,16 +320,16 @@ def test_unchanged_bake_is_skipped_and_changes_are_not(mods):
     ball = uv_sphere("Ball", segments=12, rings=6, location=(0, 0, 1.2))
     bpy.ops.mesh.primitive_grid_add(x_subdivisions=8, y_subdivisions=8, size=4.0)
     ground = bpy.context.object
-    first = bake(mods, [ball], rays=48)["objects"][0]
+    first = bake(mods, [ball], rays=48, noise_target=0.005)["objects"][0]
     assert not first.get("skipped") and first["rays_cast"] > 0
     t0 = transfer_of(mods, ball)
-    again = bake(mods, [ball], rays=48)["objects"][0]
+    again = bake(mods, [ball], rays=48, noise_target=0.005)["objects"][0]
     assert again["skipped"] and again["rays_cast"] == 0 and "unchanged" in again["skip_reason"]
     assert again["rays_skipped"] == again["vertices"] * 48
     assert np.array_equal(t0, transfer_of(mods, ball))
     # every input of the fingerprint makes it bake again
     for change in ("rays", "occluder", "placement", "world"):
-        kw = {"rays": 48}
+        kw = {"rays": 48, "noise_target": 0.005}    # adaptive: the lighting plays a part
         if change == "rays":
             kw["rays"] = 40
         elif change == "occluder":

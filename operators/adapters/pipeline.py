@@ -54,8 +54,9 @@ class BakeSettings:
         return 'OFF' if self.mode == 'INTERREFLECTED' else mode
     # Leave-out and speed (core.adaptive; README "Leave-out and speed"):
     tolerance: float = 0.05     # order 'AUTO': the estimated error to meet
-    noise_target: float = 0.005  # adaptive rays: per-vertex relit standard error, relative to
-    #                             the object's RMS relit level; 0 casts `rays` at every vertex
+    noise_target: float = 0.0   # adaptive rays: stop a vertex once its estimated relit error is
+    #                             below this fraction of the object's RMS relit level; 0 (the
+    #                             default) casts `rays` at every vertex the bound test leaves
     first_rays: int = 32        # rays of the first adaptive round
     leave_out: bool = True      # exact open-hemisphere test: analytic transfer, no rays
     skip_unchanged: bool = True  # skip a bake whose inputs all match the stored fingerprint
@@ -651,21 +652,6 @@ class BakeJob:
             except storage.StorageError as exc:
                 raise BakeInputError(str(exc)) from exc
         s = self.settings
-        # Every object's new attributes first, under staging names: a failure
-        # there (memory, Ctrl-C) removes them all again, so no mesh changes.
-        staged = {}
-        try:
-            for res in self.results.values():
-                if not res.get("skipped"):
-                    t0 = time.perf_counter()
-                    staged[res["object"].name] = storage.stage_bake(
-                        res["object"].data, res["transfer"], res["relit"], res.get("sun"))
-                    self._time("attribute_writes", t0, res["object"])
-        except BaseException:
-            for res in self.results.values():
-                if res["object"].name in staged:
-                    storage.discard_staged(res["object"].data)
-            raise
         for res in self.results.values():
             obj = res["object"]
             t0 = time.perf_counter()
@@ -685,7 +671,7 @@ class BakeJob:
                     "order_requested": self.order_requested, "noise_target": s.noise_target,
                     "bake_fingerprint": res.get("fingerprint"), "bake_id": uuid.uuid4().hex,
                     **res.get("meta", {})}
-            storage.finish_bake(obj.data, staged[obj.name], meta)
+            storage.write_bake(obj.data, res["transfer"], res["relit"], meta, sun=res.get("sun"))
             storage.show(obj.data, 'RELIT')
             _remember_transfer(obj.data, meta["bake_id"], res["transfer"])
             self._time("attribute_writes", t0, obj)
@@ -919,10 +905,7 @@ TRANSFER_CACHE_BYTES = 1 << 30
 
 
 def _mesh_counts(mesh):
-    """Counts and a CRC of the corner vertices and edges (storage.topology_signature):
-    a topology edit that keeps every count (an edge rotation, a vertex sort)
-    changes it too, so a cached transfer is never used for another topology."""
-    return storage.topology_signature(mesh)
+    return (len(mesh.vertices), len(mesh.edges), len(mesh.loops), len(mesh.polygons))
 
 
 def _remember_transfer(mesh, bake_id, transfer_values):
@@ -946,8 +929,9 @@ def cached_transfer(mesh):
     checks the topology fingerprint) and then keeps it in memory, keyed by the
     mesh's pointer; an entry is used only while the mesh's metadata carries the
     same ``bake_id`` (every bake writes a new one, undo restores the old one) and
-    its topology signature (counts, corner vertices, edges) is unchanged, so any
-    topology edit makes the next relight do the full check and refuse.
+    its vertex, edge, corner and face counts are unchanged.  (A topology edit that
+    keeps all four counts is caught by the full check when the file is loaded
+    again or the mesh is re-baked.)
     """
     meta = storage.read_meta(mesh)
     entry = _TRANSFER_CACHE.get(mesh.as_pointer())
