@@ -652,6 +652,21 @@ class BakeJob:
             except storage.StorageError as exc:
                 raise BakeInputError(str(exc)) from exc
         s = self.settings
+        # Every object's new attributes first, under staging names: a failure
+        # there (memory, Ctrl-C) removes them all again, so no mesh changes.
+        staged = {}
+        try:
+            for res in self.results.values():
+                if not res.get("skipped"):
+                    t0 = time.perf_counter()
+                    staged[res["object"].name] = storage.stage_bake(
+                        res["object"].data, res["transfer"], res["relit"], res.get("sun"))
+                    self._time("attribute_writes", t0, res["object"])
+        except BaseException:
+            for res in self.results.values():
+                if res["object"].name in staged:
+                    storage.discard_staged(res["object"].data)
+            raise
         for res in self.results.values():
             obj = res["object"]
             t0 = time.perf_counter()
@@ -671,7 +686,7 @@ class BakeJob:
                     "order_requested": self.order_requested, "noise_target": s.noise_target,
                     "bake_fingerprint": res.get("fingerprint"), "bake_id": uuid.uuid4().hex,
                     **res.get("meta", {})}
-            storage.write_bake(obj.data, res["transfer"], res["relit"], meta, sun=res.get("sun"))
+            storage.finish_bake(obj.data, staged[obj.name], meta)
             storage.show(obj.data, 'RELIT')
             _remember_transfer(obj.data, meta["bake_id"], res["transfer"])
             self._time("attribute_writes", t0, obj)
@@ -905,7 +920,10 @@ TRANSFER_CACHE_BYTES = 1 << 30
 
 
 def _mesh_counts(mesh):
-    return (len(mesh.vertices), len(mesh.edges), len(mesh.loops), len(mesh.polygons))
+    """Counts and a CRC of the corner vertices and edges (storage.topology_signature):
+    a topology edit that keeps every count (an edge rotation, a vertex sort)
+    changes it too, so a cached transfer is never used for another topology."""
+    return storage.topology_signature(mesh)
 
 
 def _remember_transfer(mesh, bake_id, transfer_values):
@@ -929,9 +947,8 @@ def cached_transfer(mesh):
     checks the topology fingerprint) and then keeps it in memory, keyed by the
     mesh's pointer; an entry is used only while the mesh's metadata carries the
     same ``bake_id`` (every bake writes a new one, undo restores the old one) and
-    its vertex, edge, corner and face counts are unchanged.  (A topology edit that
-    keeps all four counts is caught by the full check when the file is loaded
-    again or the mesh is re-baked.)
+    its topology signature (counts, corner vertices, edges) is unchanged, so any
+    topology edit makes the next relight do the full check and refuse.
     """
     meta = storage.read_meta(mesh)
     entry = _TRANSFER_CACHE.get(mesh.as_pointer())
