@@ -271,6 +271,7 @@ def test_sun_aware_default_matches_the_closed_form(B, tmp_path):
     assert got.min() >= 0.0 and entry(report, "Sphere")["clamped_values"] == 0
     assert len(report["world"].get("suns") or []) == 1
     err = np.sqrt(np.mean((got - exact[:, None]) ** 2)) / np.sqrt(np.mean(exact ** 2))
+    print(f"\n1e6 sun, suns AUTO, unshadowed: rel RMSE {err:.2e} against sky + P max(N.s, 0) / pi")
     assert err < 0.01, err
 
 
@@ -302,6 +303,7 @@ def test_bundled_sunset_bakes_without_clamping(B):
     co = np.array([v.co[:] for v in obj.data.vertices])
     exact = brute_force_irradiance(hdri.read_exr(path), co / np.linalg.norm(co, axis=1)[:, None])
     err = np.sqrt(np.mean((values - exact) ** 2)) / np.sqrt(np.mean(exact ** 2))
+    print(f"\nsunset, order 5, AUTO: rel RMSE {err:.3%} against the per-texel exact irradiance")
     assert err < 0.03, err
 
 
