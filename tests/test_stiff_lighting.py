@@ -639,7 +639,9 @@ def test_order_above_the_maximum_is_refused_before_any_work(B, monkeypatch):
         B.pipeline.BakeJob(B.bpy.context, [obj], B.pipeline.BakeSettings(mode='UNSHADOWED', order=order))
     msg = str(info.value)
     n = order * order
+    nv = len(obj.data.vertices)
     assert str(MAX_ORDER) in msg and f"{n} coefficients" in msg and f"{n * 4} bytes" in msg, msg
+    assert f"{nv * n * 4 / 2**20:,.1f} MB stored" in msg and f"{nv} selected vertices" in msg, msg
     assert calls == []
     # the operator says the same and changes nothing
     select(B, [obj])

@@ -66,7 +66,10 @@ class BakeSettings:
     def auto_order(self):
         return isinstance(self.order, str) and self.order.upper() == AUTO
 
-    def validate(self):
+    def validate(self, vertices=None):
+        """Raise BakeInputError for any bad setting; ``vertices`` (the selection's
+        vertex count, if known) puts the memory an over-large order would need in
+        the message in total, not only per vertex."""
         if self.mode not in MODES:
             raise BakeInputError(f"Unknown bake mode '{self.mode}'; use one of {', '.join(MODES)}")
         if self.auto_order:
@@ -83,9 +86,13 @@ class BakeSettings:
                 check_order(self.order)
         except ValueError as exc:
             n = int(self.order) ** 2 if int(self.order) > 0 else 0
+            total = ""
+            if vertices and n:
+                total = (f" ({_megabytes(vertices * n * 4)} stored and "
+                         f"{_megabytes(vertices * n * 16)} working for the {vertices} selected vertices)")
             raise BakeInputError(f"{exc}: order {self.order} needs {n} coefficients per vertex, "
                                  f"{n * 4} bytes stored and {n * 8 * 2} bytes of working memory "
-                                 f"per vertex") from exc
+                                 f"per vertex{total}") from exc
         if self.mode in RAY_MODES and not 1 <= int(self.rays) <= MAX_RAYS:
             raise BakeInputError(f"Rays per vertex must be between 1 and {MAX_RAYS}, got {self.rays}")
         try:
@@ -98,6 +105,10 @@ class BakeSettings:
         if self.mode == 'INTERREFLECTED' and not 0 <= int(self.bounces) <= interreflection.MAX_BOUNCES:
             raise BakeInputError(f"Bounces must be between 0 and {interreflection.MAX_BOUNCES}, "
                                  f"got {self.bounces}")
+
+
+def _megabytes(n):
+    return f"{n / 2 ** 20:,.1f} MB" if n < 2 ** 30 else f"{n / 2 ** 30:,.1f} GB"
 
 
 def mesh_objects(objects):
@@ -148,7 +159,9 @@ class BakeJob:
         see ``write_part``); parts: loaded parts (``read_part``) whose shares cover
         every vertex, merged instead of casting rays (``merge``)."""
         settings = dataclasses.replace(settings)
-        settings.validate()
+        objects = list(objects)
+        settings.validate(vertices=sum(len(o.data.vertices) for o in objects
+                                       if getattr(o, "type", None) == 'MESH' and o.data is not None))
         self.order_requested = AUTO if settings.auto_order else int(settings.order)
         if settings.auto_order:
             settings.order = AUTO
