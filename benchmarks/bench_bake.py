@@ -249,10 +249,10 @@ def section_paper(M, folder, cycles_samples=(16, 64, 256), reference_samples=102
         err = E.rel_rmse(np.concatenate([c[o.name] for o in objs]), ref_all)
         print(f"  Cycles {spp:5d} spp: {t:6.1f} s, error {err:.2%}")
     rows = []
-    for label, kw in (("plain, 256 rays", dict(rays=256, noise_target=0.0, leave_out=False)),
-                      ("plain, 1024 rays", dict(rays=1024, noise_target=0.0, leave_out=False)),
-                      ("this bake (defaults: 256 budget)", dict(rays=256)),
-                      ("this bake, 1024 budget", dict(rays=1024))):
+    for label, kw in (("256 rays, no leave-out", dict(rays=256, leave_out=False)),
+                      ("256 rays (the defaults)", dict(rays=256)),
+                      ("1024 rays", dict(rays=1024)),
+                      ("adaptive, 1024 budget, target 0.005", dict(rays=1024, noise_target=0.005))):
         t0 = time.perf_counter()
         job = P.BakeJob(bpy.context, objs, settings(M, **kw))
         rep = job.run()
@@ -275,14 +275,14 @@ def section_parallel(M, folder):
     print("\n== parallel: `python cli.py bake paper.blend --workers N` (whole command, wall time) ==")
     env = dict(os.environ)
     results = {}
-    for rays, noise in ((256, None), (1024, "0")):
+    for rays, noise in ((256, None), (1024, None)):
         for workers in (1, 2):
             out = os.path.join(folder, f"par_{rays}_{workers}.blend")
             cmd = [sys.executable, os.path.join(ROOT, "cli.py"), "bake", path, "--objects", "Suzanne,Ground",
                    "--order", str(ORDER), "--rays", str(rays), "--suns", "OFF", "--workers", str(workers),
                    "--output", out, "--report", out + ".json"]
             if noise is not None:
-                cmd += ["--noise-target", noise, "--no-leave-out"]
+                cmd += ["--noise-target", noise]
             la = load_average()
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -291,7 +291,7 @@ def section_parallel(M, folder):
                 print(proc.stdout[-2000:], proc.stderr[-2000:])
                 raise SystemExit("CLI bake failed")
             results[rays, workers] = (t, out)
-            print(f"  rays {rays:5d}{' fixed' if noise else ' adaptive'}, workers {workers}: {t:6.1f} s "
+            print(f"  rays {rays:5d}, workers {workers}: {t:6.1f} s "
                   f"(load average {la:.2f} before, {load_average():.2f} after)")
         t1, o1 = results[rays, 1]
         t2, o2 = results[rays, 2]

@@ -115,6 +115,13 @@ def test_workers_equal_one_process(scene_file, single, tmp_path):
     ok(run_cli(["bake", str(scene_file), *BAKE, "--workers", "2", "--output", str(out),
                 "--report", str(tmp_path / "w.json")], tmp_path))
     assert_same(single[0], stored(out))
+    # a non-default option reaches the workers and the merge (every setting travels)
+    out2 = tmp_path / "par2.blend"
+    ok(run_cli(["bake", str(scene_file), *BAKE, "--first-rays", "16", "--suns", "OFF", "--workers", "2",
+                "--output", str(out2)], tmp_path))
+    ok(run_cli(["bake", str(scene_file), *BAKE, "--first-rays", "16", "--suns", "OFF",
+                "--output", str(tmp_path / "one2.blend")], tmp_path))
+    assert_same(stored(tmp_path / "one2.blend"), stored(out2))
     rep = json.loads((tmp_path / "w.json").read_text())
     assert rep["workers"]["count"] == 2 and len(rep["workers"]["parts"]) == 2
     assert [o["rays_cast"] for o in rep["objects"]] == [o["rays_cast"] for o in single[1]["objects"]]

@@ -1015,15 +1015,20 @@ def _blend_path():
 
 
 def _settings_dict(s, order_requested):
-    return {"mode": s.mode, "order": order_requested, "rays": int(s.rays), "dering": s.dering,
-            "seed": int(s.seed), "bounces": int(s.bounces), "tolerance": float(s.tolerance),
-            "noise_target": float(s.noise_target), "first_rays": int(s.first_rays),
-            "leave_out": bool(s.leave_out), "ray_batch": int(s.ray_batch)}
+    """Every field of the settings (whatever fields BakeSettings has), as JSON."""
+    d = _jsonable(dataclasses.asdict(s))
+    d["order"] = order_requested
+    return d
 
 
 def settings_from_part(header):
     """The BakeSettings a part was baked with."""
     d = dict(header["settings"])
+    known = {f.name for f in dataclasses.fields(BakeSettings)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise BakeInputError(f"{header.get('path', 'A part')} was baked by another version of PRT "
+                             f"Lighting (settings {', '.join(unknown)}): bake the parts again")
     return BakeSettings(**d)
 
 
