@@ -54,7 +54,7 @@ def estimate(relit, noise_std=None, truncated_relit=None, full_relit=None):
 # Randomised replicates on a vertex subset (the estimate every bake reports)
 
 def replicate_error(replicates, lighting, lighting_full, albedo=1.0, clamp=True,
-                    control=None, noise_std=None):
+                    control=None, noise_std=None, weights=None):
     """Mean squares of a bake's error on a vertex subset, from independent randomisations.
 
     replicates: (K, S, n_full) transfer of S vertices (a random subset of the
@@ -72,6 +72,9 @@ def replicate_error(replicates, lighting, lighting_full, albedo=1.0, clamp=True,
         control variate of the truncation, see ``combine``).
     noise_std: optional (K, S, 3) the estimator's own standard error of each
         replicate's relit colour (the ratio estimator of the noise in ``combine``).
+    weights: optional (S,) weights of the subset's vertices in every mean (they
+        need not sum to 1: each mean is sum w_s x_s / sum w_s); an unequal-
+        probability subset passes 1 / (its probability) here.  Default: equal.
 
     Per replicate j and vertex s, b_js = max(relit(T_js[:n], lighting), 0) is
     what the bake would store, f_js = relit(T_js, lighting_full) an unbiased
@@ -118,18 +121,24 @@ def replicate_error(replicates, lighting, lighting_full, albedo=1.0, clamp=True,
     b, f = cut_and_full(t.reshape(k * s, nf), np.tile(alb, (k, 1)) if alb.ndim == 2 else alb)
     b, f = b.reshape(k, s, 3), f.reshape(k, s, 3)
 
-    def mean_square_of_mean(x):     # unbiased E_j[x]^2, averaged over vertices
-        return float(np.mean(x.mean(axis=0) ** 2) - np.mean(x.var(axis=0, ddof=1)) / k)
+    w = np.ones(s) if weights is None else np.asarray(weights, dtype=np.float64).reshape(s)
+    w = w / w.sum()
 
-    out.update(noise=float(np.mean(b.var(axis=0, ddof=1))),
+    def vmean(x):                   # (S, 3) -> the weighted mean over vertices and channels
+        return float(w @ np.asarray(x).mean(axis=-1))
+
+    def mean_square_of_mean(x):     # unbiased E_j[x]^2, averaged over vertices
+        return vmean(x.mean(axis=0) ** 2) - vmean(x.var(axis=0, ddof=1)) / k
+
+    out.update(noise=vmean(b.var(axis=0, ddof=1)),
                truncation=max(mean_square_of_mean(f - b), 0.0),
                reference=max(mean_square_of_mean(f), 0.0),
-               bake=float(np.mean(b ** 2)))
+               bake=vmean((b ** 2).mean(axis=0)))
     if control is not None:
         bu, fu = cut_and_full(np.asarray(control, dtype=np.float64), alb)
-        out["control"] = float(np.mean((fu - bu) ** 2))
+        out["control"] = vmean((fu - bu) ** 2)
     if noise_std is not None:
-        out["noise_std"] = float(np.mean(np.asarray(noise_std, dtype=np.float64) ** 2))
+        out["noise_std"] = vmean((np.asarray(noise_std, dtype=np.float64) ** 2).mean(axis=0))
     return out
 
 
@@ -211,13 +220,3 @@ def pool(estimates, weights):
     level = float(np.sqrt(np.sum(w * lv ** 2) / w.sum()))
     return dict(from_mean_squares(level, ms["noise"], ms["truncation"]), level=level)
 
-
-def mix(parts, weights):
-    """Stratified mean of ``replicate_error`` results: each stratum's means
-    weighted by its share of the vertices (weights: vertices per stratum)."""
-    w = np.asarray(weights, dtype=np.float64)
-    if not len(parts) or w.sum() <= 0:
-        return {"noise": 0.0, "truncation": 0.0, "reference": 0.0, "bake": 0.0}
-    w = w / w.sum()
-    keys = set(parts[0]).intersection(*parts[1:])
-    return {k: float(sum(wi * p[k] for wi, p in zip(w, parts))) for k in keys}

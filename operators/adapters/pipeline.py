@@ -238,14 +238,17 @@ class BakeJob:
         self.lighting_high, info_high = world_lighting(self.scene, truncation_order(order), s.dering,
                                                        s.sun_mode)
         self.suns = sun_shadows.world_suns(self.world_info)
+        infos = [self.world_info, info_high]
         if self.suns:       # the plain SH lighting, for the estimate without the suns
-            self.plain_lighting, _ = world_lighting(self.scene, order, s.dering)
-            self.plain_high, _ = world_lighting(self.scene, truncation_order(order), s.dering)
+            self.plain_lighting, info = world_lighting(self.scene, order, s.dering)
+            infos.append(info)
+            self.plain_high, info = world_lighting(self.scene, truncation_order(order), s.dering)
+            infos.append(info)
         if s.mode == 'INTERREFLECTED' and core_sun.parse_mode(s.suns) != 'OFF':
             self.world_info["sun_note"] = ("suns stay in the SH in Interreflected mode (its transfer "
                                            "holds the bounces, the sun's direct part cannot be split off)")
         self._time("world", t0)
-        for info in (self.world_info, info_high):     # both projections: the stages add up to "world"
+        for info in infos:      # every projection of the bake: the stages add up to "world"
             for stage, sec in info.get("seconds", {}).items():
                 self.seconds[f"world_{stage}"] = self.seconds.get(f"world_{stage}", 0.0) + sec
         self.cache_hits["world_projection"] += int(bool(self.world_info.get("cache_hit"))) + \
@@ -473,7 +476,8 @@ class BakeJob:
         t0 = time.perf_counter()
         estimate, estimate_detail = estimate_error(
             bake_estimator(self, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
-            relit, self.lighting, estimate_lighting(self, s.order), noise_std, seed=s.seed)
+            relit, self.lighting, estimate_lighting(self, s.order), noise_std, seed=s.seed,
+            noisy=noise.max(axis=1) > 0)
         if s.mode == 'INTERREFLECTED':
             estimate_detail["covers"] = "direct light only (before the bounces)"
         self._time("error_estimate", t0, obj)
@@ -1206,6 +1210,9 @@ ESTIMATE_VERTICES = 64
 ESTIMATE_REPLICATES = 4
 #: Vertices (a random sample) for the analytic, unshadowed part of the truncation.
 ESTIMATE_ANALYTIC_VERTICES = 20000
+#: Share of the uniform draw in the subset's sampling probability (the rest is
+#: proportional to the bake's own per-vertex variance).
+ESTIMATE_UNIFORM_SHARE = 0.3
 
 
 def _estimate_seed(seed, replicate):
@@ -1215,7 +1222,7 @@ def _estimate_seed(seed, replicate):
 
 def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, noise_std=None,
                    seed=0, vertices=ESTIMATE_VERTICES, replicates=ESTIMATE_REPLICATES,
-                   analytic_vertices=ESTIMATE_ANALYTIC_VERTICES):
+                   analytic_vertices=ESTIMATE_ANALYTIC_VERTICES, noisy=None):
     """The bake's predicted error against the exact integral, for one object.
 
     estimator(ids, order, seed) -> (transfer (len(ids), order^2), noise (len(ids), 3)
@@ -1227,18 +1234,20 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
     lighting: the bake's (order^2, 3) lighting (deringed); lighting_full: the same
         world at the reference order H (truncation_order), not deringed.
     noise_std: (V, 3) the bake's own per-vertex standard errors (with albedo), or None.
+    noisy: (V,) bool, the vertices whose rays disagreed; only those draw the subset
+        by their variance (default: wherever noise_std > 0).
 
     Method (core.error.replicate_error / combine): ``replicates`` independent
     randomisations of the bake's estimator on ``vertices`` random vertices, at
     order H; the spread gives the noise, the mean the truncation carried through
     the shadowed transfer; the analytic transfer over all vertices is the
     control variate of the truncation, the bake's standard errors the ratio
-    estimator of the noise.  The subset is stratified (core.error.mix): about
-    three quarters from the vertices whose own standard error is > 0 (shadow
-    edges), the rest from the others, each stratum weighted by its size.
+    estimator of the noise.  The subset is drawn (with replacement) with
+    probability 0.3 / V + 0.7 x (the vertex's share of the bake's own variance;
+    only where its rays disagreed, ``noisy``) and weighted by 1 / probability.
     Measured (tests/test_error_estimate.py, 6 estimate seeds on Suzanne over a
     plane under forest, sunrise and a constant world, orders 3-8, 16-256 rays):
-    estimate / error against the exact reference 0.66-1.25.  Returns (estimate {"noise", "truncation", "total"},
+    estimate / error against the exact reference 0.65-1.30.  Returns (estimate {"noise", "truncation", "total"},
     detail {"method", "level", "reference_order", "vertices", "replicates",
     "rays_cast", "seconds"}).
     """
@@ -1270,20 +1279,26 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
         est = core_error.combine(sub, bake_ms)
         detail["vertices"] = int(len(pick))
     else:
-        # Two strata: vertices whose own standard error is > 0 (their rays disagree:
-        # shadow edges, where noise and shadowed truncation live) and the rest (open
-        # or fully blocked, mostly analytic); most of the subset goes to the first.
-        std_all = None if noise_std is None else np.asarray(noise_std, dtype=np.float64)
-        noisy = np.zeros(len(unit), dtype=bool)
+        # The subset is drawn with probability growing with the bake's own per-vertex
+        # standard error (a defensive mixture with the uniform draw), and weighted by
+        # 1 / probability: the vertices that carry the error (shadow edges) are
+        # sampled more often, and every vertex keeps a chance.
+        std_all = None if noise_std is None else np.nan_to_num(
+            np.asarray(noise_std, dtype=np.float64), posinf=0.0)
+        q = np.zeros(len(ids_valid))
         if std_all is not None:
-            noisy[ids_valid] = np.nan_to_num(std_all[ids_valid], posinf=1.0).max(axis=1) > 0
-        strata = [ids_valid[noisy[ids_valid]], ids_valid[~noisy[ids_valid]]]
-        vertices = int(vertices)
-        quiet_n = min(len(strata[1]), max(vertices // 4, vertices - len(strata[0])))
-        take = [min(len(strata[0]), vertices - quiet_n), quiet_n]
-        picks = [np.sort(rng.choice(ids, size=k, replace=False)) if k < len(ids) else ids
-                 for ids, k in zip(strata, take)]
-        sub_ids = np.concatenate(picks)
+            q = (std_all[ids_valid] ** 2).mean(axis=1)
+            if noisy is not None:           # vertices whose rays agreed: the uniform share only
+                q[~np.asarray(noisy, dtype=bool).reshape(len(unit))[ids_valid]] = 0.0
+        uniform = np.full(len(ids_valid), 1.0 / len(ids_valid))
+        prob = uniform if q.sum() <= 0 else (ESTIMATE_UNIFORM_SHARE * uniform
+                                             + (1.0 - ESTIMATE_UNIFORM_SHARE) * q / q.sum())
+        if len(ids_valid) <= int(vertices):
+            rows_sel, weights = np.arange(len(ids_valid)), np.ones(len(ids_valid))
+        else:
+            rows_sel = np.sort(rng.choice(len(ids_valid), size=int(vertices), replace=True, p=prob))
+            weights = 1.0 / prob[rows_sel]
+        sub_ids = ids_valid[rows_sel]
         reps, noises, rays = [], [], 0
         for r in range(int(replicates)):
             t, nz, cast = estimator(sub_ids, order_full, _estimate_seed(seed, r))
@@ -1291,26 +1306,17 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
             noises.append(None if nz is None else np.asarray(nz, dtype=np.float64) * albedo[sub_ids])
             rays += int(cast)
         have_std = std_all is not None and all(nz is not None for nz in noises)
-        reps = np.stack(reps)
-        noises = np.stack(noises) if have_std else None
-        control = transfer.unshadowed_transfer(unit[sub_ids], order_full)
-        parts, weights, start = [], [], 0
-        for stratum, ids in zip(strata, picks):
-            rows = slice(start, start + len(ids))
-            start += len(ids)
-            if len(ids):
-                parts.append(core_error.replicate_error(
-                    reps[:, rows], lighting, lighting_full, albedo[ids], control=control[rows],
-                    noise_std=None if noises is None else noises[:, rows]))
-                weights.append(len(stratum))
-        sub = core_error.mix(parts, weights)
+        sub = core_error.replicate_error(
+            np.stack(reps), lighting, lighting_full, albedo[sub_ids],
+            control=transfer.unshadowed_transfer(unit[sub_ids], order_full),
+            noise_std=np.stack(noises) if have_std else None, weights=weights)
         std_ms = None
         if have_std:
             std_ms = float(np.mean(std_all[ids_valid] ** 2))
         est = core_error.combine(sub, bake_ms, control_ms, std_ms)
-        detail.update(method="replicates", vertices=int(len(sub_ids)), replicates=int(replicates),
-                      rays_cast=int(rays), strata={"noisy": [int(len(strata[0])), int(len(picks[0]))],
-                                                  "quiet": [int(len(strata[1])), int(len(picks[1]))]})
+        detail.update(method="replicates", vertices=int(len(sub_ids)),
+                      distinct_vertices=int(len(np.unique(sub_ids))), replicates=int(replicates),
+                      rays_cast=int(rays))
     level = est.pop("level")
     detail.update(level=level, seconds=time.perf_counter() - t0)
     return est, detail
