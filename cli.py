@@ -280,20 +280,21 @@ def _bake_chunk(context, objects, args):
     from .operators.adapters.progress import Progress
     try:
         share = pipeline.parse_chunk(args.chunk)
+        spec = pipeline.format_chunk(*share)
         job = pipeline.BakeJob(context, objects, _settings(args), share=share)
-        progress = Progress(context, f"PRT bake share {share[0]}/{share[1]}")
+        progress = Progress(context, f"PRT bake share {spec}")
         for fraction, text in job.steps():
             progress.update(fraction, text)
         header = job.write_part(args.chunk_out)
     except pipeline.BakeInputError as exc:
         raise CliError(str(exc)) from exc
     rays = sum(o["rays_cast"] for o in header["objects"])
-    print(f"share {share[0]}/{share[1]}: {rays} rays; wrote {args.chunk_out}")
+    print(f"share {spec}: {rays} rays; wrote {args.chunk_out}")
     _write_report(args.report, {"part": header})
     return 0
 
 
-def _worker_command(blend, args, index, count, part):
+def _worker_command(blend, args, indices, count, part):
     """The command line of one worker process: `bake BLEND --chunk I/N --chunk-out PART`
     with this bake's settings, run the way this process runs (Blender binary or the
     bpy module with this checkout's cli.py)."""
@@ -306,7 +307,37 @@ def _worker_command(blend, args, index, count, part):
         head = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "cli.py")]
         file_args = [blend]
     return head + ["bake"] + file_args + _forwarded_options(args) + [
-        "--objects", ",".join(args.worker_objects), "--chunk", f"{index}/{count}", "--chunk-out", part]
+        "--objects", ",".join(args.worker_objects), "--chunk", _format_chunk(indices, count),
+        "--chunk-out", part]
+
+
+def _format_chunk(indices, count):
+    from .operators.adapters import pipeline
+    return pipeline.format_chunk(indices, count)
+
+
+#: Seconds a worker process needs before it casts its first ray (Python, bpy, the
+#: file, the world and the BVH; measured 1.5-2.5 s here), and a bake's cost per ray:
+#: only used to give this process, which starts at once, a larger share.
+WORKER_STARTUP_SECONDS = 2.0
+SECONDS_PER_RAY = 2.0e-6
+SHARES_PER_WORKER = 16
+
+
+def split_shares(workers, vertices, rays):
+    """(shares of this process, [shares of each worker process], N): N = 16 per
+    process; this process, which needs no start-up, takes enough more that all
+    should finish together."""
+    count = SHARES_PER_WORKER * workers
+    work = max(vertices * rays * SECONDS_PER_RAY, 1e-9)
+    others = workers - 1
+    # own: p T = s + (1 - p) T / others  ->  p = (s + T / others) / (T + T / others)
+    p = (WORKER_STARTUP_SECONDS + work / others) / (work + work / others)
+    own = int(round(min(max(p, 1.0 / workers), 0.9) * count))
+    own = min(max(own, 1), count - others)
+    rest = list(range(own, count))
+    per = [rest[i::others] for i in range(others)]
+    return list(range(own)), per, count
 
 
 def _forwarded_options(args):
@@ -357,13 +388,15 @@ def _bake_parallel(context, objects, args):
         bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
         parts = [os.path.join(folder, f"part_{i}.npz") for i in range(count)]
         env = dict(os.environ)
+        nverts = sum(len(o.data.vertices) for o in probe.objects)
+        own, theirs, nshares = split_shares(count, nverts, settings.rays if settings.mode != 'UNSHADOWED' else 1)
         for i in range(1, count):
             log = open(os.path.join(folder, f"worker_{i}.log"), "w")
-            procs.append((subprocess.Popen(_worker_command(blend, args, i, count, parts[i]),
+            procs.append((subprocess.Popen(_worker_command(blend, args, theirs[i - 1], nshares, parts[i]),
                                            stdout=log, stderr=subprocess.STDOUT, env=env), log, i))
         try:
-            job = pipeline.BakeJob(context, probe.objects, settings, share=(0, count))
-            progress = Progress(context, f"PRT bake share 0/{count}")
+            job = pipeline.BakeJob(context, probe.objects, settings, share=(own, nshares))
+            progress = Progress(context, f"PRT bake share {_format_chunk(own, nshares)}")
             for fraction, text in job.steps():
                 progress.update(fraction, text)
             job.write_part(parts[0])

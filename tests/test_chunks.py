@@ -125,7 +125,7 @@ def test_workers_equal_one_process(scene_file, single, tmp_path):
     rep = json.loads((tmp_path / "w.json").read_text())
     assert rep["workers"]["count"] == 2 and len(rep["workers"]["parts"]) == 2
     assert [o["rays_cast"] for o in rep["objects"]] == [o["rays_cast"] for o in single[1]["objects"]]
-    assert all(p["rays_cast"] > 0 for p in rep["workers"]["parts"])
+    assert sum(p["rays_cast"] for p in rep["workers"]["parts"]) > 0
 
 
 @pytest.mark.slow
@@ -162,5 +162,25 @@ def test_share_ids_cover_every_vertex_once(ext):
     for nv, n, off in ((1, 1, 0), (1000, 3, 0), (1000, 3, 5), (130, 8, 2)):
         ids = np.concatenate([P.share_ids(nv, i, n, off) for i in range(n)])
         assert np.array_equal(np.sort(ids), np.arange(nv))
-    with pytest.raises(P.BakeInputError):
-        P.parse_chunk("3")
+    # several shares at once are the union of the single ones
+    both = P.share_ids(5000, (1, 4), 6, 3)
+    assert np.array_equal(both, np.sort(np.concatenate([P.share_ids(5000, i, 6, 3) for i in (1, 4)])))
+    assert P.parse_chunk("2/5") == ((2,), 5) and P.parse_chunk("3-5/8") == ((3, 4, 5), 8)
+    assert P.parse_chunk("1,6/8") == ((1, 6), 8) and P.format_chunk((3, 4, 5), 8) == "3-5/8"
+    for bad in ("3", "5/5", "-1/4", "2-9/8", "a/b"):
+        with pytest.raises(P.BakeInputError):
+            P.parse_chunk(bad)
+
+
+def test_split_shares_give_this_process_its_head_start(ext):
+    import importlib
+    C = importlib.import_module(ext.__name__ + ".cli")
+    for workers, verts, rays in ((2, 15000, 256), (2, 15000, 4096), (3, 100, 16), (4, 10 ** 6, 1024)):
+        own, theirs, n = C.split_shares(workers, verts, rays)
+        assert n == 16 * workers and len(theirs) == workers - 1 and all(theirs)
+        assert sorted(own + sum(theirs, [])) == list(range(n))
+        assert len(own) >= n / workers - 1          # never less than an even share
+    # a short bake gives this process more; a long one about an even split
+    short = len(C.split_shares(2, 15000, 64)[0])
+    long_ = len(C.split_shares(2, 15000, 8192)[0])
+    assert short > long_ >= 16

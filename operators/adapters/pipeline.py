@@ -168,7 +168,7 @@ class BakeJob:
         self.context = context
         self.scene = context.scene
         self.settings = settings
-        self.share = None if share is None else (int(share[0]), int(share[1]))
+        self.share = None if share is None else _normal_share(share)
         self.parts = parts
         if self.share is not None and self.parts is not None:
             raise BakeInputError("A job either bakes a share or merges parts, not both")
@@ -732,7 +732,9 @@ class BakeJob:
         if self.share is None:
             raise BakeInputError("Only a share of a bake (--chunk I/N) makes a part")
         s = self.settings
-        header = {"format": PART_FORMAT, "version": PART_VERSION, "chunk": list(self.share),
+        header = {"format": PART_FORMAT, "version": PART_VERSION,
+                  "chunk": format_chunk(*self.share), "shares": list(self.share[0]),
+                  "count": self.share[1],
                   "blend": _blend_path(), "objects": [], "settings": _settings_dict(s, self.order_requested),
                   "order": s.order, "order_choice": self.order_choice,
                   "seconds": {k: round(v, 6) for k, v in self.seconds.items()}}
@@ -988,14 +990,22 @@ PART_FORMAT = "prt-lighting-bake-part"
 PART_VERSION = 1
 
 
+def _normal_share(share):
+    """(indices, N) from (I, N) or (iterable of I, N), checked."""
+    idx, count = share
+    idx = (int(idx),) if np.isscalar(idx) else tuple(sorted({int(i) for i in idx}))
+    count = int(count)
+    if count < 1 or not idx or idx[0] < 0 or idx[-1] >= count:
+        raise BakeInputError(f"Chunk {format_chunk(idx, count)}: need N >= 1 and 0 <= I < N")
+    return idx, count
+
+
 def share_ids(nv, index, count, block_offset=0, block=SHARE_BLOCK):
-    """Vertex ids (sorted) of share ``index`` of ``count`` of an object with nv vertices
-    whose first block is block number ``block_offset`` of the job."""
-    index, count = int(index), int(count)
-    if not 0 <= index < count:
-        raise BakeInputError(f"Chunk {index}/{count}: the index must be in 0..{count - 1}")
+    """Vertex ids (sorted) of share ``index`` (an index or several) of ``count`` of an
+    object with nv vertices whose first block is block number ``block_offset`` of the job."""
+    indices, count = _normal_share((index, count))
     blocks = np.arange(-(-nv // block))
-    mine = blocks[(blocks + block_offset) % count == index]
+    mine = blocks[np.isin((blocks + block_offset) % count, indices)]
     if not len(mine):
         return np.zeros(0, dtype=np.int64)
     ids = (mine[:, None] * block + np.arange(block)[None, :]).ravel()
@@ -1003,14 +1013,28 @@ def share_ids(nv, index, count, block_offset=0, block=SHARE_BLOCK):
 
 
 def parse_chunk(text):
-    """'I/N' -> (I, N), with a clear error."""
+    """'I/N', 'I-J/N' (shares I to J) or 'I,J,K/N' -> ((indices), N), with a clear error."""
     try:
-        i, n = (int(x) for x in str(text).split("/"))
+        spec, n = str(text).split("/")
+        idx = []
+        for item in spec.split(","):
+            a, _, b = item.partition("-")
+            idx += list(range(int(a), int(b) + 1)) if b else [int(a)]
+        n = int(n)
     except ValueError:
-        raise BakeInputError(f"--chunk takes I/N (share I of N, counted from 0), got '{text}'") from None
-    if n < 1 or not 0 <= i < n:
+        raise BakeInputError(f"--chunk takes I/N (share I of N, counted from 0; or I-J/N, "
+                             f"I,J/N), got '{text}'") from None
+    if n < 1 or not idx or min(idx) < 0 or max(idx) >= n:
         raise BakeInputError(f"--chunk {text}: need N >= 1 and 0 <= I < N")
-    return i, n
+    return tuple(sorted(set(idx))), n
+
+
+def format_chunk(indices, count):
+    """The --chunk spelling of shares ``indices`` of ``count``."""
+    idx = sorted(int(i) for i in ((indices,) if np.isscalar(indices) else indices))
+    if len(idx) > 1 and idx == list(range(idx[0], idx[-1] + 1)):
+        return f"{idx[0]}-{idx[-1]}/{count}"
+    return f"{','.join(str(i) for i in idx)}/{count}"
 
 
 def _blend_path():
@@ -1073,20 +1097,24 @@ def check_parts(parts):
     if not parts:
         raise BakeInputError("merge needs at least one part")
     first = parts[0][0]
-    count = int(first["chunk"][1])
+    count = int(first["count"])
     seen = {}
     for header, _ in parts:
-        i, n = header["chunk"]
+        n = int(header["count"])
         if n != count:
             raise BakeInputError(f"Parts of different splits: {first['path']} is of {count} shares, "
                                  f"{header['path']} of {n}")
         if header["settings"] != first["settings"] or header["order"] != first["order"]:
             raise BakeInputError(f"{header['path']} was baked with other settings than {first['path']}")
-        if [o["name"] for o in header["objects"]] != [o["name"] for o in first["objects"]] or                 [o["fingerprint"] for o in header["objects"]] != [o["fingerprint"] for o in first["objects"]]:
+        names = [o["name"] for o in header["objects"]]
+        prints = [o["fingerprint"] for o in header["objects"]]
+        if names != [o["name"] for o in first["objects"]] or \
+                prints != [o["fingerprint"] for o in first["objects"]]:
             raise BakeInputError(f"{header['path']} and {first['path']} are of different scenes or objects")
-        if i in seen:
-            raise BakeInputError(f"Share {i}/{n} is given twice: {seen[i]} and {header['path']}")
-        seen[i] = header["path"]
+        for i in header["shares"]:
+            if i in seen:
+                raise BakeInputError(f"Share {i}/{n} is given twice: {seen[i]} and {header['path']}")
+            seen[i] = header["path"]
     missing = sorted(set(range(count)) - set(seen))
     if missing:
         raise BakeInputError(f"Missing shares of {count}: {', '.join(f'{m}/{count}' for m in missing)}")
