@@ -11,12 +11,14 @@ Measured with this file's settings (2-core machine, bpy 5.3.1; deterministic:
 fixed seeds), estimate / measured per object:
 
     scene                               setting              Suzanne  Ground  Sphere
-    sphere, forest (no occlusion)       UNSHADOWED order 3                     0.97
-    Suzanne over plane, constant world  order 3, 16 rays      1.03     0.98
+    sphere, forest (no occlusion)       UNSHADOWED order 3                     0.98
+    Suzanne over plane, constant world  order 3, 16 rays      0.99     0.97
       (pure ray noise)
-    Suzanne over plane, sunrise (sun)   order 3, 64 rays      0.94     0.91
-    Suzanne over plane, forest          order 5, 256 rays     1.05     0.76
+    Suzanne over plane, sunrise (sun)   order 3, 64 rays      1.05     1.33
+    Suzanne over plane, forest          order 5, 256 rays     1.28     0.99
 
+Over six estimate seeds (the subset and the replicates' randomisation) on these
+scenes at orders 3-8 and 16-256 rays the ratio stayed within 0.65-1.30.
 The estimate it replaced (iid standard error, truncation of the unshadowed
 transfer) was 2.3x too high on the constant world (ray noise of low-discrepancy
 rays) and 0.45x too low under sunrise (truncation through the shadows).
@@ -72,6 +74,21 @@ def test_truncation_square_is_bias_corrected():
     out = E.replicate_error(reps, lighting_full[:n], lighting_full, clamp=False)
     plain = np.mean((reps[:, :, n:] @ lighting_full[n:]).mean(axis=0) ** 2) / np.pi ** 2
     assert out["truncation"] < 0.05 * plain
+
+
+def test_weights_count_a_vertex_as_often_as_its_weight():
+    rng = np.random.default_rng(4)
+    nf, n = 9, 4
+    lighting_full = rng.normal(size=(nf, 3))
+    reps = rng.normal(size=(3, 5, nf))
+    control = rng.normal(size=(5, nf))
+    std = np.abs(rng.normal(size=(3, 5, 3)))
+    w = np.array([3.0, 1.0, 2.0, 1.0, 1.0])
+    rows = np.repeat(np.arange(5), w.astype(int))
+    a = E.replicate_error(reps, lighting_full[:n], lighting_full, control=control, noise_std=std, weights=w)
+    b = E.replicate_error(reps[:, rows], lighting_full[:n], lighting_full, control=control[rows],
+                          noise_std=std[:, rows])
+    assert a == pytest.approx(b, rel=1e-12)
 
 
 def test_combine_control_variate_and_ratio():
