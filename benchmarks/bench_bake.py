@@ -115,17 +115,29 @@ def section_overhead(M, repeat):
                 sub = ids[a:a + 256]
                 A.adaptive_transfer(tgt.normals[sub], ORDER, rays, lambda r, sub=sub: tgt.occlusion(sub[r]),
                                     sub, 0, lighting, 0.0)
+        dirs3 = dirs.reshape(nv, rays, 3)
+
+        def callback_loop():
+            for a in range(0, nv, 256):
+                sub = ids[a:a + 256]
+                occ = tgt.occlusion(sub)
+                for r0 in range(0, rays, 256):
+                    occ(dirs3[sub, r0:r0 + 256])
         for label, clock in (("CPU", time.process_time), ("wall", time.perf_counter)):
-            bare, baked = [], []
+            bare, baked, cb = [], [], []
             for _ in range(repeat):
                 bare.append(G.bare_raycast_rate(geo.bvh, origins, dirs, clock=clock))
                 t0 = clock()
+                callback_loop()
+                cb.append(nv * rays / (clock() - t0))
+                t0 = clock()
                 bake_loop()
                 baked.append(nv * rays / (clock() - t0))
-            b, c = max(bare), max(baked)
+            b, c, k = max(bare), max(baked), max(cb)
             rows.append((obj.name, label, b, c))
-            print(f"  {obj.name:8s} [{label:4s}] bare loop {1e6 / b:.3f} us/ray, bake {1e6 / c:.3f} us/ray: "
-                  f"bake / bare = {b / c:.3f}x (target: within 1.25x)")
+            print(f"  {obj.name:8s} [{label:4s}] bare loop {1e6 / b:.3f} us/ray, occlusion callback "
+                  f"{1e6 / k:.3f} ({b / k:.2f}x), bake {1e6 / c:.3f} us/ray: bake / bare = {b / c:.3f}x "
+                  f"(target: within 1.25x)")
     return rows
 
 
@@ -201,6 +213,12 @@ def section_rays(M, budget=1024):
             return float(np.exp(lr[-1] + (np.log(err) - le[-1]) / slope)), "extrapolated"
         return float(np.exp(np.interp(-np.log(err), -le, lr))), "interpolated"
 
+    print("  plain low-discrepancy rays (this bake's default: a fixed budget, the exact bound test) "
+          "against random sampling at the same error:")
+    for r, e in curves["random"]:
+        ld, how = rays_for(curves["low_discrepancy"], e)
+        print(f"    random {r:5.0f} rays: error {e:.2e}; low-discrepancy needs {ld or float('nan'):6.1f} "
+              f"({r / ld if ld else float('nan'):.1f}x fewer, {how})")
     out = []
     for budget_now, tols in ((budget, (0.02, 0.01, 0.005, 0.0025, 0.00125)), (256, (0.01, 0.005, 0.0025))):
         print(f"  this bake (low-discrepancy, bound test, adaptive rounds 32 -> {budget_now}):")
