@@ -391,3 +391,18 @@ def test_operator_auto_order_and_noise_target(mods):
     assert (meta["order"], meta["order_requested"]) == (1, "AUTO")
     assert meta["noise_target"] == pytest.approx(0.01)
     assert meta["last_bake"]["rays_cast"] < meta["last_bake"]["vertices"] * 64
+
+
+def test_steps_stay_short_at_any_ray_count(mods):
+    """The modal bake yields between steps; a step casts at most about STEP_RAYS rays."""
+    P = mods["pipeline"]
+    hdri_world(mods)
+    ball = uv_sphere("Ball", segments=16, rings=8, location=(0, 0, 1.1))
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=8, y_subdivisions=8, size=4.0)
+    kw = {"suns": "OFF"} if "suns" in P.BakeSettings.__dataclass_fields__ else {}
+    job = P.BakeJob(bpy.context, [ball], P.BakeSettings(order=2, rays=8192, skip_unchanged=False, **kw))
+    steps = sum(1 for _ in job.steps())
+    rep = job.results["Ball"]["report"]
+    per_step = P.STEP_RAYS // 8192                       # 8 vertices
+    assert rep["rays_cast"] > 0
+    assert steps >= rep["vertices"] / per_step           # one yield per 8 vertices at least

@@ -149,6 +149,8 @@ def truncation_order(order):
 AUTO = 'AUTO'
 #: Orders the Auto order chooses from.
 AUTO_ORDERS = range(1, 17)
+#: Rays per step of the shadowed loop, at most (about 0.1-0.2 s of casting).
+STEP_RAYS = 65536
 #: Changes whenever a code change makes old bakes differ (part of the bake fingerprint).
 BAKE_ALGORITHM = "prt-bake-2"
 
@@ -447,8 +449,11 @@ class BakeJob:
             valid[ids_all] = sampling.normalize_normals(normals[ids_all])[1]
         else:
             t_bound = 0.0
-            for start in range(0, len(ids_all), s.chunk):
-                ids = ids_all[start:start + s.chunk]
+            # At most about STEP_RAYS rays between two yields, so the modal bake keeps
+            # the UI responsive at any ray count (results do not depend on the step).
+            step = max(1, min(int(s.chunk), STEP_RAYS // max(1, int(s.rays))))
+            for start in range(0, len(ids_all), step):
+                ids = ids_all[start:start + step]
                 res, tb = self._adaptive_chunk(target, ids, s.order, s.seed, tol)
                 t_bound += tb
                 coeffs[ids], noise[ids], per_vertex[ids] = res.transfer, res.noise, res.rays
