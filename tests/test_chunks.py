@@ -184,3 +184,16 @@ def test_split_shares_give_this_process_its_head_start(ext):
     short = len(C.split_shares(2, 15000, 64)[0])
     long_ = len(C.split_shares(2, 15000, 8192)[0])
     assert short > long_ >= 16
+
+
+@pytest.mark.slow
+def test_auto_order_chunks_equal_one_process(scene_file, tmp_path):
+    auto = ["--objects", "Ball,Ground", "--order", "auto", "--tolerance", "0.03", "--rays", "48"]
+    ok(run_cli(["bake", str(scene_file), *auto, "--output", str(tmp_path / "one.blend")], tmp_path))
+    parts = [str(tmp_path / f"p{i}.npz") for i in range(2)]
+    for i, part in enumerate(parts):
+        ok(run_cli(["bake", str(scene_file), *auto, "--chunk", f"{i}/2", "--chunk-out", part], tmp_path))
+    ok(run_cli(["merge", *parts, "--output", str(tmp_path / "m.blend")], tmp_path))
+    one, merged = stored(tmp_path / "one.blend"), stored(tmp_path / "m.blend")
+    assert_same(one, merged)
+    assert one["Ball"][1]["order_requested"] == "AUTO" and one["Ball"][1]["order"] > 1
