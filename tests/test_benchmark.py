@@ -4,7 +4,7 @@ Tiny settings (Suzanne without subdivision over an 8x8 grid, the exact
 reference at 16x32 texels, orders 2 and 5, 8 and 64 rays, Cycles at 4 and 16
 samples) keep it to a few tens of seconds.  Measured here (deterministic: fixed
 seeds), rel_rmse against the exact reference: order 2 27% (8 rays) and 25% (64),
-order 5 17% and 6.4%; Cycles 19% at 4 spp and 8.7% at 16.
+order 5 17% and 5.8%; Cycles 19% at 4 spp and 8.7% at 16.
 """
 import csv
 import importlib
@@ -99,8 +99,8 @@ def test_csv_has_the_columns_and_one_row_per_bake(bench):
 def test_error_falls_as_order_and_rays_grow(bench):
     rows = bench["rows"]
     err = {(o, n): float(_prt(rows, o, n)["rel_rmse"]) for o in (2, 5) for n in (8, 64)}
-    assert err[5, 64] < 0.6 * err[2, 64]        # order: measured 6.4% against 25%
-    assert err[5, 64] < 0.6 * err[5, 8]         # rays: 6.4% against 17%
+    assert err[5, 64] < 0.6 * err[2, 64]        # order: measured 5.8% against 25%
+    assert err[5, 64] < 0.6 * err[5, 8]         # rays: 5.8% against 17%
     assert err[2, 64] <= err[2, 8]              # order 2 is truncation-bound: 25% against 27%
     cyc = {int(r["rays"]): float(r["rel_rmse"]) for r in rows if r["mode"] == "CYCLES"}
     assert cyc[16] < 0.7 * cyc[4]               # Cycles noise: 8.7% against 19%
