@@ -12,12 +12,17 @@ Conventions used by every module (see README "Conventions"):
   diffuse value is albedo * (T . L) / pi, which is what Cycles' Diffuse bake gives.
 
 Modules, one idea each:
-  sh            real SH basis to any order
-  rotation      SH rotation matrices (block-diagonal per band)
-  hdri          reading EXR files
-  projection    equirectangular / mirror-ball maps -> SH coefficients
-  dering        windowing against ringing
-  sampling      cosine-weighted low-discrepancy hemisphere directions
-  transfer      unshadowed (analytic) and shadowed (ray-traced) transfer vectors
-  relight       transfer . lighting -> colours
+  sh               real SH basis to any order
+  rotation         SH rotation matrices (block-diagonal per band)
+  hdri             reading and writing EXR files, sanitising texels
+  projection       equirectangular / mirror-ball maps -> SH coefficients
+  dering           windowing against ringing
+  sampling         cosine-weighted low-discrepancy hemisphere directions
+  transfer         unshadowed (analytic) and shadowed (ray-traced) transfer vectors
+  adaptive         the exact open-hemisphere bound and adaptive rays per vertex
+  interreflection  Sloan's iterative bounces as a sparse gather
+  sun              compact bright suns out of a map, and the residual
+  microfacet       the diffuse weight of a Principled BSDF (its specular layer's share)
+  relight          transfer . lighting -> colours
+  error            rel_rmse and the bake's replicate error estimate
 """
