@@ -401,11 +401,8 @@ class BakeTarget:
         the self-hit test is vectorised, so the per-ray cost stays close to a bare
         loop's.
         """
-        ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
+        ids, origin_arr, origins, steps_arr = self._ray_setup(vertex_ids)
         count = len(ids)
-        origin_arr = self.ray_origins(ids)
-        origins = [Vector(o) for o in origin_arr.tolist()]   # Vectors are parsed fastest
-        steps_arr = self.offsets[ids]
         start, stop = self.triangle_range
         triangles = self._triangles
         cast = self._bvh.ray_cast
@@ -500,6 +497,12 @@ class BakeTarget:
         return out
 
     # -- hit recording (interreflection) --------------------------------------------
+    def _ray_setup(self, vertex_ids):
+        """(ids, origins array, origins as Vectors (parsed fastest), re-cast steps)."""
+        ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
+        origin_arr = self.ray_origins(ids)
+        return ids, origin_arr, [Vector(o) for o in origin_arr.tolist()], self.offsets[ids]
+
     def hits(self, vertex_ids):
         """Like ``occlusion``, but says what each ray hits (for the bounce gather).
 
@@ -512,11 +515,8 @@ class BakeTarget:
         last own triangle it hit. A separate function, so the boolean callback of
         the shadowed bake keeps its speed.
         """
-        ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
+        ids, origin_arr, origins, steps_arr = self._ray_setup(vertex_ids)
         count = len(ids)
-        origin_arr = self.ray_origins(ids)
-        origins = [Vector(o) for o in origin_arr.tolist()]
-        steps_arr = self.offsets[ids]
         start, stop = self.triangle_range
         triangles = self._triangles
         cast = self._bvh.ray_cast

@@ -276,29 +276,6 @@ def set_live(scene, on):
 # --------------------------------------------------------------------------
 # the "Rotate lighting" control
 
-def rotation_mapping(world_):
-    """The Mapping node nearest the world's Environment Texture (the one the
-    "Rotate lighting" control turns), or None (no such chain)."""
-    if world_ is None or world_.node_tree is None:
-        return None
-    try:
-        out = world._find_output(world_.node_tree, world_)
-        src = world._linked_from(out.inputs["Surface"], out)
-        if src is None or src[0].bl_idname != "ShaderNodeBackground":
-            return None
-        bg = src[0]
-        src = world._linked_from(bg.inputs["Color"], bg)
-        if src is None or src[0].bl_idname != "ShaderNodeTexEnvironment":
-            return None
-        tex = src[0]
-        src = world._linked_from(world._input(tex, "Vector"), tex)
-    except world.WorldError:
-        return None
-    if src is not None and src[0].bl_idname == "ShaderNodeMapping":
-        return src[0]
-    return None
-
-
 def environment_texture(world_):
     """The Environment Texture node feeding the world's Background, or None."""
     if world_ is None or world_.node_tree is None:
@@ -312,6 +289,21 @@ def environment_texture(world_):
     except world.WorldError:
         return None
     if src is not None and src[0].bl_idname == "ShaderNodeTexEnvironment":
+        return src[0]
+    return None
+
+
+def rotation_mapping(world_):
+    """The Mapping node nearest the world's Environment Texture (the one the
+    "Rotate lighting" control turns), or None (no such chain)."""
+    tex = environment_texture(world_)
+    if tex is None:
+        return None
+    try:
+        src = world._linked_from(world._input(tex, "Vector"), tex)
+    except world.WorldError:
+        return None
+    if src is not None and src[0].bl_idname == "ShaderNodeMapping":
         return src[0]
     return None
 
