@@ -26,15 +26,7 @@ def small_scene(ext, path):
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     demo.make_world(scene, demo.bundled_hdri("forest"), rotation=(0.0, 0.0, 0.6))
-    bpy.ops.mesh.primitive_monkey_add(size=1.0, location=(0.0, 0.0, 0.55), rotation=(0.35, 0.0, 0.0))
-    suz = bpy.context.object
-    suz.name = "Suzanne"
-    bpy.ops.object.shade_smooth()
-    suz.data.materials.append(demo.principled("SuzanneMat", (0.8, 0.8, 0.8)))
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=8, y_subdivisions=8, size=4.0)
-    plane = bpy.context.object
-    plane.name = "Ground"
-    plane.data.materials.append(demo.principled("GroundMat", (0.7, 0.7, 0.7)))
+    demo.suzanne_over_plane(grid=8)
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
 
 

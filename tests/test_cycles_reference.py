@@ -95,15 +95,7 @@ def colored_sphere(scene, demo, world=True):
 def suzanne_over_plane(scene, demo, world=True):
     if world:
         forest(scene, demo)
-    bpy.ops.mesh.primitive_monkey_add(size=1.0, location=(0.0, 0.0, 0.55), rotation=(0.35, 0.0, 0.0))
-    suz = bpy.context.object
-    suz.name = "Suzanne"
-    bpy.ops.object.shade_smooth()
-    suz.data.materials.append(demo.principled("SuzanneMat", (1.0, 1.0, 1.0)))
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=16, y_subdivisions=16, size=4.0)
-    plane = bpy.context.object
-    plane.name = "Ground"
-    plane.data.materials.append(demo.principled("GroundMat", (1.0, 1.0, 1.0)))
+    suz, plane = demo.suzanne_over_plane(suzanne_color=(1.0, 1.0, 1.0), ground_color=(1.0, 1.0, 1.0))
     return no_specular(suz), no_specular(plane)
 
 

@@ -146,16 +146,7 @@ def _world(scene, demo, hdri):
 
 
 def _suzanne_over_plane(bpy, demo):
-    bpy.ops.mesh.primitive_monkey_add(size=1.0, location=(0.0, 0.0, 0.55), rotation=(0.35, 0.0, 0.0))
-    suz = bpy.context.object
-    suz.name = "Suzanne"
-    bpy.ops.object.shade_smooth()
-    suz.data.materials.append(demo.principled("SuzanneMat", (0.8, 0.8, 0.8)))
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=16, y_subdivisions=16, size=4.0)
-    plane = bpy.context.object
-    plane.name = "Ground"
-    plane.data.materials.append(demo.principled("GroundMat", (0.7, 0.7, 0.7)))
-    return [suz, plane]
+    return list(demo.suzanne_over_plane())
 
 
 def _sphere(bpy, demo):

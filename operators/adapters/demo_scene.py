@@ -51,10 +51,11 @@ def principled(name, color):
     return mat
 
 
-def build(hdri="forest", subdivisions=1):
-    """Build the demo scene in an empty file; returns (scene, [suzanne, plane])."""
-    bpy.ops.wm.read_homefile(use_empty=True)
-    scene = bpy.context.scene
+def suzanne_over_plane(subdivisions=0, grid=16, suzanne_color=(0.8, 0.8, 0.8),
+                       ground_color=(0.7, 0.7, 0.7)):
+    """Suzanne (subdivided `subdivisions` times, modifier applied) over a 4 m grid of
+    grid x grid quads, each with a Principled material; returns (suzanne, plane).
+    The demo scene, the benchmarks and the tests share this one scene."""
     bpy.ops.mesh.primitive_monkey_add(size=1.0, location=(0.0, 0.0, 0.55), rotation=(0.35, 0.0, 0.0))
     suzanne = bpy.context.object
     suzanne.name = "Suzanne"
@@ -63,11 +64,19 @@ def build(hdri="forest", subdivisions=1):
         mod.levels = subdivisions
         bpy.ops.object.modifier_apply(modifier=mod.name)
     bpy.ops.object.shade_smooth()
-    suzanne.data.materials.append(principled("Suzanne", (0.8, 0.8, 0.8)))
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=48, y_subdivisions=48, size=4.0)
+    suzanne.data.materials.append(principled("Suzanne", suzanne_color))
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=grid, y_subdivisions=grid, size=4.0)
     plane = bpy.context.object
     plane.name = "Ground"
-    plane.data.materials.append(principled("Ground", (0.7, 0.7, 0.7)))
+    plane.data.materials.append(principled("Ground", ground_color))
+    return suzanne, plane
+
+
+def build(hdri="forest", subdivisions=1):
+    """Build the demo scene in an empty file; returns (scene, [suzanne, plane])."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    suzanne, plane = suzanne_over_plane(subdivisions, grid=48)
     make_world(scene, bundled_hdri(hdri), rotation=(0.0, 0.0, 0.6))
     cam_data = bpy.data.cameras.new("Camera")
     cam = bpy.data.objects.new("Camera", cam_data)
