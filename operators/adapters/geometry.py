@@ -408,9 +408,7 @@ class BakeTarget:
         cast = self._bvh.ray_cast
 
         def occluded(dirs):
-            dirs = np.asarray(dirs, dtype=np.float64)
-            if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
-                raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
+            dirs = _ray_batch(dirs, count)
             nrays = dirs.shape[1]
             # One sum tells whether all are finite (NaN and inf propagate); only
             # then is the per-ray mask needed.
@@ -522,9 +520,7 @@ class BakeTarget:
         cast = self._bvh.ray_cast
 
         def cast_hits(dirs):
-            dirs = np.asarray(dirs, dtype=np.float64)
-            if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
-                raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
+            dirs = _ray_batch(dirs, count)
             nrays = dirs.shape[1]
             finite = np.isfinite(dirs).all(axis=2)
             length = np.sqrt((dirs * dirs).sum(axis=2))
@@ -641,6 +637,14 @@ def _world_normals(matrix, normals_local, has_faces, name):
     out = np.zeros_like(n)
     out[ok] = n[ok] / length[ok, None]
     return out
+
+
+def _ray_batch(dirs, count):
+    """dirs as a float64 (count, R, 3) array; ValueError for any other shape."""
+    dirs = np.asarray(dirs, dtype=np.float64)
+    if dirs.ndim != 3 or dirs.shape[0] != count or dirs.shape[2] != 3:
+        raise ValueError(f"dirs must be ({count}, R, 3), got {dirs.shape}")
+    return dirs
 
 
 def bare_raycast_rate(bvh, origins, dirs, clock=time.perf_counter):
