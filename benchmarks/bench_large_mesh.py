@@ -63,34 +63,6 @@ class PeakRSS:
         self.added = self.peak - self.base
 
 
-def fast_uv_sphere(bpy, name, segments, rings):
-    """A UV sphere (segments x (rings - 1) + 2 vertices) built with foreach_set."""
-    S, R = int(segments), int(rings)
-    theta = np.arange(1, R) * np.pi / R
-    phi = np.arange(S) * 2 * np.pi / S
-    ring = np.stack([np.sin(theta)[:, None] * np.cos(phi), np.sin(theta)[:, None] * np.sin(phi),
-                     np.broadcast_to(np.cos(theta)[:, None], (R - 1, S))], axis=-1).reshape(-1, 3)
-    co = np.concatenate([[[0, 0, 1.0]], ring, [[0, 0, -1.0]]])
-    top, bottom = 0, len(co) - 1
-    vid = 1 + np.arange((R - 1) * S).reshape(R - 1, S)
-    nxt = np.roll(vid, -1, axis=1)
-    quads = np.stack([vid[:-1], vid[1:], nxt[1:], nxt[:-1]], axis=-1).reshape(-1, 4)
-    tri_top = np.stack([np.full(S, top), vid[0], nxt[0]], axis=-1)
-    tri_bot = np.stack([vid[-1], np.full(S, bottom), nxt[-1]], axis=-1)
-    loops = np.concatenate([tri_top.ravel(), quads.ravel(), tri_bot.ravel()]).astype(np.int32)
-    sizes = np.concatenate([np.full(S, 3), np.full(len(quads), 4), np.full(S, 3)])
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
-    me = bpy.data.meshes.new(name)
-    me.vertices.add(len(co))
-    me.vertices.foreach_set("co", co.astype(np.float32).ravel())
-    me.loops.add(len(loops))
-    me.loops.foreach_set("vertex_index", loops)
-    me.polygons.add(len(sizes))
-    me.polygons.foreach_set("loop_start", starts)
-    me.update(calc_edges=True)
-    return me
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--vertices", type=int, default=1_000_000)
@@ -99,7 +71,7 @@ def main(argv=None):
 
     import bpy
     import cli
-    from blender_helpers import constant_world, relit_colors, select_only
+    from blender_helpers import constant_world, fast_uv_sphere, relit_colors, select_only
     ext = cli.load_checkout_as_extension()
     pipeline = sys.modules[ext.__name__ + ".operators.adapters.pipeline"]
 
@@ -109,7 +81,7 @@ def main(argv=None):
     constant_world(scene, tuple(rgb), strength=1.0)
     seg = int(round(math.sqrt(args.vertices)))
     t0 = time.perf_counter()
-    obj = bpy.data.objects.new("Big", fast_uv_sphere(bpy, "Big", seg, seg))
+    obj = bpy.data.objects.new("Big", fast_uv_sphere("Big", seg, seg))
     scene.collection.objects.link(obj)
     print(f"mesh built in {time.perf_counter() - t0:.1f} s (foreach_set; the UV sphere primitive "
           f"is far slower)")

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
+from blender_helpers import fast_uv_sphere
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -140,36 +141,6 @@ def grid_mesh(name, half, n, z=0.0, flip=False):
     me = bpy.data.meshes.new(name)
     me.from_pydata(verts, [], faces)
     me.update()
-    return me
-
-
-def fast_uv_sphere(name, segments, rings):
-    """A UV sphere (segments x (rings - 1) + 2 vertices, quads and pole triangles)
-    built with foreach_set: Blender's primitive takes ~16 s at 100k vertices."""
-    S, R = int(segments), int(rings)
-    theta = np.arange(1, R) * np.pi / R
-    phi = np.arange(S) * 2 * np.pi / S
-    ring = np.stack([np.sin(theta)[:, None] * np.cos(phi), np.sin(theta)[:, None] * np.sin(phi),
-                     np.broadcast_to(np.cos(theta)[:, None], (R - 1, S))], axis=-1).reshape(-1, 3)
-    co = np.concatenate([[[0, 0, 1.0]], ring, [[0, 0, -1.0]]])
-    top, bottom = 0, len(co) - 1
-    vid = 1 + np.arange((R - 1) * S).reshape(R - 1, S)
-    nxt = np.roll(vid, -1, axis=1)
-    quads = np.stack([vid[:-1], vid[1:], nxt[1:], nxt[:-1]], axis=-1).reshape(-1, 4)
-    tri_top = np.stack([np.full(S, top), vid[0], nxt[0]], axis=-1)
-    tri_bot = np.stack([vid[-1], np.full(S, bottom), nxt[-1]], axis=-1)
-    loops = np.concatenate([tri_top.ravel(), quads.ravel(), tri_bot.ravel()]).astype(np.int32)
-    sizes = np.concatenate([np.full(S, 3), np.full(len(quads), 4), np.full(S, 3)])
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
-    me = bpy.data.meshes.new(name)
-    me.vertices.add(len(co))
-    me.vertices.foreach_set("co", co.astype(np.float32).ravel())
-    me.loops.add(len(loops))
-    me.loops.foreach_set("vertex_index", loops)
-    me.polygons.add(len(sizes))
-    me.polygons.foreach_set("loop_start", starts)
-    me.update(calc_edges=True)
-    assert me.validate() is False             # nothing to fix: a valid mesh
     return me
 
 
@@ -523,7 +494,9 @@ def test_100k_vertex_unshadowed_bake_and_relight_are_exact(P):
     measures time and memory)."""
     rgb, albedo = np.array([0.5, 1.0, 2.0]), np.array([0.2, 0.4, 0.8])
     constant_world(P, tuple(rgb))
-    obj = link(P, "Big", fast_uv_sphere("Big", 400, 250))
+    me = fast_uv_sphere("Big", 400, 250)
+    assert me.validate() is False             # nothing to fix: a valid mesh
+    obj = link(P, "Big", me)
     mat = bpy.data.materials.new("Diffuse")
     if mat.node_tree is None:
         mat.use_nodes = True
