@@ -503,15 +503,20 @@ def _order_of(n):
     return check_order(order)
 
 
-def reconstruct(coeffs, dirs):
-    """Evaluate the SH expansion at directions: (..., 3) dirs -> (..., C) (or (...,) for 1-D coeffs)."""
+def _coefficient_columns(coeffs):
+    """(coefficients as float64 (order^2, C), whether the input was 1-D, order)."""
     c = np.asarray(coeffs, dtype=np.float64)
     squeeze = c.ndim == 1
     if squeeze:
         c = c[:, None]
     if c.ndim != 2:
         raise ValueError(f"coefficients must be (order^2,) or (order^2, C), got shape {c.shape}")
-    order = _order_of(c.shape[0])
+    return c, squeeze, _order_of(c.shape[0])
+
+
+def reconstruct(coeffs, dirs):
+    """Evaluate the SH expansion at directions: (..., 3) dirs -> (..., C) (or (...,) for 1-D coeffs)."""
+    c, squeeze, order = _coefficient_columns(coeffs)
     d = np.asarray(dirs, dtype=np.float64)
     if d.shape[-1] != 3:
         raise ValueError(f"directions must have a last axis of 3, got shape {d.shape}")
@@ -531,13 +536,7 @@ def reconstruct_equirect(coeffs, H, W):
     the same grid as equirect_directions(H, W).  Separable, like the
     projection: O(H L^2 C + H W L C) work, no (H W, L^2) matrix.
     """
-    c = np.asarray(coeffs, dtype=np.float64)
-    squeeze = c.ndim == 1
-    if squeeze:
-        c = c[:, None]
-    if c.ndim != 2:
-        raise ValueError(f"coefficients must be (order^2,) or (order^2, C), got shape {c.shape}")
-    order = _order_of(c.shape[0])
+    c, squeeze, order = _coefficient_columns(coeffs)
     H, W = _check_size(H, W)
     theta = (np.arange(H) + 0.5) * np.pi / H
     phi = np.pi - 2.0 * np.pi * (np.arange(W) + 0.5) / W
