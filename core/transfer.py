@@ -49,11 +49,12 @@ Shadowed: the estimator
 
     never worse, 10-20% better for low-discrepancy rays, half the error for
     iid ones.  The price is the SH basis at every ray of the vertices whose
-    rays disagree (0 < v < 1), not only at the occluded rays: about 0.7-1.3 us
-    per ray in all at order 5 (measured, shared 2-core machine), below the
-    cost of a Python BVH ray cast (~2 us).  Rays are cast in a first pass and
-    the basis sums made in a second pass (the directions are regenerated,
-    bit-identical), so vertices whose rays all agree cost nothing more.
+    rays disagree (0 < v < 1), not only at the occluded rays: about 0.1 us per
+    ray at order 5 with the coefficient-major basis (0.37 us before it; best
+    of 7, 256 x 256 rays), against 0.4-1.3 us for a Python BVH ray cast.  Rays
+    are cast in a first pass and the basis sums made in a second pass (the
+    directions kept from the first, or regenerated bit-identical above a
+    memory budget), so vertices whose rays all agree cost nothing more.
 
 Standard error of the relit value (``relit_std``)
     Given lighting L, the relit value is ``(T . L) / pi = v mu + (1/D) sum_k h_k``
@@ -106,7 +107,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .sampling import SAMPLERS, _check_n, _check_seeds, directions_batch, normalize_normals
-from .sh import band_of, check_order, eval_sh
+from .sh import band_of, check_order, eval_sh, eval_sh_rows
 
 __all__ = [
     "clamped_cosine_zonal",
@@ -130,6 +131,9 @@ LD_STD_CALIBRATION = {16: 0.42, 64: 0.30, 256: 0.20, 1024: 0.135, 4096: 0.09}
 
 #: Budget, in float64 values, for the SH basis evaluated at one block of rays.
 _BLOCK_VALUES = 2_000_000
+#: Rays of one call whose directions pass 1 keeps for pass 2 (24 bytes each);
+#: above it they are regenerated, bit-identical.
+_KEEP_RAYS = 2_000_000
 
 
 def clamped_cosine_zonal(order):
@@ -247,11 +251,15 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
     kv = idx.size
     unit_v, seeds_v = unit[idx], seeds[idx]
 
-    # Pass 1: cast every ray, batch by batch; keep only the occluded mask.
+    # Pass 1: cast every ray, batch by batch; keep the occluded mask (and, within
+    # a memory budget, the directions, which pass 2 would otherwise regenerate).
     occ_v = np.zeros((kv, rays), dtype=bool)
+    kept = [] if kv * rays <= _KEEP_RAYS else None
     for start in range(0, rays if kv else 0, ray_batch):
         stop = min(rays, start + ray_batch)
         dirs_v = directions_batch(sampler, rays, start, stop, unit_v, seeds_v)
+        if kept is not None:
+            kept.append(dirs_v)
         if kv == k_all:
             dirs_call = dirs_v
         else:
@@ -265,10 +273,10 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
     n_vis = rays - n_occ
 
     # Pass 2: the basis sums, only where the rays disagree (0 < visible < R);
-    # elsewhere the estimator is exactly Tu or 0 and needs no sums.  The
-    # directions are regenerated (bit-identical), batch by batch and in row
-    # blocks; each row's arithmetic is the same whatever the block, so results
-    # do not depend on the chunking.
+    # elsewhere the estimator is exactly Tu or 0 and needs no sums.  Batch by
+    # batch and in row blocks, the basis coefficient-major (sh.eval_sh_rows) so
+    # that every sum runs over a contiguous axis; each row's arithmetic is the
+    # same whatever the block, so results do not depend on the chunking.
     part = np.flatnonzero((n_vis > 0) & (n_vis < rays))
     kp = part.size
     s_all = np.zeros((kp, n))
@@ -277,22 +285,27 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
         q_all = np.zeros((kp, 3))  # sum_k y_k^2
         q_vis = np.zeros((kp, 3))  # sum_k vis_k y_k^2
     unit_p, seeds_p = unit_v[part], seeds_v[part]
-    for start in range(0, rays if kp else 0, ray_batch):
+    for j, start in enumerate(range(0, rays if kp else 0, ray_batch)):
         stop = min(rays, start + ray_batch)
         b = stop - start
         rows = max(1, _BLOCK_VALUES // (b * n))
         for r0 in range(0, kp, rows):
             r1 = min(kp, r0 + rows)
-            dirs = directions_batch(sampler, rays, start, stop, unit_p[r0:r1], seeds_p[r0:r1])
-            y = eval_sh(dirs, order)                      # (kb, b, n)
-            vis = ~occ_v[part[r0:r1], start:stop, None]
-            s_all[r0:r1] += y.sum(axis=1)
-            s_vis[r0:r1] += (y * vis).sum(axis=1)
+            kb = r1 - r0
+            if kept is not None:
+                dirs = kept[j][part[r0:r1]]
+            else:
+                dirs = directions_batch(sampler, rays, start, stop, unit_p[r0:r1], seeds_p[r0:r1])
+            y = eval_sh_rows(dirs.reshape(-1, 3), order)          # (n, kb * b)
+            y3 = y.reshape(n, kb, b)
+            vis = (~occ_v[part[r0:r1], start:stop]).astype(np.float64)
+            s_all[r0:r1] += y3.sum(axis=2).T
+            s_vis[r0:r1] += np.einsum("nkb,kb->kn", y3, vis)
             if lk is not None:
-                yl = np.einsum("krn,nc->krc", y, lk_unit)  # (kb, b, 3)
+                yl = np.einsum("nr,nc->cr", y, lk_unit).reshape(3, kb, b)
                 yl *= yl
-                q_all[r0:r1] += yl.sum(axis=1)
-                q_vis[r0:r1] += (yl * vis).sum(axis=1)
+                q_all[r0:r1] += yl.sum(axis=2).T
+                q_vis[r0:r1] += np.einsum("ckb,kb->kc", yl, vis)
 
     v = n_vis / float(rays)
     transfer = t_unsh.copy()

@@ -198,7 +198,12 @@ def test_square_occluder_view_factor(G, clean_scene, scale, offset):
         print(f'scale {scale:g} offset {offset:g} at {xy}: blocked {frac:.4f}, exact {exact:.4f}, '
               f'error {frac / exact - 1:+.2%}')
         assert frac == pytest.approx(exact, rel=0.02), (xy, frac, exact)
-    assert tgt.cast_count >= tgt.vertex_count + 3 * 4096
+    # Every ray is cast or culled (it meets no object's box), and the plane's rays
+    # that leave sideways past the square are culled -- except far from the origin,
+    # where the boxes' float32 padding exceeds the lift of the plane's ray origins,
+    # so the plane's own box counts as above them and nothing is culled.
+    assert tgt.cast_count + tgt.culled_count >= tgt.vertex_count + 3 * 4096
+    assert (tgt.culled_count > 0) == (offset / scale < 1e3)
 
 
 def test_same_mesh_occludes_itself_beyond_adjacent_faces(G, clean_scene):

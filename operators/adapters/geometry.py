@@ -28,6 +28,8 @@ import numpy as np
 from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
+from ...core.culling import BoxCull
+
 
 class GeometryError(Exception):
     """A scene or object that cannot be baked; the message is meant for the user."""
@@ -42,6 +44,11 @@ OFFSET_ULPS = 2.0
 SENTINEL = 0
 # How many adjacent-triangle hits one ray may step past before it counts as blocked.
 MAX_RECASTS = 8
+# Padding of the ray-culling boxes (core.culling): CULL_PAD_RELATIVE * scene diagonal
+# plus CULL_PAD_ULPS float32 ULPs of the largest coordinate; well below the lift of
+# ray origins (OFFSET_RELATIVE), so a flat ground's own box stays below its origins.
+CULL_PAD_RELATIVE = 1e-6
+CULL_PAD_ULPS = 8.0
 
 # Modifier types that move vertices but keep their number and order.
 _VERTEX_PRESERVING_MODIFIERS = frozenset({
@@ -142,6 +149,8 @@ class SceneGeometry:
         self.seconds = seconds
         self.mode = mode
         self._records = records
+        self._box_source = None     # (lows, highs) per instance, until ``cull`` is first used
+        self._cull = None
 
     @classmethod
     def from_depsgraph(cls, depsgraph):
@@ -198,6 +207,7 @@ class SceneGeometry:
         geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
                   time.perf_counter() - t0)
         geo._bvh_source = (all_verts, all_tris)
+        geo._box_source = (np.array(lows).reshape(-1, 3), np.array(highs).reshape(-1, 3))
         # What the tree holds, as arrays (world corners and triangles, sentinel left
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
         geo.points = all_verts[:-1]
@@ -214,6 +224,16 @@ class SceneGeometry:
             self._bvh_source = None
             self.seconds += time.perf_counter() - t0
         return self._bvh
+
+    @property
+    def cull(self):
+        """The ray-culling boxes of every instance with faces (core.culling.BoxCull)."""
+        if self._cull is None:
+            lows, highs = self._box_source if self._box_source is not None else (np.zeros((0, 3)),) * 2
+            extent = float(np.abs(np.concatenate([self.bbox_min, self.bbox_max])).max())
+            pad = CULL_PAD_RELATIVE * self.diagonal + CULL_PAD_ULPS * float(float32_ulp(extent))
+            self._cull = BoxCull(lows, highs, pad)
+        return self._cull
 
     # ------------------------------------------------------------------------------
     def ray_offset(self, positions, normals=None):
@@ -346,7 +366,8 @@ class BakeTarget:
 
     ``positions`` (V, 3) float64 world, ``normals`` (V, 3) float64 unit world vertex
     normals (zero for vertices without faces), ``offsets`` (V,) the ray-origin lift,
-    ``cast_count`` the rays cast so far (re-casts past adjacent triangles included).
+    ``cast_count`` the rays cast so far (re-casts past adjacent triangles included),
+    ``culled_count`` the rays left uncast because they meet no object's box.
     """
 
     def __init__(self, scene, rec):
@@ -356,6 +377,7 @@ class BakeTarget:
         self.positions = rec.positions
         self.triangle_range = (rec.start, rec.stop)
         self.cast_count = 0
+        self.culled_count = 0
         # Triangles around each vertex (global indices), as CSR.
         tri = self._triangles = rec.triangles
         self._adj_sets = {}
@@ -386,7 +408,7 @@ class BakeTarget:
         ids = np.asarray(vertex_ids, dtype=np.int64)
         return self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
 
-    def occlusion(self, vertex_ids):
+    def occlusion(self, vertex_ids, cull=True):
         """A callback ``occluded(dirs (K, R, 3)) -> (K, R) bool`` for these K vertices.
 
         True means the ray from the vertex in that direction hits scene geometry.
@@ -395,6 +417,11 @@ class BakeTarget:
         (those rays are cast again from just past each such hit). Non-finite
         directions (core.transfer sends rows of NaN for the vertices it skips) are
         not cast, and come back False.
+
+        With ``cull``, rays that meet no object's box (core.culling, the scene's
+        ``cull``) are not cast either: they are certainly unblocked, so the result
+        is the same (``culled_count`` counts them). A vertex inside one of its
+        candidate boxes skips that test.
 
         The hot loop is one list comprehension of bare ``ray_cast`` calls on lists
         (a miss gives the sentinel index 0), turned into an int array in one go;
@@ -406,6 +433,11 @@ class BakeTarget:
         start, stop = self.triangle_range
         triangles = self._triangles
         cast = self._bvh.ray_cast
+        cull_rows = np.zeros(0, dtype=np.int64)
+        if cull and len(self.scene.cull):
+            cull = self.scene.cull
+            candidates, cullable = cull.plan(origin_arr, self.normals[ids])
+            cull_rows = np.flatnonzero(cullable)
 
         def occluded(dirs):
             dirs = _ray_batch(dirs, count)
@@ -413,25 +445,36 @@ class BakeTarget:
             # One sum tells whether all are finite (NaN and inf propagate); only
             # then is the per-ray mask needed.
             all_finite = bool(np.isfinite(np.add.reduce(dirs, axis=None)))
-            finite = None if all_finite else np.isfinite(dirs).all(axis=2)
+            need = None if all_finite else np.isfinite(dirs).all(axis=2)
+            if cull_rows.size:
+                if need is None:
+                    need = np.ones((count, nrays), dtype=bool)
+                finite = int(need[cull_rows].sum())
+                need[cull_rows] &= cull.may_hit(origin_arr[cull_rows], self.normals[ids[cull_rows]],
+                                                dirs[cull_rows], candidates[cull_rows])
+                self.culled_count += finite - int(need[cull_rows].sum())
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.
             paused = gc.isenabled()
             gc.disable()
             try:
-                dl = dirs.tolist()
-                if all_finite or finite.all():
+                if need is None or need.all():
+                    dl = dirs.tolist()
                     hits = [cast(o, d)[2] or 0 for o, row in zip(origins, dl) for d in row]
                     self.cast_count += count * nrays
+                    hits = np.array(hits, dtype=np.int64).reshape(count, nrays)   # 0: a miss
                 else:
-                    # Rows of NaN (vertices the caller skips, e.g. without a normal)
-                    # and any other non-finite direction: cast nothing, not blocked.
-                    hits = _cast_finite(cast, origins, dl, finite)
-                    self.cast_count += int(finite.sum())
+                    # Only the rays that may hit (finite, and not culled): not blocked
+                    # otherwise.
+                    hits = np.zeros((count, nrays), dtype=np.int64)
+                    k, r = np.nonzero(need)
+                    if len(k):
+                        rows = list(map(origins.__getitem__, k.tolist()))
+                        hits[k, r] = [cast(o, d)[2] or 0 for o, d in zip(rows, dirs[k, r].tolist())]
+                    self.cast_count += len(k)
             finally:
                 if paused:
                     gc.enable()
-            hits = np.array(hits, dtype=np.int64).reshape(count, nrays)   # 0: a miss
             blocked = hits != SENTINEL
             # Self-hits: a hit on one of this object's triangles that has the vertex.
             k, r = np.nonzero((hits >= start) & (hits < stop))
@@ -607,19 +650,6 @@ class BakeTarget:
 
 
 _MISS = (None, None, None, None)
-
-
-def _cast_finite(cast, origins, dl, finite):
-    """Hit indices (flat list, 0 = miss) casting only the rays marked finite."""
-    hits = []
-    for o, row, ok, n_ok in zip(origins, dl, finite.tolist(), finite.sum(axis=1).tolist()):
-        if n_ok == len(row):
-            hits.extend([cast(o, d)[2] or 0 for d in row])
-        elif n_ok == 0:
-            hits.extend([0] * len(row))
-        else:
-            hits.extend([(cast(o, d)[2] or 0) if f else 0 for d, f in zip(row, ok)])
-    return hits
 
 
 def _world_normals(matrix, normals_local, has_faces, name):
