@@ -276,11 +276,11 @@ def cmd_bake(args):
 
 def _bake_chunk(context, objects, args):
     """bake --chunk I/N --chunk-out PART: one share, written as a part; nothing saved."""
-    from .operators.adapters import pipeline
+    from .operators.adapters import parts as bake_parts, pipeline
     from .operators.adapters.progress import Progress
     try:
-        share = pipeline.parse_chunk(args.chunk)
-        spec = pipeline.format_chunk(*share)
+        share = bake_parts.parse_chunk(args.chunk)
+        spec = bake_parts.format_chunk(*share)
         job = pipeline.BakeJob(context, objects, _settings(args), share=share)
         progress = Progress(context, f"PRT bake share {spec}")
         for fraction, text in job.steps():
@@ -312,8 +312,8 @@ def _worker_command(blend, args, indices, count, part):
 
 
 def _format_chunk(indices, count):
-    from .operators.adapters import pipeline
-    return pipeline.format_chunk(indices, count)
+    from .operators.adapters import parts as bake_parts
+    return bake_parts.format_chunk(indices, count)
 
 
 #: Seconds a worker process needs before it casts its first ray (Python, bpy, the
@@ -369,7 +369,7 @@ def _bake_parallel(context, objects, args):
     import tempfile
     import time
     import bpy
-    from .operators.adapters import pipeline
+    from .operators.adapters import parts as bake_parts, pipeline
     from .operators.adapters.progress import Progress
     t_start = time.perf_counter()
     settings = _settings(args)
@@ -414,8 +414,8 @@ def _bake_parallel(context, objects, args):
             raise CliError("\n".join(failed))
         t_workers = time.perf_counter() - t_start
         try:
-            loaded = [pipeline.read_part(p) for p in parts]
-            merged = pipeline.BakeJob(context, probe.objects, pipeline.check_parts(loaded)[0], parts=loaded)
+            loaded = [bake_parts.read_part(p) for p in parts]
+            merged = pipeline.BakeJob(context, probe.objects, bake_parts.check_parts(loaded)[0], parts=loaded)
             report = merged.run(Progress(context, "PRT merge"))
         except pipeline.BakeInputError as exc:
             raise CliError(str(exc)) from exc
@@ -439,11 +439,11 @@ def _bake_parallel(context, objects, args):
 def cmd_merge(args):
     """merge PARTS... --output OUT.blend: join the shares of a chunked bake."""
     import bpy
-    from .operators.adapters import pipeline
+    from .operators.adapters import parts as bake_parts, pipeline
     from .operators.adapters.progress import Progress
     try:
-        loaded = [pipeline.read_part(p) for p in args.parts]
-        settings, names = pipeline.check_parts(loaded)
+        loaded = [bake_parts.read_part(p) for p in args.parts]
+        settings, names = bake_parts.check_parts(loaded)
     except pipeline.BakeInputError as exc:
         raise CliError(str(exc)) from exc
     blend = args.blend or loaded[0][0].get("blend")
@@ -463,10 +463,10 @@ def cmd_merge(args):
 
 
 def cmd_relight(args):
-    from .operators.adapters import pipeline
+    from .operators.adapters import pipeline, relight_job
     scene = _open(args.file)
     try:
-        report = pipeline.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
+        report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
     except pipeline.BakeInputError as exc:
         raise CliError(str(exc)) from exc
     _print_warnings(report)

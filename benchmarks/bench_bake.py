@@ -23,7 +23,7 @@ paper     The seed paper's case: 15,694 vertices, order 5, shadowed (Pentium 4:
           grid (7,744): 15,702 vertices, forest HDRI.  This bake's time and error
           against a Cycles DIFFUSE (DIRECT) vertex bake at 1024 samples, next to a
           plain fixed-ray bake and Cycles at fewer samples.
-relight   Relighting 1M vertices at order 5 (pipeline.relight_objects with the
+relight   Relighting 1M vertices at order 5 (relight_job.relight_objects with the
           transfer kept in memory) against the limit, one float32 (1M x 25) @
           (25 x 3) matmul plus one foreach_set of the RGBA attribute, measured in
           the same run; peak memory (ru_maxrss) of the process.
@@ -54,7 +54,7 @@ def load():
     import cli
     ext = cli.load_checkout_as_extension()
     mods = {}
-    for name in ("pipeline", "geometry", "demo_scene", "storage", "world", "references"):
+    for name in ("pipeline", "relight_job", "geometry", "demo_scene", "storage", "world", "references"):
         mods[name] = importlib.import_module(f"{ext.__name__}.operators.adapters.{name}")
     for name in ("adaptive", "sampling", "error", "transfer"):
         mods[name] = importlib.import_module(f"{ext.__name__}.core.{name}")
@@ -339,7 +339,7 @@ def _same_bake(a, b):
 
 def section_relight(M, grid=1000, repeat=7):
     import bpy
-    P = M["pipeline"]
+    P, R = M["pipeline"], M["relight_job"]
     print(f"\n== relight: {grid * grid:,} vertices, order {ORDER} ==")
     bpy.ops.wm.read_homefile(use_empty=True)
     M["demo_scene"].make_world(bpy.context.scene, M["demo_scene"].bundled_hdri("forest"))
@@ -351,9 +351,9 @@ def section_relight(M, grid=1000, repeat=7):
     print(f"  UNSHADOWED bake of {nv:,} vertices: {time.perf_counter() - t0:.1f} s; "
           f"peak RSS so far {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     scene = bpy.context.scene
-    P.relight_objects(scene, [obj])                       # warm: world projection, transfer in memory
+    R.relight_objects(scene, [obj])                       # warm: world projection, transfer in memory
     t_lim, t_rel = [], []
-    transfer, _, _ = P.cached_transfer(obj.data)
+    transfer, _, _ = R.cached_transfer(obj.data)
     lig = (np.random.default_rng(0).normal(size=(ORDER * ORDER, 3)) / np.pi).astype(np.float32)
     attr = obj.data.color_attributes["prt_relit"]
     rgba = np.ones((nv, 4), dtype=np.float32)
@@ -365,7 +365,7 @@ def section_relight(M, grid=1000, repeat=7):
         attr.data.foreach_set("color", rgba.ravel())
         t_lim.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        rep = P.relight_objects(scene, [obj])
+        rep = R.relight_objects(scene, [obj])
         t_rel.append(time.perf_counter() - t0)
         breakdown = rep["objects"][0]["seconds"]
     lim, rel = min(t_lim), min(t_rel)

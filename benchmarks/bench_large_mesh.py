@@ -2,7 +2,7 @@
 
 Scene: one UV sphere of about --vertices vertices (default 1M) under a constant
 world, baked UNSHADOWED at --order (default 5) through the same BakeJob the
-operators use, then relit with ``pipeline.relight_objects``. Printed per stage:
+operators use, then relit with ``relight_job.relight_objects``. Printed per stage:
 wall time, the job's own stage seconds, and the resident memory: the peak above
 the baseline (RSS sampled every 5 ms by a thread, plus ru_maxrss). The baseline is
 the process after the mesh is built, so the figures are what the bake and the
@@ -74,6 +74,7 @@ def main(argv=None):
     from blender_helpers import constant_world, fast_uv_sphere, relit_colors, select_only
     ext = cli.load_checkout_as_extension()
     pipeline = sys.modules[ext.__name__ + ".operators.adapters.pipeline"]
+    relight_job = sys.modules[ext.__name__ + ".operators.adapters.relight_job"]
 
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
@@ -108,7 +109,7 @@ def main(argv=None):
             pass
         report = job.commit()
     with PeakRSS() as relight:
-        pipeline.relight_objects(scene, [obj])
+        relight_job.relight_objects(scene, [obj])
     maxrss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
     got = relit_colors(obj.data)

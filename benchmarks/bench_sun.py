@@ -77,6 +77,7 @@ def main(argv=None):
     ext = cli.load_checkout_as_extension()
     refs = mod(ext, "operators.adapters.references")
     pipeline = mod(ext, "operators.adapters.pipeline")
+    relight_job = mod(ext, "operators.adapters.relight_job")
     demo = mod(ext, "operators.adapters.demo_scene")
     error = mod(ext, "core.error")
     from blender_helpers import relit_colors, select_only
@@ -108,7 +109,7 @@ def main(argv=None):
                 seconds = time.perf_counter() - t0
                 relit = np.concatenate([relit_colors(o.data) for o in objects])
                 t0 = time.perf_counter()
-                pipeline.relight_objects(scene, objects)
+                relight_job.relight_objects(scene, objects)
                 relight_ms = 1000.0 * (time.perf_counter() - t0)
                 objs = report["objects"]
                 est = [o.get("error_estimate", {}).get("total") for o in objs]

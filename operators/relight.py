@@ -1,7 +1,7 @@
 """prt.relight: relight every baked object from its stored transfer. Never bakes."""
 import bpy
 
-from .adapters import pipeline
+from .adapters import pipeline, relight_job
 from .settings import remember_world
 
 
@@ -14,7 +14,7 @@ class PRT_OT_relight(bpy.types.Operator):
     def execute(self, context):
         settings = context.scene.prt_lighting
         try:
-            report = pipeline.relight_objects(context.scene, context.scene.objects, dering=settings.dering)
+            report = relight_job.relight_objects(context.scene, context.scene.objects, dering=settings.dering)
         except pipeline.BakeInputError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}

@@ -158,7 +158,8 @@ def test_merge_refuses_bad_parts(scene_file, tmp_path):
 
 def test_share_ids_cover_every_vertex_once(ext):
     import importlib
-    P = importlib.import_module(ext.__name__ + ".operators.adapters.pipeline")
+    P = importlib.import_module(ext.__name__ + ".operators.adapters.parts")
+    bake_input_error = importlib.import_module(ext.__name__ + ".operators.adapters.pipeline").BakeInputError
     for nv, n, off in ((1, 1, 0), (1000, 3, 0), (1000, 3, 5), (130, 8, 2)):
         ids = np.concatenate([P.share_ids(nv, i, n, off) for i in range(n)])
         assert np.array_equal(np.sort(ids), np.arange(nv))
@@ -168,7 +169,7 @@ def test_share_ids_cover_every_vertex_once(ext):
     assert P.parse_chunk("2/5") == ((2,), 5) and P.parse_chunk("3-5/8") == ((3, 4, 5), 8)
     assert P.parse_chunk("1,6/8") == ((1, 6), 8) and P.format_chunk((3, 4, 5), 8) == "3-5/8"
     for bad in ("3", "5/5", "-1/4", "2-9/8", "a/b"):
-        with pytest.raises(P.BakeInputError):
+        with pytest.raises(bake_input_error):
             P.parse_chunk(bad)
 
 

@@ -3,7 +3,7 @@
 The measured error is core.error.rel_rmse of the stored relit colours against
 the exact per-vertex reference (operators/adapters/references.exact_reference:
 one visibility ray per texel, no SH), which holds SH truncation and ray noise
-but not Cycles' own geometry floor.  The estimate (pipeline.estimate_error,
+but not Cycles' own geometry floor.  The estimate (estimate.estimate_error,
 core.error.replicate_error / combine) must be within a factor of 2 of it, per
 object, on every scene below.
 

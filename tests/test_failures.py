@@ -29,12 +29,12 @@ import bmesh  # noqa: E402
 def F(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = types.SimpleNamespace(ext=ext, scene=bpy.context.scene)
-    for name in ("pipeline", "world", "storage", "geometry"):
+    for name in ("pipeline", "relight_job", "estimate", "world", "storage", "geometry"):
         setattr(ns, name, importlib.import_module(f"{ext.__name__}.operators.adapters.{name}"))
     ns.bake_op = importlib.import_module(f"{ext.__name__}.operators.bake")
     ns.transfer = importlib.import_module(f"{ext.__name__}.core.transfer")
     ns.world.clear_projection_cache()
-    ns.pipeline.clear_transfer_cache()
+    ns.relight_job.clear_transfer_cache()
     return ns
 
 
@@ -248,7 +248,7 @@ FAILURE_POINTS = {
     "world": lambda F: (F.pipeline, "world_lighting", 0),
     "geometry": lambda F: (F.geometry.SceneGeometry, "target", 1),          # the second object
     "rays": lambda F: (F.geometry.BakeTarget, "occlusion", 3),
-    "estimate": lambda F: (F.pipeline, "estimate_error", 1),
+    "estimate": lambda F: (F.estimate, "estimate_error", 1),
     "sun rays": lambda F: (F.pipeline.sun_shadows, "cast_visibility", 1),
     "commit, second object": lambda F: (F.storage, "stage_bake", 1),
     "inside a write": lambda F: (F.storage, "_rgba", 3),
@@ -271,7 +271,7 @@ def test_exception_anywhere_leaves_every_mesh_as_it_was(F, tmp_path, monkeypatch
     assert calls["n"] > after, "the failure point was never reached"
     monkeypatch.undo()
     assert snapshots(objs) == before
-    F.pipeline.relight_objects(F.scene, objs)                      # the earlier bake is intact
+    F.relight_job.relight_objects(F.scene, objs)                      # the earlier bake is intact
 
 
 def test_exception_through_the_operator_reports_and_changes_nothing(F, tmp_path, monkeypatch):
@@ -309,7 +309,7 @@ def test_interrupted_then_rerun_equals_one_clean_bake(F, tmp_path, monkeypatch, 
 
     bpy.ops.wm.read_homefile(use_empty=True)
     F.world.clear_projection_cache()
-    F.pipeline.clear_transfer_cache()
+    F.relight_job.clear_transfer_cache()
     F.scene = bpy.context.scene
     (tmp_path / "clean").mkdir()
     clean_objs = scene_objects(F, tmp_path / "clean")
@@ -327,14 +327,14 @@ def test_interrupted_then_rerun_equals_one_clean_bake(F, tmp_path, monkeypatch, 
 def test_save_and_reload_keep_the_transfer_bit_for_bit(F, tmp_path):
     objs = scene_objects(F, tmp_path)
     F.pipeline.BakeJob(bpy.context, objs, settings(F)).run()
-    F.pipeline.relight_objects(F.scene, objs)          # relit from the stored transfer
+    F.relight_job.relight_objects(F.scene, objs)          # relit from the stored transfer
     saved = {o.name: prt_state(o.data) for o in objs}
     full = {o.name: snapshot(o.data) for o in objs}
     assert any(".prt_sun" in saved[o.name][0] for o in objs)     # sun-aware data is kept too
     path = str(tmp_path / "baked.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
     bpy.ops.wm.read_homefile(use_empty=True)
-    F.pipeline.clear_transfer_cache()
+    F.relight_job.clear_transfer_cache()
     F.world.clear_projection_cache()
     bpy.ops.wm.open_mainfile(filepath=path)
     scene = bpy.context.scene
@@ -345,13 +345,13 @@ def test_save_and_reload_keep_the_transfer_bit_for_bit(F, tmp_path):
         t, meta = F.storage.read_transfer(mesh)
         assert np.all(np.isfinite(t)) and t.shape[1] == 16
     # a relight after reload, same world: the same colours as before saving
-    F.pipeline.relight_objects(scene, [scene.objects[n] for n in saved])
+    F.relight_job.relight_objects(scene, [scene.objects[n] for n in saved])
     for name, (attrs, _) in saved.items():
         now, _ = prt_state(scene.objects[name].data)
         assert now["prt_relit"] == attrs["prt_relit"]
     # and it follows the world: twice the strength, twice the colours
     set_strength(scene, 2.0)
-    F.pipeline.relight_objects(scene, [scene.objects[n] for n in saved])
+    F.relight_job.relight_objects(scene, [scene.objects[n] for n in saved])
     for name, (attrs, _) in saved.items():
         was = np.frombuffer(attrs["prt_relit"], dtype=np.float32).reshape(-1, 4)[:, :3]
         now = np.frombuffer(prt_state(scene.objects[name].data)[0]["prt_relit"],
@@ -397,9 +397,9 @@ def test_topology_edit_makes_relight_refuse_and_write_nothing(F, tmp_path, edit,
     other = triangulated_grid(F, "Other", (3, 0, 0))
     F.pipeline.BakeJob(bpy.context, [tri, other], settings(F, mode='UNSHADOWED', order=3)).run()
     if cached:
-        F.pipeline.relight_objects(F.scene, [tri, other])           # fills the transfer cache
+        F.relight_job.relight_objects(F.scene, [tri, other])           # fills the transfer cache
     else:
-        F.pipeline.clear_transfer_cache()
+        F.relight_job.clear_transfer_cache()
     fn = {"delete a vertex": lambda bm: (bm.verts.ensure_lookup_table(),
                                          bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')),
           "rotate an edge (counts unchanged)": rotate_one_edge,
@@ -414,7 +414,7 @@ def test_topology_edit_makes_relight_refuse_and_write_nothing(F, tmp_path, edit,
                 len(tri.data.loops)) == counts
     before = snapshots([tri, other])
     with pytest.raises(F.pipeline.BakeInputError, match="'Tri'.*(re-bake|topology)"):
-        F.pipeline.relight_objects(F.scene, [tri, other])
+        F.relight_job.relight_objects(F.scene, [tri, other])
     select([tri])
     with pytest.raises(RuntimeError, match="re-bake"):
         bpy.ops.prt.relight()
@@ -429,7 +429,7 @@ def test_moving_vertices_keeps_the_bake_usable(F, tmp_path):
     F.pipeline.BakeJob(bpy.context, [tri], settings(F, mode='UNSHADOWED', order=3)).run()
     t0 = F.storage.read_transfer(tri.data)[0].copy()
     tri.data.vertices[0].co.z += 0.3
-    F.pipeline.relight_objects(F.scene, [tri])
+    F.relight_job.relight_objects(F.scene, [tri])
     np.testing.assert_array_equal(F.storage.read_transfer(tri.data)[0], t0)
 
 

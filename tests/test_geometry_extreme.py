@@ -30,10 +30,10 @@ def P(ext):
     """Fresh empty scene and the extension's adapters (caches cleared)."""
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
-    for name in ("pipeline", "world", "storage", "geometry"):
+    for name in ("pipeline", "relight_job", "world", "storage", "geometry"):
         setattr(ns, name, importlib.import_module(f"{ext.__name__}.operators.adapters.{name}"))
     ns.world.clear_projection_cache()
-    ns.pipeline.clear_transfer_cache()
+    ns.relight_job.clear_transfer_cache()
     ns.scene = bpy.context.scene
     return ns
 
@@ -512,7 +512,7 @@ def test_100k_vertex_unshadowed_bake_and_relight_are_exact(P):
     rep = bake(P, [obj], mode='UNSHADOWED', order=5)
     np.testing.assert_allclose(relit(obj), np.broadcast_to(albedo * rgb, (nv, 3)), rtol=2e-6)
     constant_world(P, tuple(2 * rgb))
-    P.pipeline.relight_objects(P.scene, [obj])
+    P.relight_job.relight_objects(P.scene, [obj])
     np.testing.assert_allclose(relit(obj), np.broadcast_to(2 * albedo * rgb, (nv, 3)), rtol=2e-6)
     assert entry(rep, "Big")["vertices"] == nv
 

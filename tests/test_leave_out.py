@@ -203,7 +203,7 @@ from blender_helpers import constant_world, relit_colors, select_only, uv_sphere
 def mods(ext):
     import importlib
     return {name: importlib.import_module(f"{ext.__name__}.operators.adapters.{name}")
-            for name in ("pipeline", "demo_scene", "storage")}
+            for name in ("pipeline", "relight_job", "demo_scene", "storage")}
 
 
 @pytest.fixture(autouse=True)
@@ -352,20 +352,20 @@ def test_unchanged_bake_is_skipped_and_changes_are_not(mods):
 
 
 def test_relight_keeps_the_transfer_in_memory(mods):
-    P = mods["pipeline"]
+    P, R = mods["pipeline"], mods["relight_job"]
     hdri_world(mods)
     ball = uv_sphere("Ball", segments=12, rings=6)
     bake(mods, [ball], mode='UNSHADOWED', order=3)
     scene = bpy.context.scene
-    assert P.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 1      # kept at commit
-    P.clear_transfer_cache()
-    assert P.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 0
-    assert P.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 1
+    assert R.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 1      # kept at commit
+    R.clear_transfer_cache()
+    assert R.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 0
+    assert R.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 1
     before = relit_colors(ball.data)
     # a new bake replaces the cached transfer (new bake id): the relight follows it
     bake(mods, [ball], mode='UNSHADOWED', order=4)
     scene.world.node_tree.nodes["Background"].inputs["Strength"].default_value = 2.0
-    P.relight_objects(scene, [ball])
+    R.relight_objects(scene, [ball])
     t, meta = mods["storage"].read_transfer(ball.data)
     assert t.shape[1] == 16
     np.testing.assert_allclose(relit_colors(ball.data).mean(), 2 * before.mean(), rtol=0.02)
@@ -378,7 +378,7 @@ def test_relight_keeps_the_transfer_in_memory(mods):
     bm.to_mesh(ball.data)
     bm.free()
     with pytest.raises(P.BakeInputError, match="topology|re-bake|changed"):
-        P.relight_objects(scene, [ball])
+        R.relight_objects(scene, [ball])
 
 
 def test_operator_auto_order_and_noise_target(mods):

@@ -28,7 +28,7 @@ def mods(ext):
         return importlib.import_module(f"{ext.__name__}.{name}")
     return {k: m(v) for k, v in {
         "live": "operators.adapters.live", "world": "operators.adapters.world",
-        "storage": "operators.adapters.storage", "pipeline": "operators.adapters.pipeline",
+        "storage": "operators.adapters.storage", "relight_job": "operators.adapters.relight_job",
         "materials": "operators.adapters.materials", "projection": "core.projection",
         "rotation": "core.rotation", "hdri": "core.hdri", "relight": "core.relight",
         "uim": "operators.use_in_material"}.items()}
@@ -105,7 +105,7 @@ def _expected(mods, objs, lighting):
     for o in objs:
         t, meta = mods["storage"].read_transfer(o.data)
         alb, _ = mods["materials"].vertex_albedo(o, o.data)
-        relit = mods["pipeline"].relight_stored(t, meta, lighting, alb)
+        relit = mods["relight_job"].relight_stored(t, meta, lighting, alb)
         out[o.name] = mods["relight"].clamp_negative(relit)[0].astype(np.float64)
     return out
 

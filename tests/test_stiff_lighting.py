@@ -75,9 +75,9 @@ def B(ext):
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     mods = {name: importlib.import_module(f"{ext.__name__}.operators.adapters.{name}")
-            for name in ("pipeline", "world", "storage")}
+            for name in ("pipeline", "relight_job", "world", "storage")}
     mods["world"].clear_projection_cache()
-    mods["pipeline"].clear_transfer_cache()
+    mods["relight_job"].clear_transfer_cache()
     ns = type("B", (), mods)()
     ns.bpy = bpy
     ns.scene = bpy.context.scene
@@ -346,7 +346,7 @@ def test_bad_texels_are_replaced_counted_and_warned(B, tmp_path, capfd):
     assert any("NaN" in w for w in report.get("warnings", [])), report.get("warnings")
     c, info = B.world.world_lighting(B.scene, 4, dering='NONE')
     np.testing.assert_allclose(c, c_ref, rtol=1e-9, atol=1e-12)
-    rel = B.pipeline.relight_objects(B.scene, [obj])
+    rel = B.relight_job.relight_objects(B.scene, [obj])
     assert rel["world"]["sanitized"] == counts
     capfd.readouterr()
     B.bpy.ops.prt.relight()

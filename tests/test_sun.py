@@ -262,7 +262,7 @@ _CACHE = {}
 
 @pytest.fixture(scope="module")
 def mods(ext):
-    names = ("references", "demo_scene", "storage", "pipeline", "world", "geometry", "suns")
+    names = ("references", "demo_scene", "storage", "pipeline", "relight_job", "world", "geometry", "suns")
     out = {n: importlib.import_module(f"{ext.__name__}.operators.adapters.{n}") for n in names}
     out["rel_rmse"] = importlib.import_module(f"{ext.__name__}.core.error").rel_rmse
     out["hdri"] = importlib.import_module(f"{ext.__name__}.core.hdri")
@@ -427,6 +427,7 @@ def test_storage_report_and_clear(mods):
 
 def test_relight_strength_and_rotation(mods):
     storage, pipeline, suns = mods["storage"], mods["pipeline"], mods["suns"]
+    relight_job = mods["relight_job"]
     rel_fn = mods["relight"].relight
     scene, objects = _scene(mods, mods["demo_scene"].bundled_hdri("sunrise"))
     plane = objects[0]
@@ -436,14 +437,14 @@ def test_relight_strength_and_rotation(mods):
     vis0, _ = storage.read_sun(plane.data, 1)
     bg = next(n for n in scene.world.node_tree.nodes if n.type == 'BACKGROUND')
     bg.inputs["Strength"].default_value = 2.0
-    rep = pipeline.relight_objects(scene, objects)
+    rep = relight_job.relight_objects(scene, objects)
     entry = next(o for o in rep["objects"] if o["name"] == "Ground")["suns"]
     assert entry["visibility"] == "stored" and entry["sun_rays_cast"] == 0
     np.testing.assert_allclose(relit_colors(plane.data), 2.0 * base, rtol=1e-5, atol=1e-6)
     # Turn the world: the sun moves, its rays are cast again and stored.
     mapping = next(n for n in scene.world.node_tree.nodes if n.type == 'MAPPING')
     mapping.inputs["Rotation"].default_value = (0.0, 0.0, 2.1)
-    rep = pipeline.relight_objects(scene, objects)
+    rep = relight_job.relight_objects(scene, objects)
     entry = next(o for o in rep["objects"] if o["name"] == "Ground")["suns"]
     assert entry["visibility"] == "re-cast" and entry["sun_rays_cast"] > 0
     vis1, normals = storage.read_sun(plane.data, 1)
@@ -461,7 +462,7 @@ def test_relight_strength_and_rotation(mods):
     # A fresh bake under the turned world casts the same sun rays (same seeds).
     bpy.ops.prt.bake(mode='SHADOWED', order=3, rays=32, suns='AUTO', sun_rays=4)
     np.testing.assert_array_equal(storage.read_sun(plane.data, 1)[0], vis1)
-    again = pipeline.relight_objects(scene, objects)
+    again = relight_job.relight_objects(scene, objects)
     assert next(o for o in again["objects"] if o["name"] == "Ground")["suns"]["visibility"] == "stored"
     # Live relighting (adapters/live.py) follows the same policy.
     live = importlib.import_module(mods["pipeline"].__name__.rsplit(".", 1)[0] + ".live")
@@ -469,7 +470,7 @@ def test_relight_strength_and_rotation(mods):
     live.relight_scene(scene, force=True)
     live_relit = relit_colors(plane.data)
     vis_live = storage.read_sun(plane.data, 1)[0]
-    rep = pipeline.relight_objects(scene, objects)
+    rep = relight_job.relight_objects(scene, objects)
     assert next(o for o in rep["objects"] if o["name"] == "Ground")["suns"]["visibility"] == "stored"
     np.testing.assert_array_equal(storage.read_sun(plane.data, 1)[0], vis_live)
     np.testing.assert_allclose(relit_colors(plane.data), live_relit, rtol=1e-6, atol=1e-7)

@@ -45,7 +45,7 @@ import time
 import numpy as np
 
 from ...core import error as core_error
-from . import pipeline, references
+from . import pipeline, references, relight_job
 
 CSV_COLUMNS = ("order", "rays", "mode", "seconds", "relight_ms", "rays_cast", "rel_rmse",
                "max_rel_err", "error_estimate", "estimate_noise", "estimate_truncation",
@@ -196,7 +196,7 @@ def _relight_ms(scene, objects):
     dot = float("inf")
     for _ in range(RELIGHT_REPEATS):
         t0 = time.perf_counter()
-        rep = pipeline.relight_objects(scene, objects)
+        rep = relight_job.relight_objects(scene, objects)
         best = min(best, time.perf_counter() - t0)
         dot = min(dot, sum(o["seconds"].get("relight", 0.0) for o in rep["objects"]))
     return 1000.0 * best, 1000.0 * dot

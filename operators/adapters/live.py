@@ -21,7 +21,7 @@ SH order differ.  world.py caches the image projection per (image, order) and
 applies the rotation ``D(R)^T`` and the strength afterwards, so a rotation or a
 strength change costs one ``rotate_coeffs`` (no re-projection); a new image is
 projected once, and every later turn of it is again a rotation.  Each baked
-mesh keeps its transfer in memory (pipeline.cached_transfer: read from its
+mesh keeps its transfer in memory (relight_job.cached_transfer: read from its
 attributes once, checked against its bake id and counts on every use), so a relight
 is one matrix product, a clamp and one ``foreach_set`` of ``prt_relit`` per
 mesh (benchmarks/bench_live.py measures it against the bare matmul plus write).
@@ -29,7 +29,7 @@ mesh (benchmarks/bench_live.py measures it against the bare matmul plus write).
 The handlers never raise: a world PRT cannot read, or a stale bake, is skipped
 and noted in ``last_event()``.  Our own writes only tag meshes, which these
 handlers ignore, so there is no update loop.  Sun-aware bakes relight with
-their suns (pipeline.SunRelight: the stored sun visibility, cast again when a
+their suns (relight_job.SunRelight: the stored sun visibility, cast again when a
 sun moved, as prt.relight does).  ``register()`` / ``unregister()``
 (called from the add-on's register/unregister) add and remove exactly these
 handlers, also copies left by an earlier load of this module.
@@ -41,7 +41,7 @@ import bpy
 import numpy as np
 
 from ...core import relight as core_relight
-from . import materials, pipeline, storage, world
+from . import materials, relight_job, storage, world
 
 _log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ class _Baked:
     def __init__(self, transfer, meta):
         self.transfer = transfer
         self.meta = meta
-        self.channels = pipeline.stored_channels(meta)
+        self.channels = relight_job.stored_channels(meta)
         self.order = int(meta.get("order") or round(np.sqrt(transfer.shape[1] // self.channels)))
 
 
@@ -71,15 +71,15 @@ def _uid(idblock):
 
 def clear_caches():
     """Forget the albedos and what was applied (the transfers are
-    pipeline.cached_transfer's, checked by bake id on every use)."""
+    relight_job.cached_transfer's, checked by bake id on every use)."""
     _ALBEDO.clear()
     _APPLIED.clear()
 
 
 def baked(obj):
-    """The object's stored transfer (pipeline.cached_transfer: in memory while the
+    """The object's stored transfer (relight_job.cached_transfer: in memory while the
     bake id and the mesh's counts are unchanged); StorageError if stale."""
-    t, meta, _ = pipeline.cached_transfer(obj.data)
+    t, meta, _ = relight_job.cached_transfer(obj.data)
     return _Baked(t, meta)
 
 
@@ -147,11 +147,11 @@ def relight_scene(scene, force=False, source=None, reason="manual"):
     t_world = time.perf_counter() - t0
     t_relight = t_write = 0.0
     clamped = 0
-    suns = pipeline.SunRelight(src, order, dering)      # sun-aware bakes (adapters/suns.py)
+    suns = relight_job.SunRelight(src, order, dering)      # sun-aware bakes (adapters/suns.py)
     for obj, entry in entries:
         t1 = time.perf_counter()
         lig, sun_part, _ = suns.prepare(obj, entry.meta, lighting, albedo(obj))
-        relit = pipeline.relight_stored(entry.transfer, entry.meta, lig, albedo(obj)) + sun_part
+        relit = relight_job.relight_stored(entry.transfer, entry.meta, lig, albedo(obj)) + sun_part
         relit, c = core_relight.clamp_negative(relit)
         clamped += c
         t2 = time.perf_counter()

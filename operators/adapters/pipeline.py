@@ -1,8 +1,13 @@
-"""Bake and relight jobs: core numerics fed by the adapters, written by storage.
+"""The bake job: core numerics fed by the adapters, written by storage.
 
 A BakeJob computes everything in memory, step by step (so a modal operator can
 draw progress and cancel between steps), and touches no mesh until commit().
-Operators and the CLI both drive it.
+Operators and the CLI both drive it.  Here too: the settings (BakeSettings,
+MODES), BakeInputError and the report helpers.  Beside it, one idea each:
+parts.py (chunked bakes: shares and part files), estimate.py (the bake's error
+estimate), relight_job.py (the transfer cache and relighting).  Those import
+from here; this module imports them inside the methods that use them, so no
+import cycle.
 """
 import dataclasses
 import hashlib
@@ -14,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...core import adaptive
-from ...core import error as core_error
 from ...core import interreflection
 from ...core import relight as core_relight
 from ...core import sampling, transfer
@@ -160,6 +164,7 @@ class BakeJob:
         """share: (I, N) to bake only share I of N (``bake --chunk I/N``; no commit,
         see ``write_part``); parts: loaded parts (``read_part``) whose shares cover
         every vertex, merged instead of casting rays (``merge``)."""
+        from . import parts as bake_parts
         settings = dataclasses.replace(settings)
         objects = list(objects)
         settings.validate(vertices=sum(len(o.data.vertices) for o in objects
@@ -170,7 +175,7 @@ class BakeJob:
         self.context = context
         self.scene = context.scene
         self.settings = settings
-        self.share = None if share is None else _normal_share(share)
+        self.share = None if share is None else bake_parts._normal_share(share)
         self.parts = parts
         if self.share is not None and self.parts is not None:
             raise BakeInputError("A job either bakes a share or merges parts, not both")
@@ -333,6 +338,7 @@ class BakeJob:
 
     def _unchanged(self, obj, target, fingerprint, albedo, albedo_notes):
         """The stored bake, relit now, when its fingerprint matches (else None)."""
+        from . import relight_job
         s = self.settings
         if (not s.skip_unchanged or self.share is not None or self.parts is not None
                 or s.mode == 'INTERREFLECTED' or not storage.is_baked(obj.data)):
@@ -345,7 +351,7 @@ class BakeJob:
         except storage.StorageError:
             return None
         t0 = time.perf_counter()
-        relit = relight_stored(stored, meta, self.lighting, albedo).astype(np.float64)
+        relit = relight_job.relight_stored(stored, meta, self.lighting, albedo).astype(np.float64)
         relit, clamped = core_relight.clamp_negative(relit)
         self._time("relight", t0, obj)
         nv = target.vertex_count
@@ -390,11 +396,12 @@ class BakeJob:
 
     def _share_ids(self, obj, nv):
         """The vertex ids of this job's share of ``obj`` (all of them without one)."""
+        from . import parts
         if self.share is None:
             return np.arange(nv)
         index = [o.name for o in self.objects].index(obj.name)
-        offset = sum(-(-len(o.data.vertices) // SHARE_BLOCK) for o in self.objects[:index])
-        return share_ids(nv, self.share[0], self.share[1], offset)
+        offset = sum(-(-len(o.data.vertices) // parts.SHARE_BLOCK) for o in self.objects[:index])
+        return parts.share_ids(nv, self.share[0], self.share[1], offset)
 
     def _adaptive_chunk(self, target, ids, order, seed, tol):
         """The shadowed transfer of vertices ``ids`` of ``target``: the exact
@@ -421,6 +428,7 @@ class BakeJob:
         return res, t_bound
 
     def _bake_target(self, obj, target, done, total):
+        from . import estimate as error_estimate, parts
         s = self.settings
         normals = target.normals
         nv = target.vertex_count
@@ -442,7 +450,7 @@ class BakeJob:
         if s.mode in RAY_MODES:
             tol = float(s.noise_target) * adaptive.relit_level(normals, s.order, self.lighting)
         if self.parts is not None:
-            coeffs, noise, miss, per_vertex, open_, valid = _merge_parts(self.parts, obj.name, nv, n,
+            coeffs, noise, miss, per_vertex, open_, valid = parts._merge_parts(self.parts, obj.name, nv, n,
                                                                          fingerprint, s.order)
         elif s.mode == 'UNSHADOWED':
             coeffs[ids_all] = transfer.unshadowed_transfer(normals[ids_all], s.order)
@@ -479,9 +487,9 @@ class BakeJob:
         relit, clamped = core_relight.clamp_negative(relit)
         self._time("relight", t0, obj)
         t0 = time.perf_counter()
-        estimate, estimate_detail = estimate_error(
-            bake_estimator(self, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
-            relit, self.lighting, estimate_lighting(self, s.order), noise_std, seed=s.seed,
+        estimate, estimate_detail = error_estimate.estimate_error(
+            error_estimate.bake_estimator(self, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
+            relit, self.lighting, error_estimate.estimate_lighting(self, s.order), noise_std, seed=s.seed,
             noisy=noise.max(axis=1) > 0)
         if s.mode == 'INTERREFLECTED':
             estimate_detail["covers"] = "direct light only (before the bounces)"
@@ -666,6 +674,7 @@ class BakeJob:
     # -- commit ------------------------------------------------------------
     def commit(self):
         """Write every object's bake; validates all of them before writing any."""
+        from . import relight_job
         if self.share is not None:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
         for res in self.results.values():
@@ -710,7 +719,7 @@ class BakeJob:
                     **res.get("meta", {})}
             storage.finish_bake(obj.data, staged[obj.name], meta)
             storage.show(obj.data, 'RELIT')
-            _remember_transfer(obj.data, meta["bake_id"], res["transfer"])
+            relight_job._remember_transfer(obj.data, meta["bake_id"], res["transfer"])
             self._time("attribute_writes", t0, obj)
         self.committed = True
         return self.report()
@@ -734,13 +743,14 @@ class BakeJob:
     # -- chunks (bake --chunk I/N --chunk-out PART) -----------------------------
     def part(self):
         """This share's results as a part: (header dict, {name: numpy array})."""
+        from . import parts
         if self.share is None:
             raise BakeInputError("Only a share of a bake (--chunk I/N) makes a part")
         s = self.settings
-        header = {"format": PART_FORMAT, "version": PART_VERSION,
-                  "chunk": format_chunk(*self.share), "shares": list(self.share[0]),
+        header = {"format": parts.PART_FORMAT, "version": parts.PART_VERSION,
+                  "chunk": parts.format_chunk(*self.share), "shares": list(self.share[0]),
                   "count": self.share[1],
-                  "blend": _blend_path(), "objects": [], "settings": _settings_dict(s, self.order_requested),
+                  "blend": parts._blend_path(), "objects": [], "settings": parts._settings_dict(s, self.order_requested),
                   "order": s.order, "order_choice": self.order_choice,
                   "seconds": {k: round(v, 6) for k, v in self.seconds.items()}}
         arrays = {}
@@ -756,8 +766,9 @@ class BakeJob:
 
     def write_part(self, path):
         """Write this share (``bake --chunk I/N --chunk-out PATH``); returns the header."""
+        from . import parts
         header, arrays = self.part()
-        write_part(path, header, arrays)
+        parts.write_part(path, header, arrays)
         return header
 
 
@@ -789,377 +800,6 @@ def _gather_hits(target, receivers, ids, dirs, tri, loc, objs, offsets, albedos)
     if not out[0]:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3))
     return tuple(np.concatenate(x) for x in out)
-
-
-def stored_channels(meta):
-    """Colour channels of a stored transfer: 3 for a coloured interreflected bake."""
-    return int(meta.get("channels", 1) or 1)
-
-
-def relight_stored(transfer, meta, lighting, albedo):
-    """Relit colours (V, 3) float32 of a stored transfer, whatever its channels."""
-    return interreflection.relight(transfer, lighting, albedo, stored_channels(meta))
-
-
-def relight_objects(scene, objects, dering='AUTO'):
-    """Relight baked objects from their stored transfer and the current world.
-
-    Validates every object before writing any. Returns a report dict.
-    """
-    baked = []
-    hits = 0
-    for obj in objects:
-        if obj.type != 'MESH' or not storage.is_baked(obj.data):
-            continue
-        try:
-            t, meta, hit = cached_transfer(obj.data)
-        except storage.StorageError as exc:
-            raise BakeInputError(str(exc)) from exc
-        hits += hit
-        baked.append((obj, t, meta))
-    if not baked:
-        raise BakeInputError("No baked mesh among the objects: bake first")
-    order = max(int(meta.get("order") or np.sqrt(t.shape[1] // stored_channels(meta)))
-                for _, t, meta in baked)
-    t0 = time.perf_counter()
-    lighting, info = world_lighting(scene, order, dering)
-    t_world = time.perf_counter() - t0
-    out = []
-    writes = []
-    sun_relight = SunRelight(scene, order, dering)
-    for obj, t, meta in baked:
-        t0 = time.perf_counter()
-        albedo, _ = materials.vertex_albedo(obj, obj.data)
-        lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, albedo)
-        relit, clamped = core_relight.clamp_negative(relight_stored(t, meta, lig, albedo) + sun_add)
-        writes.append((obj, relit))
-        out.append({"name": obj.name, "vertices": len(obj.data.vertices), "order": meta["order"],
-                    "mode": meta["mode"], "clamped_values": int(clamped),
-                    "seconds": {"world": t_world, "relight": time.perf_counter() - t0}})
-        if sun_entry is not None:
-            out[-1]["suns"] = sun_entry
-    for (obj, relit), entry in zip(writes, out):
-        t0 = time.perf_counter()
-        storage.write_relit(obj.data, relit)
-        sun_relight.write(obj)
-        entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
-    rep = {"objects": out, "world": _jsonable(info),
-           "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
-    rep["warnings"] = report_warnings(rep)
-    return rep
-
-
-class SunRelight:
-    """The suns' part of a relight (adapters/suns.py "Relight policy").
-
-    A mesh baked sun-aware is relit with the residual lighting of the current
-    world (same sun mode as baked) plus its suns: from the stored visibility
-    when the suns are where they were at the bake, else with the sun rays cast
-    again (one BVH of the current scene for all objects, ``rays`` per vertex
-    and sun as baked, the bake's seed), and the new visibility is stored."""
-
-    def __init__(self, scene, order, dering):
-        self.scene, self.order, self.dering = scene, order, dering
-        self._lighting = {}
-        self._geometry = None
-        self.pending = {}
-
-    def _world(self, mode):
-        if mode not in self._lighting:
-            self._lighting[mode] = world_lighting(self.scene, self.order, self.dering, mode)
-        return self._lighting[mode]
-
-    def _target(self, obj):
-        import bpy
-        try:
-            if self._geometry is None:
-                self._geometry = geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
-            return self._geometry.target(obj)
-        except geometry.GeometryError as exc:
-            raise BakeInputError(f"The suns moved since '{obj.name}' was baked, so its sun shadows must "
-                                 f"be cast again, which needs the object in the scene: {exc}") from exc
-
-    def prepare(self, obj, meta, lighting, albedo):
-        """(lighting to use, sun part (V, 3) or 0.0, report entry or None)."""
-        stored = sun_shadows.stored_suns(meta)
-        if stored is None or stored_channels(meta) != 1:
-            return lighting, 0.0, None
-        mode, rays, old = stored
-        lig, info = self._world(mode)
-        current = sun_shadows.world_suns(info)
-        entry = {"mode": mode, "suns": sun_shadows.describe(current), "visibility": "none",
-                 "sun_rays_cast": 0}
-        if not current:
-            return lig, 0.0, entry
-        vis = sun_shadows.reuse_visibility(obj.data, meta, current, rays)
-        normals = None
-        if vis is not None:
-            try:
-                normals = storage.read_sun(obj.data, len(current))[1].astype(np.float64)
-            except storage.StorageError:
-                vis = None
-        if vis is None:
-            t0 = time.perf_counter()
-            target = self._target(obj)
-            normals = target.normals
-            cast = 0
-            if meta.get("mode") == 'UNSHADOWED':
-                vis = sun_shadows.unshadowed_visibility(target, current)
-            else:
-                vis, cast = _generator_value(sun_shadows.cast_visibility(
-                    target, current, rays, int(meta.get("seed", 0))))
-            try:
-                storage.check_sun(obj.data, (vis, normals))
-            except storage.StorageError as exc:
-                raise BakeInputError(str(exc)) from exc
-            self.pending[obj.name] = (vis, normals, sun_shadows.meta_entry(mode, rays, current, meta.get("mode")))
-            entry.update(visibility="re-cast", sun_rays_cast=int(cast),
-                         seconds=round(time.perf_counter() - t0, 6))
-        else:
-            entry["visibility"] = "stored"
-        return lig, sun_shadows.sun_part(normals, current, vis, albedo), entry
-
-    def write(self, obj):
-        if obj.name in self.pending:
-            vis, normals, entry = self.pending.pop(obj.name)
-            storage.write_sun(obj.data, vis, normals)
-            storage.update_meta(obj.data, sun=entry)
-
-
-def _generator_value(gen):
-    """Run a generator to its end; its return value."""
-    while True:
-        try:
-            next(gen)
-        except StopIteration as stop:
-            return stop.value
-
-
-# --- the transfer kept in memory between relights --------------------------------
-
-#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
-_TRANSFER_CACHE = {}
-#: Bytes of transfer kept at most (oldest entries dropped first).
-TRANSFER_CACHE_BYTES = 1 << 30
-
-
-def _mesh_counts(mesh):
-    """Counts and a CRC of the corner vertices and edges (storage.topology_signature):
-    a topology edit that keeps every count (an edge rotation, a vertex sort)
-    changes it too, so a cached transfer is never used for another topology."""
-    return storage.topology_signature(mesh)
-
-
-def _remember_transfer(mesh, bake_id, transfer_values):
-    t32 = np.array(transfer_values, dtype=np.float32)
-    t32.setflags(write=False)
-    key = mesh.as_pointer()
-    _TRANSFER_CACHE.pop(key, None)
-    _TRANSFER_CACHE[key] = (bake_id, _mesh_counts(mesh), t32)
-    while sum(e[2].nbytes for e in _TRANSFER_CACHE.values()) > TRANSFER_CACHE_BYTES and len(_TRANSFER_CACHE) > 1:
-        _TRANSFER_CACHE.pop(next(iter(_TRANSFER_CACHE)))
-
-
-def clear_transfer_cache():
-    _TRANSFER_CACHE.clear()
-
-
-def cached_transfer(mesh):
-    """(transfer (V, n) float32 read-only, meta, cache hit) of a baked mesh.
-
-    A relight reads the transfer from the mesh once (storage.read_transfer, which
-    checks the topology fingerprint) and then keeps it in memory, keyed by the
-    mesh's pointer; an entry is used only while the mesh's metadata carries the
-    same ``bake_id`` (every bake writes a new one, undo restores the old one) and
-    its topology signature (counts, corner vertices, edges) is unchanged, so any
-    topology edit makes the next relight do the full check and refuse.
-    """
-    meta = storage.read_meta(mesh)
-    entry = _TRANSFER_CACHE.get(mesh.as_pointer())
-    if (meta is not None and entry is not None and meta.get("bake_id") is not None
-            and entry[0] == meta.get("bake_id") and entry[1] == _mesh_counts(mesh)
-            and meta.get("format_version") == storage.FORMAT_VERSION):
-        return entry[2], meta, True
-    t, meta = storage.read_transfer(mesh)
-    if meta.get("bake_id") is not None:
-        _remember_transfer(mesh, meta["bake_id"], t)
-    return t, meta, False
-
-
-# --- shares, parts and merging -----------------------------------------------------
-
-#: Vertices per block of a share: block b of the job (numbered across its objects in
-#: order) belongs to share b mod N, so every share samples the whole scene.
-SHARE_BLOCK = 64
-PART_FORMAT = "prt-lighting-bake-part"
-PART_VERSION = 1
-
-
-def _normal_share(share):
-    """(indices, N) from (I, N) or (iterable of I, N), checked."""
-    idx, count = share
-    idx = (int(idx),) if np.isscalar(idx) else tuple(sorted({int(i) for i in idx}))
-    count = int(count)
-    if count < 1 or not idx or idx[0] < 0 or idx[-1] >= count:
-        raise BakeInputError(f"Chunk {format_chunk(idx, count)}: need N >= 1 and 0 <= I < N")
-    return idx, count
-
-
-def share_ids(nv, index, count, block_offset=0, block=SHARE_BLOCK):
-    """Vertex ids (sorted) of share ``index`` (an index or several) of ``count`` of an
-    object with nv vertices whose first block is block number ``block_offset`` of the job."""
-    indices, count = _normal_share((index, count))
-    blocks = np.arange(-(-nv // block))
-    mine = blocks[np.isin((blocks + block_offset) % count, indices)]
-    if not len(mine):
-        return np.zeros(0, dtype=np.int64)
-    ids = (mine[:, None] * block + np.arange(block)[None, :]).ravel()
-    return ids[ids < nv].astype(np.int64)
-
-
-def parse_chunk(text):
-    """'I/N', 'I-J/N' (shares I to J) or 'I,J,K/N' -> ((indices), N), with a clear error."""
-    try:
-        spec, n = str(text).split("/")
-        idx = []
-        for item in spec.split(","):
-            a, _, b = item.partition("-")
-            idx += list(range(int(a), int(b) + 1)) if b else [int(a)]
-        n = int(n)
-    except ValueError:
-        raise BakeInputError(f"--chunk takes I/N (share I of N, counted from 0; or I-J/N, "
-                             f"I,J/N), got '{text}'") from None
-    if n < 1 or not idx or min(idx) < 0 or max(idx) >= n:
-        raise BakeInputError(f"--chunk {text}: need N >= 1 and 0 <= I < N")
-    return tuple(sorted(set(idx))), n
-
-
-def format_chunk(indices, count):
-    """The --chunk spelling of shares ``indices`` of ``count``."""
-    idx = sorted(int(i) for i in ((indices,) if np.isscalar(indices) else indices))
-    if len(idx) > 1 and idx == list(range(idx[0], idx[-1] + 1)):
-        return f"{idx[0]}-{idx[-1]}/{count}"
-    return f"{','.join(str(i) for i in idx)}/{count}"
-
-
-def _blend_path():
-    import bpy
-    return bpy.data.filepath or None
-
-
-def _settings_dict(s, order_requested):
-    """Every field of the settings (whatever fields BakeSettings has), as JSON."""
-    d = _jsonable(dataclasses.asdict(s))
-    d["order"] = order_requested
-    return d
-
-
-def settings_from_part(header):
-    """The BakeSettings a part was baked with."""
-    d = dict(header["settings"])
-    known = {f.name for f in dataclasses.fields(BakeSettings)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise BakeInputError(f"{header.get('path', 'A part')} was baked by another version of PRT "
-                             f"Lighting (settings {', '.join(unknown)}): bake the parts again")
-    return BakeSettings(**d)
-
-
-def write_part(path, header, arrays):
-    """One share of a bake as an uncompressed .npz: a JSON header and, per object k,
-    ids_k (global vertex ids), transfer_k (float64), noise_k, miss_k, rays_k, open_k, valid_k."""
-    import os
-    payload = {"header": np.frombuffer(json.dumps(_jsonable(header)).encode("utf-8"), dtype=np.uint8)}
-    payload.update(arrays)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.abspath(path) + ".tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **payload)
-    os.replace(tmp, path)
-
-
-def read_part(path):
-    """(header, arrays) of a part file, with clear errors for anything else."""
-    import os
-    if not os.path.isfile(path):
-        raise BakeInputError(f"No such part file: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(bytes(z["header"]).decode("utf-8"))
-            arrays = {k: z[k] for k in z.files if k != "header"}
-    except (OSError, ValueError, KeyError) as exc:
-        raise BakeInputError(f"'{path}' is not a PRT bake part ({exc})") from exc
-    if header.get("format") != PART_FORMAT or header.get("version") != PART_VERSION:
-        raise BakeInputError(f"'{path}' is not a PRT bake part of version {PART_VERSION}")
-    header["path"] = str(path)
-    return header, arrays
-
-
-def check_parts(parts):
-    """Parts that belong together and cover every share exactly once; returns
-    (settings, object names)."""
-    if not parts:
-        raise BakeInputError("merge needs at least one part")
-    first = parts[0][0]
-    count = int(first["count"])
-    seen = {}
-    for header, _ in parts:
-        n = int(header["count"])
-        if n != count:
-            raise BakeInputError(f"Parts of different splits: {first['path']} is of {count} shares, "
-                                 f"{header['path']} of {n}")
-        if header["settings"] != first["settings"] or header["order"] != first["order"]:
-            raise BakeInputError(f"{header['path']} was baked with other settings than {first['path']}")
-        names = [o["name"] for o in header["objects"]]
-        prints = [o["fingerprint"] for o in header["objects"]]
-        if names != [o["name"] for o in first["objects"]] or \
-                prints != [o["fingerprint"] for o in first["objects"]]:
-            raise BakeInputError(f"{header['path']} and {first['path']} are of different scenes or objects")
-        for i in header["shares"]:
-            if i in seen:
-                raise BakeInputError(f"Share {i}/{n} is given twice: {seen[i]} and {header['path']}")
-            seen[i] = header["path"]
-    missing = sorted(set(range(count)) - set(seen))
-    if missing:
-        raise BakeInputError(f"Missing shares of {count}: {', '.join(f'{m}/{count}' for m in missing)}")
-    return settings_from_part(first), [o["name"] for o in first["objects"]]
-
-
-def _merge_parts(parts, name, nv, n, fingerprint, order):
-    """Full per-vertex arrays of object ``name`` from the parts (checked)."""
-    coeffs = np.zeros((nv, n))
-    noise = np.zeros((nv, 3))
-    miss = np.zeros((nv, 3))
-    rays = np.zeros(nv, dtype=np.int64)
-    open_ = np.zeros(nv, dtype=bool)
-    valid = np.zeros(nv, dtype=bool)
-    covered = np.zeros(nv, dtype=np.int64)
-    for header, arrays in parts:
-        names = [o["name"] for o in header["objects"]]
-        if name not in names:
-            raise BakeInputError(f"Part {header['path']} has no object '{name}'")
-        k = names.index(name)
-        entry = header["objects"][k]
-        if entry["fingerprint"] != fingerprint or int(header["order"]) != int(order):
-            raise BakeInputError(
-                f"'{name}' changed since {header['path']} was baked (mesh, placement, occluders, "
-                f"world or settings differ): bake the parts again from this file")
-        ids = arrays[f"ids_{k}"].astype(np.int64)
-        t = arrays[f"transfer_{k}"]
-        if t.shape != (len(ids), n) or (len(ids) and (ids.min() < 0 or ids.max() >= nv)):
-            raise BakeInputError(f"Part {header['path']}: '{name}' has arrays of the wrong shape")
-        coeffs[ids] = t
-        noise[ids] = arrays[f"noise_{k}"]
-        miss[ids] = arrays[f"miss_{k}"]
-        rays[ids] = arrays[f"rays_{k}"]
-        open_[ids] = arrays[f"open_{k}"]
-        valid[ids] = arrays[f"valid_{k}"]
-        np.add.at(covered, ids, 1)
-    if not (covered == 1).all():
-        raise BakeInputError(f"The parts do not cover every vertex of '{name}' exactly once")
-    return coeffs, noise, miss, rays, open_, valid
-
 
 def _leave_out_stats(per_vertex, open_, valid, s, tol):
     """What was left out, counted: rays, analytic vertices, early stops."""
@@ -1231,150 +871,3 @@ def _jsonable(value):
     if value is None or isinstance(value, (str, int, float, bool)):
         return value
     return str(value)
-
-
-# -- the bake's error estimate (issue 5) ------------------------------------------
-
-#: Vertices per object in the error estimate's random subset, and the number of
-#: independent randomisations of the bake's estimator cast there (so the
-#: estimate costs about ESTIMATE_VERTICES * ESTIMATE_REPLICATES * rays rays per
-#: object, reported apart from the bake's own).
-ESTIMATE_VERTICES = 64
-ESTIMATE_REPLICATES = 4
-#: Vertices (a random sample) for the analytic, unshadowed part of the truncation.
-ESTIMATE_ANALYTIC_VERTICES = 20000
-#: Share of the uniform draw in the subset's sampling probability (the rest is
-#: proportional to the bake's own per-vertex variance).
-ESTIMATE_UNIFORM_SHARE = 0.3
-
-
-def _estimate_seed(seed, replicate):
-    """A 64-bit seed of replicate r, independent of the bake's own seed streams."""
-    return int(sampling.vertex_seeds(int(seed) ^ 0x5EED0E57, np.array([1 << 40 | int(replicate)]))[0])
-
-
-def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, noise_std=None,
-                   seed=0, vertices=ESTIMATE_VERTICES, replicates=ESTIMATE_REPLICATES,
-                   analytic_vertices=ESTIMATE_ANALYTIC_VERTICES, noisy=None):
-    """The bake's predicted error against the exact integral, for one object.
-
-    estimator(ids, order, seed) -> (transfer (len(ids), order^2), noise (len(ids), 3)
-        white relit standard error or None, rays cast): the bake's own estimator
-        (rays, sampler, adaptive rule, leave-out) for the global vertex ids, at any
-        order, with its per-vertex randomisation drawn from ``seed``; None for an
-        analytic (UNSHADOWED) bake.
-    normals (V, 3), albedo (V, 3), relit (V, 3): the object's bake as stored.
-    lighting: the bake's (order^2, 3) lighting (deringed); lighting_full: the same
-        world at the reference order H (truncation_order), not deringed.
-    noise_std: (V, 3) the bake's own per-vertex standard errors (with albedo), or None.
-    noisy: (V,) bool, the vertices whose rays disagreed; only those draw the subset
-        by their variance (default: wherever noise_std > 0).
-
-    Method (core.error.replicate_error / combine): ``replicates`` independent
-    randomisations of the bake's estimator on ``vertices`` random vertices, at
-    order H; the spread gives the noise, the mean the truncation carried through
-    the shadowed transfer; the analytic transfer over all vertices is the
-    control variate of the truncation, the bake's standard errors the ratio
-    estimator of the noise.  The subset is drawn (with replacement) with
-    probability 0.3 / V + 0.7 x (the vertex's share of the bake's own variance;
-    only where its rays disagreed, ``noisy``) and weighted by 1 / probability.
-    Measured (tests/test_error_estimate.py, 6 estimate seeds on Suzanne over a
-    plane under forest, sunrise and a constant world, orders 3-8, 16-256 rays):
-    estimate / error against the exact reference 0.65-1.30.  Returns (estimate {"noise", "truncation", "total"},
-    detail {"method", "level", "reference_order", "vertices", "replicates",
-    "rays_cast", "seconds"}).
-    """
-    t0 = time.perf_counter()
-    unit, valid = sampling.normalize_normals(normals)
-    ids_valid = np.flatnonzero(valid)
-    order_full = int(round(np.sqrt(np.asarray(lighting_full).shape[0])))
-    albedo = np.broadcast_to(np.asarray(albedo, dtype=np.float64), (len(unit), 3))
-    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5EED])
-    detail = {"method": "analytic", "reference_order": order_full, "vertices": 0,
-              "replicates": 0, "rays_cast": 0}
-    if not len(ids_valid):
-        detail.update(level=0.0, seconds=time.perf_counter() - t0)
-        return {"noise": 0.0, "truncation": 0.0, "total": 0.0}, detail
-    relit_v = np.asarray(relit, dtype=np.float64)[ids_valid]
-    bake_ms = float(np.mean(relit_v ** 2))
-    pick = ids_valid
-    if len(pick) > analytic_vertices:
-        pick = np.sort(rng.choice(ids_valid, size=analytic_vertices, replace=False))
-    control_ms = core_error.unshadowed_truncation_ms(unit[pick], lighting, lighting_full, albedo[pick])
-    if estimator is None:
-        # Analytic bake: the truncation over (a sample of) every vertex is the estimate.
-        from ...core.relight import relight
-        tu = transfer.unshadowed_transfer(unit[pick], order_full)
-        ref_ms = float(np.mean(relight(tu, lighting_full, albedo[pick]).astype(np.float64) ** 2))
-        b_ms = float(np.mean(np.maximum(relight(tu[:, :len(lighting)], lighting, albedo[pick]), 0.0)
-                             .astype(np.float64) ** 2))
-        sub = {"noise": 0.0, "truncation": control_ms, "reference": ref_ms, "bake": b_ms}
-        est = core_error.combine(sub, bake_ms)
-        detail["vertices"] = int(len(pick))
-    else:
-        # The subset is drawn with probability growing with the bake's own per-vertex
-        # standard error (a defensive mixture with the uniform draw), and weighted by
-        # 1 / probability: the vertices that carry the error (shadow edges) are
-        # sampled more often, and every vertex keeps a chance.
-        std_all = None if noise_std is None else np.nan_to_num(
-            np.asarray(noise_std, dtype=np.float64), posinf=0.0)
-        q = np.zeros(len(ids_valid))
-        if std_all is not None:
-            q = (std_all[ids_valid] ** 2).mean(axis=1)
-            if noisy is not None:           # vertices whose rays agreed: the uniform share only
-                q[~np.asarray(noisy, dtype=bool).reshape(len(unit))[ids_valid]] = 0.0
-        uniform = np.full(len(ids_valid), 1.0 / len(ids_valid))
-        prob = uniform if q.sum() <= 0 else (ESTIMATE_UNIFORM_SHARE * uniform
-                                             + (1.0 - ESTIMATE_UNIFORM_SHARE) * q / q.sum())
-        if len(ids_valid) <= int(vertices):
-            rows_sel, weights = np.arange(len(ids_valid)), np.ones(len(ids_valid))
-        else:
-            rows_sel = np.sort(rng.choice(len(ids_valid), size=int(vertices), replace=True, p=prob))
-            weights = 1.0 / prob[rows_sel]
-        sub_ids = ids_valid[rows_sel]
-        reps, noises, rays = [], [], 0
-        for r in range(int(replicates)):
-            t, nz, cast = estimator(sub_ids, order_full, _estimate_seed(seed, r))
-            reps.append(np.asarray(t, dtype=np.float64))
-            noises.append(None if nz is None else np.asarray(nz, dtype=np.float64) * albedo[sub_ids])
-            rays += int(cast)
-        have_std = std_all is not None and all(nz is not None for nz in noises)
-        sub = core_error.replicate_error(
-            np.stack(reps), lighting, lighting_full, albedo[sub_ids],
-            control=transfer.unshadowed_transfer(unit[sub_ids], order_full),
-            noise_std=np.stack(noises) if have_std else None, weights=weights)
-        std_ms = None
-        if have_std:
-            std_ms = float(np.mean(std_all[ids_valid] ** 2))
-        est = core_error.combine(sub, bake_ms, control_ms, std_ms)
-        detail.update(method="replicates", vertices=int(len(sub_ids)),
-                      distinct_vertices=int(len(np.unique(sub_ids))), replicates=int(replicates),
-                      rays_cast=int(rays))
-    level = est.pop("level")
-    detail.update(level=level, seconds=time.perf_counter() - t0)
-    return est, detail
-
-
-def estimate_lighting(job, order):
-    """The reference lighting of the estimate: the bake's world (suns taken out as
-    the bake takes them out) at truncation_order(order), not deringed; cached on
-    the job."""
-    cache = job.__dict__.setdefault("_estimate_lighting", {})
-    suns = getattr(job.settings, "sun_mode", 'OFF')
-    key = (int(order), str(suns))
-    if key not in cache:
-        cache[key] = world_lighting(job.scene, truncation_order(order), 'NONE', suns)[0]
-    return cache[key]
-
-
-def bake_estimator(job, target, tol):
-    """The bake's own shadowed estimator, as ``estimate_error`` wants it: the same
-    call as the bake's ray loop (BakeJob._adaptive_chunk: bound tests, leave-out,
-    adaptive rounds), at any order and seed; the standard error it returns is the
-    bake's (noise and what agreeing rays may have missed, in quadrature)."""
-    def estimator(ids, order, seed):
-        res, _ = job._adaptive_chunk(target, ids, order, seed, tol)
-        miss = getattr(res, "miss", None)
-        noise = res.noise if miss is None else np.sqrt(res.noise * res.noise + miss * miss)
-        return res.transfer, noise, res.rays_cast
-    return estimator

@@ -1,0 +1,155 @@
+"""The bake's error estimate (issue 5): its predicted error against the exact
+integral, per object, from replicates of the bake's own estimator on a random
+vertex subset (core.error.replicate_error / combine)."""
+import time
+
+import numpy as np
+
+from ...core import error as core_error
+from ...core import sampling, transfer
+from .pipeline import truncation_order, world_lighting
+
+
+#: Vertices per object in the error estimate's random subset, and the number of
+#: independent randomisations of the bake's estimator cast there (so the
+#: estimate costs about ESTIMATE_VERTICES * ESTIMATE_REPLICATES * rays rays per
+#: object, reported apart from the bake's own).
+ESTIMATE_VERTICES = 64
+ESTIMATE_REPLICATES = 4
+#: Vertices (a random sample) for the analytic, unshadowed part of the truncation.
+ESTIMATE_ANALYTIC_VERTICES = 20000
+#: Share of the uniform draw in the subset's sampling probability (the rest is
+#: proportional to the bake's own per-vertex variance).
+ESTIMATE_UNIFORM_SHARE = 0.3
+
+
+def _estimate_seed(seed, replicate):
+    """A 64-bit seed of replicate r, independent of the bake's own seed streams."""
+    return int(sampling.vertex_seeds(int(seed) ^ 0x5EED0E57, np.array([1 << 40 | int(replicate)]))[0])
+
+
+def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, noise_std=None,
+                   seed=0, vertices=ESTIMATE_VERTICES, replicates=ESTIMATE_REPLICATES,
+                   analytic_vertices=ESTIMATE_ANALYTIC_VERTICES, noisy=None):
+    """The bake's predicted error against the exact integral, for one object.
+
+    estimator(ids, order, seed) -> (transfer (len(ids), order^2), noise (len(ids), 3)
+        white relit standard error or None, rays cast): the bake's own estimator
+        (rays, sampler, adaptive rule, leave-out) for the global vertex ids, at any
+        order, with its per-vertex randomisation drawn from ``seed``; None for an
+        analytic (UNSHADOWED) bake.
+    normals (V, 3), albedo (V, 3), relit (V, 3): the object's bake as stored.
+    lighting: the bake's (order^2, 3) lighting (deringed); lighting_full: the same
+        world at the reference order H (truncation_order), not deringed.
+    noise_std: (V, 3) the bake's own per-vertex standard errors (with albedo), or None.
+    noisy: (V,) bool, the vertices whose rays disagreed; only those draw the subset
+        by their variance (default: wherever noise_std > 0).
+
+    Method (core.error.replicate_error / combine): ``replicates`` independent
+    randomisations of the bake's estimator on ``vertices`` random vertices, at
+    order H; the spread gives the noise, the mean the truncation carried through
+    the shadowed transfer; the analytic transfer over all vertices is the
+    control variate of the truncation, the bake's standard errors the ratio
+    estimator of the noise.  The subset is drawn (with replacement) with
+    probability 0.3 / V + 0.7 x (the vertex's share of the bake's own variance;
+    only where its rays disagreed, ``noisy``) and weighted by 1 / probability.
+    Measured (tests/test_error_estimate.py, 6 estimate seeds on Suzanne over a
+    plane under forest, sunrise and a constant world, orders 3-8, 16-256 rays):
+    estimate / error against the exact reference 0.65-1.30.  Returns (estimate {"noise", "truncation", "total"},
+    detail {"method", "level", "reference_order", "vertices", "replicates",
+    "rays_cast", "seconds"}).
+    """
+    t0 = time.perf_counter()
+    unit, valid = sampling.normalize_normals(normals)
+    ids_valid = np.flatnonzero(valid)
+    order_full = int(round(np.sqrt(np.asarray(lighting_full).shape[0])))
+    albedo = np.broadcast_to(np.asarray(albedo, dtype=np.float64), (len(unit), 3))
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5EED])
+    detail = {"method": "analytic", "reference_order": order_full, "vertices": 0,
+              "replicates": 0, "rays_cast": 0}
+    if not len(ids_valid):
+        detail.update(level=0.0, seconds=time.perf_counter() - t0)
+        return {"noise": 0.0, "truncation": 0.0, "total": 0.0}, detail
+    relit_v = np.asarray(relit, dtype=np.float64)[ids_valid]
+    bake_ms = float(np.mean(relit_v ** 2))
+    pick = ids_valid
+    if len(pick) > analytic_vertices:
+        pick = np.sort(rng.choice(ids_valid, size=analytic_vertices, replace=False))
+    control_ms = core_error.unshadowed_truncation_ms(unit[pick], lighting, lighting_full, albedo[pick])
+    if estimator is None:
+        # Analytic bake: the truncation over (a sample of) every vertex is the estimate.
+        from ...core.relight import relight
+        tu = transfer.unshadowed_transfer(unit[pick], order_full)
+        ref_ms = float(np.mean(relight(tu, lighting_full, albedo[pick]).astype(np.float64) ** 2))
+        b_ms = float(np.mean(np.maximum(relight(tu[:, :len(lighting)], lighting, albedo[pick]), 0.0)
+                             .astype(np.float64) ** 2))
+        sub = {"noise": 0.0, "truncation": control_ms, "reference": ref_ms, "bake": b_ms}
+        est = core_error.combine(sub, bake_ms)
+        detail["vertices"] = int(len(pick))
+    else:
+        # The subset is drawn with probability growing with the bake's own per-vertex
+        # standard error (a defensive mixture with the uniform draw), and weighted by
+        # 1 / probability: the vertices that carry the error (shadow edges) are
+        # sampled more often, and every vertex keeps a chance.
+        std_all = None if noise_std is None else np.nan_to_num(
+            np.asarray(noise_std, dtype=np.float64), posinf=0.0)
+        q = np.zeros(len(ids_valid))
+        if std_all is not None:
+            q = (std_all[ids_valid] ** 2).mean(axis=1)
+            if noisy is not None:           # vertices whose rays agreed: the uniform share only
+                q[~np.asarray(noisy, dtype=bool).reshape(len(unit))[ids_valid]] = 0.0
+        uniform = np.full(len(ids_valid), 1.0 / len(ids_valid))
+        prob = uniform if q.sum() <= 0 else (ESTIMATE_UNIFORM_SHARE * uniform
+                                             + (1.0 - ESTIMATE_UNIFORM_SHARE) * q / q.sum())
+        if len(ids_valid) <= int(vertices):
+            rows_sel, weights = np.arange(len(ids_valid)), np.ones(len(ids_valid))
+        else:
+            rows_sel = np.sort(rng.choice(len(ids_valid), size=int(vertices), replace=True, p=prob))
+            weights = 1.0 / prob[rows_sel]
+        sub_ids = ids_valid[rows_sel]
+        reps, noises, rays = [], [], 0
+        for r in range(int(replicates)):
+            t, nz, cast = estimator(sub_ids, order_full, _estimate_seed(seed, r))
+            reps.append(np.asarray(t, dtype=np.float64))
+            noises.append(None if nz is None else np.asarray(nz, dtype=np.float64) * albedo[sub_ids])
+            rays += int(cast)
+        have_std = std_all is not None and all(nz is not None for nz in noises)
+        sub = core_error.replicate_error(
+            np.stack(reps), lighting, lighting_full, albedo[sub_ids],
+            control=transfer.unshadowed_transfer(unit[sub_ids], order_full),
+            noise_std=np.stack(noises) if have_std else None, weights=weights)
+        std_ms = None
+        if have_std:
+            std_ms = float(np.mean(std_all[ids_valid] ** 2))
+        est = core_error.combine(sub, bake_ms, control_ms, std_ms)
+        detail.update(method="replicates", vertices=int(len(sub_ids)),
+                      distinct_vertices=int(len(np.unique(sub_ids))), replicates=int(replicates),
+                      rays_cast=int(rays))
+    level = est.pop("level")
+    detail.update(level=level, seconds=time.perf_counter() - t0)
+    return est, detail
+
+
+def estimate_lighting(job, order):
+    """The reference lighting of the estimate: the bake's world (suns taken out as
+    the bake takes them out) at truncation_order(order), not deringed; cached on
+    the job."""
+    cache = job.__dict__.setdefault("_estimate_lighting", {})
+    suns = getattr(job.settings, "sun_mode", 'OFF')
+    key = (int(order), str(suns))
+    if key not in cache:
+        cache[key] = world_lighting(job.scene, truncation_order(order), 'NONE', suns)[0]
+    return cache[key]
+
+
+def bake_estimator(job, target, tol):
+    """The bake's own shadowed estimator, as ``estimate_error`` wants it: the same
+    call as the bake's ray loop (BakeJob._adaptive_chunk: bound tests, leave-out,
+    adaptive rounds), at any order and seed; the standard error it returns is the
+    bake's (noise and what agreeing rays may have missed, in quadrature)."""
+    def estimator(ids, order, seed):
+        res, _ = job._adaptive_chunk(target, ids, order, seed, tol)
+        miss = getattr(res, "miss", None)
+        noise = res.noise if miss is None else np.sqrt(res.noise * res.noise + miss * miss)
+        return res.transfer, noise, res.rays_cast
+    return estimator

@@ -1,0 +1,184 @@
+"""Chunked bakes (``bake --chunk I/N``, ``--workers``, ``merge``): which vertices
+belong to which share, the --chunk spelling, and the part files a share is
+written to and merged from."""
+import dataclasses
+import json
+
+import numpy as np
+
+from .pipeline import BakeInputError, BakeSettings, _jsonable
+
+
+# --- shares, parts and merging -----------------------------------------------------
+
+#: Vertices per block of a share: block b of the job (numbered across its objects in
+#: order) belongs to share b mod N, so every share samples the whole scene.
+SHARE_BLOCK = 64
+PART_FORMAT = "prt-lighting-bake-part"
+PART_VERSION = 1
+
+
+def _normal_share(share):
+    """(indices, N) from (I, N) or (iterable of I, N), checked."""
+    idx, count = share
+    idx = (int(idx),) if np.isscalar(idx) else tuple(sorted({int(i) for i in idx}))
+    count = int(count)
+    if count < 1 or not idx or idx[0] < 0 or idx[-1] >= count:
+        raise BakeInputError(f"Chunk {format_chunk(idx, count)}: need N >= 1 and 0 <= I < N")
+    return idx, count
+
+
+def share_ids(nv, index, count, block_offset=0, block=SHARE_BLOCK):
+    """Vertex ids (sorted) of share ``index`` (an index or several) of ``count`` of an
+    object with nv vertices whose first block is block number ``block_offset`` of the job."""
+    indices, count = _normal_share((index, count))
+    blocks = np.arange(-(-nv // block))
+    mine = blocks[np.isin((blocks + block_offset) % count, indices)]
+    if not len(mine):
+        return np.zeros(0, dtype=np.int64)
+    ids = (mine[:, None] * block + np.arange(block)[None, :]).ravel()
+    return ids[ids < nv].astype(np.int64)
+
+
+def parse_chunk(text):
+    """'I/N', 'I-J/N' (shares I to J) or 'I,J,K/N' -> ((indices), N), with a clear error."""
+    try:
+        spec, n = str(text).split("/")
+        idx = []
+        for item in spec.split(","):
+            a, _, b = item.partition("-")
+            idx += list(range(int(a), int(b) + 1)) if b else [int(a)]
+        n = int(n)
+    except ValueError:
+        raise BakeInputError(f"--chunk takes I/N (share I of N, counted from 0; or I-J/N, "
+                             f"I,J/N), got '{text}'") from None
+    if n < 1 or not idx or min(idx) < 0 or max(idx) >= n:
+        raise BakeInputError(f"--chunk {text}: need N >= 1 and 0 <= I < N")
+    return tuple(sorted(set(idx))), n
+
+
+def format_chunk(indices, count):
+    """The --chunk spelling of shares ``indices`` of ``count``."""
+    idx = sorted(int(i) for i in ((indices,) if np.isscalar(indices) else indices))
+    if len(idx) > 1 and idx == list(range(idx[0], idx[-1] + 1)):
+        return f"{idx[0]}-{idx[-1]}/{count}"
+    return f"{','.join(str(i) for i in idx)}/{count}"
+
+
+def _blend_path():
+    import bpy
+    return bpy.data.filepath or None
+
+
+def _settings_dict(s, order_requested):
+    """Every field of the settings (whatever fields BakeSettings has), as JSON."""
+    d = _jsonable(dataclasses.asdict(s))
+    d["order"] = order_requested
+    return d
+
+
+def settings_from_part(header):
+    """The BakeSettings a part was baked with."""
+    d = dict(header["settings"])
+    known = {f.name for f in dataclasses.fields(BakeSettings)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise BakeInputError(f"{header.get('path', 'A part')} was baked by another version of PRT "
+                             f"Lighting (settings {', '.join(unknown)}): bake the parts again")
+    return BakeSettings(**d)
+
+
+def write_part(path, header, arrays):
+    """One share of a bake as an uncompressed .npz: a JSON header and, per object k,
+    ids_k (global vertex ids), transfer_k (float64), noise_k, miss_k, rays_k, open_k, valid_k."""
+    import os
+    payload = {"header": np.frombuffer(json.dumps(_jsonable(header)).encode("utf-8"), dtype=np.uint8)}
+    payload.update(arrays)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.abspath(path) + ".tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, **payload)
+    os.replace(tmp, path)
+
+
+def read_part(path):
+    """(header, arrays) of a part file, with clear errors for anything else."""
+    import os
+    if not os.path.isfile(path):
+        raise BakeInputError(f"No such part file: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(bytes(z["header"]).decode("utf-8"))
+            arrays = {k: z[k] for k in z.files if k != "header"}
+    except (OSError, ValueError, KeyError) as exc:
+        raise BakeInputError(f"'{path}' is not a PRT bake part ({exc})") from exc
+    if header.get("format") != PART_FORMAT or header.get("version") != PART_VERSION:
+        raise BakeInputError(f"'{path}' is not a PRT bake part of version {PART_VERSION}")
+    header["path"] = str(path)
+    return header, arrays
+
+
+def check_parts(parts):
+    """Parts that belong together and cover every share exactly once; returns
+    (settings, object names)."""
+    if not parts:
+        raise BakeInputError("merge needs at least one part")
+    first = parts[0][0]
+    count = int(first["count"])
+    seen = {}
+    for header, _ in parts:
+        n = int(header["count"])
+        if n != count:
+            raise BakeInputError(f"Parts of different splits: {first['path']} is of {count} shares, "
+                                 f"{header['path']} of {n}")
+        if header["settings"] != first["settings"] or header["order"] != first["order"]:
+            raise BakeInputError(f"{header['path']} was baked with other settings than {first['path']}")
+        names = [o["name"] for o in header["objects"]]
+        prints = [o["fingerprint"] for o in header["objects"]]
+        if names != [o["name"] for o in first["objects"]] or \
+                prints != [o["fingerprint"] for o in first["objects"]]:
+            raise BakeInputError(f"{header['path']} and {first['path']} are of different scenes or objects")
+        for i in header["shares"]:
+            if i in seen:
+                raise BakeInputError(f"Share {i}/{n} is given twice: {seen[i]} and {header['path']}")
+            seen[i] = header["path"]
+    missing = sorted(set(range(count)) - set(seen))
+    if missing:
+        raise BakeInputError(f"Missing shares of {count}: {', '.join(f'{m}/{count}' for m in missing)}")
+    return settings_from_part(first), [o["name"] for o in first["objects"]]
+
+
+def _merge_parts(parts, name, nv, n, fingerprint, order):
+    """Full per-vertex arrays of object ``name`` from the parts (checked)."""
+    coeffs = np.zeros((nv, n))
+    noise = np.zeros((nv, 3))
+    miss = np.zeros((nv, 3))
+    rays = np.zeros(nv, dtype=np.int64)
+    open_ = np.zeros(nv, dtype=bool)
+    valid = np.zeros(nv, dtype=bool)
+    covered = np.zeros(nv, dtype=np.int64)
+    for header, arrays in parts:
+        names = [o["name"] for o in header["objects"]]
+        if name not in names:
+            raise BakeInputError(f"Part {header['path']} has no object '{name}'")
+        k = names.index(name)
+        entry = header["objects"][k]
+        if entry["fingerprint"] != fingerprint or int(header["order"]) != int(order):
+            raise BakeInputError(
+                f"'{name}' changed since {header['path']} was baked (mesh, placement, occluders, "
+                f"world or settings differ): bake the parts again from this file")
+        ids = arrays[f"ids_{k}"].astype(np.int64)
+        t = arrays[f"transfer_{k}"]
+        if t.shape != (len(ids), n) or (len(ids) and (ids.min() < 0 or ids.max() >= nv)):
+            raise BakeInputError(f"Part {header['path']}: '{name}' has arrays of the wrong shape")
+        coeffs[ids] = t
+        noise[ids] = arrays[f"noise_{k}"]
+        miss[ids] = arrays[f"miss_{k}"]
+        rays[ids] = arrays[f"rays_{k}"]
+        open_[ids] = arrays[f"open_{k}"]
+        valid[ids] = arrays[f"valid_{k}"]
+        np.add.at(covered, ids, 1)
+    if not (covered == 1).all():
+        raise BakeInputError(f"The parts do not cover every vertex of '{name}' exactly once")
+    return coeffs, noise, miss, rays, open_, valid

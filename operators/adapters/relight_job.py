@@ -1,0 +1,211 @@
+"""Relighting baked meshes from their stored transfer (the Relight operator, the
+CLI's relight, live relight): the transfer kept in memory between relights
+(cached_transfer) and the relight itself (relight_objects, SunRelight for the
+suns' part).  Not to be confused with core/relight.py (the numerics) or
+operators/relight.py (the operator)."""
+import time
+
+import numpy as np
+
+from ...core import interreflection
+from ...core import relight as core_relight
+from . import geometry, materials, storage
+from . import suns as sun_shadows
+from .pipeline import BakeInputError, _jsonable, report_warnings, world_lighting
+
+
+# --- the transfer kept in memory between relights --------------------------------
+
+#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
+_TRANSFER_CACHE = {}
+#: Bytes of transfer kept at most (oldest entries dropped first).
+TRANSFER_CACHE_BYTES = 1 << 30
+
+
+def _mesh_counts(mesh):
+    """Counts and a CRC of the corner vertices and edges (storage.topology_signature):
+    a topology edit that keeps every count (an edge rotation, a vertex sort)
+    changes it too, so a cached transfer is never used for another topology."""
+    return storage.topology_signature(mesh)
+
+
+def _remember_transfer(mesh, bake_id, transfer_values):
+    t32 = np.array(transfer_values, dtype=np.float32)
+    t32.setflags(write=False)
+    key = mesh.as_pointer()
+    _TRANSFER_CACHE.pop(key, None)
+    _TRANSFER_CACHE[key] = (bake_id, _mesh_counts(mesh), t32)
+    while sum(e[2].nbytes for e in _TRANSFER_CACHE.values()) > TRANSFER_CACHE_BYTES and len(_TRANSFER_CACHE) > 1:
+        _TRANSFER_CACHE.pop(next(iter(_TRANSFER_CACHE)))
+
+
+def clear_transfer_cache():
+    _TRANSFER_CACHE.clear()
+
+
+def cached_transfer(mesh):
+    """(transfer (V, n) float32 read-only, meta, cache hit) of a baked mesh.
+
+    A relight reads the transfer from the mesh once (storage.read_transfer, which
+    checks the topology fingerprint) and then keeps it in memory, keyed by the
+    mesh's pointer; an entry is used only while the mesh's metadata carries the
+    same ``bake_id`` (every bake writes a new one, undo restores the old one) and
+    its topology signature (counts, corner vertices, edges) is unchanged, so any
+    topology edit makes the next relight do the full check and refuse.
+    """
+    meta = storage.read_meta(mesh)
+    entry = _TRANSFER_CACHE.get(mesh.as_pointer())
+    if (meta is not None and entry is not None and meta.get("bake_id") is not None
+            and entry[0] == meta.get("bake_id") and entry[1] == _mesh_counts(mesh)
+            and meta.get("format_version") == storage.FORMAT_VERSION):
+        return entry[2], meta, True
+    t, meta = storage.read_transfer(mesh)
+    if meta.get("bake_id") is not None:
+        _remember_transfer(mesh, meta["bake_id"], t)
+    return t, meta, False
+
+
+# --- relighting ---------------------------------------------------------------------
+
+def stored_channels(meta):
+    """Colour channels of a stored transfer: 3 for a coloured interreflected bake."""
+    return int(meta.get("channels", 1) or 1)
+
+
+def relight_stored(transfer, meta, lighting, albedo):
+    """Relit colours (V, 3) float32 of a stored transfer, whatever its channels."""
+    return interreflection.relight(transfer, lighting, albedo, stored_channels(meta))
+
+
+def relight_objects(scene, objects, dering='AUTO'):
+    """Relight baked objects from their stored transfer and the current world.
+
+    Validates every object before writing any. Returns a report dict.
+    """
+    baked = []
+    hits = 0
+    for obj in objects:
+        if obj.type != 'MESH' or not storage.is_baked(obj.data):
+            continue
+        try:
+            t, meta, hit = cached_transfer(obj.data)
+        except storage.StorageError as exc:
+            raise BakeInputError(str(exc)) from exc
+        hits += hit
+        baked.append((obj, t, meta))
+    if not baked:
+        raise BakeInputError("No baked mesh among the objects: bake first")
+    order = max(int(meta.get("order") or np.sqrt(t.shape[1] // stored_channels(meta)))
+                for _, t, meta in baked)
+    t0 = time.perf_counter()
+    lighting, info = world_lighting(scene, order, dering)
+    t_world = time.perf_counter() - t0
+    out = []
+    writes = []
+    sun_relight = SunRelight(scene, order, dering)
+    for obj, t, meta in baked:
+        t0 = time.perf_counter()
+        albedo, _ = materials.vertex_albedo(obj, obj.data)
+        lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, albedo)
+        relit, clamped = core_relight.clamp_negative(relight_stored(t, meta, lig, albedo) + sun_add)
+        writes.append((obj, relit))
+        out.append({"name": obj.name, "vertices": len(obj.data.vertices), "order": meta["order"],
+                    "mode": meta["mode"], "clamped_values": int(clamped),
+                    "seconds": {"world": t_world, "relight": time.perf_counter() - t0}})
+        if sun_entry is not None:
+            out[-1]["suns"] = sun_entry
+    for (obj, relit), entry in zip(writes, out):
+        t0 = time.perf_counter()
+        storage.write_relit(obj.data, relit)
+        sun_relight.write(obj)
+        entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
+    rep = {"objects": out, "world": _jsonable(info),
+           "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
+    rep["warnings"] = report_warnings(rep)
+    return rep
+
+
+class SunRelight:
+    """The suns' part of a relight (adapters/suns.py "Relight policy").
+
+    A mesh baked sun-aware is relit with the residual lighting of the current
+    world (same sun mode as baked) plus its suns: from the stored visibility
+    when the suns are where they were at the bake, else with the sun rays cast
+    again (one BVH of the current scene for all objects, ``rays`` per vertex
+    and sun as baked, the bake's seed), and the new visibility is stored."""
+
+    def __init__(self, scene, order, dering):
+        self.scene, self.order, self.dering = scene, order, dering
+        self._lighting = {}
+        self._geometry = None
+        self.pending = {}
+
+    def _world(self, mode):
+        if mode not in self._lighting:
+            self._lighting[mode] = world_lighting(self.scene, self.order, self.dering, mode)
+        return self._lighting[mode]
+
+    def _target(self, obj):
+        import bpy
+        try:
+            if self._geometry is None:
+                self._geometry = geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+            return self._geometry.target(obj)
+        except geometry.GeometryError as exc:
+            raise BakeInputError(f"The suns moved since '{obj.name}' was baked, so its sun shadows must "
+                                 f"be cast again, which needs the object in the scene: {exc}") from exc
+
+    def prepare(self, obj, meta, lighting, albedo):
+        """(lighting to use, sun part (V, 3) or 0.0, report entry or None)."""
+        stored = sun_shadows.stored_suns(meta)
+        if stored is None or stored_channels(meta) != 1:
+            return lighting, 0.0, None
+        mode, rays, old = stored
+        lig, info = self._world(mode)
+        current = sun_shadows.world_suns(info)
+        entry = {"mode": mode, "suns": sun_shadows.describe(current), "visibility": "none",
+                 "sun_rays_cast": 0}
+        if not current:
+            return lig, 0.0, entry
+        vis = sun_shadows.reuse_visibility(obj.data, meta, current, rays)
+        normals = None
+        if vis is not None:
+            try:
+                normals = storage.read_sun(obj.data, len(current))[1].astype(np.float64)
+            except storage.StorageError:
+                vis = None
+        if vis is None:
+            t0 = time.perf_counter()
+            target = self._target(obj)
+            normals = target.normals
+            cast = 0
+            if meta.get("mode") == 'UNSHADOWED':
+                vis = sun_shadows.unshadowed_visibility(target, current)
+            else:
+                vis, cast = _generator_value(sun_shadows.cast_visibility(
+                    target, current, rays, int(meta.get("seed", 0))))
+            try:
+                storage.check_sun(obj.data, (vis, normals))
+            except storage.StorageError as exc:
+                raise BakeInputError(str(exc)) from exc
+            self.pending[obj.name] = (vis, normals, sun_shadows.meta_entry(mode, rays, current, meta.get("mode")))
+            entry.update(visibility="re-cast", sun_rays_cast=int(cast),
+                         seconds=round(time.perf_counter() - t0, 6))
+        else:
+            entry["visibility"] = "stored"
+        return lig, sun_shadows.sun_part(normals, current, vis, albedo), entry
+
+    def write(self, obj):
+        if obj.name in self.pending:
+            vis, normals, entry = self.pending.pop(obj.name)
+            storage.write_sun(obj.data, vis, normals)
+            storage.update_meta(obj.data, sun=entry)
+
+
+def _generator_value(gen):
+    """Run a generator to its end; its return value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value
