@@ -76,19 +76,26 @@ class BoxCull:
         (K, 3), direction (K, R, 3), any length) meets one of that vertex's
         candidate boxes (K, C), or does not point clearly above its plane.
         Non-finite directions give False."""
-        o = np.asarray(origins, dtype=np.float64).reshape(-1, 1, 3)
-        d = np.asarray(dirs, dtype=np.float64)
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        # One contiguous (K, R) array per component: the slab test runs on them
+        # with no reductions over a short axis.
+        d = np.moveaxis(np.asarray(dirs, dtype=np.float64), 2, 0).copy()
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            up = np.einsum("krc,kc->kr", d, np.asarray(normals, dtype=np.float64).reshape(-1, 3))
-            out = up <= 1e-6 * np.sqrt(np.einsum("krc,krc->kr", d, d))
+            up = d[0] * n[:, 0:1] + d[1] * n[:, 1:2] + d[2] * n[:, 2:3]
+            out = up <= 1e-6 * np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
             inv = 1.0 / np.where(d == 0.0, _TINY, d)
             for c in range(len(self.lows)):
                 rows = np.flatnonzero(candidates[:, c])
                 if not rows.size:
                     continue
-                t1 = (self.lows[c] - o[rows]) * inv[rows]
-                t2 = (self.highs[c] - o[rows]) * inv[rows]
-                near = np.minimum(t1, t2).max(axis=2)
-                far = np.maximum(t1, t2).min(axis=2)
+                near = far = None
+                for a in range(3):
+                    ia = inv[a, rows]
+                    t1 = (self.lows[c, a] - o[rows, a])[:, None] * ia
+                    t2 = (self.highs[c, a] - o[rows, a])[:, None] * ia
+                    lo_t, hi_t = np.minimum(t1, t2), np.maximum(t1, t2)
+                    near = lo_t if near is None else np.maximum(near, lo_t)
+                    far = hi_t if far is None else np.minimum(far, hi_t)
                 out[rows] |= far >= np.maximum(near, 0.0)
         return out
