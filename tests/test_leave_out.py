@@ -254,8 +254,12 @@ def test_bound_test_is_exact_where_it_leaves_rays_out(mods):
     assert 0 < analytic < out["Ball"]["vertices"]          # the upper half sees nothing
     assert out[ground.name]["leave_out"]["vertices_analytic"] == 0   # the ball is above every one
     assert out["Ball"]["rays_cast"] == (out["Ball"]["vertices"] - analytic) * 64
+    # The ground's rays that pass beside the ball meet no object's box: not cast.
+    culled = out[ground.name]["leave_out"]["rays_culled"]
+    assert 0.2 * out[ground.name]["rays_cast"] < culled < out[ground.name]["rays_cast"]
     with_leave_out = {o.name: transfer_of(mods, o) for o in objs}
-    bake(mods, objs, rays=64, noise_target=0.0, leave_out=False, skip_unchanged=False)
+    rep = bake(mods, objs, rays=64, noise_target=0.0, leave_out=False, skip_unchanged=False)
+    assert all(o["leave_out"]["rays_culled"] == 0 for o in rep["objects"])
     for o in objs:        # the rays it left out would not have been blocked: bit-identical
         assert np.array_equal(with_leave_out[o.name], transfer_of(mods, o))
 

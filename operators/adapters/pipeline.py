@@ -195,6 +195,7 @@ class BakeJob:
         self.cache_hits = {"world_projection": 0}
         self.seconds = {}           # job-wide stages, counted once (world_*, bvh_build)
         self.object_seconds = {}    # per-object stages (rays, relight, attribute_writes)
+        self.culled = {}            # per-object rays the box test answered (core.culling), not cast
         self.committed = False
 
     # -- steps -------------------------------------------------------------
@@ -405,8 +406,9 @@ class BakeJob:
 
     def _adaptive_chunk(self, target, ids, order, seed, tol):
         """The shadowed transfer of vertices ``ids`` of ``target``: the exact
-        open-hemisphere test and the occluder bound (leave-out), then adaptive
-        rounds (core.adaptive).  Returns (AdaptiveResult, seconds of bound tests)."""
+        open-hemisphere test, the occluder bound and ray culling against object
+        boxes (leave-out), then adaptive rounds (core.adaptive).  Returns
+        (AdaptiveResult, seconds of bound tests)."""
         s = self.settings
         cells = self._occluder_cells() if s.leave_out else None
         mask = bound = None
@@ -422,7 +424,8 @@ class BakeJob:
                                                             cap=1.0 / max(int(s.first_rays), 1))
             t_bound = time.perf_counter() - tb
         res = adaptive.adaptive_transfer(
-            target.normals[ids], order, s.rays, lambda rows: target.occlusion(ids[rows]), ids, seed,
+            target.normals[ids], order, s.rays, lambda rows: target.occlusion(ids[rows], cull=s.leave_out),
+            ids, seed,
             self.lighting, tol, first=s.first_rays, open_mask=mask, occluded_bound=bound,
             ray_batch=s.ray_batch)
         return res, t_bound
@@ -457,6 +460,7 @@ class BakeJob:
             valid[ids_all] = sampling.normalize_normals(normals[ids_all])[1]
         else:
             t_bound = 0.0
+            culled0 = target.culled_count
             # At most about STEP_RAYS rays between two yields, so the modal bake keeps
             # the UI responsive at any ray count (results do not depend on the step).
             step = max(1, min(int(s.chunk), STEP_RAYS // max(1, int(s.rays))))
@@ -469,8 +473,13 @@ class BakeJob:
                 yield (done + (start + len(ids)) * nv / max(len(ids_all), 1)) / total, \
                     f"baking '{obj.name}'"
             self.object_seconds.setdefault(obj.name, {})["bound_test"] = t_bound
+            self.culled[obj.name] = target.culled_count - culled0
         self._time("rays", t0, obj)
         stats = _leave_out_stats(per_vertex[ids_all], open_[ids_all], valid[ids_all], s, tol)
+        if self.parts is not None:
+            self.culled[obj.name] = sum(int(o.get("rays_culled", 0)) for h, _ in self.parts
+                                        for o in h["objects"] if o["name"] == obj.name)
+        stats["leave_out"]["rays_culled"] = int(self.culled.get(obj.name, 0))
         if self.share is not None:
             return {"object": obj, "share": True, "ids": ids_all, "transfer": coeffs[ids_all],
                     "noise": noise[ids_all], "miss": miss[ids_all], "rays": per_vertex[ids_all],
@@ -758,6 +767,7 @@ class BakeJob:
             rep = res["report"]
             header["objects"].append({"name": rep["name"], "vertices": rep["vertices"],
                                       "fingerprint": res["fingerprint"], "rays_cast": rep["rays_cast"],
+                                      "rays_culled": int(self.culled.get(rep["name"], 0)),
                                       "seconds": {a: round(b, 6) for a, b in
                                                   self.object_seconds.get(rep["name"], {}).items()}})
             for key in ("ids", "transfer", "noise", "miss", "rays", "open", "valid"):
