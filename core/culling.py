@@ -80,7 +80,7 @@ class BoxCull:
         n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         # One contiguous (K, R) array per component: the slab test runs on them
         # with no reductions over a short axis.
-        d = np.moveaxis(np.asarray(dirs, dtype=np.float64), 2, 0).copy()
+        d = np.ascontiguousarray(np.moveaxis(np.asarray(dirs, dtype=np.float64), 2, 0))
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             up = d[0] * n[:, 0:1] + d[1] * n[:, 1:2] + d[2] * n[:, 2:3]
             out = up <= 1e-6 * np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])

@@ -166,37 +166,48 @@ def tangent_frames(normals):
     return _frames_of_unit(unit)
 
 
-def _lift(u1, u2):
-    """Polar map of the unit square to the disk, lifted to the hemisphere
-    (Malley): local cosine-weighted directions (..., 3)."""
+def _lift(u1, cos_phi, sin_phi):
+    """Polar map of the unit square to the disk (radius sqrt(u1), angle phi),
+    lifted to the hemisphere (Malley): local cosine-weighted directions as
+    components (x, y, z), each shaped like u1."""
     r = np.sqrt(u1)
-    phi = (2.0 * np.pi) * u2
-    out = np.empty(u1.shape + (3,))
-    out[..., 0] = r * np.cos(phi)
-    out[..., 1] = r * np.sin(phi)
-    out[..., 2] = np.sqrt(1.0 - u1)
-    return out
+    return r * cos_phi, r * sin_phi, np.sqrt(1.0 - u1)
 
 
 def _to_world(local, frames):
-    # (K, r, 3) @ (K, 3, 3) -> (K, r, 3); written out so that each vertex's
-    # result does not depend on the batch shape (no BLAS blocking).
-    return (local[..., 0:1] * frames[:, None, 0]
-            + local[..., 1:2] * frames[:, None, 1]
-            + local[..., 2:3] * frames[:, None, 2])
+    """Local components (x, y, z), each (K, r), to world directions (K, r, 3).
+
+    Written out so that each vertex's result does not depend on the batch shape
+    (no BLAS blocking).  The result is a view of component-major storage
+    (3, K, r): ``np.moveaxis(dirs, 2, 0)`` gives each component as one
+    contiguous array, which is what the ray caster and the SH basis read.
+    """
+    x, y, z = local
+    out = np.empty((3,) + x.shape)
+    for c in range(3):
+        np.multiply(x, frames[:, None, 0, c], out=out[c])
+        out[c] += y * frames[:, None, 1, c]
+        out[c] += z * frames[:, None, 2, c]
+    return np.moveaxis(out, 0, -1)
 
 
 def _ld_local(n, start, stop, seeds):
     """Samples start..stop-1 of each vertex's shifted n-point Fibonacci set,
-    in local coordinates: (K, stop-start, 3)."""
+    in local coordinates (x, y, z), each (K, stop-start).
+
+    The azimuth 2 pi (frac(i / phi) + s2) takes its cosine and sine by angle
+    addition from those of the lattice (one per sample, shared by all vertices)
+    and of the shift (one per vertex), so no trigonometric function is
+    evaluated per ray.
+    """
     i = np.arange(start, stop, dtype=np.float64)
     s1 = _to_unit(_stream(seeds, _SLOT_SHIFT_RADIAL))[:, None]
-    s2 = _to_unit(_stream(seeds, _SLOT_SHIFT_AZIMUTH))[:, None]
+    s2 = (2.0 * np.pi) * _to_unit(_stream(seeds, _SLOT_SHIFT_AZIMUTH))[:, None]
     u1 = (i + 0.5) / n + s1
     u1 -= np.floor(u1)
-    u2 = np.mod(i * _INV_PHI, 1.0) + s2
-    u2 -= np.floor(u2)
-    return _lift(u1, u2)
+    base = (2.0 * np.pi) * np.mod(i * _INV_PHI, 1.0)
+    cb, sb, cs, ss = np.cos(base), np.sin(base), np.cos(s2), np.sin(s2)
+    return _lift(u1, cb * cs - sb * ss, sb * cs + cb * ss)
 
 
 def _check_n(n):
@@ -210,8 +221,8 @@ def _iid_local(start, stop, seeds):
     local coordinates: (K, stop-start, 3)."""
     slots = np.uint64(_SLOT_IID_BASE) + np.uint64(2) * np.arange(start, stop, dtype=np.uint64)
     u1 = _to_unit(_stream(seeds[:, None], slots[None, :]))
-    u2 = _to_unit(_stream(seeds[:, None], slots[None, :] + np.uint64(1)))
-    return _lift(u1, u2)
+    phi = (2.0 * np.pi) * _to_unit(_stream(seeds[:, None], slots[None, :] + np.uint64(1)))
+    return _lift(u1, np.cos(phi), np.sin(phi))
 
 
 #: Names accepted by ``directions_batch`` (and by transfer.shadowed_transfer).
@@ -225,7 +236,8 @@ def directions_batch(sampler, n, start, stop, unit_normals, seeds):
     (``random_cosine_hemisphere``).  unit_normals must already be unit (see
     ``normalize_normals``) and seeds uint64 (K,); nothing is validated here.
     The result is bit-identical to the same slice of the full set, which is how
-    the transfer code generates its rays batch by batch.
+    the transfer code generates its rays batch by batch.  It is a (K, b, 3) view
+    of component-major storage (see ``_to_world``).
     """
     if sampler == "low_discrepancy":
         local = _ld_local(n, start, stop, seeds)

@@ -264,9 +264,10 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
             kept.append(dirs_v)
         if kv == k_all:
             dirs_call = dirs_v
-        else:
-            dirs_call = np.full((k_all, stop - start, 3), np.nan)
-            dirs_call[idx] = dirs_v
+        else:   # NaN rows for the invalid normals, component-major as dirs_v is
+            comp = np.full((3, k_all, stop - start), np.nan)
+            comp[:, idx] = np.moveaxis(dirs_v, 2, 0)
+            dirs_call = np.moveaxis(comp, 0, 2)
         occ = np.asarray(occluded(dirs_call))
         if occ.shape != (k_all, stop - start):
             raise ValueError(f"occluded() must return shape {(k_all, stop - start)}, got {occ.shape}")
@@ -294,11 +295,15 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
         for r0 in range(0, kp, rows):
             r1 = min(kp, r0 + rows)
             kb = r1 - r0
-            if kept is not None:
-                dirs = kept[j][part[r0:r1]]
+            if kept is not None:     # (3, kb, b): one contiguous array per component
+                rows_p = part[r0:r1]
+                if rows_p[-1] - rows_p[0] == kb - 1:      # consecutive rows: a view
+                    rows_p = slice(int(rows_p[0]), int(rows_p[-1]) + 1)
+                comp = np.moveaxis(kept[j], 2, 0)[:, rows_p]
             else:
-                dirs = directions_batch(sampler, rays, start, stop, unit_p[r0:r1], seeds_p[r0:r1])
-            y = eval_sh_rows(dirs.reshape(-1, 3), order)          # (n, kb * b)
+                comp = np.moveaxis(directions_batch(sampler, rays, start, stop, unit_p[r0:r1],
+                                                    seeds_p[r0:r1]), 2, 0)
+            y = eval_sh_rows(np.moveaxis(comp, 0, 2).reshape(-1, 3), order)   # (n, kb * b)
             y3 = y.reshape(n, kb, b)
             vis = (~occ_v[part[r0:r1], start:stop]).astype(np.float64)
             s_all[r0:r1] += y3.sum(axis=2).T

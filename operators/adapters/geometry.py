@@ -24,6 +24,7 @@ import gc
 import math
 import time
 from itertools import chain, repeat
+from operator import itemgetter
 
 import numpy as np
 from mathutils import Vector
@@ -451,8 +452,9 @@ class BakeTarget:
                 if need is None:
                     need = np.ones((count, nrays), dtype=bool)
                 finite = int(need[cull_rows].sum())
-                need[cull_rows] &= cull.may_hit(origin_arr[cull_rows], self.normals[ids[cull_rows]],
-                                                dirs[cull_rows], candidates[cull_rows])
+                some = slice(None) if cull_rows.size == count else cull_rows
+                need[some] &= cull.may_hit(origin_arr[some], self.normals[ids[some]], dirs[some],
+                                           candidates[some])
                 self.culled_count += finite - int(need[cull_rows].sum())
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.
@@ -513,29 +515,29 @@ class BakeTarget:
         reach = np.sqrt((corners * corners).sum(axis=2)).max(axis=1)
         step = steps[k]
         t = np.clip(np.nan_to_num(t), 0.0, reach) + step
+        # Rounds over all these rays at once: a miss is unblocked, a hit on another
+        # triangle blocked, a hit on the vertex's own faces steps on past it.
         cast = self._bvh.ray_cast
-        adjacent_set = self._adjacent_set
-        out = []
-        casts = 0
-        for v, dd, oo, tt, st in zip(ids[k].tolist(), d.tolist(), o.tolist(), t.tolist(),
-                                     step.tolist()):
-            adj = adjacent_set(v)
-            ux, uy, uz = dd
-            ox, oy, oz = oo
-            result = True                     # still inside its own faces: call it blocked
-            for _ in range(MAX_RECASTS):
-                hit = cast((ox + ux * tt, oy + uy * tt, oz + uz * tt), dd)
-                casts += 1
-                idx = hit[2]
-                if idx is None:
-                    result = False
-                    break
-                if idx not in adj:
-                    break
-                tt += hit[3] + st
-            out.append(result)
-        self.cast_count += casts
-        return out
+        start, stop = self.triangle_range
+        verts = ids[k]
+        out = np.ones(len(d), dtype=bool)   # still inside its own faces at the end: blocked
+        live = np.arange(len(d))
+        for _ in range(MAX_RECASTS):
+            if not live.size:
+                break
+            pts = o[live] + d[live] * t[live, None]
+            hits = list(map(cast, pts.tolist(), d[live].tolist()))
+            self.cast_count += len(live)
+            idx = np.array([h[2] if h[2] is not None else -1 for h in hits], dtype=np.int64)
+            out[live[idx < 0]] = False
+            mine = (idx >= start) & (idx < stop)
+            rows = np.flatnonzero(mine)
+            mine[rows] = (self._triangles[idx[rows] - start] == verts[live[rows], None]).any(axis=1)
+            rows = np.flatnonzero(mine)
+            dist = np.array([hits[i][3] for i in rows.tolist()], dtype=np.float64)
+            live = live[rows]
+            t[live] += dist + step[live]
+        return out.tolist()
 
     # -- hit recording (interreflection) --------------------------------------------
     def _ray_setup(self, vertex_ids):
@@ -650,15 +652,18 @@ class BakeTarget:
 
 
 _MISS = (None, None, None, None)
+_HIT_INDEX = itemgetter(2)          # the triangle index of a ray_cast result (None: a miss)
 
 
 def _cast_all(cast, origins, dirs):
     """Hit indices (a list, 0 = miss) of rays from ``origins`` (an iterable, one per
-    ray) along ``dirs`` (N, 3). The directions go in as tuples that zip makes from
-    three flat lists of floats, one at a time (measured 0.05 us per ray cheaper
-    than a nested ``tolist``)."""
+    ray) along ``dirs`` (N, 3). The loop runs in C (``map``): the directions go in
+    as tuples that zip makes from three flat lists of floats, and only the index of
+    each result is kept (measured 0.1 us per ray cheaper than a comprehension over
+    a nested ``tolist``).
+    """
     x, y, z = dirs.T.tolist()
-    return [cast(o, d)[2] or 0 for o, d in zip(origins, zip(x, y, z))]
+    return [i or 0 for i in map(_HIT_INDEX, map(cast, origins, zip(x, y, z)))]
 
 
 def _world_normals(matrix, normals_local, has_faces, name):
