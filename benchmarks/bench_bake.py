@@ -2,12 +2,14 @@
 
 Sections (``--sections``, default all):
 
-overhead  Bake cost per cast ray against a bare ``BVHTree.ray_cast`` loop over the
+overhead  Bake cost per vertex-ray against a bare ``BVHTree.ray_cast`` loop over the
           very same rays (same origins, same directions), on the demo scene
           (Suzanne subdivided once over a 48x48 grid, forest HDRI), order 5, a fixed
-          256 rays per vertex, no leave-out: the shadowed loop as the pipeline runs
-          it (directions, occlusion callback, basis sums, error estimate).  CPU and
-          wall time; interleaved repeats, best of each.
+          256 rays per vertex, no open-hemisphere test: the shadowed loop as the
+          pipeline runs it (directions, occlusion callback, basis sums, error
+          estimate), with every ray cast ('cast all') and with the rays that meet no
+          object's box culled ('as baked', the default); per object and for the whole
+          scene.  CPU and wall time; interleaved repeats, best of each.
 rays      Rays for the same transfer error, on the demo scene: relit values (white,
           the demo's world, order 5) against a dense reference (low-discrepancy,
           4096 rays, another seed), error core.error.rel_rmse.  Plain cosine-random
@@ -100,8 +102,11 @@ def section_overhead(M, repeat):
     geo = G.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
     lighting, _ = M["world"].world_lighting(scene, ORDER)
     rays = 256
-    print(f"\n== overhead: demo scene, order {ORDER}, {rays} rays per vertex, no leave-out ==")
+    print(f"\n== overhead: demo scene, order {ORDER}, {rays} rays per vertex, no open-hemisphere test ==")
+    print("  'cast all' culls nothing (every ray through ray_cast: the per-ray overhead); 'as baked'")
+    print("  culls the rays that meet no object's box (core.culling), as the bake does by default.")
     rows = []
+    total = {}
     for obj in objs:
         tgt = geo.target(obj)
         nv = tgt.vertex_count
@@ -110,34 +115,47 @@ def section_overhead(M, repeat):
         dirs = S.cosine_hemisphere(rays, tgt.normals, seeds).reshape(-1, 3)
         origins = np.repeat(tgt.ray_origins(ids), rays, axis=0)
 
-        def bake_loop():
+        def bake_loop(cull):
             for a in range(0, nv, 256):
                 sub = ids[a:a + 256]
-                A.adaptive_transfer(tgt.normals[sub], ORDER, rays, lambda r, sub=sub: tgt.occlusion(sub[r]),
-                                    sub, 0, lighting, 0.0)
-        dirs3 = dirs.reshape(nv, rays, 3)
+                A.adaptive_transfer(tgt.normals[sub], ORDER, rays,
+                                    lambda r, sub=sub: tgt.occlusion(sub[r], cull=cull), sub, 0, lighting, 0.0)
+        dirs3 = S.cosine_hemisphere(rays, tgt.normals, seeds)
 
         def callback_loop():
             for a in range(0, nv, 256):
                 sub = ids[a:a + 256]
-                occ = tgt.occlusion(sub)
+                occ = tgt.occlusion(sub, cull=False)
                 for r0 in range(0, rays, 256):
                     occ(dirs3[sub, r0:r0 + 256])
+        tgt.culled_count = 0
+        bake_loop(True)
+        culled = tgt.culled_count / float(nv * rays)
         for label, clock in (("CPU", time.process_time), ("wall", time.perf_counter)):
-            bare, baked, cb = [], [], []
+            bare, all_, baked, cb = [], [], [], []
             for _ in range(repeat):
                 bare.append(G.bare_raycast_rate(geo.bvh, origins, dirs, clock=clock))
                 t0 = clock()
                 callback_loop()
                 cb.append(nv * rays / (clock() - t0))
                 t0 = clock()
-                bake_loop()
+                bake_loop(False)
+                all_.append(nv * rays / (clock() - t0))
+                t0 = clock()
+                bake_loop(True)
                 baked.append(nv * rays / (clock() - t0))
-            b, c, k = max(bare), max(baked), max(cb)
+            b, c, k, d = max(bare), max(baked), max(cb), max(all_)
             rows.append((obj.name, label, b, c))
-            print(f"  {obj.name:8s} [{label:4s}] bare loop {1e6 / b:.3f} us/ray, occlusion callback "
-                  f"{1e6 / k:.3f} ({b / k:.2f}x), bake {1e6 / c:.3f} us/ray: bake / bare = {b / c:.3f}x "
-                  f"(target: within 1.25x)")
+            t = total.setdefault(label, [0.0, 0.0, 0.0])
+            t[0] += nv * rays / b
+            t[1] += nv * rays / d
+            t[2] += nv * rays / c
+            print(f"  {obj.name:8s} [{label:4s}] bare loop {1e6 / b:.3f} us/ray; occlusion callback "
+                  f"{1e6 / k:.3f} ({b / k:.2f}x); bake, cast all {1e6 / d:.3f} ({b / d:.3f}x); "
+                  f"bake as baked {1e6 / c:.3f} us per vertex-ray ({b / c:.3f}x, {culled:.0%} culled)")
+    for label, (tb, td, tc) in total.items():
+        print(f"  scene    [{label:4s}] bake / bare loop over every vertex-ray: cast all {td / tb:.3f}x, "
+              f"as baked {tc / tb:.3f}x (target: within 1.25x)")
     return rows
 
 
@@ -381,7 +399,7 @@ def section_relight(M, grid=1000, repeat=7):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sections", default="overhead,rays,parallel,paper,relight")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--out", default=None, help="folder for the scene files (default: a temp folder)")
     args = ap.parse_args()
     sections = args.sections.split(",")
