@@ -107,6 +107,13 @@ def test_chunks_and_merge_equal_one_process(scene_file, single, tmp_path):
         assert o["rays_cast"] == one[o["name"]]["rays_cast"] > 0
         assert o["leave_out"] == one[o["name"]]["leave_out"]
         assert o["merged_parts"] == 3
+        # The error estimate is drawn per share (a stratum per share that holds the
+        # object's vertices, cast in the chunk processes; the merge casts nothing):
+        # its own sample, not the single one's, but an estimate of the same error.
+        d, d1 = o["error_estimate_detail"], one[o["name"]]["error_estimate_detail"]
+        assert d["method"] == "replicates" and d["strata"] in (2, 3)
+        assert abs(d["vertices"] - d1["vertices"]) <= 3 and d["rays_cast"] > 0
+        assert 0.5 < o["error_estimate"]["total"] / one[o["name"]]["error_estimate"]["total"] < 2.0
 
 
 @pytest.mark.slow

@@ -15,7 +15,7 @@ from .pipeline import BakeInputError, BakeSettings, _jsonable
 #: order) belongs to share b mod N, so every share samples the whole scene.
 SHARE_BLOCK = 64
 PART_FORMAT = "prt-lighting-bake-part"
-PART_VERSION = 1
+PART_VERSION = 2          # 2: parts carry their share's error-estimate draw
 
 
 def _normal_share(share):
@@ -90,7 +90,9 @@ def settings_from_part(header):
 
 def write_part(path, header, arrays):
     """One share of a bake as an uncompressed .npz: a JSON header and, per object k,
-    ids_k (global vertex ids), transfer_k (float64), noise_k, miss_k, rays_k, open_k, valid_k."""
+    ids_k (global vertex ids), transfer_k (float64), noise_k, miss_k, rays_k, open_k, valid_k,
+    and for shadowed bakes the share's error-estimate draw (estimate.draw_replicates):
+    est_ids_k, est_weights_k, est_reps_k and est_noises_k."""
     import os
     payload = {"header": np.frombuffer(json.dumps(_jsonable(header)).encode("utf-8"), dtype=np.uint8)}
     payload.update(arrays)
@@ -182,3 +184,18 @@ def _merge_parts(parts, name, nv, n, fingerprint, order):
     if not (covered == 1).all():
         raise BakeInputError(f"The parts do not cover every vertex of '{name}' exactly once")
     return coeffs, noise, miss, rays, open_, valid
+
+
+def estimate_draws(parts, name):
+    """The error-estimate draws (estimate.draw_replicates) of object ``name``, one per
+    part, or None if the parts carry none (an unshadowed bake)."""
+    draws = []
+    for header, arrays in parts:
+        k = [o["name"] for o in header["objects"]].index(name)
+        if f"est_ids_{k}" not in arrays:
+            return None
+        entry = header["objects"][k]
+        draws.append({"ids": arrays[f"est_ids_{k}"].astype(np.int64), "weights": arrays[f"est_weights_{k}"],
+                      "reps": arrays[f"est_reps_{k}"], "noises": arrays.get(f"est_noises_{k}"),
+                      "rays": int(entry.get("estimate_rays", 0))})
+    return draws

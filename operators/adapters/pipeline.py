@@ -480,16 +480,29 @@ class BakeJob:
             self.culled[obj.name] = sum(int(o.get("rays_culled", 0)) for h, _ in self.parts
                                         for o in h["objects"] if o["name"] == obj.name)
         stats["leave_out"]["rays_culled"] = int(self.culled.get(obj.name, 0))
-        if self.share is not None:
-            return {"object": obj, "share": True, "ids": ids_all, "transfer": coeffs[ids_all],
-                    "noise": noise[ids_all], "miss": miss[ids_all], "rays": per_vertex[ids_all],
-                    "open": open_[ids_all],
-                    "valid": valid[ids_all], "fingerprint": fingerprint,
-                    "report": {"name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
-                               "share_vertices": int(len(ids_all)), **stats}}
         # The estimate's Monte Carlo part: the noise and what agreeing rays may have
         # missed (core.adaptive.adaptive_transfer), per vertex.
         noise_std = np.sqrt(noise * noise + miss * miss) * albedo if s.mode in RAY_MODES else None
+        if self.share is not None:
+            # A share draws its own stratum of the error estimate, in parallel with the
+            # other shares (estimate.draw_replicates); the merge joins the draws.
+            draw = None
+            if s.mode in RAY_MODES:
+                t0 = time.perf_counter()
+                lighting_full = error_estimate.estimate_lighting(self, s.order)
+                all_valid = sampling.normalize_normals(normals)[1]
+                rng = np.random.default_rng([int(s.seed) & 0xFFFFFFFF, 0x5EED, *self.share[0], self.share[1]])
+                draw = error_estimate.draw_replicates(
+                    error_estimate.bake_estimator(self, target, tol), normals, albedo, noise_std,
+                    noise.max(axis=1) > 0, s.seed, rng, ids_all[all_valid[ids_all]],
+                    error_estimate.share_count(all_valid, ids_all), int(round(np.sqrt(len(lighting_full)))))
+                self._time("error_estimate", t0, obj)
+            return {"object": obj, "share": True, "ids": ids_all, "transfer": coeffs[ids_all],
+                    "noise": noise[ids_all], "miss": miss[ids_all], "rays": per_vertex[ids_all],
+                    "open": open_[ids_all],
+                    "valid": valid[ids_all], "fingerprint": fingerprint, "estimate_draw": draw,
+                    "report": {"name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
+                               "share_vertices": int(len(ids_all)), **stats}}
 
         t0 = time.perf_counter()
         relit = core_relight.relight(coeffs, self.lighting, albedo).astype(np.float64)
@@ -499,7 +512,8 @@ class BakeJob:
         estimate, estimate_detail = error_estimate.estimate_error(
             error_estimate.bake_estimator(self, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
             relit, self.lighting, error_estimate.estimate_lighting(self, s.order), noise_std, seed=s.seed,
-            noisy=noise.max(axis=1) > 0)
+            noisy=noise.max(axis=1) > 0,
+            draws=None if self.parts is None else parts.estimate_draws(self.parts, obj.name))
         if s.mode == 'INTERREFLECTED':
             estimate_detail["covers"] = "direct light only (before the bounces)"
         self._time("error_estimate", t0, obj)
@@ -768,10 +782,16 @@ class BakeJob:
             header["objects"].append({"name": rep["name"], "vertices": rep["vertices"],
                                       "fingerprint": res["fingerprint"], "rays_cast": rep["rays_cast"],
                                       "rays_culled": int(self.culled.get(rep["name"], 0)),
+                                      "estimate_rays": int((res.get("estimate_draw") or {}).get("rays", 0)),
                                       "seconds": {a: round(b, 6) for a, b in
                                                   self.object_seconds.get(rep["name"], {}).items()}})
             for key in ("ids", "transfer", "noise", "miss", "rays", "open", "valid"):
                 arrays[f"{key}_{k}"] = np.asarray(res[key])
+            draw = res.get("estimate_draw")
+            if draw is not None:
+                for key in ("ids", "weights", "reps", "noises"):
+                    if draw[key] is not None:
+                        arrays[f"est_{key}_{k}"] = np.asarray(draw[key])
         return header, arrays
 
     def write_part(self, path):
