@@ -154,9 +154,12 @@ def build_parser():
     return p
 
 
-def main(argv):
-    """Entry point inside the extension package (both ways in end here)."""
+def main(argv, early_workers=None):
+    """Entry point inside the extension package (both ways in end here).
+    early_workers: the worker processes of `bake --workers W` that the script
+    started before bpy was imported (start_workers_early)."""
     args = build_parser().parse_args(list(argv))
+    args.early_workers = early_workers
     try:
         return args.func(args)
     except CliError as exc:
@@ -265,7 +268,7 @@ def cmd_bake(args):
     if args.chunk:
         return _bake_chunk(bpy.context, objects, args)
     if args.workers > 1:
-        report = _bake_parallel(bpy.context, objects, args)
+        report = _bake_parallel(bpy.context, objects, args, getattr(args, "early_workers", None))
     else:
         report = _bake(bpy.context, objects, args)
     _summary(report)
@@ -294,21 +297,88 @@ def _bake_chunk(context, objects, args):
     return 0
 
 
-def _worker_command(blend, args, indices, count, part):
-    """The command line of one worker process: `bake BLEND --chunk I/N --chunk-out PART`
-    with this bake's settings, run the way this process runs (Blender binary or the
-    bpy module with this checkout's cli.py)."""
-    import bpy
-    binary = getattr(bpy.app, "binary_path", "") or ""
+def _worker_command(blend, args, indices, count, part, binary=None):
+    """The command line of one worker process: `bake BLEND --chunk I,J,../N --chunk-out
+    PART` with this bake's settings, run the way this process runs (``binary``: the
+    Blender binary, or "" for the bpy module with this checkout's cli.py; default: as
+    bpy says)."""
+    if binary is None:
+        import bpy
+        binary = getattr(bpy.app, "binary_path", "") or ""
     if binary and os.path.basename(binary).lower().startswith("blender"):
         head = [binary, "--background", blend, "--command", "prt"]
         file_args = []
     else:
         head = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "cli.py")]
         file_args = [blend]
-    return head + ["bake"] + file_args + _forwarded_options(args) + [
-        "--objects", ",".join(args.worker_objects), "--chunk", _format_chunk(indices, count),
-        "--chunk-out", part]
+    objects = getattr(args, "worker_objects", None)   # as this process resolved them, or
+    if objects is None and args.objects:               # as given (the selection is the file's)
+        objects = [n.strip() for n in args.objects.split(",") if n.strip()]
+    return head + ["bake"] + file_args + _forwarded_options(args) + (
+        ["--objects", ",".join(objects)] if objects else []) + [
+        "--chunk", f"{','.join(str(int(i)) for i in indices)}/{count}", "--chunk-out", part]
+
+
+class Workers:
+    """The W - 1 worker processes of `bake --workers W`, each baking its shares into a
+    part file in a temporary folder; ``own`` are this process's shares of ``count``."""
+
+    def __init__(self, blend, args, workers, own, theirs, count, binary=None):
+        import subprocess
+        import tempfile
+        self.folder = tempfile.mkdtemp(prefix="prt_workers_")
+        self.own, self.count = own, count
+        self.parts = [os.path.join(self.folder, f"part_{i}.npz") for i in range(workers)]
+        self.procs = []
+        for i in range(1, workers):
+            log = open(os.path.join(self.folder, f"worker_{i}.log"), "w")
+            cmd = _worker_command(blend, args, theirs[i - 1], count, self.parts[i], binary)
+            self.procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                env=dict(os.environ)), log, i))
+
+    def wait(self):
+        """Wait for every worker; the messages (with their logs) of those that failed.
+        (No exception here: an early Workers is made by the script's own copy of
+        this module, whose CliError is not the extension's.)"""
+        failed = []
+        for proc, log, i in self.procs:
+            proc.wait()
+            log.close()
+            if proc.returncode != 0:
+                with open(os.path.join(self.folder, f"worker_{i}.log")) as f:
+                    failed.append(f"worker {i}/{len(self.parts)} exited with {proc.returncode}:\n"
+                                  f"{f.read()[-4000:]}")
+        return failed
+
+    def close(self):
+        """Stop any worker still running and remove the folder."""
+        import shutil
+        for proc, log, _ in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            if not log.closed:
+                log.close()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def start_workers_early(argv):
+    """`python cli.py bake FILE --workers W` (W > 1): start the workers now, before this
+    process imports bpy, so that their start-up (Python, bpy, the file: about 0.7 s
+    here) runs alongside this process's own, and split the shares evenly. Returns
+    the Workers, or None where this does not apply (the bake then starts them itself,
+    from a saved copy of the file)."""
+    if "bpy" in sys.modules:    # inside Blender (`blender --python cli.py`): the bake starts them
+        return None
+    try:
+        args = build_parser().parse_args(list(argv))
+    except SystemExit:
+        return None
+    if (args.command != "bake" or args.workers <= 1 or args.chunk or args.chunk_out
+            or not args.file or not os.path.isfile(args.file)):
+        return None
+    own, theirs, count = split_shares(args.workers, 1, 1, startup=0.0)
+    return Workers(os.path.abspath(args.file), args, args.workers, own, theirs, count, binary="")
 
 
 def _format_chunk(indices, count):
@@ -324,15 +394,15 @@ SECONDS_PER_RAY = 2.0e-6
 SHARES_PER_WORKER = 16
 
 
-def split_shares(workers, vertices, rays):
+def split_shares(workers, vertices, rays, startup=WORKER_STARTUP_SECONDS):
     """(shares of this process, [shares of each worker process], N): N = 16 per
-    process; this process, which needs no start-up, takes enough more that all
-    should finish together."""
+    process; this process, which is ``startup`` seconds ahead of its workers, takes
+    enough more that all should finish together (an even split for 0)."""
     count = SHARES_PER_WORKER * workers
     work = max(vertices * rays * SECONDS_PER_RAY, 1e-9)
     others = workers - 1
     # own: p T = s + (1 - p) T / others  ->  p = (s + T / others) / (T + T / others)
-    p = (WORKER_STARTUP_SECONDS + work / others) / (work + work / others)
+    p = (startup + work / others) / (work + work / others)
     own = int(round(min(max(p, 1.0 / workers), 0.9) * count))
     own = min(max(own, 1), count - others)
     rest = list(range(own, count))
@@ -360,13 +430,11 @@ def _forwarded_options(args):
     return out
 
 
-def _bake_parallel(context, objects, args):
-    """bake --workers W: this process bakes share 0 of W while W - 1 worker processes
-    bake the others (`bake --chunk I/W`), then the shares are merged here.  Under a
-    fixed seed the result is bit-identical to a bake in one process."""
-    import shutil
-    import subprocess
-    import tempfile
+def _bake_parallel(context, objects, args, workers=None):
+    """bake --workers W: this process bakes its shares while W - 1 worker processes
+    bake the others (`bake --chunk I,J../N`), then the shares are merged here.  Under
+    a fixed seed the result is bit-identical to a bake in one process.  ``workers``:
+    the Workers started before bpy was imported (start_workers_early), if any."""
     import time
     import bpy
     from .operators.adapters import parts as bake_parts, pipeline
@@ -374,52 +442,43 @@ def _bake_parallel(context, objects, args):
     t_start = time.perf_counter()
     settings = _settings(args)
     try:
-        probe = pipeline.BakeJob(context, objects, settings)
-        if probe.all_unchanged():      # nothing to cast: relight in this process
-            return pipeline.BakeJob(context, objects, settings).run(Progress(context, "PRT bake"))
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
-    args.worker_objects = [o.name for o in probe.objects]
-    count = int(args.workers)
-    folder = tempfile.mkdtemp(prefix="prt_workers_")
-    procs = []
-    try:
-        blend = os.path.join(folder, "scene.blend")
-        bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
-        parts = [os.path.join(folder, f"part_{i}.npz") for i in range(count)]
-        env = dict(os.environ)
-        nverts = sum(len(o.data.vertices) for o in probe.objects)
-        own, theirs, nshares = split_shares(count, nverts, settings.rays if settings.mode != 'UNSHADOWED' else 1)
-        for i in range(1, count):
-            log = open(os.path.join(folder, f"worker_{i}.log"), "w")
-            procs.append((subprocess.Popen(_worker_command(blend, args, theirs[i - 1], nshares, parts[i]),
-                                           stdout=log, stderr=subprocess.STDOUT, env=env), log, i))
         try:
-            job = pipeline.BakeJob(context, probe.objects, settings, share=(own, nshares))
-            progress = Progress(context, f"PRT bake share {_format_chunk(own, nshares)}")
+            probe = pipeline.BakeJob(context, objects, settings)
+            if probe.all_unchanged():      # nothing to cast: relight in this process
+                return pipeline.BakeJob(context, objects, settings).run(Progress(context, "PRT bake"))
+        except pipeline.BakeInputError as exc:
+            raise CliError(str(exc)) from exc
+        count = int(args.workers)
+        if workers is None:
+            args.worker_objects = [o.name for o in probe.objects]
+            blend = os.path.join(__import__("tempfile").mkdtemp(prefix="prt_scene_"), "scene.blend")
+            bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
+            nverts = sum(len(o.data.vertices) for o in probe.objects)
+            own, theirs, nshares = split_shares(count, nverts,
+                                                settings.rays if settings.mode != 'UNSHADOWED' else 1)
+            workers = Workers(blend, args, count, own, theirs, nshares)
+            workers.scene_copy = blend
+        try:
+            job = pipeline.BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
+            progress = Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}")
             for fraction, text in job.steps():
                 progress.update(fraction, text)
-            job.write_part(parts[0])
+            job.write_part(workers.parts[0])
         except pipeline.BakeInputError as exc:
             raise CliError(str(exc)) from exc
         t_own = time.perf_counter() - t_start
-        failed = []
-        for proc, log, i in procs:
-            proc.wait()
-            log.close()
-            if proc.returncode != 0:
-                with open(os.path.join(folder, f"worker_{i}.log")) as f:
-                    failed.append(f"worker {i}/{count} exited with {proc.returncode}:\n{f.read()[-4000:]}")
+        failed = workers.wait()
         if failed:
             raise CliError("\n".join(failed))
         t_workers = time.perf_counter() - t_start
         try:
-            loaded = [bake_parts.read_part(p) for p in parts]
+            loaded = [bake_parts.read_part(p) for p in workers.parts]
             merged = pipeline.BakeJob(context, probe.objects, bake_parts.check_parts(loaded)[0], parts=loaded)
             report = merged.run(Progress(context, "PRT merge"))
         except pipeline.BakeInputError as exc:
             raise CliError(str(exc)) from exc
-        report["workers"] = {"count": count, "seconds_own_share": round(t_own, 3),
+        report["workers"] = {"count": count, "started_early": not hasattr(workers, "scene_copy"),
+                             "seconds_own_share": round(t_own, 3),
                              "seconds_all_shares": round(t_workers, 3),
                              "seconds_total": round(time.perf_counter() - t_start, 3),
                              "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
@@ -427,13 +486,11 @@ def _bake_parallel(context, objects, args):
                                         "seconds": h["seconds"]} for h, _ in loaded]}
         return report
     finally:
-        for proc, log, _ in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-            if not log.closed:
-                log.close()
-        shutil.rmtree(folder, ignore_errors=True)
+        if workers is not None:
+            workers.close()
+            copy = getattr(workers, "scene_copy", None)
+            if copy:
+                __import__("shutil").rmtree(os.path.dirname(copy), ignore_errors=True)
 
 
 def cmd_merge(args):
@@ -569,14 +626,17 @@ if __name__ == "__main__":
         args = args[args.index("--") + 1:]
     os.environ.setdefault("BLENDER_USER_RESOURCES",
                           __import__("tempfile").mkdtemp(prefix="prt_user_"))
+    early = start_workers_early(args)
     ext = load_checkout_as_extension()
     # compat.exit_process: the bpy module before 5.0 crashes or hangs at exit.
     compat = __import__("importlib").import_module(ext.__name__ + ".operators.adapters.compat")
     try:
-        rc = ext.cli.main(args)
+        rc = ext.cli.main(args, early)
     except SystemExit as exc:                   # argparse: --help, usage errors
         rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except BaseException:
         __import__("traceback").print_exc()
         rc = 1
+    if early is not None:       # the bake closes them; this covers a bake that never ran
+        early.close()
     compat.exit_process(rc)

@@ -131,6 +131,10 @@ def test_workers_equal_one_process(scene_file, single, tmp_path):
     assert_same(stored(tmp_path / "one2.blend"), stored(out2))
     rep = json.loads((tmp_path / "w.json").read_text())
     assert rep["workers"]["count"] == 2 and len(rep["workers"]["parts"]) == 2
+    # `python cli.py bake FILE --workers 2` starts its worker before importing bpy,
+    # on the file itself, with an even split
+    assert rep["workers"]["started_early"] is True
+    assert [p["chunk"] for p in rep["workers"]["parts"]] == ["0-15/32", "16-31/32"]
     assert [o["rays_cast"] for o in rep["objects"]] == [o["rays_cast"] for o in single[1]["objects"]]
     assert sum(p["rays_cast"] for p in rep["workers"]["parts"]) > 0
 
