@@ -397,7 +397,8 @@ SHARES_PER_WORKER = 16
 def split_shares(workers, vertices, rays, startup=WORKER_STARTUP_SECONDS):
     """(shares of this process, [shares of each worker process], N): N = 16 per
     process; this process, which is ``startup`` seconds ahead of its workers, takes
-    enough more that all should finish together (an even split for 0)."""
+    enough more that all should finish together (an even split for 0). Each
+    process's shares are spread over 0..N-1."""
     count = SHARES_PER_WORKER * workers
     work = max(vertices * rays * SECONDS_PER_RAY, 1e-9)
     others = workers - 1
@@ -405,9 +406,12 @@ def split_shares(workers, vertices, rays, startup=WORKER_STARTUP_SECONDS):
     p = (startup + work / others) / (work + work / others)
     own = int(round(min(max(p, 1.0 / workers), 0.9) * count))
     own = min(max(own, 1), count - others)
-    rest = list(range(own, count))
+    # Spread evenly over 0..N-1 (every other share for an even split of two): shares
+    # next to each other hold neighbouring blocks, so interleaving evens out their cost.
+    mine = [k * count // own for k in range(own)]
+    rest = sorted(set(range(count)) - set(mine))
     per = [rest[i::others] for i in range(others)]
-    return list(range(own)), per, count
+    return mine, per, count
 
 
 def _forwarded_options(args):

@@ -134,7 +134,8 @@ def test_workers_equal_one_process(scene_file, single, tmp_path):
     # `python cli.py bake FILE --workers 2` starts its worker before importing bpy,
     # on the file itself, with an even split
     assert rep["workers"]["started_early"] is True
-    assert [p["chunk"] for p in rep["workers"]["parts"]] == ["0-15/32", "16-31/32"]
+    assert [p["chunk"] for p in rep["workers"]["parts"]] == [
+        ",".join(str(i) for i in range(k, 32, 2)) + "/32" for k in (0, 1)]
     assert [o["rays_cast"] for o in rep["objects"]] == [o["rays_cast"] for o in single[1]["objects"]]
     assert sum(p["rays_cast"] for p in rep["workers"]["parts"]) > 0
 
