@@ -493,6 +493,8 @@ def test_huge_map_projects_within_bounded_memory(B, huge_exr, suns):
     print(f"\nhuge map {W}x{H}, suns {suns}: traced peak {peak / 2**20:.0f} MB = {peak / image_bytes:.2f} x "
           f"the float32 image; seconds {info['seconds']}")
     assert info["resolution"] == [W, H] and info["reader"] == "OpenEXR"
+    # order 5 needs 160 x 80 (16 rows per band); the whole map is projected
+    assert info["resolution_needed"] == [160, 80] and info["resolution_projected"] == [W, H]
     assert peak < (2.0 if suns == 'OFF' else 4.0) * image_bytes, peak / image_bytes
     assert not info.get("suns")      # one 8K texel holds too little of the power to be a sun
     # closed form: a + b cos(theta) has c_00 = sqrt(4 pi) a, c_10 = b sqrt(4 pi / 3)

@@ -827,6 +827,12 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     }
     if env.kind == "CONSTANT":
         info["color"] = env.color.tolist()
+    elif env.projection != "MIRROR_BALL":
+        # The resolution order L needs (exact from 2L rows on) and the one used: the
+        # full map, which was measured faster than downsampling it to the needed
+        # size (0.08 s against 0.3 s at 4096 x 2048) and is exact for small lights.
+        info["resolution_needed"] = list(projection.required_resolution(order)[::-1])
+        info["resolution_projected"] = src.get("size")
     info["sun_mode"] = sun_mode
     info["suns"] = [s.as_dict() for s in _sun.in_world(suns_image, env.rotation, env.strength)]
     if sun_facts:
