@@ -425,10 +425,10 @@ class BakeTarget:
         is the same (``culled_count`` counts them). A vertex inside one of its
         candidate boxes skips that test.
 
-        The hot loop is one list comprehension of bare ``ray_cast`` calls on lists
-        (a miss gives the sentinel index 0), turned into an int array in one go;
-        the self-hit test is vectorised, so the per-ray cost stays close to a bare
-        loop's.
+        The hot loop is ``map`` over bare ``ray_cast`` calls (``_cast_all``; a miss
+        gives the sentinel index 0), turned into an int array in one go; the
+        self-hit test and the re-casts are vectorised, so the per-ray cost stays
+        close to a bare loop's.
         """
         ids, origin_arr, origins, steps_arr = self._ray_setup(vertex_ids)
         count = len(ids)
@@ -436,9 +436,9 @@ class BakeTarget:
         triangles = self._triangles
         cast = self._bvh.ray_cast
         cull_rows = np.zeros(0, dtype=np.int64)
-        if cull and len(self.scene.cull):
-            cull = self.scene.cull
-            candidates, cullable = cull.plan(origin_arr, self.normals[ids])
+        boxes = self.scene.cull if cull else None
+        if boxes is not None and len(boxes):
+            candidates, cullable = boxes.plan(origin_arr, self.normals[ids])
             cull_rows = np.flatnonzero(cullable)
 
         def occluded(dirs):
@@ -453,8 +453,8 @@ class BakeTarget:
                     need = np.ones((count, nrays), dtype=bool)
                 finite = int(need[cull_rows].sum())
                 some = slice(None) if cull_rows.size == count else cull_rows
-                need[some] &= cull.may_hit(origin_arr[some], self.normals[ids[some]], dirs[some],
-                                           candidates[some])
+                need[some] &= boxes.may_hit(origin_arr[some], self.normals[ids[some]], dirs[some],
+                                            candidates[some])
                 self.culled_count += finite - int(need[cull_rows].sum())
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.

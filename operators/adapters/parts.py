@@ -151,14 +151,14 @@ def check_parts(parts):
     return settings_from_part(first), [o["name"] for o in first["objects"]]
 
 
-def _merge_parts(parts, name, nv, n, fingerprint, order):
-    """Full per-vertex arrays of object ``name`` from the parts (checked)."""
-    coeffs = np.zeros((nv, n))
-    noise = np.zeros((nv, 3))
-    miss = np.zeros((nv, 3))
-    rays = np.zeros(nv, dtype=np.int64)
-    open_ = np.zeros(nv, dtype=bool)
-    valid = np.zeros(nv, dtype=bool)
+#: The per-vertex arrays of a part, in the order _merge_parts fills them.
+PER_VERTEX_ARRAYS = ("transfer", "noise", "miss", "rays", "open", "valid")
+
+
+def _merge_parts(parts, name, fingerprint, order, out):
+    """Fill ``out``, the full per-vertex arrays of object ``name`` (PER_VERTEX_ARRAYS
+    order: transfer (V, n), noise, miss, rays, open, valid), from the parts (checked)."""
+    nv, n = out[0].shape
     covered = np.zeros(nv, dtype=np.int64)
     for header, arrays in parts:
         names = [o["name"] for o in header["objects"]]
@@ -174,16 +174,11 @@ def _merge_parts(parts, name, nv, n, fingerprint, order):
         t = arrays[f"transfer_{k}"]
         if t.shape != (len(ids), n) or (len(ids) and (ids.min() < 0 or ids.max() >= nv)):
             raise BakeInputError(f"Part {header['path']}: '{name}' has arrays of the wrong shape")
-        coeffs[ids] = t
-        noise[ids] = arrays[f"noise_{k}"]
-        miss[ids] = arrays[f"miss_{k}"]
-        rays[ids] = arrays[f"rays_{k}"]
-        open_[ids] = arrays[f"open_{k}"]
-        valid[ids] = arrays[f"valid_{k}"]
+        for key, dest in zip(PER_VERTEX_ARRAYS, out):
+            dest[ids] = arrays[f"{key}_{k}"]
         np.add.at(covered, ids, 1)
     if not (covered == 1).all():
         raise BakeInputError(f"The parts do not cover every vertex of '{name}' exactly once")
-    return coeffs, noise, miss, rays, open_, valid
 
 
 def estimate_draws(parts, name):

@@ -453,8 +453,8 @@ class BakeJob:
         if s.mode in RAY_MODES:
             tol = float(s.noise_target) * adaptive.relit_level(normals, s.order, self.lighting)
         if self.parts is not None:
-            coeffs, noise, miss, per_vertex, open_, valid = parts._merge_parts(self.parts, obj.name, nv, n,
-                                                                         fingerprint, s.order)
+            parts._merge_parts(self.parts, obj.name, fingerprint, s.order,
+                               (coeffs, noise, miss, per_vertex, open_, valid))
         elif s.mode == 'UNSHADOWED':
             coeffs[ids_all] = transfer.unshadowed_transfer(normals[ids_all], s.order)
             valid[ids_all] = sampling.normalize_normals(normals[ids_all])[1]
@@ -785,7 +785,7 @@ class BakeJob:
                                       "estimate_rays": int((res.get("estimate_draw") or {}).get("rays", 0)),
                                       "seconds": {a: round(b, 6) for a, b in
                                                   self.object_seconds.get(rep["name"], {}).items()}})
-            for key in ("ids", "transfer", "noise", "miss", "rays", "open", "valid"):
+            for key in ("ids",) + parts.PER_VERTEX_ARRAYS:
                 arrays[f"{key}_{k}"] = np.asarray(res[key])
             draw = res.get("estimate_draw")
             if draw is not None:
