@@ -51,6 +51,8 @@ MAX_RECASTS = 8
 # ray origins (OFFSET_RELATIVE), so a flat ground's own box stays below its origins.
 CULL_PAD_RELATIVE = 1e-6
 CULL_PAD_ULPS = 8.0
+# Cull a chunk's rays only when at least 1 in CULL_WORTH of them can be left out.
+CULL_WORTH = 16
 
 # Modifier types that move vertices but keep their number and order.
 _VERTEX_PRESERVING_MODIFIERS = frozenset({
@@ -449,13 +451,18 @@ class BakeTarget:
             all_finite = bool(np.isfinite(np.add.reduce(dirs, axis=None)))
             need = None if all_finite else np.isfinite(dirs).all(axis=2)
             if cull_rows.size:
-                if need is None:
-                    need = np.ones((count, nrays), dtype=bool)
-                finite = int(need[cull_rows].sum())
                 some = slice(None) if cull_rows.size == count else cull_rows
-                need[some] &= boxes.may_hit(origin_arr[some], self.normals[ids[some]], dirs[some],
-                                            candidates[some])
-                self.culled_count += finite - int(need[cull_rows].sum())
+                may = boxes.may_hit(origin_arr[some], self.normals[ids[some]], dirs[some],
+                                    candidates[some])
+                culled = may.size - int(np.count_nonzero(may))
+                # Casting only some rays costs about 25 ns more per cast ray (the
+                # masked path below), so a few culled rays are cast after all.
+                if culled * CULL_WORTH >= count * nrays:
+                    if need is None:
+                        need = np.ones((count, nrays), dtype=bool)
+                    before = int(np.count_nonzero(need))
+                    need[some] &= may
+                    self.culled_count += before - int(np.count_nonzero(need))
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.
             paused = gc.isenabled()
