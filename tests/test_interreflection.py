@@ -211,6 +211,16 @@ def test_hit_callback_blocks_the_same_rays_and_hits_on_the_triangle(bpy_mod, mod
     d = loc[k, r] - o
     cos = (d * dirs[k, r]).sum(axis=1) / np.linalg.norm(d, axis=1)
     assert cos.min() > 1 - 1e-9
+    # The ground's rays that pass beside Suzanne meet no box: not cast, same answer.
+    ground = geo.target(bpy.context.object)
+    gids = np.arange(ground.vertex_count)
+    gdirs = sampling.cosine_hemisphere(64, ground.normals, sampling.vertex_seeds(1, gids))
+    culled = ground.hits(gids, cull=True)(gdirs)
+    assert ground.culled_count > 0.3 * gdirs.shape[0] * gdirs.shape[1]
+    cast_all = ground.hits(gids, cull=False)(gdirs)
+    for a, b in zip(culled, cast_all):
+        np.testing.assert_array_equal(a, b)
+    assert (cast_all[0] != geometry.SENTINEL).any()
 
 
 def _cavity(bpy, albedo=None, segments=48, rings=24):

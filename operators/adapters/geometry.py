@@ -553,7 +553,7 @@ class BakeTarget:
         origin_arr = self.ray_origins(ids)
         return ids, origin_arr, [Vector(o) for o in origin_arr.tolist()], self.offsets[ids]
 
-    def hits(self, vertex_ids):
+    def hits(self, vertex_ids, cull=True):
         """Like ``occlusion``, but says what each ray hits (for the bounce gather).
 
         Returns a callback ``cast(dirs (K, R, 3)) -> (triangles, locations)``:
@@ -562,14 +562,20 @@ class BakeTarget:
         miss). The origin, self-hit and non-finite rules are those of
         ``occlusion``, so ``triangles != SENTINEL`` is its result ray for ray; a
         ray still inside the vertex's own faces after ``MAX_RECASTS`` reports the
-        last own triangle it hit. A separate function, so the boolean callback of
-        the shadowed bake keeps its speed.
+        last own triangle it hit. With ``cull``, rays that meet no object's box are
+        not cast (misses), as in ``occlusion``. A separate function, so the boolean
+        callback of the shadowed bake keeps its speed.
         """
         ids, origin_arr, origins, steps_arr = self._ray_setup(vertex_ids)
         count = len(ids)
         start, stop = self.triangle_range
         triangles = self._triangles
         cast = self._bvh.ray_cast
+        cull_rows = np.zeros(0, dtype=np.int64)
+        boxes = self.scene.cull if cull else None
+        if boxes is not None and len(boxes):
+            candidates, cullable = boxes.plan(origin_arr, self.normals[ids])
+            cull_rows = np.flatnonzero(cullable)
 
         def cast_hits(dirs):
             dirs = _ray_batch(dirs, count)
@@ -577,20 +583,26 @@ class BakeTarget:
             finite = np.isfinite(dirs).all(axis=2)
             length = np.sqrt((dirs * dirs).sum(axis=2))
             ok = finite & (length > 0)
+            if cull_rows.size:
+                before = int(np.count_nonzero(ok))
+                ok[cull_rows] &= boxes.may_hit(origin_arr[cull_rows], self.normals[ids[cull_rows]],
+                                               dirs[cull_rows], candidates[cull_rows])
+                self.culled_count += before - int(np.count_nonzero(ok))
             unit = np.where(ok[..., None], dirs / np.where(ok, length, 1.0)[..., None], 0.0)
+            tri = np.zeros((count, nrays), dtype=np.int64)
+            dist = np.zeros((count, nrays))
+            k, r = np.nonzero(ok)
             paused = gc.isenabled()
             gc.disable()
             try:
-                ul = unit.tolist()
-                okl = ok.tolist()
-                res = [cast(o, d) if f else _MISS
-                       for o, row, frow in zip(origins, ul, okl) for d, f in zip(row, frow)]
+                res = list(map(cast, map(origins.__getitem__, k.tolist()), unit[k, r].tolist()))
             finally:
                 if paused:
                     gc.enable()
-            self.cast_count += int(ok.sum())
-            tri = np.array([r[2] or 0 for r in res], dtype=np.int64).reshape(count, nrays)
-            dist = np.array([r[3] or 0.0 for r in res], dtype=np.float64).reshape(count, nrays)
+            self.cast_count += len(k)
+            if len(k):
+                tri[k, r] = [h[2] or 0 for h in res]
+                dist[k, r] = [h[3] or 0.0 for h in res]
             loc = origin_arr[:, None, :] + unit * dist[..., None]
             k, r = np.nonzero((tri >= start) & (tri < stop))
             if len(k):
@@ -658,7 +670,6 @@ class BakeTarget:
         return corners, bary, nrm
 
 
-_MISS = (None, None, None, None)
 _HIT_INDEX = itemgetter(2)          # the triangle index of a ray_cast result (None: a miss)
 
 

@@ -622,15 +622,16 @@ class BakeJob:
         albedos = [materials.vertex_albedo(obj, obj.data)[0] for obj, _ in objs]
         rays_per = np.zeros(int(offsets[-1]))
         parts = []
-        gather_rays = 0
+        gather_rays = gather_culled = 0
         t_start = time.perf_counter()
         for (obj, target), off in zip(objs, offsets[:-1]):
+            culled0 = target.culled_count
             unit, valid = sampling.normalize_normals(target.normals)
             seeds = sampling.vertex_seeds(s.seed, np.arange(target.vertex_count))
             ids_all = np.flatnonzero(valid)
             for c0 in range(0, ids_all.size, GATHER_CHUNK):
                 ids = ids_all[c0:c0 + GATHER_CHUNK]
-                cast = target.hits(ids)
+                cast = target.hits(ids, cull=s.leave_out)
                 for r0 in range(0, s.rays, GATHER_RAY_BATCH):
                     r1 = min(s.rays, r0 + GATHER_RAY_BATCH)
                     dirs = sampling.directions_batch("low_discrepancy", s.rays, r0, r1,
@@ -641,6 +642,7 @@ class BakeJob:
                 rays_per[off + ids] = s.rays
                 gather_rays += ids.size * s.rays
                 yield (off + ids[-1] + 1) / nv_all, f"bounce light: gathering on '{obj.name}'"
+            gather_culled += target.culled_count - culled0
         rec, cor, bar, alb = (np.concatenate([p[i] for p in parts]) if parts else
                               np.zeros((0,) + shape) for i, shape in
                               enumerate(((), (3,), (3,), (3,))))
@@ -682,7 +684,8 @@ class BakeJob:
                 rep["rays_skipped"] = int(max(target.vertex_count * s.rays - rep.get("rays_cast", 0), 0))
             rep["interreflection"] = {
                 "bounces": int(s.bounces), "channels": int(channels),
-                "gather_rays": int(gather_rays), "gather_hits": int(g.rays), "gather_entries": g.nnz,
+                "gather_rays": int(gather_rays), "gather_rays_culled": int(gather_culled),
+                "gather_hits": int(g.rays), "gather_entries": g.nnz,
                 "seconds_gather": round(self.seconds["bounce_gather"], 6),
                 "seconds_per_bounce": [round(x, 6) for x in per_bounce],
             }
