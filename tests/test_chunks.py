@@ -200,6 +200,22 @@ def test_split_shares_give_this_process_its_head_start(ext):
 
 
 @pytest.mark.slow
+def test_workers_started_by_the_bake_equal_one_process(scene_file, single, tmp_path):
+    """With bpy already imported (as inside Blender), the bake itself starts its
+    worker, on a saved copy of the scene, with a head-start split."""
+    out = tmp_path / "late.blend"
+    code = ("import runpy, sys; import bpy; sys.argv = sys.argv[1:]; "
+            "runpy.run_path(sys.argv[0], run_name='__main__')")
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user_resources"))
+    ok(subprocess.run([sys.executable, "-c", code, CLI, "bake", str(scene_file), *BAKE, "--workers", "2",
+                       "--output", str(out), "--report", str(tmp_path / "late.json")],
+                      cwd=str(tmp_path), env=env, capture_output=True, text=True, timeout=TIMEOUT))
+    assert_same(single[0], stored(out))
+    rep = json.loads((tmp_path / "late.json").read_text())
+    assert rep["workers"]["started_early"] is False and len(rep["workers"]["parts"]) == 2
+
+
+@pytest.mark.slow
 def test_auto_order_chunks_equal_one_process(scene_file, tmp_path):
     auto = ["--objects", "Ball,Ground", "--order", "auto", "--tolerance", "0.03", "--rays", "48"]
     ok(run_cli(["bake", str(scene_file), *auto, "--output", str(tmp_path / "one.blend")], tmp_path))
