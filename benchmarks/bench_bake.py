@@ -34,7 +34,6 @@ Run: .venv/bin/python benchmarks/bench_bake.py [--sections overhead,rays,paralle
 """
 import argparse
 import importlib
-import json
 import os
 import resource
 import subprocess
@@ -163,7 +162,7 @@ def section_overhead(M, repeat):
 
 def section_rays(M, budget=1024):
     import bpy
-    G, A, S, E = M["geometry"], M["adaptive"], M["sampling"], M["error"]
+    G, A, E = M["geometry"], M["adaptive"], M["error"]
     scene, objs = demo(M)
     geo = G.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
     lighting, _ = M["world"].world_lighting(scene, ORDER)
@@ -390,7 +389,7 @@ def section_relight(M, grid=1000, repeat=7):
     print(f"  limit (matmul + RGBA fill + foreach_set): {lim * 1e3:.1f} ms; relight_objects: "
           f"{rel * 1e3:.1f} ms (best of {repeat}): {rel / lim:.2f}x the limit (target: within 3x); "
           f"cache hits {rep['cache_hits']}")
-    print(f"  relight stages: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in breakdown.items()))
+    print("  relight stages: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in breakdown.items()))
     print(f"  peak memory (ru_maxrss) of this process: "
           f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     return lim, rel

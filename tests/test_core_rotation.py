@@ -17,7 +17,7 @@ from core.rotation import (
     sh_rotation_blocks,
     sh_rotation_matrix,
 )
-from core.sh import eval_sh, sh_index
+from core.sh import eval_sh
 
 C1 = np.sqrt(3.0 / (4.0 * np.pi))
 

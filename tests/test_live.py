@@ -9,7 +9,6 @@ is a *second image* sampled from the rotated function, f(R w), projected with
 no rotation at all.  Float32 pixels and relit values leave about 1e-7.
 """
 import importlib
-import json
 
 import numpy as np
 import pytest
@@ -142,7 +141,7 @@ def test_rotation_relight_equals_reprojecting_the_rotated_world(ext, mods, live_
 
 def test_new_image_projects_once_and_strength_relights(ext, mods, live_scene):
     s = live_scene
-    scene, objs, live = s["scene"], s["objects"], mods["live"]
+    objs, live = s["objects"], mods["live"]
     s["mapping"].inputs["Rotation"].default_value = (0.0, 0.0, 0.7)
     bpy.context.view_layer.update()
     assert live.last_event()["cache_hit"]

@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from core import dering as core_dering
 from core import hdri, projection, relight as core_relight, transfer
 from core.sh import MAX_ORDER, eval_sh, sh_index
 

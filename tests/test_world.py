@@ -239,7 +239,6 @@ def test_top_row_is_up_and_rotation_applied_in_sh(clean_scene, world_mod, core, 
 def test_rotation_convention_against_cycles_bake(clean_scene, world_mod, core, tmp_path):
     """Measured (relative RMS against Cycles): 0.6% with the Environment's R,
     75% with R^T; 256 spp, 16x8 sphere, 32x16 map, Closest lookup, about 3 s."""
-    import bpy
     H, W = 16, 32
     d, dom = texel_directions(H, W)
     b = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
