@@ -375,8 +375,8 @@ def start_workers_early(argv):
     except SystemExit:
         return None
     if (args.command != "bake" or args.workers <= 1 or args.chunk or args.chunk_out
-            or not args.file or not os.path.isfile(args.file)):
-        return None
+            or args.mode == "INTERREFLECTED" or not args.file or not os.path.isfile(args.file)):
+        return None             # (Interreflected bakes have no shares: the bake says so)
     own, theirs, count = split_shares(args.workers, 1, 1, startup=0.0)
     return Workers(os.path.abspath(args.file), args, args.workers, own, theirs, count, binary="")
 
@@ -445,6 +445,8 @@ def _bake_parallel(context, objects, args, workers=None):
     from .operators.adapters.progress import Progress
     t_start = time.perf_counter()
     settings = _settings(args)
+    if settings.mode == 'INTERREFLECTED':       # before any worker or copy of the scene
+        raise CliError(pipeline.NO_SHARES_MESSAGE)
     try:
         try:
             probe = pipeline.BakeJob(context, objects, settings)

@@ -141,6 +141,13 @@ def test_workers_equal_one_process(scene_file, single, tmp_path):
 
 
 @pytest.mark.slow
+def test_interreflected_workers_are_refused_before_any_worker_starts(scene_file, tmp_path):
+    proc = run_cli(["bake", str(scene_file), *BAKE[:2], "--mode", "INTERREFLECTED", "--rays", "16",
+                    "--workers", "2", "--output", str(tmp_path / "x.blend")], tmp_path)
+    assert proc.returncode == 2 and "support SHADOWED and UNSHADOWED only" in proc.stderr
+    assert "Saved copy" not in proc.stdout and not (tmp_path / "x.blend").exists()
+
+
 def test_merge_refuses_bad_parts(scene_file, tmp_path):
     p0, p1 = tmp_path / "p0.npz", tmp_path / "p1.npz"
     for i, p in enumerate((p0, p1)):

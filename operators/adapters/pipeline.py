@@ -30,6 +30,8 @@ from ...core import sun as core_sun
 MODES = ('UNSHADOWED', 'SHADOWED', 'INTERREFLECTED')
 RAY_MODES = ('SHADOWED', 'INTERREFLECTED')      # modes that cast rays
 MAX_RAYS = 65536
+NO_SHARES_MESSAGE = ("Chunked bakes (--chunk, --workers, merge) support SHADOWED and UNSHADOWED "
+                     "only: bounce light needs the whole scene's transfer")
 
 
 class BakeInputError(Exception):
@@ -180,8 +182,7 @@ class BakeJob:
         if self.share is not None and self.parts is not None:
             raise BakeInputError("A job either bakes a share or merges parts, not both")
         if (self.share is not None or self.parts is not None) and settings.mode == 'INTERREFLECTED':
-            raise BakeInputError("Chunked bakes (--chunk, --workers, merge) support SHADOWED and "
-                                 "UNSHADOWED only: bounce light needs the whole scene's transfer")
+            raise BakeInputError(NO_SHARES_MESSAGE)
         self.objects = mesh_objects(objects)
         check_shared_meshes(self.scene, self.objects)
         for obj in self.objects:
