@@ -321,12 +321,15 @@ def _worker_command(blend, args, indices, count, part, binary=None):
 
 class Workers:
     """The W - 1 worker processes of `bake --workers W`, each baking its shares into a
-    part file in a temporary folder; ``own`` are this process's shares of ``count``."""
+    part file in a temporary folder; ``own`` are this process's shares of ``count``.
+    ``scene_copy``: True when ``blend`` is a copy of the scene saved for the workers
+    (in a folder of its own, removed with them), False when it is the user's file."""
 
-    def __init__(self, blend, args, workers, own, theirs, count, binary=None):
+    def __init__(self, blend, args, workers, own, theirs, count, binary=None, scene_copy=False):
         import subprocess
         import tempfile
         self.folder = tempfile.mkdtemp(prefix="prt_workers_")
+        self.blend, self.scene_copy = blend, scene_copy
         self.own, self.count = own, count
         self.parts = [os.path.join(self.folder, f"part_{i}.npz") for i in range(workers)]
         self.procs = []
@@ -351,7 +354,7 @@ class Workers:
         return failed
 
     def close(self):
-        """Stop any worker still running and remove the folder."""
+        """Stop any worker still running and remove the folder (and the scene copy)."""
         import shutil
         for proc, log, _ in self.procs:
             if proc.poll() is None:
@@ -360,6 +363,8 @@ class Workers:
             if not log.closed:
                 log.close()
         shutil.rmtree(self.folder, ignore_errors=True)
+        if self.scene_copy:
+            shutil.rmtree(os.path.dirname(self.blend), ignore_errors=True)
 
 
 def start_workers_early(argv):
@@ -439,6 +444,7 @@ def _bake_parallel(context, objects, args, workers=None):
     bake the others (`bake --chunk I,J../N`), then the shares are merged here.  Under
     a fixed seed the result is bit-identical to a bake in one process.  ``workers``:
     the Workers started before bpy was imported (start_workers_early), if any."""
+    import tempfile
     import time
     import bpy
     from .operators.adapters import parts as bake_parts, pipeline
@@ -457,13 +463,12 @@ def _bake_parallel(context, objects, args, workers=None):
         count = int(args.workers)
         if workers is None:
             args.worker_objects = [o.name for o in probe.objects]
-            blend = os.path.join(__import__("tempfile").mkdtemp(prefix="prt_scene_"), "scene.blend")
+            blend = os.path.join(tempfile.mkdtemp(prefix="prt_scene_"), "scene.blend")
             bpy.ops.wm.save_as_mainfile(filepath=blend, copy=True, check_existing=False)
             nverts = sum(len(o.data.vertices) for o in probe.objects)
             own, theirs, nshares = split_shares(count, nverts,
                                                 settings.rays if settings.mode != 'UNSHADOWED' else 1)
-            workers = Workers(blend, args, count, own, theirs, nshares)
-            workers.scene_copy = blend
+            workers = Workers(blend, args, count, own, theirs, nshares, scene_copy=True)
         try:
             job = pipeline.BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
             progress = Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}")
@@ -483,7 +488,7 @@ def _bake_parallel(context, objects, args, workers=None):
             report = merged.run(Progress(context, "PRT merge"))
         except pipeline.BakeInputError as exc:
             raise CliError(str(exc)) from exc
-        report["workers"] = {"count": count, "started_early": not hasattr(workers, "scene_copy"),
+        report["workers"] = {"count": count, "started_early": not workers.scene_copy,
                              "seconds_own_share": round(t_own, 3),
                              "seconds_all_shares": round(t_workers, 3),
                              "seconds_total": round(time.perf_counter() - t_start, 3),
@@ -494,9 +499,6 @@ def _bake_parallel(context, objects, args, workers=None):
     finally:
         if workers is not None:
             workers.close()
-            copy = getattr(workers, "scene_copy", None)
-            if copy:
-                __import__("shutil").rmtree(os.path.dirname(copy), ignore_errors=True)
 
 
 def cmd_merge(args):
