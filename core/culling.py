@@ -27,8 +27,10 @@ import numpy as np
 
 __all__ = ["BoxCull", "MAX_BOXES"]
 
-#: Boxes tested at most; more objects than this are merged into this many
-#: groups (by their centres along the scene's longest axis).
+#: Boxes tested at most.  With more objects, the largest half of this many keep
+#: their own boxes (a ground plane merged with what stands on it would hold every
+#: one of its own ray origins) and the rest are merged into groups, by their
+#: centres along their longest axis.
 MAX_BOXES = 16
 #: Direction components of exactly 0 are replaced by this (so 0 * inf never
 #: forms); the slab distances stay finite or infinite as they should.
@@ -44,9 +46,13 @@ class BoxCull:
         if lo.shape != hi.shape:
             raise ValueError(f"lows and highs must have the same shape, got {lo.shape} and {hi.shape}")
         if len(lo) > max_boxes:
-            centre = 0.5 * (lo + hi)
-            axis = int(np.argmax(hi.max(axis=0) - lo.min(axis=0)))
-            groups = np.array_split(np.argsort(centre[:, axis], kind="stable"), max_boxes)
+            by_size = np.argsort(-(hi - lo).max(axis=1), kind="stable")
+            keep, rest = by_size[:max_boxes // 2], by_size[max_boxes // 2:]
+            centre = 0.5 * (lo[rest] + hi[rest])
+            axis = int(np.argmax(hi[rest].max(axis=0) - lo[rest].min(axis=0)))
+            groups = [rest[g] for g in np.array_split(np.argsort(centre[:, axis], kind="stable"),
+                                                      max_boxes - len(keep))]
+            groups = [[k] for k in keep] + groups
             lo = np.array([lo[g].min(axis=0) for g in groups])
             hi = np.array([hi[g].max(axis=0) for g in groups])
         pad = np.asarray(pad, dtype=np.float64)

@@ -89,3 +89,12 @@ def test_many_boxes_merge_into_groups_that_contain_them():
         assert ((cull.lows <= a) & (cull.highs >= b)).all(axis=1).any()
     with pytest.raises(ValueError):
         C.BoxCull(lo, hi[:3], pad=0.0)
+    # A ground under 30 small boxes keeps its own flat box, so its origins just
+    # above it lie in no box and its rays can be culled.
+    small_lo = np.c_[rng.uniform(-4, 4, (30, 2)), rng.uniform(0.5, 2.0, 30)]
+    cull = C.BoxCull(np.r_[[[-5.0, -5.0, 0.0]], small_lo], np.r_[[[5.0, 5.0, 0.0]], small_lo + 0.2],
+                     pad=1e-6, max_boxes=8)
+    assert len(cull) == 8 and ((cull.highs[:, 2] < 1e-5) & (cull.lows[:, 0] < -4.9)).sum() == 1
+    o = np.c_[rng.uniform(-4.5, 4.5, (50, 2)), np.full(50, 1e-4)]
+    cand, cullable = cull.plan(o, np.tile([0.0, 0.0, 1.0], (50, 1)))
+    assert cullable.all()

@@ -264,6 +264,30 @@ def test_bound_test_is_exact_where_it_leaves_rays_out(mods):
         assert np.array_equal(with_leave_out[o.name], transfer_of(mods, o))
 
 
+def test_culling_with_more_objects_than_boxes_is_exact(mods):
+    """24 cubes over a ground: more objects than core.culling.MAX_BOXES, so the
+    boxes are merged into groups; the bake is still bit-identical to casting every
+    ray, and the ground's rays between the groups are culled."""
+    hdri_world(mods)
+    rng = np.random.default_rng(4)
+    cubes = []
+    for i in range(24):
+        x, y = rng.uniform(-3.0, 3.0, 2)
+        bpy.ops.mesh.primitive_cube_add(size=0.3, location=(x, y, rng.uniform(0.3, 1.5)))
+        cubes.append(bpy.context.object)
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=16, y_subdivisions=16, size=8.0)
+    ground = bpy.context.object
+    objs = cubes[:2] + [ground]
+    rep = bake(mods, objs, rays=48, noise_target=0.0)
+    g = {o["name"]: o for o in rep["objects"]}[ground.name]
+    assert 0.2 * g["rays_cast"] < g["leave_out"]["rays_culled"] < g["rays_cast"]
+    with_cull = {o.name: transfer_of(mods, o) for o in objs}
+    bake(mods, objs, rays=48, noise_target=0.0, leave_out=False, skip_unchanged=False)
+    for o in objs:
+        assert np.array_equal(with_cull[o.name], transfer_of(mods, o))
+    assert not np.array_equal(with_cull[ground.name][:, 0], with_cull[ground.name][0, 0])  # shadows
+
+
 def test_adaptive_rays_on_a_mesh(mods):
     hdri_world(mods)
     ball = uv_sphere("Ball", segments=16, rings=8, location=(0, 0, 1.05))
