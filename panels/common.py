@@ -74,6 +74,8 @@ def draw_last_bake(layout, obj):
     left = last.get("leave_out") or {}
     if left.get("vertices_analytic"):
         col.label(text=f"Analytic (nothing above) {left['vertices_analytic']:,} vertices")
+    if left.get("rays_culled"):
+        col.label(text=f"Not cast (meet no object) {left['rays_culled']:,} rays")
     if last.get("order_requested") == "AUTO":
         col.label(text=f"Auto order {meta.get('order')} (tolerance "
                        f"{(last.get('order_choice') or {}).get('tolerance', 0):.1%})")

@@ -78,6 +78,21 @@ def test_panels_draw_settings_actions_and_last_bake(ext, scene):
     assert any("CONSTANT" in t for t in world_labels), world_labels
 
 
+def test_panel_shows_the_rays_left_uncast(ext, scene):
+    import bpy
+    sphere = scene.object
+    sphere.location.z = 1.2
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=8, y_subdivisions=8, size=6.0)
+    ground = bpy.context.object
+    select_only(bpy.context, [sphere, ground])
+    bpy.context.view_layer.objects.active = ground
+    bpy.ops.prt.bake(mode='SHADOWED', order=2, rays=16, suns='OFF')
+    culled = ext.operators.adapters.storage.read_meta(ground.data)["last_bake"]["leave_out"]["rays_culled"]
+    assert culled > 0
+    labels = [e[1] for e in draw(ext.panels.object_data.PRT_PT_object_data, bpy.context) if e[0] == "label"]
+    assert f"Not cast (meet no object) {culled:,} rays" in labels, labels
+
+
 def _modal_driver(ext, context, **settings):
     """An object that runs PRT_OT_bake's invoke-time state and modal() unchanged."""
     bake = ext.operators.bake
