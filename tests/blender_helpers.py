@@ -49,6 +49,20 @@ def constant_world(scene, rgb=(1.0, 1.0, 1.0), strength=1.0):
     return world
 
 
+def image_world(scene, image, strength=1.0):
+    """World Output <- Background (Strength) <- Environment Texture (image)."""
+    import bpy
+    world = bpy.data.worlds.new("Image")
+    scene.world = world
+    nt = ensure_node_tree(world)
+    bg = next(n for n in nt.nodes if n.type == 'BACKGROUND')
+    bg.inputs["Strength"].default_value = strength
+    env = nt.nodes.new("ShaderNodeTexEnvironment")
+    env.image = image
+    nt.links.new(env.outputs["Color"], bg.inputs["Color"])
+    return world
+
+
 def uv_sphere(name="Sphere", segments=24, rings=12, radius=1.0, location=(0, 0, 0), color=None):
     import bpy
     bpy.ops.mesh.primitive_uv_sphere_add(segments=segments, ring_count=rings, radius=radius,

@@ -18,7 +18,7 @@ import types
 import numpy as np
 import pytest
 
-from blender_helpers import snapshot
+from blender_helpers import image_world, snapshot
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -50,16 +50,7 @@ def sun_sky_world(F, tmp_path):
     img[12, 40] = 5000.0                                    # one texel: about 1.7 degrees
     path = tmp_path / "sunsky.exr"
     hdri.write_exr(path, img)
-    world = bpy.data.worlds.new("W")
-    F.scene.world = world
-    if world.node_tree is None:
-        world.use_nodes = True
-    nt = world.node_tree
-    bg = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBackground")
-    env = nt.nodes.new("ShaderNodeTexEnvironment")
-    env.image = bpy.data.images.load(str(path), check_existing=False)
-    nt.links.new(env.outputs["Color"], bg.inputs["Color"])
-    return world
+    return image_world(F.scene, bpy.data.images.load(str(path), check_existing=False))
 
 
 def set_strength(scene, value):

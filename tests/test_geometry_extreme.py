@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from blender_helpers import fast_uv_sphere
+from blender_helpers import constant_world, fast_uv_sphere, image_world
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -53,7 +53,7 @@ def linear_world(P, tmp_path, axis=2, a=A, b=B_, name="linear"):
     img = np.repeat((a + b * d[..., axis])[..., None], 3, axis=2).astype(np.float32)
     path = tmp_path / f"{name}_{axis}.exr"
     hdri.write_exr(path, img)
-    image_world(P, bpy.data.images.load(str(path), check_existing=False))
+    image_world(P.scene, bpy.data.images.load(str(path), check_existing=False))
 
 
 def sky_world(P, tmp_path):
@@ -69,29 +69,7 @@ def sky_world(P, tmp_path):
     img = np.stack([val, 0.9 * val, 0.8 * val], axis=-1).astype(np.float32)
     path = tmp_path / "sky.exr"
     hdri.write_exr(path, img)
-    image_world(P, bpy.data.images.load(str(path), check_existing=False))
-
-
-def image_world(P, image):
-    world = bpy.data.worlds.new("W")
-    P.scene.world = world
-    if world.node_tree is None:
-        world.use_nodes = True
-    nt = world.node_tree
-    bg = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBackground")
-    env = nt.nodes.new("ShaderNodeTexEnvironment")
-    env.image = image
-    nt.links.new(env.outputs["Color"], bg.inputs["Color"])
-
-
-def constant_world(P, rgb=(1.0, 1.0, 1.0), strength=1.0):
-    world = bpy.data.worlds.new("C")
-    P.scene.world = world
-    if world.node_tree is None:
-        world.use_nodes = True
-    bg = next(n for n in world.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
-    bg.inputs["Color"].default_value = (*rgb, 1.0)
-    bg.inputs["Strength"].default_value = strength
+    image_world(P.scene, bpy.data.images.load(str(path), check_existing=False))
 
 
 def link(P, name, mesh, location=(0, 0, 0), scale=(1, 1, 1)):
@@ -278,7 +256,7 @@ def test_zero_area_faces(P):
              (2, 0, 0), (3, 0, 0), (4, 0, 0),                       # collinear
              (5, 5, 5), (5, 5, 5), (5, 5, 5)]                       # coincident
     obj = link(P, "ZeroArea", pydata_mesh("ZeroArea", verts, [], [(0, 1, 2, 3), (4, 5, 6), (7, 8, 9)]))
-    constant_world(P, (0.7, 0.7, 0.7))
+    constant_world(P.scene, (0.7, 0.7, 0.7))
     for mode in ('UNSHADOWED', 'SHADOWED'):
         rep = bake(P, [obj], mode=mode, order=3, rays=16)
         values = relit(obj)[:, 0]
@@ -294,7 +272,7 @@ def test_zero_area_faces(P):
 def test_loose_vertices_and_edges_are_black_and_counted(P):
     verts = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (3, 0, 0), (4, 0, 0), (5, 0, 0)]
     obj = link(P, "Loose", pydata_mesh("Loose", verts, [(5, 6)], [(0, 1, 2, 3)]))
-    constant_world(P)
+    constant_world(P.scene)
     for mode in ('UNSHADOWED', 'SHADOWED'):
         rep = bake(P, [obj], mode=mode, order=3, rays=16)
         values = relit(obj)
@@ -312,7 +290,7 @@ def test_zero_length_normals_of_a_double_sided_quad(P):
     n = np.array([v.vector[:] for v in obj.data.vertex_normals]) if hasattr(obj.data, "vertex_normals") \
         else np.array([v.normal[:] for v in obj.data.vertices])
     assert np.abs(n).max() < 1e-6                                   # the case itself
-    constant_world(P)
+    constant_world(P.scene)
     for mode in ('UNSHADOWED', 'SHADOWED'):
         rep = bake(P, [obj], mode=mode, order=3, rays=16)
         np.testing.assert_array_equal(relit(obj), 0.0)
@@ -346,7 +324,7 @@ def test_non_manifold_edges(P):
     verts = [(0, 0, 0), (0, 0, 1),                     # the shared edge
              (1, 0, 0.5), (-0.5, 0.866, 0.5), (-0.5, -0.866, 0.5)]
     obj = link(P, "Fins", pydata_mesh("Fins", verts, [], [(0, 1, 2), (1, 0, 3), (0, 1, 4)]))
-    constant_world(P)
+    constant_world(P.scene)
     rep = bake(P, [obj], mode='SHADOWED', order=3, rays=64, suns='OFF')
     values = relit(obj)[:, 0]
     assert np.all(np.isfinite(values))
@@ -387,7 +365,7 @@ def test_negative_scale_keeps_normals_outward(P, tmp_path, scale):
 
 
 def test_zero_scale_is_refused(P):
-    constant_world(P)
+    constant_world(P.scene)
     obj = link(P, "Flat", sphere_mesh("Flat"), scale=(1, 1, 0))
     before = snapshot(obj.data)
     with pytest.raises(P.pipeline.BakeInputError, match="zero scale"):
@@ -445,7 +423,7 @@ def sort_elements_group():
 
 @pytest.mark.parametrize("kind", ["SUBSURF", "ARRAY", "MIRROR", "DECIMATE", "SORT"])
 def test_topology_changing_modifiers_are_refused_by_name(P, kind):
-    constant_world(P)
+    constant_world(P.scene)
     obj = link(P, "Mod", sphere_mesh("Mod"))
     if kind == "SORT":
         if not hasattr(bpy.types, "GeometryNodeSortElements"):
@@ -493,7 +471,7 @@ def test_100k_vertex_unshadowed_bake_and_relight_are_exact(P):
     x constant to float32 precision (benchmarks/bench_large_mesh.py does 1M and
     measures time and memory)."""
     rgb, albedo = np.array([0.5, 1.0, 2.0]), np.array([0.2, 0.4, 0.8])
-    constant_world(P, tuple(rgb))
+    constant_world(P.scene, tuple(rgb))
     me = fast_uv_sphere("Big", 400, 250)
     assert me.validate() is False             # nothing to fix: a valid mesh
     obj = link(P, "Big", me)
@@ -511,7 +489,7 @@ def test_100k_vertex_unshadowed_bake_and_relight_are_exact(P):
     assert nv > 99_000
     rep = bake(P, [obj], mode='UNSHADOWED', order=5)
     np.testing.assert_allclose(relit(obj), np.broadcast_to(albedo * rgb, (nv, 3)), rtol=2e-6)
-    constant_world(P, tuple(2 * rgb))
+    constant_world(P.scene, tuple(2 * rgb))
     P.relight_job.relight_objects(P.scene, [obj])
     np.testing.assert_allclose(relit(obj), np.broadcast_to(2 * albedo * rgb, (nv, 3)), rtol=2e-6)
     assert entry(rep, "Big")["vertices"] == nv
@@ -549,7 +527,7 @@ def test_property_random_small_meshes(P, tmp_path, seed, nverts, nfaces, order, 
     img *= (10.0 ** rng.uniform(-2, 2, size=(8, 16, 1))).astype(np.float32)
     path = tmp_path / f"soup_{seed}.exr"
     hdri.write_exr(path, img)
-    image_world(P, bpy.data.images.load(str(path), check_existing=False))
+    image_world(P.scene, bpy.data.images.load(str(path), check_existing=False))
     before = snapshot(obj.data)
     try:
         rep = bake(P, [obj], mode=mode, order=order, rays=8)

@@ -23,6 +23,8 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from core import hdri, projection, relight as core_relight, transfer
 from core.sh import MAX_ORDER, eval_sh, sh_index
 
+from blender_helpers import constant_world, image_world
+
 SQRT4PI = math.sqrt(4.0 * math.pi)
 
 
@@ -89,33 +91,7 @@ def exr_world(B, img, path, half=False, strength=1.0):
     bpy = B.bpy
     hdri.write_exr(path, img, half=half)
     image = bpy.data.images.load(str(path), check_existing=False)
-    return image_world(B, image, strength)
-
-
-def image_world(B, image, strength=1.0):
-    bpy = B.bpy
-    world = bpy.data.worlds.new("W")
-    B.scene.world = world
-    if world.node_tree is None:
-        world.use_nodes = True
-    nt = world.node_tree
-    bg = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBackground")
-    bg.inputs["Strength"].default_value = strength
-    env = nt.nodes.new("ShaderNodeTexEnvironment")
-    env.image = image
-    nt.links.new(env.outputs["Color"], bg.inputs["Color"])
-    return world
-
-
-def constant_world(B, rgb, strength=1.0):
-    bpy = B.bpy
-    world = bpy.data.worlds.new("C")
-    B.scene.world = world
-    if world.node_tree is None:
-        world.use_nodes = True
-    bg = next(n for n in world.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
-    bg.inputs["Color"].default_value = (*rgb, 1.0)
-    bg.inputs["Strength"].default_value = strength
+    return image_world(B.scene, image, strength)
 
 
 def diffuse(B, obj, rgb):
@@ -293,7 +269,7 @@ def test_bundled_sunset_bakes_without_clamping(B):
     path = os.path.join(folder or "", "sunset.exr")
     if not os.path.isfile(path):
         pytest.skip("the bundled sunset.exr is not in this bpy build")
-    image_world(B, B.bpy.data.images.load(path, check_existing=False))
+    image_world(B.scene, B.bpy.data.images.load(path, check_existing=False))
     obj = sphere(B)
     report, _ = bake(B, [obj], mode='UNSHADOWED', order=5, dering='AUTO')
     values = relit(obj)
@@ -356,7 +332,7 @@ def test_bad_texels_are_replaced_counted_and_warned(B, tmp_path, capfd):
 def test_bad_constant_colour_is_sanitized_too(B):
     """A NaN in a constant world colour is replaced and counted too (Blender itself
     clamps a negative socket colour to 0, and +Inf to the largest float32)."""
-    constant_world(B, (float("nan"), 1.0, -3.0))
+    constant_world(B.scene, (float("nan"), 1.0, -3.0))
     obj = sphere(B)
     report, _ = bake(B, [obj], mode='UNSHADOWED', order=3)
     assert report["world"]["sanitized"] == {"nan": 1, "posinf": 0, "neginf": 0, "negative": 0}
@@ -367,7 +343,7 @@ def test_bad_constant_colour_is_sanitized_too(B):
 def test_infinite_colour_is_the_largest_float32_and_bakes(B):
     """Blender stores a colour of +Inf as 3.4e38 (the largest float32): that is a
     finite world, and it relights to exactly that value (T_00 L_00 / pi)."""
-    constant_world(B, (float("inf"), 1.0, 1.0))
+    constant_world(B.scene, (float("inf"), 1.0, 1.0))
     obj = sphere(B)
     bake(B, [obj], mode='UNSHADOWED', order=3)
     values = relit(obj)
@@ -380,7 +356,7 @@ def test_overflowing_world_is_refused_and_writes_nothing(B):
     """Colour 1e10 at Strength 1e30 relights to 1e40, beyond float32: the bake
     refuses with a clear message rather than store Inf, and the mesh is left as
     it was."""
-    constant_world(B, (1e10, 1.0, 1.0), strength=1e30)
+    constant_world(B.scene, (1e10, 1.0, 1.0), strength=1e30)
     obj = sphere(B)
     select(B, [obj])
     before = {a.name for a in obj.data.attributes}, dict(obj.data.items())
@@ -480,7 +456,7 @@ def test_huge_map_projects_within_bounded_memory(B, huge_exr, suns):
     of the sky plus the sun texel."""
     H, W = HUGE
     image = B.bpy.data.images.load(str(huge_exr), check_existing=False)
-    image_world(B, image)
+    image_world(B.scene, image)
     image_bytes = H * W * 3 * 4
     gc.collect()
     tracemalloc.start()
@@ -543,7 +519,7 @@ def test_rgba_exr(B, tmp_path, alpha_mode, scale):
     hdri.write_exr(path, rgba)
     image = B.bpy.data.images.load(str(path), check_existing=False)
     image.alpha_mode = alpha_mode
-    image_world(B, image)
+    image_world(B.scene, image)
     c, info = B.world.world_lighting(B.scene, 5, dering='NONE')
     if scale is None:
         scale = 0.5 if "STRAIGHT" in compat.cycles_premultiplied_alpha_modes(True) else 1.0
@@ -559,7 +535,7 @@ def test_multipart_exr_uses_the_first_part(B, tmp_path):
     def part(img, name):
         return OpenEXR.Part({}, {c: np.ascontiguousarray(img[..., k]) for k, c in enumerate("RGB")}, name)
     OpenEXR.File([part(a, "beauty"), part(b, "other")]).write(str(path))
-    image_world(B, B.bpy.data.images.load(str(path), check_existing=False))
+    image_world(B.scene, B.bpy.data.images.load(str(path), check_existing=False))
     c, info = B.world.world_lighting(B.scene, 5, dering='NONE')
     np.testing.assert_allclose(c, projection.project_equirect(a, 5, downsample=False), rtol=1e-12, atol=1e-12)
 
@@ -584,7 +560,7 @@ def test_radiance_hdr_through_blenders_loader(B, tmp_path):
     img = format_map()
     decoded = write_rgbe(tmp_path / "map.hdr", img)
     image = B.bpy.data.images.load(str(tmp_path / "map.hdr"), check_existing=False)
-    image_world(B, image)
+    image_world(B.scene, image)
     c, info = B.world.world_lighting(B.scene, 5, dering='NONE')
     assert info["reader"] == "blender"
     ref = projection.project_equirect(decoded, 5, downsample=False)
@@ -619,7 +595,7 @@ def test_packed_image_survives_the_file_being_deleted(B, tmp_path):
 
 @pytest.mark.parametrize("mode", ['UNSHADOWED', 'SHADOWED'])
 def test_order_one(B, mode):
-    constant_world(B, (0.5, 1.0, 2.0))
+    constant_world(B.scene, (0.5, 1.0, 2.0))
     obj = sphere(B, albedo=(0.2, 0.4, 0.8))
     report, _ = bake(B, [obj], mode=mode, order=1, rays=8)
     np.testing.assert_allclose(relit(obj), np.broadcast_to([0.1, 0.4, 1.6], relit(obj).shape), rtol=2e-6)
@@ -629,7 +605,7 @@ def test_order_one(B, mode):
 
 
 def test_order_above_the_maximum_is_refused_before_any_work(B, monkeypatch):
-    constant_world(B, (1, 1, 1))
+    constant_world(B.scene, (1, 1, 1))
     obj = sphere(B)
     calls = []
     monkeypatch.setattr(B.world, "world_lighting", lambda *a, **k: calls.append(a))
