@@ -437,11 +437,7 @@ class BakeTarget:
         start, stop = self.triangle_range
         triangles = self._triangles
         cast = self._bvh.ray_cast
-        cull_rows = np.zeros(0, dtype=np.int64)
-        boxes = self.scene.cull if cull else None
-        if boxes is not None and len(boxes):
-            candidates, cullable = boxes.plan(origin_arr, self.normals[ids])
-            cull_rows = np.flatnonzero(cullable)
+        may_hit = self._box_test(ids, origin_arr) if cull else None
 
         def occluded(dirs):
             dirs = _ray_batch(dirs, count)
@@ -450,19 +446,14 @@ class BakeTarget:
             # then is the per-ray mask needed.
             all_finite = bool(np.isfinite(np.add.reduce(dirs, axis=None)))
             need = None if all_finite else np.isfinite(dirs).all(axis=2)
-            if cull_rows.size:
-                some = slice(None) if cull_rows.size == count else cull_rows
-                may = boxes.may_hit(origin_arr[some], self.normals[ids[some]], dirs[some],
-                                    candidates[some])
-                culled = may.size - int(np.count_nonzero(may))
+            if may_hit is not None:
+                rows, may = may_hit(dirs)
                 # Casting only some rays costs about 25 ns more per cast ray (the
                 # masked path below), so a few culled rays are cast after all.
-                if culled * CULL_WORTH >= count * nrays:
+                if (may.size - int(np.count_nonzero(may))) * CULL_WORTH >= count * nrays:
                     if need is None:
                         need = np.ones((count, nrays), dtype=bool)
-                    before = int(np.count_nonzero(need))
-                    need[some] &= may
-                    self.culled_count += before - int(np.count_nonzero(need))
+                    self._leave_out(need, rows, may)
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.
             paused = gc.isenabled()
@@ -496,6 +487,29 @@ class BakeTarget:
             return blocked
 
         return occluded
+
+    def _box_test(self, ids, origin_arr):
+        """The box test (core.culling) of these vertices' rays, or None where it
+        can leave none out: ``may_hit(dirs) -> (rows, mask)``, ``rows`` (an index
+        array, or a slice for all) the vertices it can answer for, ``mask`` which of
+        their rays meet a box and must be cast."""
+        boxes = self.scene.cull
+        if not len(boxes):
+            return None
+        candidates, cullable = boxes.plan(origin_arr, self.normals[ids])
+        rows = np.flatnonzero(cullable)
+        if not rows.size:
+            return None
+        if rows.size == len(ids):
+            rows = slice(None)
+        origins, normals, candidates = origin_arr[rows], self.normals[ids[rows]], candidates[rows]
+        return lambda dirs: (rows, boxes.may_hit(origins, normals, dirs[rows], candidates))
+
+    def _leave_out(self, mask, rows, may):
+        """mask[rows] &= may, counting the rays it leaves out in ``culled_count``."""
+        before = int(np.count_nonzero(mask))
+        mask[rows] &= may
+        self.culled_count += before - int(np.count_nonzero(mask))
 
     def _triangle_normals(self):
         """Unnormalised world normals (T, 3) of this object's triangles (lazily)."""
@@ -571,11 +585,7 @@ class BakeTarget:
         start, stop = self.triangle_range
         triangles = self._triangles
         cast = self._bvh.ray_cast
-        cull_rows = np.zeros(0, dtype=np.int64)
-        boxes = self.scene.cull if cull else None
-        if boxes is not None and len(boxes):
-            candidates, cullable = boxes.plan(origin_arr, self.normals[ids])
-            cull_rows = np.flatnonzero(cullable)
+        may_hit = self._box_test(ids, origin_arr) if cull else None
 
         def cast_hits(dirs):
             dirs = _ray_batch(dirs, count)
@@ -583,11 +593,8 @@ class BakeTarget:
             finite = np.isfinite(dirs).all(axis=2)
             length = np.sqrt((dirs * dirs).sum(axis=2))
             ok = finite & (length > 0)
-            if cull_rows.size:
-                before = int(np.count_nonzero(ok))
-                ok[cull_rows] &= boxes.may_hit(origin_arr[cull_rows], self.normals[ids[cull_rows]],
-                                               dirs[cull_rows], candidates[cull_rows])
-                self.culled_count += before - int(np.count_nonzero(ok))
+            if may_hit is not None:
+                self._leave_out(ok, *may_hit(dirs))
             unit = np.where(ok[..., None], dirs / np.where(ok, length, 1.0)[..., None], 0.0)
             tri = np.zeros((count, nrays), dtype=np.int64)
             dist = np.zeros((count, nrays))
