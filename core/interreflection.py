@@ -291,23 +291,9 @@ def relight(transfer, lighting, albedo=1.0, channels=1):
     if not (_relight._is_square(n) and _relight._is_square(lig.shape[0])):
         raise ValueError(f"transfer ({n} per channel) and lighting ({lig.shape[0]}) counts must be squares")
     k = min(n, lig.shape[0])
-    alb = np.asarray(albedo, dtype=np.float64)
-    per_vertex = alb.ndim == 2
-    if per_vertex:
-        if alb.shape != (t.shape[0], 3):
-            raise ValueError(f"albedo must be a scalar, (3,) or ({t.shape[0]}, 3), got {alb.shape}")
-        scale = np.ones(3)
-    else:
-        if alb.shape not in ((), (3,)):
-            raise ValueError(f"albedo must be a scalar, (3,) or ({t.shape[0]}, 3), got {alb.shape}")
-        scale = np.broadcast_to(alb, (3,))
+    alb, per_vertex = _relight._albedo(albedo, t.shape[0])
+    scale = np.ones(3) if per_vertex else np.broadcast_to(alb, (3,))
     block = np.zeros((3 * n, 3))
     for c in range(3):
         block[c * n:c * n + k, c] = lig[:k, c] * (scale[c] / np.pi)
-    if t.dtype == np.float32:
-        out = t @ block.astype(np.float32)
-    else:
-        out = (t @ block).astype(np.float32)
-    if per_vertex:
-        out *= alb.astype(np.float32)
-    return out
+    return _relight._product(t, block, alb, per_vertex)

@@ -27,6 +27,27 @@ def _is_square(m):
     return m > 0 and r * r == m
 
 
+def _albedo(albedo, rows):
+    """(albedo as float64, whether it is per vertex), checked: a scalar, (3,) or (rows, 3)."""
+    alb = np.asarray(albedo, dtype=np.float64)
+    per_vertex = alb.ndim == 2
+    if (alb.shape != (rows, 3)) if per_vertex else (alb.shape not in ((), (3,))):
+        raise ValueError(f"albedo must be a scalar, (3,) or ({rows}, 3), got {alb.shape}")
+    return alb, per_vertex
+
+
+def _product(t, matrix, alb, per_vertex):
+    """float32 ``t @ matrix`` (in float32 when t is float32, else float64), times
+    the albedo where it is per vertex (else it is folded into ``matrix``)."""
+    if t.dtype == np.float32:
+        out = t @ matrix.astype(np.float32)
+    else:
+        out = (t @ matrix).astype(np.float32)
+    if per_vertex:
+        out *= alb.astype(np.float32)
+    return out
+
+
 def relight(transfer, lighting, albedo=1.0):
     """Relit colours ``albedo * (T . L) / pi``: (V, 3) float32.
 
@@ -47,25 +68,9 @@ def relight(transfer, lighting, albedo=1.0):
         raise ValueError(f"transfer ({n}) and lighting ({m}) coefficient counts must be squares")
     k = min(n, m)
 
-    alb = np.asarray(albedo, dtype=np.float64)
-    per_vertex = alb.ndim == 2
-    if per_vertex:
-        if alb.shape != (t.shape[0], 3):
-            raise ValueError(f"albedo must be a scalar, (3,) or ({t.shape[0]}, 3), got {alb.shape}")
-        lk = lig[:k] / np.pi
-    else:
-        if alb.shape not in ((), (3,)):
-            raise ValueError(f"albedo must be a scalar, (3,) or ({t.shape[0]}, 3), got {alb.shape}")
-        lk = lig[:k] * (alb / np.pi)
-
-    tk = t if k == n else t[:, :k]
-    if t.dtype == np.float32:
-        out = tk @ lk.astype(np.float32)
-    else:
-        out = (tk @ lk).astype(np.float32)
-    if per_vertex:
-        out *= alb.astype(np.float32)
-    return out
+    alb, per_vertex = _albedo(albedo, t.shape[0])
+    lk = lig[:k] / np.pi if per_vertex else lig[:k] * (alb / np.pi)
+    return _product(t if k == n else t[:, :k], lk, alb, per_vertex)
 
 
 def clamp_negative(colors):
