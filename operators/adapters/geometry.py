@@ -518,13 +518,10 @@ class BakeTarget:
             self._tri_normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
         return self._tri_normals
 
-    def _recast_many(self, k, r, tri, dirs, origin_arr, ids, steps):
-        """Rays (k, r) of a chunk hit a triangle around their own vertex: cast them on
-        from just past it. The hit distance comes from the triangle's plane, in
-        float64, which saves casting each of them again from its origin."""
-        d = dirs[k, r]
-        d /= np.sqrt((d * d).sum(axis=1))[:, None]
-        o = origin_arr[k]
+    def _past_own_hit(self, d, o, tri, step):
+        """Distance along unit rays ``d`` from origins ``o`` to just past their hit on
+        this object's triangles ``tri`` (global indices), ``step`` beyond it: the
+        hit distance from the triangle's plane, in float64."""
         local = tri - self.triangle_range[0]
         n = self._triangle_normals()[local]
         corners = self.positions[self._triangles[local]] - o[:, None]     # (n, 3, 3)
@@ -534,8 +531,17 @@ class BakeTarget:
         # The hit lies on the triangle, so no farther than its farthest corner; this
         # bounds the ill-conditioned plane distance of a grazing ray.
         reach = np.sqrt((corners * corners).sum(axis=2)).max(axis=1)
+        return np.clip(np.nan_to_num(t), 0.0, reach) + step
+
+    def _recast_many(self, k, r, tri, dirs, origin_arr, ids, steps):
+        """Rays (k, r) of a chunk hit a triangle around their own vertex: cast them on
+        from just past it. The hit distance comes from the triangle's plane, in
+        float64, which saves casting each of them again from its origin."""
+        d = dirs[k, r]
+        d /= np.sqrt((d * d).sum(axis=1))[:, None]
+        o = origin_arr[k]
         step = steps[k]
-        t = np.clip(np.nan_to_num(t), 0.0, reach) + step
+        t = self._past_own_hit(d, o, tri, step)
         # Rounds over all these rays at once: a miss is unblocked, a hit on another
         # triangle blocked, a hit on the vertex's own faces steps on past it.
         cast = self._bvh.ray_cast
@@ -628,15 +634,8 @@ class BakeTarget:
         """``_recast_many`` that keeps the hit: (triangles (n,), locations (n, 3))."""
         d = unit[k, r]
         o = origin_arr[k]
-        local = tri - self.triangle_range[0]
-        n = self._triangle_normals()[local]
-        corners = self.positions[self._triangles[local]] - o[:, None]
-        dn = (d * n).sum(axis=1)
-        num = (corners[:, 0] * n).sum(axis=1)
-        t = np.divide(num, dn, out=np.zeros_like(num), where=dn != 0)
-        reach = np.sqrt((corners * corners).sum(axis=2)).max(axis=1)
         step = steps[k]
-        t = np.clip(np.nan_to_num(t), 0.0, reach) + step
+        t = self._past_own_hit(d, o, tri, step)
         cast = self._bvh.ray_cast
         adjacent_set = self._adjacent_set
         out_tri = np.array(tri, dtype=np.int64)
