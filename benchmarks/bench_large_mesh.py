@@ -71,7 +71,7 @@ def main(argv=None):
 
     import bpy
     import cli
-    from blender_helpers import constant_world, fast_uv_sphere, relit_colors, select_only
+    from blender_helpers import constant_world, diffuse_material, fast_uv_sphere, relit_colors, select_only
     ext = cli.load_checkout_as_extension()
     pipeline = sys.modules[ext.__name__ + ".operators.adapters.pipeline"]
     relight_job = sys.modules[ext.__name__ + ".operators.adapters.relight_job"]
@@ -86,16 +86,7 @@ def main(argv=None):
     scene.collection.objects.link(obj)
     print(f"mesh built in {time.perf_counter() - t0:.1f} s (foreach_set; the UV sphere primitive "
           f"is far slower)")
-    mat = bpy.data.materials.new("Diffuse")
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    nt = mat.node_tree
-    for node in [n for n in nt.nodes if n.bl_idname != "ShaderNodeOutputMaterial"]:
-        nt.nodes.remove(node)
-    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")            # albedo exactly this colour
-    bsdf.inputs["Color"].default_value = (*albedo, 1.0)
-    nt.links.new(bsdf.outputs["BSDF"], next(iter(nt.nodes)).inputs["Surface"])
-    obj.data.materials.append(mat)
+    diffuse_material(obj, albedo, "Diffuse")               # albedo exactly this colour
     select_only(bpy.context, [obj])
     nv = len(obj.data.vertices)
     maxrss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024

@@ -63,6 +63,23 @@ def image_world(scene, image, strength=1.0):
     return world
 
 
+def diffuse_material(obj, rgb, name=None):
+    """Append a material that is one Diffuse BSDF of colour rgb (the bake's albedo is
+    exactly rgb) to obj; returns it."""
+    import bpy
+    mat = bpy.data.materials.new(name or obj.name + "Diffuse")
+    nt = ensure_node_tree(mat)
+    for n in list(nt.nodes):
+        if n.bl_idname != "ShaderNodeOutputMaterial":
+            nt.nodes.remove(n)
+    out = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    d.inputs["Color"].default_value = (*rgb, 1.0)
+    nt.links.new(d.outputs["BSDF"], out.inputs["Surface"])
+    obj.data.materials.append(mat)
+    return mat
+
+
 def uv_sphere(name="Sphere", segments=24, rings=12, radius=1.0, location=(0, 0, 0), color=None):
     import bpy
     bpy.ops.mesh.primitive_uv_sphere_add(segments=segments, ring_count=rings, radius=radius,

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from blender_helpers import constant_world, fast_uv_sphere, image_world
+from blender_helpers import constant_world, diffuse_material, fast_uv_sphere, image_world
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -475,16 +475,7 @@ def test_100k_vertex_unshadowed_bake_and_relight_are_exact(P):
     me = fast_uv_sphere("Big", 400, 250)
     assert me.validate() is False             # nothing to fix: a valid mesh
     obj = link(P, "Big", me)
-    mat = bpy.data.materials.new("Diffuse")
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    nt = mat.node_tree
-    for node in [n for n in nt.nodes if n.bl_idname != "ShaderNodeOutputMaterial"]:
-        nt.nodes.remove(node)
-    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    d.inputs["Color"].default_value = (*albedo, 1.0)
-    nt.links.new(d.outputs["BSDF"], next(iter(nt.nodes)).inputs["Surface"])
-    obj.data.materials.append(mat)
+    diffuse_material(obj, albedo, "Diffuse")
     nv = len(obj.data.vertices)
     assert nv > 99_000
     rep = bake(P, [obj], mode='UNSHADOWED', order=5)

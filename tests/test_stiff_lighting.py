@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from core import hdri, projection, relight as core_relight, transfer
 from core.sh import MAX_ORDER, eval_sh, sh_index
 
-from blender_helpers import constant_world, image_world
+from blender_helpers import constant_world, diffuse_material, image_world
 
 SQRT4PI = math.sqrt(4.0 * math.pi)
 
@@ -94,23 +94,6 @@ def exr_world(B, img, path, half=False, strength=1.0):
     return image_world(B.scene, image, strength)
 
 
-def diffuse(B, obj, rgb):
-    """A Diffuse BSDF material: the bake's albedo is exactly rgb."""
-    mat = B.bpy.data.materials.new(obj.name + "Diffuse")
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    nt = mat.node_tree
-    for n in list(nt.nodes):
-        if n.bl_idname != "ShaderNodeOutputMaterial":
-            nt.nodes.remove(n)
-    out = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
-    d = nt.nodes.new("ShaderNodeBsdfDiffuse")
-    d.inputs["Color"].default_value = (*rgb, 1.0)
-    nt.links.new(d.outputs["BSDF"], out.inputs["Surface"])
-    obj.data.materials.append(mat)
-    return mat
-
-
 def sphere(B, name="Sphere", segments=32, rings=16, location=(0, 0, 0), albedo=(1, 1, 1)):
     import bmesh
     bm = bmesh.new()
@@ -123,7 +106,7 @@ def sphere(B, name="Sphere", segments=32, rings=16, location=(0, 0, 0), albedo=(
     obj = B.bpy.data.objects.new(name, me)
     B.scene.collection.objects.link(obj)
     obj.location = location
-    diffuse(B, obj, albedo)
+    diffuse_material(obj, albedo)
     return obj
 
 
@@ -137,7 +120,7 @@ def ground(B, half=4.0, z=-1.2, n=9):
     me.update()
     obj = B.bpy.data.objects.new("Ground", me)
     B.scene.collection.objects.link(obj)
-    diffuse(B, obj, (1, 1, 1))
+    diffuse_material(obj, (1, 1, 1))
     return obj
 
 
