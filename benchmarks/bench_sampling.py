@@ -30,39 +30,16 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
 
 from core import sampling as S  # noqa: E402
 from core.relight import relight  # noqa: E402
 from core.sh import eval_sh  # noqa: E402
 from core.transfer import shadowed_transfer, unshadowed_transfer  # noqa: E402
+from test_core_transfer import ref_halfspace  # noqa: E402  (the tests' closed-form reference)
 
 ORDER = 5
 RAYS = [16, 32, 64, 128, 256, 512, 1024, 2048, 4096]
-
-_ZX, _ZW = np.polynomial.legendre.leggauss(64)
-_ZT, _ZTW = 0.5 * (_ZX + 1.0), 0.5 * _ZW
-_PX, _PW = np.polynomial.legendre.leggauss(48)
-
-
-def ref_halfspace(N, h, order):
-    """integral over {w.z >= h} of max(N.w, 0) Y(w) dw for a unit normal N."""
-    rho = np.hypot(N[0], N[1])
-    lo = max(h, -1.0)
-    edges = [lo] + sorted(p for p in (-rho, rho) if lo < p < 1.0) + [1.0]
-    total = np.zeros(order * order)
-    for a, b in zip(edges[:-1], edges[1:]):
-        z = a + (b - a) * (3 * _ZT ** 2 - 2 * _ZT ** 3)
-        dz = (b - a) * (6 * _ZT - 6 * _ZT ** 2) * _ZTW
-        s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            c = np.where(rho * s > 0, -N[2] * z / (rho * s), np.where(N[2] * z > 0, -2.0, 2.0))
-        al = np.arccos(np.clip(c, -1.0, 1.0))
-        phi = np.arctan2(N[1], N[0]) + al[:, None] * _PX
-        d = np.stack([s[:, None] * np.cos(phi), s[:, None] * np.sin(phi),
-                      np.broadcast_to(z[:, None], phi.shape)], -1)
-        f = np.maximum(d @ N, 0.0) * (al[:, None] * _PW) * dz[:, None]
-        total += np.einsum("ij,ijk->k", f, eval_sh(d, order))
-    return total
 
 
 def pure_cv(normals, h, rays, seeds, sampler):
