@@ -30,7 +30,7 @@ def mods(ext):
         "storage": "operators.adapters.storage", "relight_job": "operators.adapters.relight_job",
         "materials": "operators.adapters.materials", "projection": "core.projection",
         "rotation": "core.rotation", "hdri": "core.hdri", "relight": "core.relight",
-        "uim": "operators.use_in_material"}.items()}
+        "uim": "operators.use_in_material", "demo_scene": "operators.adapters.demo_scene"}.items()}
 
 
 def _coeffs(seed):
@@ -55,24 +55,12 @@ def _exr(mods, tmp_path, name, img):
     return bpy.data.images.load(path, check_existing=False)
 
 
-def _world(scene, image):
-    world = bpy.data.worlds.new("Live")
-    scene.world = world
-    if world.node_tree is None:
-        world.use_nodes = True
-    nodes, links = world.node_tree.nodes, world.node_tree.links
-    nodes.clear()
-    coord = nodes.new("ShaderNodeTexCoord")
-    mapping = nodes.new("ShaderNodeMapping")
-    env = nodes.new("ShaderNodeTexEnvironment")
-    bg = nodes.new("ShaderNodeBackground")
-    out = nodes.new("ShaderNodeOutputWorld")
-    env.image = image
-    links.new(coord.outputs["Generated"], mapping.inputs["Vector"])
-    links.new(mapping.outputs["Vector"], env.inputs["Vector"])
-    links.new(env.outputs["Color"], bg.inputs["Color"])
-    links.new(bg.outputs["Background"], out.inputs["Surface"])
-    return mapping, env, bg
+def _world(mods, scene, image):
+    """The demo's world (Texture Coordinate > Mapping > Environment > Background) on
+    this image: (mapping, environment, background) nodes."""
+    world = mods["demo_scene"].make_world(scene, image.filepath, name="Live")
+    nodes = world.node_tree.nodes
+    return tuple(next(n for n in nodes if n.type == t) for t in ("MAPPING", "TEX_ENVIRONMENT", "BACKGROUND"))
 
 
 def _euler(mods, e):
@@ -87,7 +75,7 @@ def live_scene(ext, mods, tmp_path):
     scene = bpy.context.scene
     c = _coeffs(1)
     img = _exr(mods, tmp_path, "a", _image(mods, c))
-    mapping, env, bg = _world(scene, img)
+    mapping, env, bg = _world(mods, scene, img)
     sphere = uv_sphere(segments=16, rings=8, radius=0.5, location=(0, 0, 0.6), color=(0.9, 0.6, 0.3))
     bpy.ops.mesh.primitive_grid_add(x_subdivisions=6, y_subdivisions=6, size=3.0)
     ground = bpy.context.object
@@ -234,7 +222,7 @@ def test_add_rotation_control(ext, mods, tmp_path):
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     img = _exr(mods, tmp_path, "plain", _image(mods, _coeffs(3)))
-    mapping, env, bg = _world(scene, img)
+    mapping, env, bg = _world(mods, scene, img)
     tree = scene.world.node_tree
     tree.nodes.remove(mapping)
     tree.nodes.remove(next(n for n in tree.nodes if n.type == 'TEX_COORD'))
@@ -319,7 +307,7 @@ def test_render_animation_shows_the_relit_colours(ext, mods, tmp_path):
     mods["world"].clear_projection_cache()
     scene = bpy.context.scene
     c = _coeffs(4)
-    mapping, env, bg = _world(scene, _exr(mods, tmp_path, "anim", _image(mods, c)))
+    mapping, env, bg = _world(mods, scene, _exr(mods, tmp_path, "anim", _image(mods, c)))
     # A plane facing +X (so a turn about Z changes its light), filling an orthographic camera.
     bpy.ops.mesh.primitive_plane_add(size=2.0, rotation=(0.0, np.pi / 2, 0.0))
     plane = bpy.context.object
