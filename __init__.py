@@ -1,12 +1,10 @@
 """PRT Lighting: precomputed radiance transfer with spherical harmonics."""
 import bpy
 
-from . import operators, panels
-from .operators import settings
-from .operators.adapters import live
+from . import live, operators, panels, properties
 
 # One class list, registered in this order and unregistered in reverse.
-classes = (*settings.classes, *operators.classes, *panels.classes)
+classes = (*properties.classes, *operators.classes, *panels.classes)
 
 _cli_handle = None
 
@@ -17,7 +15,7 @@ def register():
         unregister()
     for cls in classes:
         bpy.utils.register_class(cls)
-    settings.attach()
+    properties.attach()
     live.register()         # live relighting handlers (depsgraph, frame change, load)
     from . import cli
     _cli_handle = bpy.utils.register_cli_command("prt", cli.main)
@@ -32,7 +30,7 @@ def unregister():
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None
     live.unregister()
-    settings.detach()
+    properties.detach()
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)
     register._done = False

@@ -211,7 +211,7 @@ def _write_report(path, report):
 
 
 def _settings(args):
-    from .operators.adapters import pipeline
+    from .bake import pipeline
     return pipeline.BakeSettings(mode=args.mode, order=args.order, rays=args.rays,
                                  dering=args.dering, seed=args.seed, bounces=args.bounces,
                                  tolerance=args.tolerance, noise_target=args.noise_target,
@@ -221,8 +221,8 @@ def _settings(args):
 
 
 def _bake(context, objects, args):
-    from .operators.adapters import pipeline
-    from .operators.adapters.progress import Progress
+    from .bake import pipeline
+    from .blender.progress import Progress
     try:
         return pipeline.BakeJob(context, objects, _settings(args)).run(Progress(context, "PRT bake"))
     except pipeline.BakeInputError as exc:
@@ -279,8 +279,8 @@ def cmd_bake(args):
 
 def _bake_chunk(context, objects, args):
     """bake --chunk I/N --chunk-out PART: one share, written as a part; nothing saved."""
-    from .operators.adapters import parts as bake_parts, pipeline
-    from .operators.adapters.progress import Progress
+    from .bake import parts as bake_parts, pipeline
+    from .blender.progress import Progress
     try:
         share = bake_parts.parse_chunk(args.chunk)
         spec = bake_parts.format_chunk(*share)
@@ -387,7 +387,7 @@ def start_workers_early(argv):
 
 
 def _format_chunk(indices, count):
-    from .operators.adapters import parts as bake_parts
+    from .bake import parts as bake_parts
     return bake_parts.format_chunk(indices, count)
 
 
@@ -447,8 +447,8 @@ def _bake_parallel(context, objects, args, workers=None):
     import tempfile
     import time
     import bpy
-    from .operators.adapters import parts as bake_parts, pipeline
-    from .operators.adapters.progress import Progress
+    from .bake import parts as bake_parts, pipeline
+    from .blender.progress import Progress
     t_start = time.perf_counter()
     settings = _settings(args)
     if settings.mode == 'INTERREFLECTED':       # before any worker or copy of the scene
@@ -504,8 +504,8 @@ def _bake_parallel(context, objects, args, workers=None):
 def cmd_merge(args):
     """merge PARTS... --output OUT.blend: join the shares of a chunked bake."""
     import bpy
-    from .operators.adapters import parts as bake_parts, pipeline
-    from .operators.adapters.progress import Progress
+    from .bake import parts as bake_parts, pipeline
+    from .blender.progress import Progress
     try:
         loaded = [bake_parts.read_part(p) for p in args.parts]
         settings, names = bake_parts.check_parts(loaded)
@@ -528,7 +528,7 @@ def cmd_merge(args):
 
 
 def cmd_relight(args):
-    from .operators.adapters import pipeline, relight_job
+    from .bake import pipeline, relight_job
     scene = _open(args.file)
     try:
         report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
@@ -542,7 +542,7 @@ def cmd_relight(args):
 
 def cmd_demo(args):
     import bpy
-    from .operators.adapters import demo_scene
+    from .evaluation import demo_scene
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
     scene, objects = demo_scene.build(hdri=args.hdri)
@@ -587,7 +587,8 @@ def _option_value(text):
 def cmd_benchmark(args):
     """benchmark: writes OUT/benchmark.csv, benchmark.json and error_vs_time.png."""
     import bpy
-    from .operators.adapters import benchmark, pipeline, references
+    from .bake import pipeline
+    from .evaluation import benchmark, references
     try:
         orders = benchmark.parse_int_list(args.orders, "orders")
         rays = benchmark.parse_int_list(args.rays, "rays")
@@ -612,7 +613,7 @@ def cmd_benchmark(args):
         else:
             objects = [o for o in scene.objects if o.select_get() and o.type == 'MESH']
     else:
-        from .operators.adapters import demo_scene
+        from .evaluation import demo_scene
         scene, objects = demo_scene.build(hdri=args.hdri)
         if args.objects:
             objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
@@ -637,7 +638,7 @@ if __name__ == "__main__":
     early = start_workers_early(args)
     ext = load_checkout_as_extension()
     # compat.exit_process: the bpy module before 5.0 crashes or hangs at exit.
-    compat = __import__("importlib").import_module(ext.__name__ + ".operators.adapters.compat")
+    compat = __import__("importlib").import_module(ext.__name__ + ".blender.compat")
     try:
         rc = ext.cli.main(args, early)
     except SystemExit as exc:                   # argparse: --help, usage errors

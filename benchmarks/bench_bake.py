@@ -48,6 +48,8 @@ sys.path.insert(0, ROOT)
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="prt_user_"))
 
 ORDER = 5
+LAYOUT = {"pipeline": "bake", "relight_job": "bake", "geometry": "blender", "demo_scene": "evaluation",
+          "storage": "blender", "world": "blender", "references": "evaluation"}
 
 
 def load():
@@ -56,7 +58,7 @@ def load():
     ext = cli.load_checkout_as_extension()
     mods = {}
     for name in ("pipeline", "relight_job", "geometry", "demo_scene", "storage", "world", "references"):
-        mods[name] = importlib.import_module(f"{ext.__name__}.operators.adapters.{name}")
+        mods[name] = importlib.import_module(f"{ext.__name__}.{LAYOUT[name]}.{name}")
     for name in ("adaptive", "sampling", "error", "transfer"):
         mods[name] = importlib.import_module(f"{ext.__name__}.core.{name}")
     return mods

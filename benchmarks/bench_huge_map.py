@@ -2,7 +2,7 @@
 
 The map (a smooth sky plus a one-texel sun, half floats, written once to a temporary
 folder) is read the way a bake reads it: Blender image -> Environment Texture ->
-operators.adapters.world.world_lighting (OpenEXR reader, sanitize in place,
+blender.world.world_lighting (OpenEXR reader, sanitize in place,
 projection by rows), with the sun detection off and on (the default bake's AUTO).
 Printed per run: wall time by stage, the tracemalloc peak of numpy/Python memory
 and the resident-memory peak above the process before the call (RSS sampled every
@@ -38,7 +38,7 @@ def main(argv=None):
     import bpy
     import cli
     ext = cli.load_checkout_as_extension()
-    world = sys.modules[ext.__name__ + ".operators.adapters.world"]
+    world = sys.modules[ext.__name__ + ".blender.world"]
     hdri = sys.modules[ext.__name__ + ".core.hdri"]
 
     folder = tempfile.mkdtemp(prefix="prt_huge_")

@@ -73,8 +73,8 @@ def main(argv=None):
     import cli
     from blender_helpers import constant_world, diffuse_material, fast_uv_sphere, relit_colors, select_only
     ext = cli.load_checkout_as_extension()
-    pipeline = sys.modules[ext.__name__ + ".operators.adapters.pipeline"]
-    relight_job = sys.modules[ext.__name__ + ".operators.adapters.relight_job"]
+    pipeline = sys.modules[ext.__name__ + ".bake.pipeline"]
+    relight_job = sys.modules[ext.__name__ + ".bake.relight_job"]
 
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene

@@ -36,10 +36,10 @@ def mod(ext, name):
 def bench_live(ext, grid, repeat):
     import bpy
     import bmesh
-    storage = mod(ext, "operators.adapters.storage")
+    storage = mod(ext, "blender.storage")
     transfer = mod(ext, "core.transfer")
-    live = mod(ext, "operators.adapters.live")
-    demo = mod(ext, "operators.adapters.demo_scene")
+    live = mod(ext, "live")
+    demo = mod(ext, "evaluation.demo_scene")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     world = demo.make_world(scene, demo.bundled_hdri("forest"))
@@ -103,7 +103,7 @@ def bench_live(ext, grid, repeat):
 
 def bench_bounce(ext, rays):
     import bpy
-    demo = mod(ext, "operators.adapters.demo_scene")
+    demo = mod(ext, "evaluation.demo_scene")
     from blender_helpers import select_only
     scene, objects = demo.build(hdri="forest")
     select_only(bpy.context, objects)

@@ -77,7 +77,7 @@ def main():
     import bpy
     import cli
     ext = cli.load_checkout_as_extension()
-    G = importlib.import_module(ext.__name__ + ".operators.adapters.geometry")
+    G = importlib.import_module(ext.__name__ + ".blender.geometry")
 
     suzanne = build_scene()
     builds = []

@@ -7,7 +7,7 @@ bundled sunrise, sunset and forest, and a synthetic 64x128 map (dim sky plus
 one texel of 1e6).  Per world and order: a shadowed bake with suns OFF and one
 with suns AUTO (the same rays, seed and adaptive settings), each against a
 Cycles DIFFUSE/DIRECT bake of the same objects and against the exact per-texel
-integral (operators/adapters/references.py).  Every error is
+integral (evaluation/references.py).  Every error is
 core.error.rel_rmse over both objects.
 
 The CSV has the columns of the error-vs-time benchmark (README "Error against
@@ -45,7 +45,7 @@ def mod(ext, name):
 
 def scene_for(ext, image_path):
     import bpy
-    demo = mod(ext, "operators.adapters.demo_scene")
+    demo = mod(ext, "evaluation.demo_scene")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     demo.make_world(scene, image_path, rotation=(0.0, 0.0, 0.6))
@@ -75,10 +75,10 @@ def main(argv=None):
     import bpy
     import cli
     ext = cli.load_checkout_as_extension()
-    refs = mod(ext, "operators.adapters.references")
-    pipeline = mod(ext, "operators.adapters.pipeline")
-    relight_job = mod(ext, "operators.adapters.relight_job")
-    demo = mod(ext, "operators.adapters.demo_scene")
+    refs = mod(ext, "evaluation.references")
+    pipeline = mod(ext, "bake.pipeline")
+    relight_job = mod(ext, "bake.relight_job")
+    demo = mod(ext, "evaluation.demo_scene")
     error = mod(ext, "core.error")
     from blender_helpers import relit_colors, select_only
     folder = tempfile.mkdtemp(prefix="prt_bench_sun_")

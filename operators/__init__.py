@@ -1,4 +1,4 @@
-"""Operators: one module per operator; they orchestrate adapters and core only."""
+"""Operators: one module per operator; they orchestrate the bake engine, the Blender adapters and core only."""
 from . import bake, clear, relight, toggle, use_in_material, world_rotation
 
 classes = (*bake.classes, *relight.classes, *toggle.classes, *clear.classes,

@@ -11,9 +11,10 @@ import traceback
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
-from .adapters import display, pipeline
-from .adapters.progress import Progress
-from .settings import DERING_ITEMS, MODE_ITEMS, SUN_ITEMS, remember_world
+from ..bake import pipeline
+from ..blender import display
+from ..blender.progress import Progress
+from ..properties import DERING_ITEMS, MODE_ITEMS, SUN_ITEMS, remember_world
 
 STEP_SECONDS = 0.08   # work per timer tick; keeps the UI responsive
 

@@ -1,7 +1,7 @@
 """prt.clear: remove exactly what bake and relight added."""
 import bpy
 
-from .adapters import storage
+from ..blender import storage
 from .toggle import baked_objects
 
 

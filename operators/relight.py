@@ -1,8 +1,8 @@
 """prt.relight: relight every baked object from its stored transfer. Never bakes."""
 import bpy
 
-from .adapters import pipeline, relight_job
-from .settings import remember_world
+from ..bake import pipeline, relight_job
+from ..properties import remember_world
 
 
 class PRT_OT_relight(bpy.types.Operator):

@@ -1,7 +1,7 @@
 """prt.toggle: show the relit colours or the original ones."""
 import bpy
 
-from .adapters import display, storage
+from ..blender import display, storage
 
 
 def baked_objects(objects):

@@ -10,7 +10,7 @@ Shader (Fac 1) puts it over whatever the material's output had before::
 
 Nothing of the user's tree is removed or changed: their shader stays linked,
 into the Mix's first input (Fac 0 shows it again), and the albedo PRT reads
-(operators/adapters/materials.py) looks through this Mix to it.  An output
+(blender/materials.py) looks through this Mix to it.  An output
 whose Surface was unlinked gets the Emission directly.  Every Material Output
 that Cycles or Eevee would render is wired.  Running it again changes nothing;
 ``remove=True`` (or Ctrl-Z: the operator is one undo step) puts the old link
@@ -26,8 +26,8 @@ light their surroundings.
 import bpy
 from bpy.props import BoolProperty
 
-from .adapters import materials, storage
-from .adapters.compat import ensure_node_tree
+from ..blender import materials, storage
+from ..blender.compat import ensure_node_tree
 
 PREFIX = "PRT Relit"
 ATTRIBUTE_NODE = f"{PREFIX} Attribute"

@@ -1,7 +1,8 @@
 """prt.add_world_rotation: give the world a Mapping node for the "Rotate lighting" control."""
 import bpy
 
-from .adapters import live, world
+from .. import live
+from ..blender import world
 
 
 class PRT_OT_add_world_rotation(bpy.types.Operator):

@@ -1,7 +1,7 @@
 """Drawing shared by the panels."""
 import json
 
-from ..operators.adapters import storage
+from ..blender import storage
 
 
 def draw_progress(layout, context):
@@ -97,7 +97,7 @@ def draw_last_bake(layout, obj):
 def draw_live(layout, context, add_control=False):
     """The "Live" toggle and the "Rotate lighting" control: the Z rotation of
     the world's Mapping node (keyframe it to animate the lighting)."""
-    from ..operators.adapters import live
+    from .. import live
     scene = context.scene
     col = layout.column(align=True)
     col.prop(scene.prt_lighting, "live")

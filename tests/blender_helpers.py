@@ -138,3 +138,20 @@ def fast_uv_sphere(name, segments, rings):
     me.polygons.foreach_set("loop_start", starts)
     me.update(calc_edges=True)
     return me
+
+
+#: Where each module of the extension lives (see docs/design.md), by its short name.
+MODULES = {
+    **{n: "blender." + n for n in ("world", "geometry", "materials", "storage", "compat",
+                                   "progress", "display")},
+    **{n: "bake." + n for n in ("pipeline", "relight_job", "estimate", "parts", "suns")},
+    **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene")},
+    "live": "live", "properties": "properties", "cli": "cli",
+}
+
+
+def module(ext, name):
+    """The extension's module ``name`` (a short name from MODULES, or a dotted path
+    inside the package such as ``core.sh``)."""
+    import importlib
+    return importlib.import_module(f"{ext.__name__}.{MODULES.get(name, name)}")

@@ -40,9 +40,9 @@ def pytest_sessionfinish(session, exitstatus):
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     """The bpy module before 5.0 crashes (4.2) or hangs (4.5) at interpreter exit
-    once the extension registered its callbacks (operators/adapters/compat.py):
+    once the extension registered its callbacks (blender/compat.py):
     there, end the run here with pytest's own exit status."""
     compat = next((m for name, m in list(sys.modules.items())
-                   if name.endswith(".prt_lighting.operators.adapters.compat")), None)
+                   if name.endswith(".prt_lighting.blender.compat")), None)
     if compat is not None and "exitstatus" in _SESSION and compat.crashes_at_exit():
         compat.exit_process(_SESSION["exitstatus"])

@@ -22,7 +22,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def small_scene(ext, path):
-    demo = importlib.import_module(ext.__name__ + ".operators.adapters.demo_scene")
+    demo = importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     demo.make_world(scene, demo.bundled_hdri("forest"), rotation=(0.0, 0.0, 0.6))

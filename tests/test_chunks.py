@@ -34,7 +34,7 @@ def ok(proc):
 @pytest.fixture(scope="module")
 def scene_file(ext, tmp_path_factory):
     import importlib
-    demo = importlib.import_module(ext.__name__ + ".operators.adapters.demo_scene")
+    demo = importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
     folder = tmp_path_factory.mktemp("chunks")
     bpy.ops.wm.read_homefile(use_empty=True)
     demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"), rotation=(0.0, 0.0, 0.6))
@@ -177,8 +177,8 @@ def test_merge_refuses_bad_parts(scene_file, tmp_path):
 
 def test_share_ids_cover_every_vertex_once(ext):
     import importlib
-    P = importlib.import_module(ext.__name__ + ".operators.adapters.parts")
-    bake_input_error = importlib.import_module(ext.__name__ + ".operators.adapters.pipeline").BakeInputError
+    P = importlib.import_module(ext.__name__ + ".bake.parts")
+    bake_input_error = importlib.import_module(ext.__name__ + ".bake.pipeline").BakeInputError
     for nv, n, off in ((1, 1, 0), (1000, 3, 0), (1000, 3, 5), (130, 8, 2)):
         ids = np.concatenate([P.share_ids(nv, i, n, off) for i in range(n)])
         assert np.array_equal(np.sort(ids), np.arange(nv))

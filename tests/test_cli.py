@@ -39,7 +39,7 @@ def check_ok(proc):
 @pytest.fixture
 def demo_mod(ext):
     import importlib
-    return importlib.import_module(ext.__name__ + ".operators.adapters.demo_scene")
+    return importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
 
 
 @pytest.fixture

@@ -1,5 +1,5 @@
 """PRT against independent references: Cycles DIFFUSE vertex bakes and the
-brute-force per-texel integral of operators/adapters/references.py.
+brute-force per-texel integral of evaluation/references.py.
 
 Every error is core.error.rel_rmse.  The figures in the comments were measured
 on the 2-core development machine with bpy 5.3.1 (they are deterministic: fixed
@@ -33,12 +33,12 @@ _CYCLES = {}        # (scene key, what) -> Cycles bake
 
 @pytest.fixture(scope="module")
 def refs(ext):
-    return importlib.import_module(ext.__name__ + ".operators.adapters.references")
+    return importlib.import_module(ext.__name__ + ".evaluation.references")
 
 
 @pytest.fixture(scope="module")
 def demo(ext):
-    return importlib.import_module(ext.__name__ + ".operators.adapters.demo_scene")
+    return importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
 
 
 @pytest.fixture(scope="module")

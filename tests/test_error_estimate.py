@@ -1,7 +1,7 @@
 """The error estimate every bake reports, against the error it actually makes.
 
 The measured error is core.error.rel_rmse of the stored relit colours against
-the exact per-vertex reference (operators/adapters/references.exact_reference:
+the exact per-vertex reference (evaluation/references.exact_reference:
 one visibility ray per texel, no SH), which holds SH truncation and ray noise
 but not Cycles' own geometry floor.  The estimate (estimate.estimate_error,
 core.error.replicate_error / combine) must be within a factor of 2 of it, per
@@ -133,8 +133,8 @@ RESOLUTION = (32, 64)
 def mods(ext):
     name = ext.__name__
     return {k: importlib.import_module(f"{name}.{p}") for k, p in (
-        ("refs", "operators.adapters.references"), ("demo", "operators.adapters.demo_scene"),
-        ("pipeline", "operators.adapters.pipeline"), ("error", "core.error"))}
+        ("refs", "evaluation.references"), ("demo", "evaluation.demo_scene"),
+        ("pipeline", "bake.pipeline"), ("error", "core.error"))}
 
 
 def _world(scene, demo, hdri):

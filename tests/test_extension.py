@@ -198,7 +198,7 @@ def test_undo_after_bake_restores_the_mesh(bpy_mod):
 def test_cancelled_job_writes_nothing(ext, bpy_mod):
     """The modal operator's Esc closes the job's step generator before commit."""
     bpy = bpy_mod
-    pipeline = ext.operators.adapters.pipeline
+    pipeline = ext.bake.pipeline
     constant_world(bpy.context.scene)
     obj = uv_sphere()
     plane_me = bpy.data.meshes.new("P")

@@ -18,7 +18,7 @@ import types
 import numpy as np
 import pytest
 
-from blender_helpers import image_world, snapshot
+from blender_helpers import module, image_world, snapshot
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -30,7 +30,7 @@ def F(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = types.SimpleNamespace(ext=ext, scene=bpy.context.scene)
     for name in ("pipeline", "relight_job", "estimate", "world", "storage", "geometry"):
-        setattr(ns, name, importlib.import_module(f"{ext.__name__}.operators.adapters.{name}"))
+        setattr(ns, name, module(ext, name))
     ns.bake_op = importlib.import_module(f"{ext.__name__}.operators.bake")
     ns.transfer = importlib.import_module(f"{ext.__name__}.core.transfer")
     ns.world.clear_projection_cache()

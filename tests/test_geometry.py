@@ -16,7 +16,7 @@ import bmesh  # noqa: E402
 
 @pytest.fixture(scope="module")
 def G(ext):
-    return importlib.import_module(ext.__name__ + ".operators.adapters.geometry")
+    return importlib.import_module(ext.__name__ + ".blender.geometry")
 
 
 # --- helpers ---------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from blender_helpers import constant_world, diffuse_material, fast_uv_sphere, image_world
+from blender_helpers import module, constant_world, diffuse_material, fast_uv_sphere, image_world
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -31,7 +31,7 @@ def P(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
     for name in ("pipeline", "relight_job", "world", "storage", "geometry"):
-        setattr(ns, name, importlib.import_module(f"{ext.__name__}.operators.adapters.{name}"))
+        setattr(ns, name, module(ext, name))
     ns.world.clear_projection_cache()
     ns.relight_job.clear_transfer_cache()
     ns.scene = bpy.context.scene

@@ -155,9 +155,9 @@ def mods(ext):
     def m(name):
         return importlib.import_module(f"{ext.__name__}.{name}")
     return {k: m(v) for k, v in {
-        "geometry": "operators.adapters.geometry", "sampling": "core.sampling",
-        "refs": "operators.adapters.references", "materials": "operators.adapters.materials",
-        "storage": "operators.adapters.storage", "error": "core.error"}.items()}
+        "geometry": "blender.geometry", "sampling": "core.sampling",
+        "refs": "evaluation.references", "materials": "blender.materials",
+        "storage": "blender.storage", "error": "core.error"}.items()}
 
 
 @pytest.fixture

@@ -196,13 +196,13 @@ def test_choose_order_is_the_smallest_meeting_the_tolerance():
 # --- the bake pipeline (Blender) ------------------------------------------------------------
 
 bpy = pytest.importorskip("bpy")
-from blender_helpers import constant_world, relit_colors, select_only, uv_sphere  # noqa: E402
+from blender_helpers import module, constant_world, relit_colors, select_only, uv_sphere  # noqa: E402
 
 
 @pytest.fixture
 def mods(ext):
     import importlib
-    return {name: importlib.import_module(f"{ext.__name__}.operators.adapters.{name}")
+    return {name: module(ext, name)
             for name in ("pipeline", "relight_job", "demo_scene", "storage")}
 
 

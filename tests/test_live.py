@@ -1,4 +1,4 @@
-"""Live relighting (operators/adapters/live.py): the world turns, brightens or
+"""Live relighting (live.py): the world turns, brightens or
 changes image and the baked objects follow, through the depsgraph and
 frame-change handlers; "Use in material" makes renders show it.
 
@@ -26,11 +26,11 @@ def mods(ext):
     def m(name):
         return importlib.import_module(f"{ext.__name__}.{name}")
     return {k: m(v) for k, v in {
-        "live": "operators.adapters.live", "world": "operators.adapters.world",
-        "storage": "operators.adapters.storage", "relight_job": "operators.adapters.relight_job",
-        "materials": "operators.adapters.materials", "projection": "core.projection",
+        "live": "live", "world": "blender.world",
+        "storage": "blender.storage", "relight_job": "bake.relight_job",
+        "materials": "blender.materials", "projection": "core.projection",
         "rotation": "core.rotation", "hdri": "core.hdri", "relight": "core.relight",
-        "uim": "operators.use_in_material", "demo_scene": "operators.adapters.demo_scene"}.items()}
+        "uim": "operators.use_in_material", "demo_scene": "evaluation.demo_scene"}.items()}
 
 
 def _coeffs(seed):

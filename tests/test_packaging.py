@@ -59,8 +59,8 @@ def test_one_zip_per_platform_named_by_blender(built):
 
 def _expected_sources():
     """Every file that should ship: the package's Python sources."""
-    files = {"__init__.py", "cli.py", "blender_manifest.toml"}
-    for top in ("core", "operators", "panels"):
+    files = {"__init__.py", "cli.py", "live.py", "properties.py", "blender_manifest.toml"}
+    for top in ("core", "blender", "bake", "evaluation", "operators", "panels"):
         for folder, dirs, names in os.walk(os.path.join(ROOT, top)):
             dirs[:] = [d for d in dirs if d != "__pycache__"]
             for n in names:
@@ -176,8 +176,8 @@ out["installed_site_files"] = sorted(
     os.path.relpath(os.path.join(d, f), local) for d, _, fs in os.walk(local) for f in fs
     if f.startswith(("OpenEXR", "Imath")))
 
-demo = importlib.import_module(name + ".operators.adapters.demo_scene")
-world = importlib.import_module(name + ".operators.adapters.world")
+demo = importlib.import_module(name + ".evaluation.demo_scene")
+world = importlib.import_module(name + ".blender.world")
 import numpy as np
 
 def bake(tag):
@@ -207,7 +207,7 @@ out["cli_build_rc"] = cli.main(["build", "--out", os.path.join(work, "nope")])
 print("PROBE " + json.dumps(out))
 # The bpy module before 5.0 crashes or hangs at exit after add-ons registered
 # callbacks; the installed extension's compat module knows.
-importlib.import_module(name + ".operators.adapters.compat").exit_process(0)
+importlib.import_module(name + ".blender.compat").exit_process(0)
 '''
 
 

@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 from core import hdri, projection, relight as core_relight, transfer
 from core.sh import MAX_ORDER, eval_sh, sh_index
 
-from blender_helpers import constant_world, diffuse_material, image_world
+from blender_helpers import module, constant_world, diffuse_material, image_world
 
 SQRT4PI = math.sqrt(4.0 * math.pi)
 
@@ -75,7 +75,7 @@ def B(ext):
     """Fresh empty scene; the extension's modules, caches cleared."""
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
-    mods = {name: importlib.import_module(f"{ext.__name__}.operators.adapters.{name}")
+    mods = {name: module(ext, name)
             for name in ("pipeline", "relight_job", "world", "storage")}
     mods["world"].clear_projection_cache()
     mods["relight_job"].clear_transfer_cache()
@@ -157,7 +157,7 @@ def test_sun_diffuse_response_is_non_negative_and_keeps_the_power(ext, order):
     """AUTO deringing judged on the diffuse response: over 20k normals the
     unshadowed relit value is >= 0, and its mean is the map's power / (4 pi)
     (deringing never touches band 0), an identity independent of the SH code."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".operators.adapters.world").dering_for_diffuse
+    dering_for_diffuse = importlib.import_module(ext.__name__ + ".blender.world").dering_for_diffuse
     img = sun_map()
     c = projection.project_equirect(img, order, downsample=False)
     raw_min = core_relight.relight(transfer.unshadowed_transfer(fibonacci_sphere(4000), order), c).min()
@@ -495,7 +495,7 @@ def test_rgba_exr(B, tmp_path, alpha_mode, scale):
     """Alpha is ignored for Premultiplied and Channel Packed images; a Straight image
     is multiplied by alpha in the Blender releases where Cycles does so
     (compat.cycles_premultiplied_alpha_modes)."""
-    compat = importlib.import_module(B.ext.__name__ + ".operators.adapters.compat")
+    compat = importlib.import_module(B.ext.__name__ + ".blender.compat")
     img = format_map()
     rgba = np.concatenate([img, np.full(img.shape[:2] + (1,), 0.5, np.float32)], axis=2)
     path = tmp_path / "rgba.exr"
@@ -677,7 +677,7 @@ def test_property_extreme_maps_relight_finite_and_non_negative(ext, H, W, order,
     texels), sanitized, projected, deringed on the diffuse response, relit on random
     (shadowed and unshadowed) transfer of random normals, then clamped: always
     finite and >= 0, and unshadowed relit needs no clamping in AUTO mode."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".operators.adapters.world").dering_for_diffuse
+    dering_for_diffuse = importlib.import_module(ext.__name__ + ".blender.world").dering_for_diffuse
     rng = np.random.default_rng(seed)
     exps = rng.uniform(-30, 30, size=(H, W, 3))
     img = (10.0 ** exps) * (rng.random((H, W, 3)) < 0.7)

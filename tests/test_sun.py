@@ -1,6 +1,6 @@
-"""Sun-aware PRT (core.sun, adapters/suns.py): detection on synthetic and
+"""Sun-aware PRT (core.sun, bake/suns.py): detection on synthetic and
 bundled maps, and bakes against Cycles DIFFUSE bakes and the exact per-vertex
-reference (operators/adapters/references.py).
+reference (evaluation/references.py).
 
 Figures in the comments were measured on the 2-core development machine with
 bpy 5.3.1 (deterministic: fixed Cycles and PRT seeds).  Scene: Suzanne (no
@@ -15,7 +15,7 @@ import os
 import numpy as np
 import pytest
 
-from blender_helpers import relit_colors, select_only, uv_sphere
+from blender_helpers import module, relit_colors, select_only, uv_sphere
 
 from core import hdri as core_hdri
 from core import projection, sh
@@ -263,7 +263,7 @@ _CACHE = {}
 @pytest.fixture(scope="module")
 def mods(ext):
     names = ("references", "demo_scene", "storage", "pipeline", "relight_job", "world", "geometry", "suns")
-    out = {n: importlib.import_module(f"{ext.__name__}.operators.adapters.{n}") for n in names}
+    out = {n: module(ext, n) for n in names}
     out["rel_rmse"] = importlib.import_module(f"{ext.__name__}.core.error").rel_rmse
     out["hdri"] = importlib.import_module(f"{ext.__name__}.core.hdri")
     out["core_sun"] = importlib.import_module(f"{ext.__name__}.core.sun")
@@ -464,7 +464,7 @@ def test_relight_strength_and_rotation(mods):
     np.testing.assert_array_equal(storage.read_sun(plane.data, 1)[0], vis1)
     again = relight_job.relight_objects(scene, objects)
     assert next(o for o in again["objects"] if o["name"] == "Ground")["suns"]["visibility"] == "stored"
-    # Live relighting (adapters/live.py) follows the same policy.
+    # Live relighting (live.py) follows the same policy.
     live = importlib.import_module(mods["pipeline"].__name__.rsplit(".", 1)[0] + ".live")
     mapping.inputs["Rotation"].default_value = (0.0, 0.0, -0.4)
     live.relight_scene(scene, force=True)

@@ -87,7 +87,7 @@ def test_panel_shows_the_rays_left_uncast(ext, scene):
     select_only(bpy.context, [sphere, ground])
     bpy.context.view_layer.objects.active = ground
     bpy.ops.prt.bake(mode='SHADOWED', order=2, rays=16, suns='OFF')
-    culled = ext.operators.adapters.storage.read_meta(ground.data)["last_bake"]["leave_out"]["rays_culled"]
+    culled = ext.blender.storage.read_meta(ground.data)["last_bake"]["leave_out"]["rays_culled"]
     assert culled > 0
     labels = [e[1] for e in draw(ext.panels.object_data.PRT_PT_object_data, bpy.context) if e[0] == "label"]
     assert f"Not cast (meet no object) {culled:,} rays" in labels, labels
@@ -96,8 +96,8 @@ def test_panel_shows_the_rays_left_uncast(ext, scene):
 def _modal_driver(ext, context, **settings):
     """An object that runs PRT_OT_bake's invoke-time state and modal() unchanged."""
     bake = ext.operators.bake
-    pipeline = ext.operators.adapters.pipeline
-    from_progress = ext.operators.adapters.progress
+    pipeline = ext.bake.pipeline
+    from_progress = ext.blender.progress
     op = types.SimpleNamespace(reports=[])
     op.report = lambda kinds, msg: op.reports.append((set(kinds), msg))
     for name in ("_cleanup", "_fail", "_finished", "modal"):

@@ -1,4 +1,4 @@
-"""operators.adapters.world: reading the world's lighting (bpy headless).
+"""blender.world: reading the world's lighting (bpy headless).
 
 The Cycles test checks the rotation convention independently of SH: a
 brute-force sum over the texels of the Environment (w = R^T d) against a
@@ -22,7 +22,7 @@ from blender_helpers import ensure_node_tree
 
 @pytest.fixture
 def world_mod(ext):
-    mod = importlib.import_module(ext.__name__ + ".operators.adapters.world")
+    mod = importlib.import_module(ext.__name__ + ".blender.world")
     mod.clear_projection_cache()
     return mod
 
@@ -283,7 +283,7 @@ def test_alpha_as_cycles_samples_it(ext, clean_scene, world_mod, core, tmp_path,
                                     premultiplied, as_stored):
     """A uniform map with alpha 0.5: the Environment's value equals a Cycles bake.
     Which modes Cycles premultiplies depends on the Blender version (compat)."""
-    compat = importlib.import_module(ext.__name__ + ".operators.adapters.compat")
+    compat = importlib.import_module(ext.__name__ + ".blender.compat")
     modes = compat.cycles_premultiplied_alpha_modes(fmt == "exr")
     expect = premultiplied if mode in modes else as_stored
     img = np.concatenate([np.full((8, 16, 3), code), np.full((8, 16, 1), 0.5)], axis=2)

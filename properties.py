@@ -4,7 +4,7 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from ..core.sh import MAX_ORDER
+from .core.sh import MAX_ORDER
 
 MODE_ITEMS = (
     ('SHADOWED', "Shadowed", "Cast rays for self- and scene shadowing (Sloan 2002)"),
@@ -58,7 +58,7 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
 
 
 def _live_toggled(settings, context):
-    from .adapters import live
+    from . import live
     live.set_live(settings.id_data, settings.live)
 
 

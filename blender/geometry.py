@@ -30,7 +30,7 @@ import numpy as np
 from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
-from ...core.culling import BoxCull
+from ..core.culling import BoxCull
 
 
 class GeometryError(Exception):
@@ -665,7 +665,7 @@ class BakeTarget:
         """Where hits land on this object: for global BVH triangle indices in
         ``triangle_range`` and world hit points, (corner vertex ids (M, 3) of this
         object, barycentrics (M, 3), interpolated unit vertex normal (M, 3))."""
-        from ...core.interreflection import barycentric
+        from ..core.interreflection import barycentric
         local = np.asarray(triangles, dtype=np.int64) - self.triangle_range[0]
         corners = self._triangles[local]
         p = self.positions[corners]

@@ -44,10 +44,10 @@ import math
 
 import numpy as np
 
-from ...core import projection
-from ...core.error import rel_rmse
-from . import geometry, materials, world
-from .compat import ensure_node_tree
+from ..core import projection
+from ..core.error import rel_rmse
+from ..blender import geometry, materials, world
+from ..blender.compat import ensure_node_tree
 
 __all__ = ["ReferenceInputError", "cycles_bake", "exact_reference", "noise_of_cycles",
            "texel_quadrature", "DEFAULT_RESOLUTION"]

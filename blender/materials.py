@@ -1,7 +1,7 @@
 """Albedo per vertex from the objects' materials (Principled BSDF base colour)."""
 import numpy as np
 
-from ...core import microfacet
+from ..core import microfacet
 from . import compat
 
 

@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 
-from ...core import interreflection
-from ...core import relight as core_relight
-from . import geometry, materials, storage
+from ..core import interreflection
+from ..core import relight as core_relight
+from ..blender import geometry, materials, storage
 from . import suns as sun_shadows
 from .pipeline import BakeInputError, _jsonable, report_warnings, world_lighting
 

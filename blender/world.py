@@ -60,10 +60,10 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ...core import dering as _dering
-from ...core import transfer
-from ...core import hdri, projection, rotation, sh
-from ...core import sun as _sun
+from ..core import dering as _dering
+from ..core import transfer
+from ..core import hdri, projection, rotation, sh
+from ..core import sun as _sun
 from . import compat
 
 __all__ = [

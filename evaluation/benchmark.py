@@ -44,8 +44,9 @@ import time
 
 import numpy as np
 
-from ...core import error as core_error
-from . import pipeline, references, relight_job
+from ..core import error as core_error
+from ..bake import pipeline, relight_job
+from . import references
 
 CSV_COLUMNS = ("order", "rays", "mode", "seconds", "relight_ms", "rays_cast", "rel_rmse",
                "max_rel_err", "error_estimate", "estimate_noise", "estimate_truncation",
@@ -144,7 +145,7 @@ def scene_info(scene, objects):
         objs.append({"name": o.name, "vertices": len(o.data.vertices), "triangles": tris})
     env = None
     try:
-        from . import world
+        from ..blender import world
         e = world.read_environment(scene, load_image=False)
         env = {"kind": e.kind, "image": e.source.get("image"), "filepath": e.source.get("filepath"),
                "strength": e.strength, "projection": getattr(e, "projection", None)}

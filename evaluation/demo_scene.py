@@ -4,7 +4,7 @@ import os
 
 import bpy
 
-from .compat import ensure_node_tree
+from ..blender.compat import ensure_node_tree
 
 HDRIS = ("city", "courtyard", "forest", "interior", "night", "studio", "sunrise", "sunset")
 
@@ -93,7 +93,7 @@ def build(hdri="forest", subdivisions=1):
 def render_relit_png(scene, path, resolution=(640, 400), samples=16):
     """Render the relit colours (emission from prt_relit) to a PNG; the scene is
     left as it was (the preview material is a view-layer override)."""
-    from . import storage
+    from ..blender import storage
     mat = bpy.data.materials.new("PRT Preview")
     ensure_node_tree(mat)
     nt = mat.node_tree

@@ -18,14 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...core import adaptive
-from ...core import interreflection
-from ...core import relight as core_relight
-from ...core import sampling, transfer
-from ...core.sh import MAX_ORDER, check_order
-from . import geometry, materials, storage, world
+from ..core import adaptive
+from ..core import interreflection
+from ..core import relight as core_relight
+from ..core import sampling, transfer
+from ..core.sh import MAX_ORDER, check_order
+from ..blender import geometry, materials, storage, world
 from . import suns as sun_shadows
-from ...core import sun as core_sun
+from ..core import sun as core_sun
 
 MODES = ('UNSHADOWED', 'SHADOWED', 'INTERREFLECTED')
 RAY_MODES = ('SHADOWED', 'INTERREFLECTED')      # modes that cast rays

@@ -5,8 +5,8 @@ import time
 
 import numpy as np
 
-from ...core import error as core_error
-from ...core import sampling, transfer
+from ..core import error as core_error
+from ..core import sampling, transfer
 from .pipeline import truncation_order, world_lighting
 
 
@@ -134,7 +134,7 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
     control_ms = core_error.unshadowed_truncation_ms(unit[pick], lighting, lighting_full, albedo[pick])
     if estimator is None and draws is None:
         # Analytic bake: the truncation over (a sample of) every vertex is the estimate.
-        from ...core.relight import relight
+        from ..core.relight import relight
         tu = transfer.unshadowed_transfer(unit[pick], order_full)
         ref_ms = float(np.mean(relight(tu, lighting_full, albedo[pick]).astype(np.float64) ** 2))
         b_ms = float(np.mean(np.maximum(relight(tu[:, :len(lighting)], lighting, albedo[pick]), 0.0)

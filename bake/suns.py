@@ -24,8 +24,8 @@ import math
 
 import numpy as np
 
-from ...core import sampling
-from ...core import sun as core_sun
+from ..core import sampling
+from ..core import sun as core_sun
 
 #: Salt that separates the sun rays' per-vertex seeds from the transfer's.
 SUN_SEED_SALT = 0x5A17_5EED
@@ -165,7 +165,7 @@ def relabel(gen, fn):
 def reuse_visibility(mesh, meta, suns, rays):
     """The stored visibility (V, S) float64 when it was cast for these suns with
     this many rays, else None."""
-    from . import storage
+    from ..blender import storage
     stored = stored_suns(meta)
     if stored is None or stored[1] != int(rays) or not same_suns(stored[2], suns):
         return None

@@ -40,8 +40,9 @@ import time
 import bpy
 import numpy as np
 
-from ...core import relight as core_relight
-from . import materials, relight_job, storage, world
+from .core import relight as core_relight
+from .bake import relight_job
+from .blender import materials, storage, world
 
 _log = logging.getLogger(__name__)
 

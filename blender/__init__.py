@@ -1,0 +1,2 @@
+"""Reading and writing Blender data, one module per kind (world, geometry, materials,
+storage, ...). Imports core/ only; never imports bake/, operators/ or panels/."""

@@ -1,1 +1,0 @@
-"""Thin Blender adapters: read the world and meshes, cast rays, write attributes."""
