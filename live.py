@@ -42,11 +42,11 @@ import numpy as np
 
 from .core import relight as core_relight
 from .bake import relight_job
-from .blender import materials, storage, world
+from .blender import storage, targets, world
 
 _log = logging.getLogger(__name__)
 
-#: object session_uid -> albedo, (3,) when uniform else (V, 3)
+#: object session_uid -> albedo, (3,) when uniform else (D, 3) per stored item
 _ALBEDO = {}
 #: scene session_uid -> signature of the lighting last applied
 _APPLIED = {}
@@ -80,16 +80,16 @@ def clear_caches():
 def baked(obj):
     """The object's stored transfer (relight_job.cached_transfer: in memory while the
     bake id and the mesh's counts are unchanged); StorageError if stale."""
-    t, meta, _ = relight_job.cached_transfer(obj.data)
+    t, meta, _ = relight_job.cached_transfer(obj.data, obj)
     return _Baked(t, meta)
 
 
 def albedo(obj):
     key = _uid(obj)
     found = _ALBEDO.get(key)
-    if found is not None and (found.ndim == 1 or found.shape[0] == len(obj.data.vertices)):
+    if found is not None and (found.ndim == 1 or found.shape[0] == targets.item_count(obj)):
         return found
-    alb, _ = materials.vertex_albedo(obj, obj.data)
+    alb = targets.item_albedo(obj)
     if len(alb) and np.all(alb == alb[:1]):
         alb = np.array(alb[0])
     _ALBEDO[key] = alb

@@ -23,7 +23,8 @@ from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sampling, transfer
 from ..core.sh import MAX_ORDER, check_order
-from ..blender import geometry, materials, storage, world
+from ..blender import geometry, storage, world
+from ..blender import targets as mesh_targets
 from . import suns as sun_shadows
 from ..core import sun as core_sun
 
@@ -231,6 +232,8 @@ class BakeJob:
         for obj, target in zip(self.objects, targets):
             yield done / total, f"baking '{obj.name}'"
             res = yield from self._bake_target(obj, target, done, total)
+            res["placement"] = target.placement         # per vertex, corner or evaluated item
+            res["report"].update(mesh_targets.report_entry(target))
             if s.sun_mode != 'OFF' and "relit" in res and not res.get("share"):
                 yield from self._add_suns(obj, target, res, done, total)
             self.results[obj.name] = res
@@ -279,7 +282,7 @@ class BakeJob:
             return cache[order]
 
         normals = np.concatenate([t.normals for t in targets])
-        albedo = np.concatenate([np.broadcast_to(materials.vertex_albedo(o, o.data)[0],
+        albedo = np.concatenate([np.broadcast_to(mesh_targets.element_albedo(o, t)[0],
                                                  (t.vertex_count, 3)) for o, t in zip(self.objects, targets)])
         noise = s.noise_target if s.mode in RAY_MODES else 0.0
         order, choice = adaptive.choose_order(normals, lighting_for, float(s.tolerance), noise=noise,
@@ -350,6 +353,9 @@ class BakeJob:
             if meta.get("bake_fingerprint") != fingerprint:
                 return None
             stored, meta = storage.read_transfer(obj.data)
+            if stored.shape[0] != target.layout.items:
+                return None
+            stored = target.layout.to_elements(stored)
         except storage.StorageError:
             return None
         t0 = time.perf_counter()
@@ -436,7 +442,7 @@ class BakeJob:
         s = self.settings
         normals = target.normals
         nv = target.vertex_count
-        albedo, albedo_notes = materials.vertex_albedo(obj, obj.data)
+        albedo, albedo_notes = mesh_targets.element_albedo(obj, target)
         fingerprint = self.bake_fingerprint(target)
         skipped = self._unchanged(obj, target, fingerprint, albedo, albedo_notes)
         if skipped is not None:
@@ -475,6 +481,8 @@ class BakeJob:
                     f"baking '{obj.name}'"
             self.object_seconds.setdefault(obj.name, {})["bound_test"] = t_bound
             self.culled[obj.name] = target.culled_count - culled0
+            touching = ids_all[target.pressed[ids_all]]     # a face lying on another: no light
+            coeffs[touching], noise[touching], miss[touching] = 0.0, 0.0, 0.0
         self._time("rays", t0, obj)
         stats = _leave_out_stats(per_vertex[ids_all], open_[ids_all], valid[ids_all], s, tol)
         if self.parts is not None:
@@ -555,8 +563,8 @@ class BakeJob:
         cast = 0
         vis = None
         if res.get("skipped"):
-            vis = sun_shadows.reuse_visibility(obj.data, storage.read_meta(obj.data), self.suns,
-                                               s.sun_rays if shadowed else 0)
+            vis = target.layout.to_elements(sun_shadows.reuse_visibility(
+                obj.data, storage.read_meta(obj.data), self.suns, s.sun_rays if shadowed else 0))
         if vis is None:
             if shadowed:
                 vis, cast = yield from sun_shadows.relabel(
@@ -567,7 +575,7 @@ class BakeJob:
             res["sun_changed"] = True
         self._time("sun_rays", t0, obj)
         t0 = time.perf_counter()
-        albedo, _ = materials.vertex_albedo(obj, obj.data)
+        albedo, _ = mesh_targets.element_albedo(obj, target)
         sh_part = core_relight.relight(res["transfer"], self.lighting, albedo).astype(np.float64)
         relit, clamped = core_relight.clamp_negative(sh_part + sun_shadows.sun_part(normals, self.suns, vis, albedo))
         self._time("relight", t0, obj)
@@ -620,7 +628,7 @@ class BakeJob:
         objs = list(zip(self.objects, targets))
         offsets = np.cumsum([0] + [t.vertex_count for _, t in objs])
         nv_all = int(offsets[-1]) or 1
-        albedos = [materials.vertex_albedo(obj, obj.data)[0] for obj, _ in objs]
+        albedos = [mesh_targets.element_albedo(obj, target)[0] for obj, target in objs]
         rays_per = np.zeros(int(offsets[-1]))
         parts = []
         gather_rays = gather_culled = 0
@@ -706,7 +714,8 @@ class BakeJob:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
         for res in self.results.values():
             try:
-                storage.check_writable(res["object"].data, res["transfer"], res["relit"], res.get("sun"))
+                storage.check_writable(res["object"].data, res["transfer"], res["relit"], res.get("sun"),
+                                       res.get("placement"))
             except storage.StorageError as exc:
                 raise BakeInputError(str(exc)) from exc
         s = self.settings
@@ -718,7 +727,8 @@ class BakeJob:
                 if not res.get("skipped"):
                     t0 = time.perf_counter()
                     staged[res["object"].name] = storage.stage_bake(
-                        res["object"].data, res["transfer"], res["relit"], res.get("sun"))
+                        res["object"].data, res["transfer"], res["relit"], res.get("sun"),
+                        res.get("placement"))
                     self._time("attribute_writes", t0, res["object"])
         except BaseException:
             for res in self.results.values():
@@ -730,9 +740,9 @@ class BakeJob:
             t0 = time.perf_counter()
             if res.get("skipped"):
                 # Unchanged since the stored bake: only the relit colours are new.
-                storage.write_relit(obj.data, res["relit"])
+                storage.write_relit(obj.data, res["relit"], res.get("placement"))
                 if res.get("sun_changed"):          # the suns moved since (adapters/suns.py)
-                    storage.write_sun(obj.data, *res["sun"])
+                    storage.write_sun(obj.data, *(res["placement"].to_items(a) for a in res["sun"]))
                     storage.update_meta(obj.data, sun=res["meta"]["sun"])
                 storage.show(obj.data, 'RELIT')
                 self._time("attribute_writes", t0, obj)
@@ -746,7 +756,7 @@ class BakeJob:
                     **res.get("meta", {})}
             storage.finish_bake(obj.data, staged[obj.name], meta)
             storage.show(obj.data, 'RELIT')
-            relight_job._remember_transfer(obj.data, meta["bake_id"], res["transfer"])
+            relight_job._remember_transfer(obj.data, meta["bake_id"], res["placement"].to_items(res["transfer"]))
             self._time("attribute_writes", t0, obj)
         self.committed = True
         return self.report()

@@ -90,25 +90,47 @@ def principled_default():
     return np.full(3, 0.8) * microfacet.principled_diffuse_weight()
 
 
-def vertex_albedo(obj, mesh):
-    """(V, 3) albedo: each vertex averages the albedo of the faces around it."""
+def _slot_albedo(obj):
+    """(albedo (S, 3) per material slot, notes), or (None, notes) without slots."""
     slots = [s.material for s in obj.material_slots]
-    nv = len(mesh.vertices)
     if not slots:
-        return np.ones((nv, 3)), ["no material"]
+        return None, ["no material"]
     per_slot = [material_albedo(m) for m in slots]
-    colors = np.array([c for c, _ in per_slot])
-    notes = sorted({n for _, n in per_slot})
-    if len(slots) == 1 or len(mesh.polygons) == 0:
-        return np.repeat(colors[:1], nv, axis=0), notes
+    return np.array([c for c, _ in per_slot]), sorted({n for _, n in per_slot})
+
+
+def _corner_slot_albedo(mesh, colors):
+    """(C, 3) albedo of each face corner: its face's material slot."""
     mat_index = np.empty(len(mesh.polygons), dtype=np.int32)
     mesh.polygons.foreach_get("material_index", mat_index)
-    mat_index = np.clip(mat_index, 0, len(slots) - 1)
+    mat_index = np.clip(mat_index, 0, len(colors) - 1)
     loop_total = np.empty(len(mesh.polygons), dtype=np.int32)
     mesh.polygons.foreach_get("loop_total", loop_total)
+    return colors[np.repeat(mat_index, loop_total)]
+
+
+def corner_albedo(obj, mesh):
+    """(C, 3) albedo per face corner: each corner its face's material."""
+    colors, notes = _slot_albedo(obj)
+    nl = len(mesh.loops)
+    if colors is None:
+        return np.ones((nl, 3)), notes
+    if len(colors) == 1 or len(mesh.polygons) == 0:
+        return np.repeat(colors[:1], nl, axis=0), notes
+    return _corner_slot_albedo(mesh, colors), notes
+
+
+def vertex_albedo(obj, mesh):
+    """(V, 3) albedo: each vertex averages the albedo of the faces around it."""
+    colors, notes = _slot_albedo(obj)
+    nv = len(mesh.vertices)
+    if colors is None:
+        return np.ones((nv, 3)), notes
+    if len(colors) == 1 or len(mesh.polygons) == 0:
+        return np.repeat(colors[:1], nv, axis=0), notes
+    corner_color = _corner_slot_albedo(mesh, colors)
     corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
     mesh.loops.foreach_get("vertex_index", corner_vert)
-    corner_color = colors[np.repeat(mat_index, loop_total)]
     acc = np.zeros((nv, 3))
     cnt = np.zeros(nv)
     np.add.at(acc, corner_vert, corner_color)

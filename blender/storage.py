@@ -10,6 +10,16 @@
   the sun is below the vertex's horizon), and ``.prt_sun_normal`` the world
   vertex normal the bake used (RGB; A = 0), so a relight can shade the suns
   without the depsgraph.  The suns themselves are in the metadata ("sun").
+* Domain (docs/meshes.md): a smooth mesh stores all of it per vertex (POINT); a
+  mesh whose corner normals differ from its vertex normals (flat faces, sharp
+  edges, custom normals) per face corner (CORNER: the same names, in the CORNER
+  domain; metadata "domain"); a mesh baked through modifiers that change its
+  topology on a hidden store mesh, one loose vertex per evaluated item (POINT
+  attributes; metadata "store": "evaluated"; the mesh's ID property
+  ``_prt_store`` points at it, blender/evaluated.py copies ``prt_relit`` from it
+  onto the evaluated mesh), while the mesh itself keeps ``prt_relit`` per vertex
+  (the base-level colours: each vertex that of the stored item in
+  ``.prt_base_item``) and the metadata.  ``Placement`` says which, for a write.
 * Metadata: the ID property ``_prt_lighting`` on the mesh (underscore: hidden in
   the Custom Properties panel): format version, order, mode, rays, topology
   fingerprint, the object it was baked for, the colours that were active before,
@@ -32,7 +42,14 @@ SUN = ".prt_sun"
 SUN_NORMAL = ".prt_sun_normal"
 MAX_SUNS = 4
 META_KEY = "_prt_lighting"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1          # per vertex of the mesh: what every earlier version wrote
+FORMAT_CORNERS = 2          # per corner, or on an evaluated bake's store mesh
+READABLE_VERSIONS = (FORMAT_VERSION, FORMAT_CORNERS)
+EVALUATED = "evaluated"     # metadata "store" of an evaluated bake
+STORE_KEY = "_prt_store"    # ID property of the mesh: the store mesh of an evaluated bake
+BASE_ITEM = ".prt_base_item"
+#: Attributes the evaluated mesh gets from the store (blender/evaluated.py).
+RENDERED = (RELIT,)
 
 
 class StorageError(Exception):
@@ -55,6 +72,63 @@ def _int_array(mesh, attribute, count, collection, prop):
     else:
         collection.foreach_get(prop, out)
     return out
+
+
+def corner_vertices(mesh):
+    """The vertex of every face corner (C,) int32."""
+    return _int_array(mesh, ".corner_vert", len(mesh.loops), mesh.loops, "vertex_index")
+
+
+class Placement:
+    """Where a bake's values go: ``domain`` 'POINT' or 'CORNER', ``of_item`` (D,)
+    the bake element of each stored item (None: one per vertex), ``items`` D,
+    and for an evaluated bake ``evaluated`` ({"signature": the evaluated mesh's
+    topology_signature, "base_map": (V,) the item whose colour each vertex of the
+    mesh shows}) and ``obj``, the object whose modifiers make it."""
+
+    def __init__(self, domain='POINT', of_item=None, items=None, evaluated=None, obj=None):
+        self.domain = domain
+        self.of_item = None if of_item is None else np.asarray(of_item, dtype=np.int64)
+        self.items = int(items if items is not None else len(self.of_item))
+        self.elements = self.items if self.of_item is None else (int(self.of_item.max()) + 1
+                                                                  if len(self.of_item) else 0)
+        self.evaluated = evaluated
+        self.obj = obj
+
+    def to_items(self, values):
+        """Per-element values spread to the stored items."""
+        return values if self.of_item is None or values is None else np.asarray(values)[self.of_item]
+
+    @property
+    def format_version(self):
+        return FORMAT_VERSION if self.domain == 'POINT' and self.evaluated is None else FORMAT_CORNERS
+
+
+def _domain_count(mesh, domain):
+    return len(mesh.loops) if domain == 'CORNER' else len(mesh.vertices)
+
+
+def _where(mesh, meta=None):
+    """(the mesh holding the attributes, their domain) of a baked mesh."""
+    meta = (read_meta(mesh) or {}) if meta is None else meta
+    if meta.get("store") == EVALUATED:
+        store = mesh.get(STORE_KEY)
+        if store is None or not hasattr(store, "color_attributes"):
+            raise StorageError(f"Mesh '{mesh.name}': the store of its evaluated bake is missing; re-bake")
+        return store, 'POINT'
+    return mesh, meta.get("domain", 'POINT')
+
+
+def stored_items(mesh, meta=None):
+    """How many values each PRT attribute of a baked mesh holds."""
+    where, domain = _where(mesh, meta)
+    return _domain_count(where, domain)
+
+
+def _placement_of(mesh, placement):
+    if placement is None:
+        return Placement('POINT', None, len(mesh.vertices))
+    return placement
 
 
 def topology_fingerprint(mesh):
@@ -121,13 +195,13 @@ def _set_color_state(mesh, active, render):
                 break
 
 
-def _float_color_point(mesh, name):
+def _float_color(mesh, name, domain='POINT'):
     attr = mesh.color_attributes.get(name)
-    if attr is not None and (attr.data_type != 'FLOAT_COLOR' or attr.domain != 'POINT'):
+    if attr is not None and (attr.data_type != 'FLOAT_COLOR' or attr.domain != domain):
         mesh.color_attributes.remove(attr)
         attr = None
     if attr is None:
-        attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', 'POINT')
+        attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', domain)
     return attr
 
 
@@ -139,9 +213,10 @@ def _rgba(values):
     return out.ravel()
 
 
-def check_sun(mesh, sun):
-    """sun = (visibility (V, S<=4) in [0, 1], normals (V, 3)), all finite."""
-    nv = len(mesh.vertices)
+def check_sun(mesh, sun, rows=None):
+    """sun = (visibility (V, S<=4) in [0, 1], normals (V, 3)), all finite; V is
+    ``rows`` (default: the values the mesh stores)."""
+    nv = stored_items(mesh) if rows is None else int(rows)
     vis, normals = (np.asarray(a, dtype=np.float64) for a in sun)
     if vis.ndim != 2 or vis.shape[0] != nv or not 1 <= vis.shape[1] <= MAX_SUNS:
         raise StorageError(f"Mesh '{mesh.name}': sun visibility has shape {vis.shape}, expected "
@@ -154,12 +229,17 @@ def check_sun(mesh, sun):
         raise StorageError(f"Mesh '{mesh.name}': sun visibility outside [0, 1]; nothing was written")
 
 
-def check_writable(mesh, transfer, relit, sun=None):
+def check_writable(mesh, transfer, relit, sun=None, placement=None):
     """Raise StorageError unless transfer/relit (and the optional sun data, see
-    write_bake) can be stored on this mesh as they are."""
+    write_bake) can be stored on this mesh as they are: one row per element of
+    ``placement`` (default: per vertex)."""
+    placement = _placement_of(mesh, placement)
+    nv = placement.elements
+    if placement.evaluated is None and _domain_count(mesh, placement.domain) != placement.items:
+        raise StorageError(f"Mesh '{mesh.name}': the bake has {placement.items} values per "
+                           f"{placement.domain.lower()}, the mesh {_domain_count(mesh, placement.domain)}")
     if sun is not None:
-        check_sun(mesh, sun)
-    nv = len(mesh.vertices)
+        check_sun(mesh, sun, nv)
     if transfer.ndim != 2 or transfer.shape[0] != nv:
         raise StorageError(f"Mesh '{mesh.name}': transfer has shape {transfer.shape}, the mesh has {nv} vertices")
     if relit.shape != (nv, 3):
@@ -177,7 +257,7 @@ def check_writable(mesh, transfer, relit, sun=None):
                            f"the world is too bright, lower its Strength; nothing was written")
 
 
-def write_bake(mesh, transfer, relit, meta, sun=None):
+def write_bake(mesh, transfer, relit, meta, sun=None, placement=None):
     """Store transfer (V, n), relit colours (V, 3) and metadata in one go.
 
     sun: None (a bake without suns: any old sun attributes are removed) or
@@ -186,7 +266,7 @@ def write_bake(mesh, transfer, relit, meta, sun=None):
     The same as ``finish_bake(mesh, stage_bake(mesh, transfer, relit, sun), meta)``:
     a failure while the data is written leaves the mesh as it was.
     """
-    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun), meta)
+    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun, placement), meta)
 
 
 # --- transactional writes: stage every new attribute, then swap them in --------------
@@ -199,11 +279,13 @@ class Staged:
     """A bake written under staging names (``stage_bake``), waiting for
     ``finish_bake`` (swap in) or ``discard_staged`` (forget)."""
 
-    def __init__(self, mesh_name, pairs, num_coeffs, state):
+    def __init__(self, mesh_name, pairs, num_coeffs, state, placement=None, store=None):
         self.mesh_name = mesh_name
-        self.pairs = pairs              # [(staging name, final name)]
+        self.pairs = pairs              # [(staging name, final name)] on the mesh
         self.num_coeffs = num_coeffs
         self.state = state              # (active, render colour) before anything was staged
+        self.placement = placement
+        self.store = store              # the new store mesh of an evaluated bake
 
 
 def _staging_name(final):
@@ -211,152 +293,241 @@ def _staging_name(final):
 
 
 def _remove_staging(mesh):
-    for name in [a.name for a in mesh.color_attributes if a.name.startswith(STAGE_PREFIX)]:
-        mesh.color_attributes.remove(mesh.color_attributes[name])
+    for name in [a.name for a in mesh.attributes if a.name.startswith(STAGE_PREFIX)]:
+        mesh.attributes.remove(mesh.attributes[name])
 
 
-def stage_bake(mesh, transfer, relit, sun=None):
-    """Write a bake's attributes under staging names; nothing the user, a relight
-    or a render reads changes.  Any failure on the way (memory, Ctrl-C) removes
-    what was staged and re-raises, so the mesh is as it was.  Returns a Staged."""
-    check_writable(mesh, transfer, relit, sun)
-    state = _color_state(mesh)
-    _remove_staging(mesh)                   # leftovers of a crash, if any
+#: ID property of a store mesh being staged: the name of the mesh it is for.
+_STAGED_FOR = "_prt_staged_for"
 
-    def relit_rgba():
-        rgba = np.ones((relit.shape[0], 4), dtype=np.float32)
-        rgba[:, :3] = relit
-        return rgba.ravel()
-    values = [(RELIT, relit_rgba)]
+
+def _remove_staged_stores(mesh_name):
+    import bpy
+    for store in [m for m in bpy.data.meshes if m.get(_STAGED_FOR) == mesh_name and m.users == 0]:
+        bpy.data.meshes.remove(store)
+
+
+def _relit_rgba(relit):
+    rgba = np.ones((relit.shape[0], 4), dtype=np.float32)
+    rgba[:, :3] = relit
+    return rgba.ravel()
+
+
+def _bake_values(transfer, relit, sun, spread):
+    """[(final name, thunk giving the flat RGBA float32 values per item)]."""
+    values = [(RELIT, lambda: _relit_rgba(spread(relit)))]
     for k, name in enumerate(transfer_names(transfer.shape[1])):
-        values.append((name, lambda k=k: _rgba(np.asarray(transfer[:, 4 * k:4 * k + 4], dtype=np.float32))))
+        values.append((name, lambda k=k: _rgba(spread(np.asarray(transfer[:, 4 * k:4 * k + 4],
+                                                                 dtype=np.float32)))))
     if sun is not None:
         vis, normals = sun
-        values.append((SUN, lambda: _rgba(np.asarray(vis, dtype=np.float32))))
+        values.append((SUN, lambda: _rgba(spread(np.asarray(vis, dtype=np.float32)))))
         if normals is not None:
-            values.append((SUN_NORMAL, lambda: _rgba(np.asarray(normals, dtype=np.float32))))
+            values.append((SUN_NORMAL, lambda: _rgba(spread(np.asarray(normals, dtype=np.float32)))))
+    return values
+
+
+def stage_bake(mesh, transfer, relit, sun=None, placement=None):
+    """Write a bake's attributes under staging names (an evaluated bake: on a new
+    store mesh, plus the base-level colours on the mesh); nothing the user, a
+    relight or a render reads changes.  ``transfer``, ``relit`` and ``sun`` have one
+    row per element of ``placement`` (default: per vertex).  Any failure on the way
+    (memory, Ctrl-C) removes what was staged and re-raises, so the mesh is as it
+    was.  Returns a Staged."""
+    placement = _placement_of(mesh, placement)
+    check_writable(mesh, transfer, relit, sun, placement)
+    state = _color_state(mesh)
+    _remove_staging(mesh)                   # leftovers of a crash, if any
+    _remove_staged_stores(mesh.name)
+    values = _bake_values(transfer, relit, sun, placement.to_items)
     pairs = []
+    store = None
     try:
+        if placement.evaluated is None:
+            target, domain = mesh, placement.domain
+        else:
+            from . import evaluated
+            target, domain = evaluated.new_store_mesh(mesh.name, placement.items), 'POINT'
+            store = target
+            store[_STAGED_FOR] = mesh.name
+            base = np.asarray(placement.evaluated["base_map"], dtype=np.int64)
+            items_relit = placement.to_items(relit)
+            values_here = [(RELIT, lambda: _relit_rgba(items_relit[base])),
+                           (BASE_ITEM, lambda: base.astype(np.int32))]
+            for final, data in values_here:
+                tmp = _staging_name(final)
+                kind = 'INT' if final == BASE_ITEM else 'FLOAT_COLOR'
+                attr = mesh.attributes.new(tmp, kind, 'POINT')
+                pairs.append((tmp, final))
+                attr.data.foreach_set("value" if kind == 'INT' else "color", data())
         for final, data in values:
-            tmp = _staging_name(final)
-            attr = mesh.color_attributes.new(tmp, 'FLOAT_COLOR', 'POINT')
-            pairs.append((tmp, final))
+            tmp = final if store is not None else _staging_name(final)
+            attr = target.color_attributes.new(tmp, 'FLOAT_COLOR', domain)
+            if store is None:
+                pairs.append((tmp, final))
             attr.data.foreach_set("color", data())
     except BaseException:
         _remove_staging(mesh)
+        if store is not None:
+            import bpy
+            bpy.data.meshes.remove(store)
         _set_color_state(mesh, *state)
         raise
     _set_color_state(mesh, *state)   # creating an attribute can steal the active colour
-    return Staged(mesh.name, pairs, int(transfer.shape[1]), state)
+    return Staged(mesh.name, pairs, int(transfer.shape[1]), state, placement, store)
 
 
 def discard_staged(mesh, staged=None):
     """Remove a staged bake (or any staging leftovers): the mesh is as before."""
     state = _color_state(mesh)
     _remove_staging(mesh)
+    _remove_staged_stores(mesh.name)
     _set_color_state(mesh, *state)
+
+
+def _remove_prt_attributes(mesh):
+    for name in [a.name for a in mesh.attributes]:
+        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, SUN, SUN_NORMAL, BASE_ITEM):
+            mesh.attributes.remove(mesh.attributes[name])
+
+
+def _drop_store(mesh, keep=None):
+    """Forget the mesh's evaluated-bake store (and its modifier) unless it is ``keep``."""
+    old = mesh.get(STORE_KEY)
+    if old is None or old == keep:
+        return
+    from . import evaluated
+    del mesh[STORE_KEY]
+    if keep is None:
+        for obj in evaluated.objects_of(mesh):
+            evaluated.unlink(obj)
+    evaluated.remove_mesh(old)
 
 
 def finish_bake(mesh, staged, meta):
     """Swap a staged bake in: remove every old PRT attribute, rename the staged
-    ones, write the metadata.  No new data is written here, only removals and
-    renames, so it does not run out of memory half-way."""
+    ones, link an evaluated bake's store, write the metadata.  No new data is
+    written here, only removals, renames and links, so it does not run out of
+    memory half-way."""
     old = read_meta(mesh) if is_baked(mesh) else None
     if old is not None:
         active, render = old.get("original_active", ""), old.get("original_render", "")
     else:
         active, render = staged.state
     state = staged.state
-    for name in [a.name for a in mesh.color_attributes]:
-        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, SUN, SUN_NORMAL):
-            mesh.color_attributes.remove(mesh.color_attributes[name])
+    placement = staged.placement or Placement('POINT', None, len(mesh.vertices))
+    _remove_prt_attributes(mesh)
     for tmp, final in staged.pairs:
-        mesh.color_attributes[tmp].name = final
-    meta = dict(meta, format_version=FORMAT_VERSION, num_coeffs=int(staged.num_coeffs),
+        mesh.attributes[tmp].name = final
+    extra = {"domain": placement.domain}
+    if staged.store is not None:
+        from . import evaluated
+        del staged.store[_STAGED_FOR]
+        _drop_store(mesh, keep=staged.store)
+        mesh[STORE_KEY] = staged.store
+        if placement.obj is not None:
+            evaluated.link(placement.obj, staged.store, placement.domain, RENDERED)
+        extra.update(store=EVALUATED, items=placement.items,
+                     evaluated_signature=list(placement.evaluated["signature"]))
+    else:
+        _drop_store(mesh)
+        if placement.domain == 'POINT':
+            extra = {}              # a per-vertex bake's metadata, as every version wrote it
+    meta = {k: v for k, v in meta.items() if k not in ("domain", "store", "items", "evaluated_signature")}
+    meta = dict(meta, format_version=placement.format_version, num_coeffs=int(staged.num_coeffs),
                 fingerprint=topology_fingerprint(mesh), original_active=active,
-                original_render=render)
+                original_render=render, **extra)
     _write_meta(mesh, meta)
     _set_color_state(mesh, *state)
     mesh.update()
 
 
-def _write_relit_attr(mesh, relit):
+def _write_relit_attr(mesh, relit, meta=None):
+    """prt_relit of a baked mesh, per stored item (an evaluated bake: on its store,
+    and the base-level colours on the mesh)."""
+    where, domain = _where(mesh, meta)
     state = _color_state(mesh)
-    rgba = np.ones((relit.shape[0], 4), dtype=np.float32)
-    rgba[:, :3] = relit
-    _float_color_point(mesh, RELIT).data.foreach_set("color", rgba.ravel())
+    _float_color(where, RELIT, domain).data.foreach_set("color", _relit_rgba(relit))
+    if where is not mesh:
+        base = mesh.attributes.get(BASE_ITEM)
+        if base is not None and len(base.data) == len(mesh.vertices):
+            idx = np.empty(len(base.data), dtype=np.int32)
+            base.data.foreach_get("value", idx)
+            if len(idx) and 0 <= idx.min() and idx.max() < len(relit):
+                _float_color(mesh, RELIT).data.foreach_set("color", _relit_rgba(relit[idx]))
+        where.update()
     _set_color_state(mesh, *state)   # creating an attribute can steal the active colour
 
 
+def _read_colors(mesh, meta, names, what):
+    """Flat float32 RGBA rows (D, 4) of each colour attribute ``names`` of a baked mesh."""
+    where, domain = _where(mesh, meta)
+    count = _domain_count(where, domain)
+    out = []
+    for name in names:
+        attr = where.color_attributes.get(name)
+        if attr is None or attr.domain != domain or attr.data_type != 'FLOAT_COLOR' \
+                or len(attr.data) != count:
+            raise StorageError(f"Mesh '{mesh.name}': {what} attribute '{name}' is missing; re-bake")
+        buf = np.empty(count * 4, dtype=np.float32)
+        attr.data.foreach_get("color", buf)
+        out.append(buf.reshape(count, 4))
+    return out
+
+
 def read_transfer(mesh):
-    """(transfer (V, n) float32, meta). StorageError when missing or stale."""
+    """(transfer (D, n) float32 per stored item, meta). StorageError when missing or stale."""
     meta = read_meta(mesh)
     if meta is None:
         raise StorageError(f"Mesh '{mesh.name}' has no PRT bake; bake it first")
-    if meta.get("format_version") != FORMAT_VERSION:
+    if meta.get("format_version") not in READABLE_VERSIONS:
         raise StorageError(f"Mesh '{mesh.name}': PRT data of format {meta.get('format_version')} "
-                           f"is not readable by this version ({FORMAT_VERSION}); re-bake")
+                           f"is not readable by this version ({FORMAT_CORNERS}); re-bake")
     if meta.get("fingerprint") != topology_fingerprint(mesh):
         raise StorageError(f"Mesh '{mesh.name}' changed topology since it was baked; re-bake it")
     n = int(meta["num_coeffs"])
-    nv = len(mesh.vertices)
-    out = np.empty((nv, 4 * len(transfer_names(n))), dtype=np.float32)
-    buf = np.empty(nv * 4, dtype=np.float32)
-    for k, name in enumerate(transfer_names(n)):
-        attr = mesh.color_attributes.get(name)
-        if attr is None or attr.domain != 'POINT' or attr.data_type != 'FLOAT_COLOR':
-            raise StorageError(f"Mesh '{mesh.name}': transfer attribute '{name}' is missing; re-bake")
-        attr.data.foreach_get("color", buf)
-        out[:, 4 * k:4 * k + 4] = buf.reshape(nv, 4)
-    return out[:, :n], meta
-
-
-def _remove_sun(mesh):
-    for name in (SUN, SUN_NORMAL):
-        attr = mesh.color_attributes.get(name)
-        if attr is not None:
-            mesh.color_attributes.remove(attr)
+    blocks = _read_colors(mesh, meta, transfer_names(n), "transfer")
+    return np.concatenate(blocks, axis=1)[:, :n], meta
 
 
 def _write_sun_attrs(mesh, visibility, normals=None):
+    where, domain = _where(mesh)
     state = _color_state(mesh)
     vis = np.asarray(visibility, dtype=np.float32)
-    _float_color_point(mesh, SUN).data.foreach_set("color", _rgba(vis))
+    _float_color(where, SUN, domain).data.foreach_set("color", _rgba(vis))
     if normals is not None:
-        _float_color_point(mesh, SUN_NORMAL).data.foreach_set(
+        _float_color(where, SUN_NORMAL, domain).data.foreach_set(
             "color", _rgba(np.asarray(normals, dtype=np.float32)))
     _set_color_state(mesh, *state)
 
 
 def read_sun(mesh, count):
-    """(visibility (V, count) float32, world normals (V, 3) float32) of a
-    sun-aware bake; StorageError when the attributes are missing."""
-    nv = len(mesh.vertices)
-    out = []
-    for name in (SUN, SUN_NORMAL):
-        attr = mesh.color_attributes.get(name)
-        if attr is None or attr.domain != 'POINT' or attr.data_type != 'FLOAT_COLOR':
-            raise StorageError(f"Mesh '{mesh.name}': sun attribute '{name}' is missing; re-bake")
-        buf = np.empty(nv * 4, dtype=np.float32)
-        attr.data.foreach_get("color", buf)
-        out.append(buf.reshape(nv, 4))
-    return out[0][:, :int(count)], out[1][:, :3]
+    """(visibility (D, count) float32, world normals (D, 3) float32) of a
+    sun-aware bake, per stored item; StorageError when the attributes are missing."""
+    vis, normals = _read_colors(mesh, None, (SUN, SUN_NORMAL), "sun")
+    return vis[:, :int(count)], normals[:, :3]
 
 
 def write_sun(mesh, visibility, normals=None):
-    """Replace the stored sun visibility (V, S<=4) (a relight that re-cast the
+    """Replace the stored sun visibility (D, S<=4) (a relight that re-cast the
     sun rays); the mesh must already be baked with suns."""
     normals = read_sun(mesh, 0)[1] if normals is None else normals
     check_sun(mesh, (visibility, normals))
     _write_sun_attrs(mesh, visibility, normals)
+    _where(mesh)[0].update()
     mesh.update()
 
 
-def write_relit(mesh, relit):
-    """Write relit colours (V, 3) into prt_relit; the mesh must already be baked."""
-    if relit.shape != (len(mesh.vertices), 3) or not np.all(np.isfinite(relit)):
+def write_relit(mesh, relit, placement=None):
+    """Write relit colours into prt_relit; the mesh must already be baked.  One row
+    per stored item, or per element of ``placement`` (spread to its items)."""
+    if placement is not None:
+        relit = placement.to_items(relit)
+    relit = np.asarray(relit)
+    meta = read_meta(mesh)
+    if relit.shape != (stored_items(mesh, meta), 3) or not np.all(np.isfinite(relit)):
         raise StorageError(f"Mesh '{mesh.name}': relit colours are invalid; nothing was written")
-    _write_relit_attr(mesh, relit)
+    _write_relit_attr(mesh, relit, meta)
     mesh.update()
 
 
@@ -384,11 +555,12 @@ def show(mesh, which):
 
 
 def clear(mesh):
-    """Remove exactly what bake and relight added, restoring the active colours."""
+    """Remove exactly what bake and relight added (an evaluated bake's store and
+    modifier too), restoring the active colours."""
     meta = read_meta(mesh) if is_baked(mesh) else None
-    for name in [a.name for a in mesh.color_attributes]:
-        if name.startswith((TRANSFER_PREFIX, STAGE_PREFIX)) or name in (RELIT, SUN, SUN_NORMAL):
-            mesh.color_attributes.remove(mesh.color_attributes[name])
+    _remove_prt_attributes(mesh)
+    _remove_staging(mesh)
+    _drop_store(mesh)
     if meta is not None:
         _set_color_state(mesh, meta.get("original_active", ""), meta.get("original_render", ""))
         del mesh[META_KEY]

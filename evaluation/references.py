@@ -46,7 +46,7 @@ import numpy as np
 
 from ..core import projection
 from ..core.error import rel_rmse
-from ..blender import geometry, materials, world
+from ..blender import geometry, targets, world
 from ..blender.compat import ensure_node_tree
 
 __all__ = ["ReferenceInputError", "cycles_bake", "exact_reference", "noise_of_cycles",
@@ -193,8 +193,12 @@ def _read_colors(attr):
 # ---------------------------------------------------------------------------
 # Cycles
 
-def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, seed=0):
-    """Cycles DIFFUSE vertex bake of ``objects``: {obj.name: (V, 3) float64}.
+def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, seed=0,
+                domain='POINT'):
+    """Cycles DIFFUSE vertex bake of ``objects``: {obj.name: (V, 3) float64}, or with
+    ``domain`` 'CORNER' a bake per face corner, {obj.name: (C, 3)} (FIELD_NOTES: Cycles
+    bakes into the active colour attribute's domain; each corner gets its own face's
+    value, the reference for flat faces and sharp edges).
 
     DIRECT gives (1/pi) integral L V max(N.w, 0) dw; with_color=True adds the
     COLOR pass (the diffuse albedo); indirect=True adds bounced light.  The
@@ -210,6 +214,8 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
         raise ReferenceInputError(f"cycles_bake bakes the context scene '{bpy.context.scene.name}', "
                               f"not '{scene.name}'")
     samples = int(samples)
+    if domain not in ('POINT', 'CORNER'):
+        raise ReferenceInputError(f"domain must be 'POINT' or 'CORNER', got {domain!r}")
     if samples < 1:
         raise ReferenceInputError(f"samples must be at least 1, got {samples}")
     passes = {'DIRECT'}
@@ -227,7 +233,7 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
             mesh = obj.data
             colors = _color_state(mesh)
             name = _unique_name(mesh.attributes, _TMP_ATTRIBUTE)
-            attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', 'POINT')
+            attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', domain)
             added = False
             temps.append([mesh, name, colors, added])
             mesh.color_attributes.active_color = attr
@@ -356,7 +362,9 @@ def _visible_sum(occluded, normals, dirs, weights):
 
 def exact_reference(scene, objects, resolution=DEFAULT_RESOLUTION, with_color=False,
                     shadowed=True, chunk=CHUNK, depsgraph=None):
-    """Brute-force per-vertex integral, no SH: {obj.name: (V, 3) float64}.
+    """Brute-force per-vertex integral, no SH: {obj.name: (V, 3) float64}, per stored
+    item of the bake (a face corner for a CORNER bake, core.corners), with the
+    bake's own ray origins and self-hit rules (geometry.BakeTarget).
 
     value = albedo * sum_texels L_t V_t max(N.w_t, 0) Omega_t / pi over the
     world image area-averaged to ``resolution`` (H, W) (never upsampled), with
@@ -412,9 +420,9 @@ def exact_reference(scene, objects, resolution=DEFAULT_RESOLUTION, with_color=Fa
                 cos = np.clip(normals[ids] @ dirs.T, 0.0, None)
                 values[ids] = cos @ (radiance * omega[:, None]) / math.pi
         if with_color:
-            albedo, _ = materials.vertex_albedo(obj, obj.data)
+            albedo, _ = targets.element_albedo(obj, target)
             values *= albedo
-        out[obj.name] = values
+        out[obj.name] = target.placement.to_items(values)
     return out
 
 

@@ -1,0 +1,154 @@
+"""What a bake's elements are for one object, and where their results are stored.
+
+Three cases (docs/meshes.md):
+
+* **POINT on the mesh** (smooth meshes, as always): one element per vertex of the
+  mesh, stored per vertex.
+* **CORNER on the mesh** (flat faces, sharp edges, custom split normals, Smooth by
+  Angle): one element per distinct (vertex, corner normal) pair
+  (``core.corners``), stored per face corner.
+* **Evaluated** (modifiers that change the topology: Subdivision Surface,
+  Multiresolution, Mirror, Array, Solidify, Bevel, Geometry Nodes, ...): the
+  elements of the *evaluated* mesh (POINT or CORNER as above), stored per
+  evaluated item on a hidden store mesh that the object's "PRT Lighting"
+  Geometry Nodes modifier copies onto the evaluated mesh
+  (``blender/evaluated.py``).
+
+``read_corners(mesh)`` reads what the CORNER decision needs; ``placement_for``
+turns a layout into the ``storage.Placement`` the writes use; ``element_albedo``
+and ``item_albedo`` give the albedo per element (bake) and per stored item
+(relight); ``check_evaluated`` refuses an evaluated bake whose modifier stack
+now gives another topology.
+"""
+import numpy as np
+
+from ..core import corners
+from . import materials, storage
+
+
+def read_corners(mesh):
+    """(corner vertices (C,), corner normals (C, 3) float32, loop-triangle corners (T, 3)),
+    or None where every corner normal is its vertex's (``normals_domain`` POINT).
+    Blender 4.1+ and 5.x both have ``Mesh.corner_normals`` and ``normals_domain``."""
+    if getattr(mesh, "normals_domain", 'POINT') == 'POINT' or not len(mesh.loops):
+        return None
+    nl = len(mesh.loops)
+    cv = storage.corner_vertices(mesh)
+    cn = np.empty(nl * 3, dtype=np.float32)
+    mesh.corner_normals.foreach_get("vector", cn)
+    tris = mesh.loop_triangles
+    tl = np.empty(len(tris) * 3, dtype=np.int32)
+    if len(tris):
+        tris.foreach_get("loops", tl)
+    return cv.astype(np.int64), cn.reshape(nl, 3), tl.reshape(-1, 3).astype(np.int64)
+
+
+def mesh_layout(vertex_normals, triangles, corner_data):
+    """The core.corners.Layout of a mesh from its vertex normals (V, 3), loop
+    triangles as vertex ids and ``read_corners``' result."""
+    if corner_data is None:
+        return corners.point_layout(len(vertex_normals), vertex_normals, triangles)
+    cv, cn, tl = corner_data
+    return corners.element_layout(cv, cn, vertex_normals, tl, triangles)
+
+
+def placement_for(layout, obj=None, evaluated=None):
+    """The storage.Placement of a layout: per vertex or per corner of the mesh, or
+    (``evaluated``: the signature and base map of the evaluated mesh) on the store
+    mesh of an evaluated bake of ``obj``."""
+    return storage.Placement(layout.domain, None if layout.per_vertex else layout.of_item,
+                             layout.items, evaluated=evaluated, obj=obj)
+
+
+def report_entry(target):
+    """What a bake report says about where an object's results went."""
+    placement = target.placement
+    entry = {"domain": placement.domain, "elements": int(target.vertex_count)}
+    if placement.domain != 'POINT' or placement.evaluated is not None:
+        entry["items"] = int(placement.items)
+    if placement.evaluated is not None:
+        entry["store"] = storage.EVALUATED
+    if target._pressed is not None and target._pressed.any():
+        entry["elements_in_contact"] = int(target._pressed.sum())
+    return entry
+
+
+def _domain_count(mesh, domain):
+    return len(mesh.loops) if domain == 'CORNER' else len(mesh.vertices)
+
+
+# --- albedo ---------------------------------------------------------------------------
+
+def _items_albedo(obj, mesh, domain):
+    """Albedo (D, 3) per item of ``mesh`` (the original or the evaluated one)."""
+    if domain == 'CORNER':
+        return materials.corner_albedo(obj, mesh)
+    return materials.vertex_albedo(obj, mesh)
+
+
+def element_albedo(obj, target):
+    """(albedo per bake element (E, 3), notes): each element averages its items
+    (a POINT element is a vertex: the faces around it, as before; a CORNER element
+    the faces of its corners)."""
+    layout = target.layout
+    mesh = target.evaluated_mesh() or obj.data
+    if _domain_count(mesh, layout.domain) != layout.items:
+        raise storage.StorageError(f"'{obj.name}' changed while it was being baked; bake it again")
+    values, notes = _items_albedo(obj, mesh, layout.domain)
+    if layout.per_vertex:
+        return values, notes
+    return layout.mean_over_items(np.broadcast_to(values, (layout.items, 3))), notes
+
+
+def item_albedo(obj, meta=None, depsgraph=None):
+    """Albedo (D, 3) per stored item of a baked object (a relight): of the mesh, or of
+    its evaluated mesh for an evaluated bake."""
+    meta = storage.read_meta(obj.data) if meta is None else meta
+    domain = meta.get("domain", 'POINT')
+    if meta.get("store") != storage.EVALUATED:
+        return _items_albedo(obj, obj.data, domain)[0]
+    mesh = _evaluated_mesh(obj, depsgraph)
+    return _items_albedo(obj, mesh, domain)[0]
+
+
+def item_count(obj, meta=None):
+    """How many items a baked object stores (vertices, corners or evaluated items)."""
+    meta = storage.read_meta(obj.data) if meta is None else meta
+    return storage.stored_items(obj.data, meta)
+
+
+# --- evaluated bakes ------------------------------------------------------------------
+
+def _evaluated_mesh(obj, depsgraph=None):
+    import bpy
+    depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
+    return obj.evaluated_get(depsgraph).data
+
+
+def check_evaluated(obj, meta, depsgraph=None):
+    """StorageError when an evaluated bake no longer matches what the modifiers give
+    (a modifier or the mesh was edited since): its items would land on the wrong
+    places, so it must be re-baked."""
+    if meta is None or meta.get("store") != storage.EVALUATED:
+        return
+    sig = list(storage.topology_signature(_evaluated_mesh(obj, depsgraph)))
+    if sig != list(meta.get("evaluated_signature") or []):
+        raise storage.StorageError(
+            f"'{obj.name}': its modifiers now give another mesh than the one baked "
+            f"(a modifier or the mesh was edited since); re-bake it")
+
+
+def base_map(base_positions, evaluated_positions, items_of_vertex):
+    """For each vertex of the original mesh, one stored item of the evaluated mesh
+    at its nearest evaluated vertex (the fallback colours the modifier stack
+    interpolates where the store does not fit, e.g. a render at another
+    Subdivision level); ``items_of_vertex`` (V_eval,) one item per evaluated vertex."""
+    from mathutils.kdtree import KDTree
+    ev = np.asarray(evaluated_positions, dtype=np.float64)
+    tree = KDTree(len(ev))
+    for i, p in enumerate(ev.tolist()):
+        tree.insert(p, i)
+    tree.balance()
+    nearest = np.array([tree.find(p)[1] for p in np.asarray(base_positions, dtype=np.float64).tolist()],
+                       dtype=np.int64)
+    return np.asarray(items_of_vertex, dtype=np.int64)[nearest]
