@@ -233,7 +233,7 @@ class BakeJob:
             yield done / total, f"baking '{obj.name}'"
             res = yield from self._bake_target(obj, target, done, total)
             res["placement"] = target.placement         # per vertex, corner or evaluated item
-            res["report"].update(mesh_targets.report_entry(target))
+            res["report"].update(mesh_targets.report_entry(obj, target))
             if s.sun_mode != 'OFF' and "relit" in res and not res.get("share"):
                 yield from self._add_suns(obj, target, res, done, total)
             self.results[obj.name] = res
@@ -892,6 +892,7 @@ def report_warnings(report):
         if o.get("clamped_values"):
             out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "
                        f"clamped to 0")
+        out.extend(o.get("mesh_warnings") or ())      # blender/targets.py: modifiers, contact
         invalid = int((o.get("leave_out") or {}).get("vertices_invalid") or 0)
         if invalid:
             out.append(f"'{o['name']}': {invalid} vertex(es) without a normal (loose or degenerate "

@@ -45,8 +45,12 @@ def new_store_mesh(mesh_name, items):
 
 
 def remove_mesh(mesh):
-    if mesh is not None and mesh.name in bpy.data.meshes and mesh.users == 0:
-        bpy.data.meshes.remove(mesh)
+    """Remove a store mesh nothing uses any more (already removed: nothing to do)."""
+    try:
+        if mesh is not None and mesh.users == 0:
+            bpy.data.meshes.remove(mesh)
+    except ReferenceError:
+        pass
 
 
 def _store_object(obj, store_mesh):
@@ -92,20 +96,26 @@ def link(obj, store_mesh, domain, names):
 
 
 def unlink(obj):
-    """Remove the modifier, the store object and its mesh (nothing else)."""
-    holder = _modifier_store_object(obj)
+    """Remove the "PRT Lighting" modifier (and the node groups nothing uses any more)."""
     mod = obj.modifiers.get(MODIFIER)
-    if mod is not None and mod.type == 'NODES' and mod.node_group is not None \
-            and mod.node_group.name in GROUPS.values():
+    if mod is not None and mod.type == 'NODES' and (mod.node_group is None
+                                                    or mod.node_group.name in GROUPS.values()):
         obj.modifiers.remove(mod)
-    if holder is not None and holder.name.startswith(STORE_PREFIX):
-        store = holder.data
-        bpy.data.objects.remove(holder)
-        remove_mesh(store)
     for name in GROUPS.values():
         group = bpy.data.node_groups.get(name)
         if group is not None and group.users == 0:
             bpy.data.node_groups.remove(group)
+
+
+def remove_store(store):
+    """Remove a store mesh and the hidden objects showing it."""
+    try:
+        holders = [o for o in bpy.data.objects if o.data == store]
+    except ReferenceError:
+        return
+    for holder in holders:
+        bpy.data.objects.remove(holder)
+    remove_mesh(store)
 
 
 def objects_of(mesh):

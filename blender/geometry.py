@@ -380,6 +380,7 @@ class BakeTarget:
         self.placement = placement if placement is not None else targets.placement_for(layout)
         self.evaluated_mesh = lambda: None
         self.vertex_count = layout.elements
+        self.mesh_vertex_count = rec.vertex_count
         self.positions = rec.positions if layout.per_vertex else rec.positions[layout.vertex]
         self.triangle_range = (rec.start, rec.stop)
         self.cast_count = 0
@@ -450,6 +451,11 @@ class BakeTarget:
             if self._nudges is not None and self.vertex_count:
                 self._pressed = self._probe_pressed()
         return self._pressed
+
+    @property
+    def contact_count(self):
+        """Elements found lying on another surface (rule 3) so far: 0 until tested."""
+        return 0 if self._pressed is None else int(self._pressed.sum())
 
     def _pressed_rows(self, ids):
         """Which of these elements are pressed (rule 3), or None when none is."""

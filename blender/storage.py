@@ -391,17 +391,16 @@ def _remove_prt_attributes(mesh):
             mesh.attributes.remove(mesh.attributes[name])
 
 
-def _drop_store(mesh, keep=None):
-    """Forget the mesh's evaluated-bake store (and its modifier) unless it is ``keep``."""
+def _drop_store(mesh):
+    """Forget the mesh's evaluated-bake store, its object and its modifier."""
     old = mesh.get(STORE_KEY)
-    if old is None or old == keep:
+    if old is None:
         return
     from . import evaluated
     del mesh[STORE_KEY]
-    if keep is None:
-        for obj in evaluated.objects_of(mesh):
-            evaluated.unlink(obj)
-    evaluated.remove_mesh(old)
+    for obj in evaluated.objects_of(mesh):
+        evaluated.unlink(obj)
+    evaluated.remove_store(old)
 
 
 def finish_bake(mesh, staged, meta):
@@ -423,10 +422,12 @@ def finish_bake(mesh, staged, meta):
     if staged.store is not None:
         from . import evaluated
         del staged.store[_STAGED_FOR]
-        _drop_store(mesh, keep=staged.store)
+        old_store = mesh.get(STORE_KEY)
         mesh[STORE_KEY] = staged.store
         if placement.obj is not None:
             evaluated.link(placement.obj, staged.store, placement.domain, RENDERED)
+        if old_store is not None and old_store != staged.store:
+            evaluated.remove_mesh(old_store)        # no user left once the link moved on
         extra.update(store=EVALUATED, items=placement.items,
                      evaluated_signature=list(placement.evaluated["signature"]))
     else:

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..core import corners
 from . import materials, storage
+from .evaluated import MODIFIER
 
 
 def read_corners(mesh):
@@ -60,16 +61,41 @@ def placement_for(layout, obj=None, evaluated=None):
                              layout.items, evaluated=evaluated, obj=obj)
 
 
-def report_entry(target):
-    """What a bake report says about where an object's results went."""
+def render_differences(obj):
+    """Modifiers of ``obj`` that render with other settings than the viewport shows,
+    as phrases ("'Subdivision' renders at level 2, the viewport shows 1")."""
+    out = []
+    for mod in obj.modifiers:
+        if mod.name == evaluated_modifier_name():
+            continue
+        if bool(mod.show_viewport) != bool(mod.show_render):
+            out.append(f"'{mod.name}' is {'on' if mod.show_render else 'off'} in renders and "
+                       f"{'on' if mod.show_viewport else 'off'} in the viewport")
+        elif mod.show_render and hasattr(mod, "render_levels") and hasattr(mod, "levels") \
+                and mod.render_levels != mod.levels:
+            out.append(f"'{mod.name}' renders at level {mod.render_levels}, the viewport shows {mod.levels}")
+    return out
+
+
+def report_entry(obj, target):
+    """What a bake report says about where an object's results went, and what the
+    user should know about it (``mesh_warnings``)."""
     placement = target.placement
-    entry = {"domain": placement.domain, "elements": int(target.vertex_count)}
+    entry = {"vertices": int(target.mesh_vertex_count), "domain": placement.domain,
+             "elements": int(target.vertex_count)}
     if placement.domain != 'POINT' or placement.evaluated is not None:
         entry["items"] = int(placement.items)
     if placement.evaluated is not None:
         entry["store"] = storage.EVALUATED
-    if target._pressed is not None and target._pressed.any():
-        entry["elements_in_contact"] = int(target._pressed.sum())
+    if target.contact_count:
+        entry["elements_in_contact"] = int(target.contact_count)
+    differ = render_differences(getattr(obj, "original", None) or obj)
+    if differ:
+        entry["mesh_warnings"] = [
+            f"'{obj.name}': {'; '.join(differ)}. The bake follows the viewport, so a render shows "
+            f"{'the base-level colours the modifiers interpolate' if placement.evaluated is not None else 'the colours the modifiers interpolate'}"
+            f" where its mesh differs: set the render settings equal to the viewport's before baking "
+            f"to bake exactly what renders"]
     return entry
 
 
@@ -115,6 +141,26 @@ def item_count(obj, meta=None):
     """How many items a baked object stores (vertices, corners or evaluated items)."""
     meta = storage.read_meta(obj.data) if meta is None else meta
     return storage.stored_items(obj.data, meta)
+
+
+def describe_store(obj, meta):
+    """(a line for the Object Data panel, its icon) saying where the bake lives and
+    whether it still fits, or None for a per-vertex bake on the mesh."""
+    if meta.get("store") == storage.EVALUATED:
+        try:
+            check_evaluated(obj, meta)
+        except storage.StorageError:
+            return ("Modifiers or mesh changed since the bake: re-bake", 'ERROR')
+        per = "corner" if meta.get("domain") == 'CORNER' else "vertex"
+        return (f"On the evaluated mesh: {meta.get('items', 0):,} values, one per {per} "
+                f"(modifier '{evaluated_modifier_name()}')", 'MODIFIER')
+    if meta.get("domain") == 'CORNER':
+        return (f"Per face corner ({len(obj.data.loops):,} values): flat or sharp shading", 'MESH_DATA')
+    return None
+
+
+def evaluated_modifier_name():
+    return MODIFIER
 
 
 # --- evaluated bakes ------------------------------------------------------------------
