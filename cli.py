@@ -12,6 +12,11 @@ import argparse
 import os
 import sys
 
+try:
+    from .core.errors import PRTError
+except ImportError:     # run as a script (python cli.py): only the parser and the early workers
+    PRTError = Exception
+
 EXT_ID = "prt_lighting"
 REPO_MODULE = "prt_checkout"
 
@@ -162,13 +167,13 @@ def main(argv, early_workers=None):
     args.early_workers = early_workers
     try:
         return args.func(args)
-    except CliError as exc:
+    except PRTError as exc:     # every user-fixable error, whichever part of PRT raised it
         print(f"prt {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
 
-class CliError(Exception):
-    pass
+class CliError(PRTError):
+    """A bad command line or a failed worker; the message says what to change."""
 
 
 def _order_arg(text):
@@ -211,22 +216,19 @@ def _write_report(path, report):
 
 
 def _settings(args):
-    from .bake import pipeline
-    return pipeline.BakeSettings(mode=args.mode, order=args.order, rays=args.rays,
-                                 dering=args.dering, seed=args.seed, bounces=args.bounces,
-                                 tolerance=args.tolerance, noise_target=args.noise_target,
-                                 first_rays=args.first_rays, leave_out=not args.no_leave_out,
-                                 skip_unchanged=not args.force,
-                                 suns=args.suns, sun_rays=args.sun_rays)
+    from .bake.settings import BakeSettings
+    return BakeSettings(mode=args.mode, order=args.order, rays=args.rays,
+                        dering=args.dering, seed=args.seed, bounces=args.bounces,
+                        tolerance=args.tolerance, noise_target=args.noise_target,
+                        first_rays=args.first_rays, leave_out=not args.no_leave_out,
+                        skip_unchanged=not args.force,
+                        suns=args.suns, sun_rays=args.sun_rays)
 
 
 def _bake(context, objects, args):
-    from .bake import pipeline
+    from .bake.job import BakeJob
     from .blender.progress import Progress
-    try:
-        return pipeline.BakeJob(context, objects, _settings(args)).run(Progress(context, "PRT bake"))
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    return BakeJob(context, objects, _settings(args)).run(Progress(context, "PRT bake"))
 
 
 def _summary(report):
@@ -279,18 +281,16 @@ def cmd_bake(args):
 
 def _bake_chunk(context, objects, args):
     """bake --chunk I/N --chunk-out PART: one share, written as a part; nothing saved."""
-    from .bake import parts as bake_parts, pipeline
+    from .bake import parts as bake_parts
+    from .bake.job import BakeJob
     from .blender.progress import Progress
-    try:
-        share = bake_parts.parse_chunk(args.chunk)
-        spec = bake_parts.format_chunk(*share)
-        job = pipeline.BakeJob(context, objects, _settings(args), share=share)
-        progress = Progress(context, f"PRT bake share {spec}")
-        for fraction, text in job.steps():
-            progress.update(fraction, text)
-        header = job.write_part(args.chunk_out)
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    share = bake_parts.parse_chunk(args.chunk)
+    spec = bake_parts.format_chunk(*share)
+    job = BakeJob(context, objects, _settings(args), share=share)
+    progress = Progress(context, f"PRT bake share {spec}")
+    for fraction, text in job.steps():
+        progress.update(fraction, text)
+    header = job.write_part(args.chunk_out)
     rays = sum(o["rays_cast"] for o in header["objects"])
     print(f"share {spec}: {rays} rays; wrote {args.chunk_out}")
     _write_report(args.report, {"part": header})
@@ -447,19 +447,18 @@ def _bake_parallel(context, objects, args, workers=None):
     import tempfile
     import time
     import bpy
-    from .bake import parts as bake_parts, pipeline
+    from .bake import parts as bake_parts
+    from .bake.job import BakeJob
+    from .bake.settings import NO_SHARES_MESSAGE
     from .blender.progress import Progress
     t_start = time.perf_counter()
     settings = _settings(args)
     if settings.mode == 'INTERREFLECTED':       # before any worker or copy of the scene
-        raise CliError(pipeline.NO_SHARES_MESSAGE)
+        raise CliError(NO_SHARES_MESSAGE)
     try:
-        try:
-            probe = pipeline.BakeJob(context, objects, settings)
-            if probe.all_unchanged():      # nothing to cast: relight in this process
-                return pipeline.BakeJob(context, objects, settings).run(Progress(context, "PRT bake"))
-        except pipeline.BakeInputError as exc:
-            raise CliError(str(exc)) from exc
+        probe = BakeJob(context, objects, settings)
+        if probe.all_unchanged():      # nothing to cast: relight in this process
+            return BakeJob(context, objects, settings).run(Progress(context, "PRT bake"))
         count = int(args.workers)
         if workers is None:
             args.worker_objects = [o.name for o in probe.objects]
@@ -469,25 +468,19 @@ def _bake_parallel(context, objects, args, workers=None):
             own, theirs, nshares = split_shares(count, nverts,
                                                 settings.rays if settings.mode != 'UNSHADOWED' else 1)
             workers = Workers(blend, args, count, own, theirs, nshares, scene_copy=True)
-        try:
-            job = pipeline.BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
-            progress = Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}")
-            for fraction, text in job.steps():
-                progress.update(fraction, text)
-            job.write_part(workers.parts[0])
-        except pipeline.BakeInputError as exc:
-            raise CliError(str(exc)) from exc
+        job = BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
+        progress = Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}")
+        for fraction, text in job.steps():
+            progress.update(fraction, text)
+        job.write_part(workers.parts[0])
         t_own = time.perf_counter() - t_start
         failed = workers.wait()
         if failed:
             raise CliError("\n".join(failed))
         t_workers = time.perf_counter() - t_start
-        try:
-            loaded = [bake_parts.read_part(p) for p in workers.parts]
-            merged = pipeline.BakeJob(context, probe.objects, bake_parts.check_parts(loaded)[0], parts=loaded)
-            report = merged.run(Progress(context, "PRT merge"))
-        except pipeline.BakeInputError as exc:
-            raise CliError(str(exc)) from exc
+        loaded = [bake_parts.read_part(p) for p in workers.parts]
+        merged = BakeJob(context, probe.objects, bake_parts.check_parts(loaded)[0], parts=loaded)
+        report = merged.run(Progress(context, "PRT merge"))
         report["workers"] = {"count": count, "started_early": not workers.scene_copy,
                              "seconds_own_share": round(t_own, 3),
                              "seconds_all_shares": round(t_workers, 3),
@@ -504,23 +497,17 @@ def _bake_parallel(context, objects, args, workers=None):
 def cmd_merge(args):
     """merge PARTS... --output OUT.blend: join the shares of a chunked bake."""
     import bpy
-    from .bake import parts as bake_parts, pipeline
+    from .bake import parts as bake_parts
+    from .bake.job import BakeJob
     from .blender.progress import Progress
-    try:
-        loaded = [bake_parts.read_part(p) for p in args.parts]
-        settings, names = bake_parts.check_parts(loaded)
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    loaded = [bake_parts.read_part(p) for p in args.parts]
+    settings, names = bake_parts.check_parts(loaded)
     blend = args.blend or loaded[0][0].get("blend")
     if not blend:
         raise CliError("the parts do not say which .blend they were baked from: give --blend")
     scene = _open(blend)
     objects = _named_objects(scene, names)
-    try:
-        job = pipeline.BakeJob(bpy.context, objects, settings, parts=loaded)
-        report = job.run(Progress(bpy.context, "PRT merge"))
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    report = BakeJob(bpy.context, objects, settings, parts=loaded).run(Progress(bpy.context, "PRT merge"))
     _summary(report)
     print(f"merged {len(loaded)} part(s); saved {_save(args.output)}")
     _write_report(args.report, report)
@@ -528,12 +515,9 @@ def cmd_merge(args):
 
 
 def cmd_relight(args):
-    from .bake import pipeline, relight_job
+    from .bake import relight_job
     scene = _open(args.file)
-    try:
-        report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
     _print_warnings(report)
     print(f"relit {len(report['objects'])} object(s); saved {_save(args.output)}")
     _write_report(args.report, report)
@@ -587,17 +571,13 @@ def _option_value(text):
 def cmd_benchmark(args):
     """benchmark: writes OUT/benchmark.csv, benchmark.json and error_vs_time.png."""
     import bpy
-    from .bake import pipeline
-    from .evaluation import benchmark, references
-    try:
-        orders = benchmark.parse_int_list(args.orders, "orders")
-        rays = benchmark.parse_int_list(args.rays, "rays")
-        cycles = ([] if args.cycles_samples.strip().lower() in ("", "none", "0")
-                  else benchmark.parse_int_list(args.cycles_samples, "cycles-samples"))
-        reference = benchmark.parse_reference(args.reference)
-        resolution = benchmark.parse_resolution(args.resolution)
-    except benchmark.BenchmarkError as exc:
-        raise CliError(str(exc)) from exc
+    from .evaluation import benchmark
+    orders = benchmark.parse_int_list(args.orders, "orders")
+    rays = benchmark.parse_int_list(args.rays, "rays")
+    cycles = ([] if args.cycles_samples.strip().lower() in ("", "none", "0")
+              else benchmark.parse_int_list(args.cycles_samples, "cycles-samples"))
+    reference = benchmark.parse_reference(args.reference)
+    resolution = benchmark.parse_resolution(args.resolution)
     modes = [m.strip().upper() for m in args.modes.split(",") if m.strip()]
     suns = [v.strip() for v in args.suns.split(",") if v.strip()] or ["OFF"]
     options = {}
@@ -617,13 +597,10 @@ def cmd_benchmark(args):
         scene, objects = demo_scene.build(hdri=args.hdri)
         if args.objects:
             objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
-    try:
-        doc = benchmark.run(bpy.context, objects, os.path.abspath(args.out), orders=orders, rays=rays,
-                            reference=reference, resolution=resolution, cycles_samples=cycles,
-                            modes=modes, suns=suns, seed=args.seed, bake_options=options,
-                            reference_noise_check=not args.no_reference_noise)
-    except (benchmark.BenchmarkError, pipeline.BakeInputError, references.ReferenceInputError) as exc:
-        raise CliError(str(exc)) from exc
+    doc = benchmark.run(bpy.context, objects, os.path.abspath(args.out), orders=orders, rays=rays,
+                        reference=reference, resolution=resolution, cycles_samples=cycles,
+                        modes=modes, suns=suns, seed=args.seed, bake_options=options,
+                        reference_noise_check=not args.no_reference_noise)
     print(benchmark.table(doc["rows"]))
     return 0
 

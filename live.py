@@ -41,6 +41,7 @@ import bpy
 import numpy as np
 
 from .core import relight as core_relight
+from .core.errors import PRTError
 from .bake import relight_job
 from .blender import materials, storage, world
 
@@ -196,7 +197,7 @@ def _guarded(scene, **kwargs):
     _STATE["busy"] = True
     try:
         return relight_scene(scene, **kwargs)
-    except world.WorldError as exc:
+    except PRTError as exc:                       # a world PRT cannot read, a stale bake
         return _event(kwargs.get("reason", ""), error=str(exc))
     except Exception as exc:                      # a handler must never raise
         _log.exception("PRT live relight failed")

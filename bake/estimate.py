@@ -7,7 +7,6 @@ import numpy as np
 
 from ..core import error as core_error
 from ..core import sampling, transfer
-from .pipeline import truncation_order, world_lighting
 
 
 #: Vertices per object in the error estimate's random subset, and the number of
@@ -93,7 +92,7 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
         analytic (UNSHADOWED) bake.
     normals (V, 3), albedo (V, 3), relit (V, 3): the object's bake as stored.
     lighting: the bake's (order^2, 3) lighting (deringed); lighting_full: the same
-        world at the reference order H (truncation_order), not deringed.
+        world at the reference order H (core.error.truncation_order), not deringed.
     noise_std: (V, 3) the bake's own per-vertex standard errors (with albedo), or None.
     noisy: (V,) bool, the vertices whose rays disagreed; only those draw the subset
         by their variance (default: wherever noise_std > 0).
@@ -173,28 +172,3 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
     level = est.pop("level")
     detail.update(level=level, seconds=time.perf_counter() - t0)
     return est, detail
-
-
-def estimate_lighting(job, order):
-    """The reference lighting of the estimate: the bake's world (suns taken out as
-    the bake takes them out) at truncation_order(order), not deringed; cached on
-    the job."""
-    cache = job.__dict__.setdefault("_estimate_lighting", {})
-    suns = getattr(job.settings, "sun_mode", 'OFF')
-    key = (int(order), str(suns))
-    if key not in cache:
-        cache[key] = world_lighting(job.scene, truncation_order(order), 'NONE', suns)[0]
-    return cache[key]
-
-
-def bake_estimator(job, target, tol):
-    """The bake's own shadowed estimator, as ``estimate_error`` wants it: the same
-    call as the bake's ray loop (BakeJob._adaptive_chunk: bound tests, leave-out,
-    adaptive rounds), at any order and seed; the standard error it returns is the
-    bake's (noise and what agreeing rays may have missed, in quadrature)."""
-    def estimator(ids, order, seed):
-        res, _ = job._adaptive_chunk(target, ids, order, seed, tol)
-        miss = getattr(res, "miss", None)
-        noise = res.noise if miss is None else np.sqrt(res.noise * res.noise + miss * miss)
-        return res.transfer, noise, res.rays_cast
-    return estimator

@@ -6,7 +6,9 @@ import json
 
 import numpy as np
 
-from .pipeline import BakeInputError, BakeSettings, _jsonable
+from .errors import BakeInputError
+from .results import jsonable
+from .settings import BakeSettings
 
 
 # --- shares, parts and merging -----------------------------------------------------
@@ -18,7 +20,7 @@ PART_FORMAT = "prt-lighting-bake-part"
 PART_VERSION = 2          # 2: parts carry their share's error-estimate draw
 
 
-def _normal_share(share):
+def normal_share(share):
     """(indices, N) from (I, N) or (iterable of I, N), checked."""
     idx, count = share
     idx = (int(idx),) if np.isscalar(idx) else tuple(sorted({int(i) for i in idx}))
@@ -31,7 +33,7 @@ def _normal_share(share):
 def share_ids(nv, index, count, block_offset=0, block=SHARE_BLOCK):
     """Vertex ids (sorted) of share ``index`` (an index or several) of ``count`` of an
     object with nv vertices whose first block is block number ``block_offset`` of the job."""
-    indices, count = _normal_share((index, count))
+    indices, count = normal_share((index, count))
     blocks = np.arange(-(-nv // block))
     mine = blocks[np.isin((blocks + block_offset) % count, indices)]
     if not len(mine):
@@ -70,11 +72,43 @@ def _blend_path():
     return bpy.data.filepath or None
 
 
-def _settings_dict(s, order_requested):
+def settings_dict(s, order_requested):
     """Every field of the settings (whatever fields BakeSettings has), as JSON."""
-    d = _jsonable(dataclasses.asdict(s))
+    d = jsonable(dataclasses.asdict(s))
     d["order"] = order_requested
     return d
+
+
+def job_part(job):
+    """A share's results as a part: (header dict, {name: numpy array})."""
+    if job.share is None:
+        raise BakeInputError("Only a share of a bake (--chunk I/N) makes a part")
+    s = job.settings
+    header = {"format": PART_FORMAT, "version": PART_VERSION,
+              "chunk": format_chunk(*job.share), "shares": list(job.share[0]),
+              "count": job.share[1],
+              "blend": _blend_path(), "objects": [], "settings": settings_dict(s, job.order_requested),
+              "order": s.order, "order_choice": job.order_choice,
+              "seconds": {k: round(v, 6) for k, v in job.seconds.items()}}
+    arrays = {}
+    for k, res in enumerate(job.results.values()):
+        rep, share = res.report, res.share
+        header["objects"].append({"name": rep["name"], "vertices": rep["vertices"],
+                                  "fingerprint": res.fingerprint, "rays_cast": rep["rays_cast"],
+                                  "rays_culled": int(job.culled.get(rep["name"], 0)),
+                                  "estimate_rays": int((share.estimate_draw or {}).get("rays", 0)),
+                                  "seconds": {a: round(b, 6) for a, b in
+                                              job.object_seconds.get(rep["name"], {}).items()}})
+        per_vertex = {"ids": share.ids, "transfer": res.transfer, "noise": share.noise, "miss": share.miss,
+                      "rays": share.rays, "open": share.open, "valid": share.valid}
+        for key in ("ids",) + PER_VERTEX_ARRAYS:
+            arrays[f"{key}_{k}"] = np.asarray(per_vertex[key])
+        draw = share.estimate_draw
+        if draw is not None:
+            for key in ("ids", "weights", "reps", "noises"):
+                if draw[key] is not None:
+                    arrays[f"est_{key}_{k}"] = np.asarray(draw[key])
+    return header, arrays
 
 
 def settings_from_part(header):
@@ -94,7 +128,7 @@ def write_part(path, header, arrays):
     and for shadowed bakes the share's error-estimate draw (estimate.draw_replicates):
     est_ids_k, est_weights_k, est_reps_k and est_noises_k."""
     import os
-    payload = {"header": np.frombuffer(json.dumps(_jsonable(header)).encode("utf-8"), dtype=np.uint8)}
+    payload = {"header": np.frombuffer(json.dumps(jsonable(header)).encode("utf-8"), dtype=np.uint8)}
     payload.update(arrays)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
@@ -151,11 +185,11 @@ def check_parts(parts):
     return settings_from_part(first), [o["name"] for o in first["objects"]]
 
 
-#: The per-vertex arrays of a part, in the order _merge_parts fills them.
+#: The per-vertex arrays of a part, in the order merge_parts fills them.
 PER_VERTEX_ARRAYS = ("transfer", "noise", "miss", "rays", "open", "valid")
 
 
-def _merge_parts(parts, name, fingerprint, order, out):
+def merge_parts(parts, name, fingerprint, order, out):
     """Fill ``out``, the full per-vertex arrays of object ``name`` (PER_VERTEX_ARRAYS
     order: transfer (V, n), noise, miss, rays, open, valid), from the parts (checked)."""
     nv, n = out[0].shape

@@ -9,9 +9,10 @@ import numpy as np
 
 from ..core import interreflection
 from ..core import relight as core_relight
-from ..blender import geometry, materials, storage
+from ..blender import geometry, materials, storage, world
 from . import suns as sun_shadows
-from .pipeline import BakeInputError, _jsonable, report_warnings, world_lighting
+from .errors import BakeInputError
+from .results import jsonable, report_warnings
 
 
 # --- the transfer kept in memory between relights --------------------------------
@@ -29,7 +30,7 @@ def _mesh_counts(mesh):
     return storage.topology_signature(mesh)
 
 
-def _remember_transfer(mesh, bake_id, transfer_values):
+def remember_transfer(mesh, bake_id, transfer_values):
     t32 = np.array(transfer_values, dtype=np.float32)
     t32.setflags(write=False)
     key = mesh.as_pointer()
@@ -61,7 +62,7 @@ def cached_transfer(mesh):
         return entry[2], meta, True
     t, meta = storage.read_transfer(mesh)
     if meta.get("bake_id") is not None:
-        _remember_transfer(mesh, meta["bake_id"], t)
+        remember_transfer(mesh, meta["bake_id"], t)
     return t, meta, False
 
 
@@ -87,10 +88,7 @@ def relight_objects(scene, objects, dering='AUTO'):
     for obj in objects:
         if obj.type != 'MESH' or not storage.is_baked(obj.data):
             continue
-        try:
-            t, meta, hit = cached_transfer(obj.data)
-        except storage.StorageError as exc:
-            raise BakeInputError(str(exc)) from exc
+        t, meta, hit = cached_transfer(obj.data)
         hits += hit
         baked.append((obj, t, meta))
     if not baked:
@@ -98,7 +96,7 @@ def relight_objects(scene, objects, dering='AUTO'):
     order = max(int(meta.get("order") or np.sqrt(t.shape[1] // stored_channels(meta)))
                 for _, t, meta in baked)
     t0 = time.perf_counter()
-    lighting, info = world_lighting(scene, order, dering)
+    lighting, info = world.world_lighting(scene, order, dering=dering)
     t_world = time.perf_counter() - t0
     out = []
     writes = []
@@ -119,7 +117,7 @@ def relight_objects(scene, objects, dering='AUTO'):
         storage.write_relit(obj.data, relit)
         sun_relight.write(obj)
         entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
-    rep = {"objects": out, "world": _jsonable(info),
+    rep = {"objects": out, "world": jsonable(info),
            "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
     rep["warnings"] = report_warnings(rep)
     return rep
@@ -142,7 +140,7 @@ class SunRelight:
 
     def _world(self, mode):
         if mode not in self._lighting:
-            self._lighting[mode] = world_lighting(self.scene, self.order, self.dering, mode)
+            self._lighting[mode] = world.world_lighting(self.scene, self.order, dering=self.dering, suns=mode)
         return self._lighting[mode]
 
     def _target(self, obj):
@@ -184,10 +182,7 @@ class SunRelight:
             else:
                 vis, cast = _generator_value(sun_shadows.cast_visibility(
                     target, current, rays, int(meta.get("seed", 0))))
-            try:
-                storage.check_sun(obj.data, (vis, normals))
-            except storage.StorageError as exc:
-                raise BakeInputError(str(exc)) from exc
+            storage.check_sun(obj.data, (vis, normals))
             self.pending[obj.name] = (vis, normals, sun_shadows.meta_entry(mode, rays, current, meta.get("mode")))
             entry.update(visibility="re-cast", sun_rays_cast=int(cast),
                          seconds=round(time.perf_counter() - t0, 6))

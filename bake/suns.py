@@ -21,11 +21,15 @@ cast again from the current scene, ``rays`` per vertex and sun as baked (cheap
 next to a bake: 8 rays against the bake's hundreds), and the new V is stored.
 """
 import math
+import time
 
 import numpy as np
 
-from ..core import sampling
+from ..core import relight as core_relight
+from ..core import sampling, transfer
 from ..core import sun as core_sun
+from ..core.error import truncation_order
+from ..blender import materials, storage
 
 #: Salt that separates the sun rays' per-vertex seeds from the transfer's.
 SUN_SEED_SALT = 0x5A17_5EED
@@ -165,7 +169,6 @@ def relabel(gen, fn):
 def reuse_visibility(mesh, meta, suns, rays):
     """The stored visibility (V, S) float64 when it was cast for these suns with
     this many rays, else None."""
-    from ..blender import storage
     stored = stored_suns(meta)
     if stored is None or stored[1] != int(rays) or not same_suns(stored[2], suns):
         return None
@@ -178,3 +181,77 @@ def reuse_visibility(mesh, meta, suns, rays):
 
 def rms(x):
     return float(np.sqrt(np.mean(np.square(np.asarray(x, dtype=np.float64))))) if np.size(x) else 0.0
+
+
+# --- the sun pass of a bake ------------------------------------------------------------
+
+def sun_pass(job, obj, target, res, done, total):
+    """The suns' part of one object's bake, after its transfer (an ObjectResult,
+    updated in place and returned; a share of a chunked bake has none): per vertex
+    and sun the visible fraction of the sun's disc (``sun_rays`` jittered rays; V = 1
+    without rays in UNSHADOWED mode), the relit colours with the suns added
+    (albedo (T . L_residual + sum P_s max(N.s, 0) V_s) / pi), and in the report
+    the suns, the sun rays (also counted in rays_cast) and the error estimate
+    with the suns ("error_estimate") and without them ("error_estimate_without_suns":
+    plain SH's truncation plus "sun_band_limit", the distance between the
+    plain-SH relit colours and these)."""
+    s = job.settings
+    if s.sun_mode == 'OFF' or res.share is not None:
+        return res
+    rep = res.report
+    res.meta["sun"] = meta_entry(s.sun_mode, s.sun_rays, job.suns, s.mode)
+    rep["suns"] = describe(job.suns)
+    if not job.suns:
+        return res
+    t0 = time.perf_counter()
+    nv = target.vertex_count
+    normals = target.normals
+    shadowed = s.mode != 'UNSHADOWED'
+    cast = 0
+    vis = None
+    if res.skipped:
+        vis = reuse_visibility(obj.data, storage.read_meta(obj.data), job.suns,
+                               s.sun_rays if shadowed else 0)
+    if vis is None:
+        if shadowed:
+            vis, cast = yield from relabel(
+                cast_visibility(target, job.suns, s.sun_rays, s.seed),
+                lambda f: ((done + f * nv) / total, f"sun shadows on '{obj.name}'"))
+        else:
+            vis = unshadowed_visibility(target, job.suns)
+        res.sun_changed = True
+    job.add_seconds("sun_rays", t0, obj)
+    t0 = time.perf_counter()
+    albedo, _ = materials.vertex_albedo(obj, obj.data)
+    sh_part = core_relight.relight(res.transfer, job.lighting, albedo).astype(np.float64)
+    relit, clamped = core_relight.clamp_negative(sh_part + sun_part(normals, job.suns, vis, albedo))
+    job.add_seconds("relight", t0, obj)
+    level = rms(relit)
+    noise = rms(sun_noise(normals, job.suns, vis, s.sun_rays if shadowed else 1, albedo))
+    # The estimate so far is relative to the SH part's level (its detail's, else the RMS).
+    old_level = (rep.get("error_estimate_detail") or {}).get("level") or rms(res.relit)
+    sh_only = rescale_estimate(rep.get("error_estimate"), old_level, level, 0.0)
+    plain = np.maximum(core_relight.relight(res.transfer, job.plain_lighting, albedo), 0.0)
+    high = truncation_order(s.order)
+    full = core_relight.relight(transfer.unshadowed_transfer(normals, high), job.plain_high, albedo)
+    cut = core_relight.relight(transfer.unshadowed_transfer(normals, s.order), job.plain_lighting, albedo)
+    scale = level if level > 0 else 1.0
+    band = rms(plain - relit) / scale
+    trunc = rms(full - cut) / scale
+    sh_noise = sh_only.get("noise") if isinstance(sh_only, dict) else None
+    rep["error_estimate_without_suns"] = {
+        "noise": sh_noise, "truncation": float(np.hypot(trunc, band)), "sun_band_limit": band,
+        "total": None if sh_noise is None else float(np.sqrt(sh_noise ** 2 + trunc ** 2 + band ** 2))}
+    rep["error_estimate"] = rescale_estimate(rep.get("error_estimate"), old_level, level, noise)
+    if isinstance(rep.get("error_estimate_detail"), dict):
+        rep["error_estimate_detail"] = dict(rep["error_estimate_detail"], level=level,
+                                            suns="sun part added: its visibility noise in 'noise'")
+    rep["sun_rays"] = int(s.sun_rays) if shadowed else 0
+    rep["sun_rays_cast"] = int(cast)
+    rep["rays_cast"] = int(rep.get("rays_cast", 0)) + int(cast)
+    if cast:
+        rep["rays_skipped"] = int(rep.get("rays_skipped", 0)) + max(nv * len(job.suns) * int(s.sun_rays) - cast, 0)
+    rep["clamped_values"] = int(clamped)
+    res.relit = relit
+    res.sun = (vis, normals)
+    return res

@@ -48,7 +48,7 @@ sys.path.insert(0, ROOT)
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="prt_user_"))
 
 ORDER = 5
-LAYOUT = {"pipeline": "bake", "relight_job": "bake", "geometry": "blender", "demo_scene": "evaluation",
+LAYOUT = {"job": "bake", "settings": "bake", "relight_job": "bake", "geometry": "blender", "demo_scene": "evaluation",
           "storage": "blender", "world": "blender", "references": "evaluation"}
 
 
@@ -57,7 +57,7 @@ def load():
     import cli
     ext = cli.load_checkout_as_extension()
     mods = {}
-    for name in ("pipeline", "relight_job", "geometry", "demo_scene", "storage", "world", "references"):
+    for name in ("job", "settings", "relight_job", "geometry", "demo_scene", "storage", "world", "references"):
         mods[name] = importlib.import_module(f"{ext.__name__}.{LAYOUT[name]}.{name}")
     for name in ("adaptive", "sampling", "error", "transfer"):
         mods[name] = importlib.import_module(f"{ext.__name__}.core.{name}")
@@ -65,7 +65,7 @@ def load():
 
 
 def settings(M, **kw):
-    P = M["pipeline"]
+    P = M["settings"]
     base = {"order": ORDER, "rays": 256, "skip_unchanged": False}
     if "suns" in P.BakeSettings.__dataclass_fields__:
         base["suns"] = "OFF"
@@ -184,7 +184,7 @@ def section_rays(M, budget=1024):
             for a in range(0, n, 256):
                 sub = ids[a:a + 256]
                 mask = bound = None
-                if leave_out:       # as pipeline.BakeJob._adaptive_chunk does
+                if leave_out:       # as shadowed.adaptive_chunk does
                     pos, nrm, lift = tgt.positions[sub], tgt.normals[sub], tgt.offsets[sub]
                     mask = cells.open_hemisphere(pos, nrm, lift)
                     bound = np.ones(len(sub))
@@ -267,7 +267,7 @@ def paper_file(M, folder):
 
 def section_paper(M, folder, cycles_samples=(16, 64, 256), reference_samples=1024):
     import bpy
-    P, E = M["pipeline"], M["error"]
+    P, E = M["job"], M["error"]
     path, nv = paper_file(M, folder)
     scene = bpy.context.scene
     objs = [scene.objects["Suzanne"], scene.objects["Ground"]]
@@ -294,7 +294,7 @@ def section_paper(M, folder, cycles_samples=(16, 64, 256), reference_samples=102
         job = P.BakeJob(bpy.context, objs, settings(M, **kw))
         rep = job.run()
         t = time.perf_counter() - t0
-        white = np.concatenate([job.results[o.name]["transfer"] @ job.lighting / np.pi for o in objs])
+        white = np.concatenate([job.results[o.name].transfer @ job.lighting / np.pi for o in objs])
         err = E.rel_rmse(white, ref_all)
         cast = sum(o["rays_cast"] for o in rep["objects"])
         rows.append((label, t, err, cast))
@@ -358,7 +358,7 @@ def _same_bake(a, b):
 
 def section_relight(M, grid=1000, repeat=7):
     import bpy
-    P, R = M["pipeline"], M["relight_job"]
+    P, R = M["job"], M["relight_job"]
     print(f"\n== relight: {grid * grid:,} vertices, order {ORDER} ==")
     bpy.ops.wm.read_homefile(use_empty=True)
     M["demo_scene"].make_world(bpy.context.scene, M["demo_scene"].bundled_hdri("forest"))

@@ -73,7 +73,8 @@ def main(argv=None):
     import cli
     from blender_helpers import constant_world, diffuse_material, fast_uv_sphere, relit_colors, select_only
     ext = cli.load_checkout_as_extension()
-    pipeline = sys.modules[ext.__name__ + ".bake.pipeline"]
+    bake_job = sys.modules[ext.__name__ + ".bake.job"]
+    bake_settings = sys.modules[ext.__name__ + ".bake.settings"]
     relight_job = sys.modules[ext.__name__ + ".bake.relight_job"]
 
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -93,9 +94,9 @@ def main(argv=None):
     print(f"mesh: {nv} vertices, {len(obj.data.polygons)} faces; order {args.order}; "
           f"process RSS before the bake {rss_bytes() / MB:.0f} MB")
 
-    settings = pipeline.BakeSettings(mode='UNSHADOWED', order=args.order)
+    settings = bake_settings.BakeSettings(mode='UNSHADOWED', order=args.order)
     with PeakRSS() as bake:
-        job = pipeline.BakeJob(bpy.context, [obj], settings)
+        job = bake_job.BakeJob(bpy.context, [obj], settings)
         for _ in job.steps():
             pass
         report = job.commit()

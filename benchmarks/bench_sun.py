@@ -76,7 +76,7 @@ def main(argv=None):
     import cli
     ext = cli.load_checkout_as_extension()
     refs = mod(ext, "evaluation.references")
-    pipeline = mod(ext, "bake.pipeline")
+    bake_job, bake_settings = mod(ext, "bake.job"), mod(ext, "bake.settings")
     relight_job = mod(ext, "bake.relight_job")
     demo = mod(ext, "evaluation.demo_scene")
     error = mod(ext, "core.error")
@@ -101,11 +101,11 @@ def main(argv=None):
         for order in (int(x) for x in args.orders.split(",")):
             for suns in ("OFF", "AUTO"):
                 select_only(bpy.context, objects)
-                settings = pipeline.BakeSettings(mode='SHADOWED', order=order, rays=args.rays, suns=suns)
+                settings = bake_settings.BakeSettings(mode='SHADOWED', order=order, rays=args.rays, suns=suns)
                 if hasattr(settings, "skip_unchanged"):
                     settings.skip_unchanged = False
                 t0 = time.perf_counter()
-                report = pipeline.BakeJob(bpy.context, objects, settings).run()
+                report = bake_job.BakeJob(bpy.context, objects, settings).run()
                 seconds = time.perf_counter() - t0
                 relit = np.concatenate([relit_colors(o.data) for o in objects])
                 t0 = time.perf_counter()

@@ -31,9 +31,10 @@ from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
 from ..core.culling import BoxCull
+from ..core.errors import PRTError
 
 
-class GeometryError(Exception):
+class GeometryError(PRTError):
     """A scene or object that cannot be baked; the message is meant for the user."""
 
 

@@ -26,6 +26,8 @@ import zlib
 
 import numpy as np
 
+from ..core.errors import PRTError
+
 TRANSFER_PREFIX = ".prt_transfer_"
 RELIT = "prt_relit"
 SUN = ".prt_sun"
@@ -35,7 +37,7 @@ META_KEY = "_prt_lighting"
 FORMAT_VERSION = 1
 
 
-class StorageError(Exception):
+class StorageError(PRTError):
     """User-facing problem with stored PRT data (not baked, stale, corrupt)."""
 
 

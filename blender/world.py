@@ -64,6 +64,7 @@ from ..core import dering as _dering
 from ..core import transfer
 from ..core import hdri, projection, rotation, sh
 from ..core import sun as _sun
+from ..core.errors import PRTError
 from . import compat
 
 __all__ = [
@@ -94,7 +95,7 @@ _EXR_MAGIC = b"\x76\x2f\x31\x01"
 _SCALE_RTOL = 1e-6
 
 
-class WorldError(Exception):
+class WorldError(PRTError):
     """The world cannot be read as environment lighting; the message says why
     and names the node, image or file involved."""
 

@@ -6,6 +6,8 @@ relative RMSE over all vertices and RGB channels,
 """
 import numpy as np
 
+from .sh import MAX_ORDER
+
 
 def rel_rmse(values, reference):
     values = np.asarray(values, dtype=np.float64)
@@ -192,3 +194,8 @@ def pool(estimates, weights):
     level = float(np.sqrt(np.sum(w * lv ** 2) / w.sum()))
     return dict(from_mean_squares(level, ms["noise"], ms["truncation"]), level=level)
 
+
+
+def truncation_order(order):
+    """Order of the reference projection used to estimate SH truncation."""
+    return min(MAX_ORDER, max(2 * order, order + 4))

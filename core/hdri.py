@@ -12,10 +12,12 @@ import os
 
 import numpy as np
 
+from .errors import PRTError
+
 __all__ = ["HDRIError", "read_exr", "write_exr", "sanitize"]
 
 
-class HDRIError(ValueError):
+class HDRIError(PRTError, ValueError):
     """A missing, unreadable or colourless HDRI file.  The message names the path."""
 
 

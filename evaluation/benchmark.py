@@ -45,7 +45,9 @@ import time
 import numpy as np
 
 from ..core import error as core_error
-from ..bake import pipeline, relight_job
+from ..core.errors import PRTError
+from ..bake import job as bake_job, relight_job, settings as bake_settings
+from ..bake.results import jsonable
 from . import references
 
 CSV_COLUMNS = ("order", "rays", "mode", "seconds", "relight_ms", "rays_cast", "rel_rmse",
@@ -60,7 +62,7 @@ RELIGHT_REPEATS = 3
 NESTED_STAGES = frozenset({"world", "bound_test", "bound_tree"})
 
 
-class BenchmarkError(Exception):
+class BenchmarkError(PRTError):
     """Bad benchmark input; the message says what to change."""
 
 
@@ -175,7 +177,7 @@ def _mode_name(mode, suns):
 
 
 def _settings(mode, order, rays, seed, suns, options):
-    fields = {f.name for f in dataclasses.fields(pipeline.BakeSettings)}
+    fields = {f.name for f in dataclasses.fields(bake_settings.BakeSettings)}
     kw = {"mode": mode, "order": int(order), "rays": int(rays), "seed": int(seed)}
     if "skip_unchanged" in fields:
         kw["skip_unchanged"] = False        # every bake of the grid is a real bake
@@ -187,7 +189,7 @@ def _settings(mode, order, rays, seed, suns, options):
         if key not in fields:
             raise BenchmarkError(f"unknown bake option '{key}'; BakeSettings has {', '.join(sorted(fields))}")
         kw[key] = value
-    return pipeline.BakeSettings(**kw)
+    return bake_settings.BakeSettings(**kw)
 
 
 def _relight_ms(scene, objects):
@@ -216,10 +218,10 @@ def prt_row(context, scene, objects, ref, mode, order, rays, seed=0, suns="OFF",
     names = [o.name for o in objects]
     settings = _settings(mode, order, rays, seed, suns, options)
     t0 = time.perf_counter()
-    job = pipeline.BakeJob(context, objects, settings)
+    job = bake_job.BakeJob(context, objects, settings)
     report = job.run()
     seconds = time.perf_counter() - t0
-    relit = {n: job.results[n]["relit"] for n in names}
+    relit = {n: job.results[n].relit for n in names}
     rmse, mx, per = _errors(relit, ref, names)
     objs = report["objects"]
     est = [dict(o["error_estimate"], level=(o.get("error_estimate_detail") or {}).get("level"))
@@ -233,7 +235,7 @@ def prt_row(context, scene, objects, ref, mode, order, rays, seed=0, suns="OFF",
     for o in objs:
         per[o["name"]]["error_estimate"] = o["error_estimate"]
     return {
-        "order": int(order), "rays": int(rays) if mode in pipeline.RAY_MODES else 0,
+        "order": int(order), "rays": int(rays) if mode in bake_settings.RAY_MODES else 0,
         "mode": _mode_name(mode, suns), "seconds": seconds, "relight_ms": relight_ms,
         "rays_cast": int(sum(o.get("rays_cast", 0) for o in objs)),
         "rel_rmse": rmse, "max_rel_err": mx, "error_estimate": pooled.get("total"),
@@ -407,11 +409,11 @@ def run(context, objects, out_dir, orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS, ref
     Returns the JSON document (also written), with "files" naming what was written.
     """
     scene = context.scene
-    objects = pipeline.mesh_objects(objects)
+    objects = bake_job.mesh_objects(objects)
     kind, ref_samples = parse_reference(reference) if isinstance(reference, str) else reference
     for m in modes:
-        if m not in pipeline.MODES:
-            raise BenchmarkError(f"unknown mode '{m}'; use {', '.join(pipeline.MODES)}")
+        if m not in bake_settings.MODES:
+            raise BenchmarkError(f"unknown mode '{m}'; use {', '.join(bake_settings.MODES)}")
     os.makedirs(out_dir, exist_ok=True)
     t_all = time.perf_counter()
     doc = {"machine": machine_info(), "scene": scene_info(scene, objects)}
@@ -426,7 +428,7 @@ def run(context, objects, out_dir, orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS, ref
     rows = []
     for mode in modes:
         for sun in suns:
-            ray_list = rays if mode in pipeline.RAY_MODES else [0]
+            ray_list = rays if mode in bake_settings.RAY_MODES else [0]
             for order in orders:
                 for r in ray_list:
                     row = prt_row(context, scene, objects, ref, mode, order, max(int(r), 1), seed, sun,
@@ -480,7 +482,7 @@ def run(context, objects, out_dir, orders=DEFAULT_ORDERS, rays=DEFAULT_RAYS, ref
         "against the reference",
     ]
     with open(json_path, "w") as f:
-        json.dump(pipeline._jsonable(doc), f, indent=2)
+        json.dump(jsonable(doc), f, indent=2)
     log(f"benchmark: wrote {csv_path}, {json_path}" + (f", {png_path}" if doc["files"]["png"] else
                                                         f" (no plot: {doc['plot'].get('skipped')})"))
     return doc

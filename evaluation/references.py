@@ -46,6 +46,7 @@ import numpy as np
 
 from ..core import projection
 from ..core.error import rel_rmse
+from ..core.errors import PRTError
 from ..blender import geometry, materials, world
 from ..blender.compat import ensure_node_tree
 
@@ -62,7 +63,7 @@ _TMP_MATERIAL = "PRT Reference White"
 _SETTING_GROUPS = ("render", "render.bake", "cycles")
 
 
-class ReferenceInputError(Exception):
+class ReferenceInputError(PRTError):
     """Objects or a scene the references cannot handle; the message says why."""
 
 

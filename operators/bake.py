@@ -11,7 +11,9 @@ import traceback
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
-from ..bake import pipeline
+from ..core.errors import PRTError
+from ..bake.job import BakeJob
+from ..bake.settings import AUTO, BakeSettings
 from ..blender import display
 from ..blender.progress import Progress
 from ..properties import DERING_ITEMS, MODE_ITEMS, SUN_ITEMS, remember_world
@@ -42,13 +44,13 @@ class PRT_OT_bake(bpy.types.Operator):
     sun_rays: IntProperty(name="Sun Rays", default=8, min=0, max=10 ** 9, soft_min=1, soft_max=64)
 
     def _make_job(self, context):
-        settings = pipeline.BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
-                                         dering=self.dering, seed=self.seed, bounces=self.bounces,
-                                         suns=self.suns, sun_rays=self.sun_rays)
+        settings = BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
+                                dering=self.dering, seed=self.seed, bounces=self.bounces,
+                                suns=self.suns, sun_rays=self.sun_rays)
         if self.auto_order:
-            settings.order = pipeline.AUTO
+            settings.order = AUTO
         settings.tolerance, settings.noise_target = self.tolerance, self.noise_target
-        return pipeline.BakeJob(context, context.selected_objects, settings)
+        return BakeJob(context, context.selected_objects, settings)
 
     def _finished(self, context, report):
         remember_world(context, report["world"])
@@ -62,7 +64,7 @@ class PRT_OT_bake(bpy.types.Operator):
             self.report({'WARNING'}, f"PRT bake: {warning}")
 
     def _fail(self, exc):
-        if not isinstance(exc, pipeline.BakeInputError):
+        if not isinstance(exc, PRTError):
             traceback.print_exc()
         self.report({'ERROR'}, f"PRT bake failed, nothing was changed: {exc}")
         return {'CANCELLED'}

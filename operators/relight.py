@@ -1,7 +1,8 @@
 """prt.relight: relight every baked object from its stored transfer. Never bakes."""
 import bpy
 
-from ..bake import pipeline, relight_job
+from ..core.errors import PRTError
+from ..bake import relight_job
 from ..properties import remember_world
 
 
@@ -15,7 +16,7 @@ class PRT_OT_relight(bpy.types.Operator):
         settings = context.scene.prt_lighting
         try:
             report = relight_job.relight_objects(context.scene, context.scene.objects, dering=settings.dering)
-        except pipeline.BakeInputError as exc:
+        except PRTError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         remember_world(context, report["world"])

@@ -1,6 +1,7 @@
 """prt.toggle: show the relit colours or the original ones."""
 import bpy
 
+from ..core.errors import PRTError
 from ..blender import display, storage
 
 
@@ -23,7 +24,7 @@ class PRT_OT_toggle(bpy.types.Operator):
         target = 'ORIGINAL' if showing == 'RELIT' else 'RELIT'
         try:
             display.show(context, objs, target)
-        except storage.StorageError as exc:
+        except PRTError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         self.report({'INFO'}, f"Showing {target.lower()} colours")

@@ -2,7 +2,7 @@
 import bpy
 
 from .. import live
-from ..blender import world
+from ..core.errors import PRTError
 
 
 class PRT_OT_add_world_rotation(bpy.types.Operator):
@@ -19,7 +19,7 @@ class PRT_OT_add_world_rotation(bpy.types.Operator):
     def execute(self, context):
         try:
             live.add_rotation_mapping(context.scene.world)
-        except world.WorldError as exc:
+        except PRTError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         return {'FINISHED'}

@@ -144,7 +144,8 @@ def fast_uv_sphere(name, segments, rings):
 MODULES = {
     **{n: "blender." + n for n in ("world", "geometry", "materials", "storage", "compat",
                                    "progress", "display")},
-    **{n: "bake." + n for n in ("pipeline", "relight_job", "estimate", "parts", "suns")},
+    **{n: "bake." + n for n in ("job", "settings", "errors", "results", "lighting", "shadowed", "suns",
+                                "bounces", "fingerprint", "parts", "estimate", "relight_job")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene")},
     "live": "live", "properties": "properties", "cli": "cli",
 }

@@ -178,7 +178,7 @@ def test_merge_refuses_bad_parts(scene_file, tmp_path):
 def test_share_ids_cover_every_vertex_once(ext):
     import importlib
     P = importlib.import_module(ext.__name__ + ".bake.parts")
-    bake_input_error = importlib.import_module(ext.__name__ + ".bake.pipeline").BakeInputError
+    bake_input_error = importlib.import_module(ext.__name__ + ".bake.errors").BakeInputError
     for nv, n, off in ((1, 1, 0), (1000, 3, 0), (1000, 3, 5), (130, 8, 2)):
         ids = np.concatenate([P.share_ids(nv, i, n, off) for i in range(n)])
         assert np.array_equal(np.sort(ids), np.arange(nv))

@@ -134,7 +134,7 @@ def mods(ext):
     name = ext.__name__
     return {k: importlib.import_module(f"{name}.{p}") for k, p in (
         ("refs", "evaluation.references"), ("demo", "evaluation.demo_scene"),
-        ("pipeline", "bake.pipeline"), ("error", "core.error"))}
+        ("job", "bake.job"), ("settings", "bake.settings"), ("error", "core.error"))}
 
 
 def _world(scene, demo, hdri):
@@ -174,15 +174,14 @@ def test_estimate_within_a_factor_of_two_of_the_measured_error(ext, mods, scene_
     objects = geometry(bpy, mods["demo"])
     exact = mods["refs"].exact_reference(scene, objects, resolution=RESOLUTION, with_color=True)
     select_only(bpy.context, objects)
-    p = mods["pipeline"]
-    settings = p.BakeSettings(mode=mode, order=order, rays=rays)
+    settings = mods["settings"].BakeSettings(mode=mode, order=order, rays=rays)
     if hasattr(settings, "suns"):
         settings.suns = 'OFF'           # plain SH: the suns stay in the SH (sun-aware has its own estimate)
-    job = p.BakeJob(bpy.context, objects, settings)
+    job = mods["job"].BakeJob(bpy.context, objects, settings)
     report = job.run()
     ratios = {}
     for o in report["objects"]:
-        measured = mods["error"].rel_rmse(job.results[o["name"]]["relit"], exact[o["name"]])
+        measured = mods["error"].rel_rmse(job.results[o["name"]].relit, exact[o["name"]])
         est = o["error_estimate"]
         assert set(est) >= {"noise", "truncation", "total"}
         assert est["total"] == pytest.approx(np.hypot(est["noise"], est["truncation"]))

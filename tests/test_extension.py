@@ -198,7 +198,6 @@ def test_undo_after_bake_restores_the_mesh(bpy_mod):
 def test_cancelled_job_writes_nothing(ext, bpy_mod):
     """The modal operator's Esc closes the job's step generator before commit."""
     bpy = bpy_mod
-    pipeline = ext.bake.pipeline
     constant_world(bpy.context.scene)
     obj = uv_sphere()
     plane_me = bpy.data.meshes.new("P")
@@ -206,8 +205,8 @@ def test_cancelled_job_writes_nothing(ext, bpy_mod):
     plane = bpy.data.objects.new("P", plane_me)
     bpy.context.scene.collection.objects.link(plane)
     before = [snapshot(obj.data), snapshot(plane_me)]
-    job = pipeline.BakeJob(bpy.context, [obj, plane],
-                           pipeline.BakeSettings(mode='SHADOWED', order=3, rays=16, chunk=32))
+    job = ext.bake.job.BakeJob(bpy.context, [obj, plane],
+                               ext.bake.settings.BakeSettings(mode='SHADOWED', order=3, rays=16, chunk=32))
     steps = job.steps()
     fractions = [next(steps)[0] for _ in range(4)]
     assert 0.0 <= fractions[-1] < 1.0 and fractions == sorted(fractions)

@@ -29,8 +29,9 @@ import bmesh  # noqa: E402
 def F(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = types.SimpleNamespace(ext=ext, scene=bpy.context.scene)
-    for name in ("pipeline", "relight_job", "estimate", "world", "storage", "geometry"):
+    for name in ("job", "settings", "suns", "relight_job", "estimate", "world", "storage", "geometry"):
         setattr(ns, name, module(ext, name))
+    ns.PRTError = module(ext, "core.errors").PRTError
     ns.bake_op = importlib.import_module(f"{ext.__name__}.operators.bake")
     ns.transfer = importlib.import_module(f"{ext.__name__}.core.transfer")
     ns.world.clear_projection_cache()
@@ -126,7 +127,7 @@ def scene_objects(F, tmp_path):
 def settings(F, **kw):
     base = dict(mode='SHADOWED', order=4, rays=32, seed=7, chunk=16, suns='AUTO')
     base.update(kw)
-    return F.pipeline.BakeSettings(**base)
+    return F.settings.BakeSettings(**base)
 
 
 def snapshots(objs):
@@ -189,7 +190,7 @@ def test_escape_mid_bake_closes_the_job_and_changes_nothing(F, tmp_path):
     select(objs)
     bpy.ops.prt.bake(mode='UNSHADOWED', order=3)            # an earlier bake must survive too
     before = snapshots(objs)
-    op = FakeOperator(F, F.pipeline.BakeJob(bpy.context, objs, settings(F)))
+    op = FakeOperator(F, F.job.BakeJob(bpy.context, objs, settings(F)))
     assert op.event('TIMER') == {'RUNNING_MODAL'}
     assert op.event('MOUSEMOVE') == {'RUNNING_MODAL'}
     assert inspect.getgeneratorstate(op._steps) == inspect.GEN_SUSPENDED    # really mid-bake
@@ -202,7 +203,7 @@ def test_escape_mid_bake_closes_the_job_and_changes_nothing(F, tmp_path):
 
 def test_modal_run_to_the_end_equals_the_synchronous_bake(F, tmp_path):
     objs = scene_objects(F, tmp_path)
-    op = FakeOperator(F, F.pipeline.BakeJob(bpy.context, objs, settings(F)))
+    op = FakeOperator(F, F.job.BakeJob(bpy.context, objs, settings(F)))
     ticks = 0
     while (state := op.event('TIMER')) == {'RUNNING_MODAL'}:
         ticks += 1
@@ -211,7 +212,7 @@ def test_modal_run_to_the_end_equals_the_synchronous_bake(F, tmp_path):
     modal = [prt_state(o.data) for o in objs]
     for o in objs:
         F.storage.clear(o.data)
-    F.pipeline.BakeJob(bpy.context, objs, settings(F)).run()
+    F.job.BakeJob(bpy.context, objs, settings(F)).run()
     assert [prt_state(o.data) for o in objs] == modal
 
 
@@ -236,11 +237,11 @@ def arm(monkeypatch, owner, name, after=0, exc=Boom):
 
 
 FAILURE_POINTS = {
-    "world": lambda F: (F.pipeline, "world_lighting", 0),
+    "world": lambda F: (F.world, "world_lighting", 0),
     "geometry": lambda F: (F.geometry.SceneGeometry, "target", 1),          # the second object
     "rays": lambda F: (F.geometry.BakeTarget, "occlusion", 3),
     "estimate": lambda F: (F.estimate, "estimate_error", 1),
-    "sun rays": lambda F: (F.pipeline.sun_shadows, "cast_visibility", 1),
+    "sun rays": lambda F: (F.suns, "cast_visibility", 1),
     "commit, second object": lambda F: (F.storage, "stage_bake", 1),
     "inside a write": lambda F: (F.storage, "_rgba", 3),
     "keyboard interrupt inside a write": lambda F: (F.storage, "_rgba", 8),
@@ -252,13 +253,13 @@ def test_exception_anywhere_leaves_every_mesh_as_it_was(F, tmp_path, monkeypatch
     """A failure at any point of a re-bake: both meshes, each with an earlier bake,
     are byte-identical afterwards, and the earlier bake still relights."""
     objs = scene_objects(F, tmp_path)
-    F.pipeline.BakeJob(bpy.context, objs, settings(F, mode='UNSHADOWED', order=3)).run()
+    F.job.BakeJob(bpy.context, objs, settings(F, mode='UNSHADOWED', order=3)).run()
     before = snapshots(objs)
     owner, name, after = FAILURE_POINTS[point](F)
     exc = KeyboardInterrupt if "keyboard" in point else Boom
     calls = arm(monkeypatch, owner, name, after, exc)
-    with pytest.raises((Boom, KeyboardInterrupt, F.pipeline.BakeInputError)):
-        F.pipeline.BakeJob(bpy.context, objs, settings(F, skip_unchanged=False)).run()
+    with pytest.raises((Boom, KeyboardInterrupt, F.PRTError)):
+        F.job.BakeJob(bpy.context, objs, settings(F, skip_unchanged=False)).run()
     assert calls["n"] > after, "the failure point was never reached"
     monkeypatch.undo()
     assert snapshots(objs) == before
@@ -284,18 +285,18 @@ def test_interrupted_then_rerun_equals_one_clean_bake(F, tmp_path, monkeypatch, 
     a fresh scene, projection cache cold."""
     objs = scene_objects(F, tmp_path)
     if how == "closed after a few steps":
-        steps = F.pipeline.BakeJob(bpy.context, objs, settings(F)).steps()
+        steps = F.job.BakeJob(bpy.context, objs, settings(F)).steps()
         for _ in range(5):
             next(steps)
         steps.close()
     elif how == "exception mid-rays":
         arm(monkeypatch, F.geometry.BakeTarget, "occlusion", 4)
         with pytest.raises(Boom):
-            F.pipeline.BakeJob(bpy.context, objs, settings(F)).run()
+            F.job.BakeJob(bpy.context, objs, settings(F)).run()
         monkeypatch.undo()
     else:
-        F.pipeline.BakeJob(bpy.context, objs, settings(F, order=6, rays=16, seed=1)).run()
-    F.pipeline.BakeJob(bpy.context, objs, settings(F)).run()
+        F.job.BakeJob(bpy.context, objs, settings(F, order=6, rays=16, seed=1)).run()
+    F.job.BakeJob(bpy.context, objs, settings(F)).run()
     rerun = [prt_state(o.data) for o in objs]
 
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -304,7 +305,7 @@ def test_interrupted_then_rerun_equals_one_clean_bake(F, tmp_path, monkeypatch, 
     F.scene = bpy.context.scene
     (tmp_path / "clean").mkdir()
     clean_objs = scene_objects(F, tmp_path / "clean")
-    F.pipeline.BakeJob(bpy.context, clean_objs, settings(F)).run()
+    F.job.BakeJob(bpy.context, clean_objs, settings(F)).run()
     clean = [prt_state(o.data) for o in clean_objs]
     assert [sorted(a) for a, _ in rerun] == [sorted(a) for a, _ in clean]
     for (a_rerun, m_rerun), (a_clean, m_clean) in zip(rerun, clean):
@@ -317,7 +318,7 @@ def test_interrupted_then_rerun_equals_one_clean_bake(F, tmp_path, monkeypatch, 
 
 def test_save_and_reload_keep_the_transfer_bit_for_bit(F, tmp_path):
     objs = scene_objects(F, tmp_path)
-    F.pipeline.BakeJob(bpy.context, objs, settings(F)).run()
+    F.job.BakeJob(bpy.context, objs, settings(F)).run()
     F.relight_job.relight_objects(F.scene, objs)          # relit from the stored transfer
     saved = {o.name: prt_state(o.data) for o in objs}
     full = {o.name: snapshot(o.data) for o in objs}
@@ -386,7 +387,7 @@ def test_topology_edit_makes_relight_refuse_and_write_nothing(F, tmp_path, edit,
     sun_sky_world(F, tmp_path)
     tri = triangulated_grid(F)
     other = triangulated_grid(F, "Other", (3, 0, 0))
-    F.pipeline.BakeJob(bpy.context, [tri, other], settings(F, mode='UNSHADOWED', order=3)).run()
+    F.job.BakeJob(bpy.context, [tri, other], settings(F, mode='UNSHADOWED', order=3)).run()
     if cached:
         F.relight_job.relight_objects(F.scene, [tri, other])           # fills the transfer cache
     else:
@@ -404,7 +405,7 @@ def test_topology_edit_makes_relight_refuse_and_write_nothing(F, tmp_path, edit,
         assert (len(tri.data.vertices), len(tri.data.edges), len(tri.data.polygons),
                 len(tri.data.loops)) == counts
     before = snapshots([tri, other])
-    with pytest.raises(F.pipeline.BakeInputError, match="'Tri'.*(re-bake|topology)"):
+    with pytest.raises(F.PRTError, match="'Tri'.*(re-bake|topology)"):
         F.relight_job.relight_objects(F.scene, [tri, other])
     select([tri])
     with pytest.raises(RuntimeError, match="re-bake"):
@@ -417,7 +418,7 @@ def test_moving_vertices_keeps_the_bake_usable(F, tmp_path):
     relight still works with the transfer of the old shape until re-baked."""
     sun_sky_world(F, tmp_path)
     tri = triangulated_grid(F)
-    F.pipeline.BakeJob(bpy.context, [tri], settings(F, mode='UNSHADOWED', order=3)).run()
+    F.job.BakeJob(bpy.context, [tri], settings(F, mode='UNSHADOWED', order=3)).run()
     t0 = F.storage.read_transfer(tri.data)[0].copy()
     tri.data.vertices[0].co.z += 0.3
     F.relight_job.relight_objects(F.scene, [tri])

@@ -30,8 +30,9 @@ def P(ext):
     """Fresh empty scene and the extension's adapters (caches cleared)."""
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
-    for name in ("pipeline", "relight_job", "world", "storage", "geometry"):
+    for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry"):
         setattr(ns, name, module(ext, name))
+    ns.PRTError = module(ext, "core.errors").PRTError
     ns.world.clear_projection_cache()
     ns.relight_job.clear_transfer_cache()
     ns.scene = bpy.context.scene
@@ -131,7 +132,7 @@ def pydata_mesh(name, verts, edges, faces):
 
 def bake(P, objects, **kw):
     kw.setdefault("noise_target", 0.0)       # every vertex casts all its rays: deterministic
-    job = P.pipeline.BakeJob(bpy.context, objects, P.pipeline.BakeSettings(**kw))
+    job = P.job.BakeJob(bpy.context, objects, P.settings.BakeSettings(**kw))
     return job.run()
 
 
@@ -368,7 +369,7 @@ def test_zero_scale_is_refused(P):
     constant_world(P.scene)
     obj = link(P, "Flat", sphere_mesh("Flat"), scale=(1, 1, 0))
     before = snapshot(obj.data)
-    with pytest.raises(P.pipeline.BakeInputError, match="zero scale"):
+    with pytest.raises(P.PRTError, match="zero scale"):
         bake(P, [obj], mode='UNSHADOWED', order=2)
     assert snapshot(obj.data) == before
 
@@ -386,7 +387,7 @@ def test_linked_duplicates_bake_apart_after_make_single_user(P, tmp_path):
     b = link(P, "B", mesh, (6, 0, 0))
     wall = link(P, "Wall", grid_mesh("Wall", 2.0, 3), (7.2, 0, 0))
     wall.rotation_euler = (0, math.pi / 2, 0)
-    with pytest.raises(P.pipeline.BakeInputError, match="Make Single User"):
+    with pytest.raises(P.errors.BakeInputError, match="Make Single User"):
         bake(P, [a, b], mode='SHADOWED', order=3, rays=32)
     select([a, b])
     bpy.ops.object.make_single_user(type='SELECTED_OBJECTS', object=True, obdata=True)
@@ -522,7 +523,7 @@ def test_property_random_small_meshes(P, tmp_path, seed, nverts, nfaces, order, 
     before = snapshot(obj.data)
     try:
         rep = bake(P, [obj], mode=mode, order=order, rays=8)
-    except P.pipeline.BakeInputError as exc:
+    except P.PRTError as exc:
         assert str(exc)
         assert snapshot(obj.data) == before
         return

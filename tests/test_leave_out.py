@@ -201,9 +201,10 @@ from blender_helpers import module, constant_world, relit_colors, select_only, u
 
 @pytest.fixture
 def mods(ext):
-    import importlib
-    return {name: module(ext, name)
-            for name in ("pipeline", "relight_job", "demo_scene", "storage")}
+    out = {name: module(ext, name)
+           for name in ("job", "settings", "shadowed", "relight_job", "demo_scene", "storage")}
+    out["PRTError"] = module(ext, "core.errors").PRTError
+    return out
 
 
 @pytest.fixture(autouse=True)
@@ -219,10 +220,10 @@ def transfer_of(mods, obj):
 
 
 def bake(mods, objects, **kw):
-    s = mods["pipeline"].BakeSettings(**{"order": 3, "rays": 64, "suns": "OFF", **kw}) \
-        if "suns" in mods["pipeline"].BakeSettings.__dataclass_fields__ else \
-        mods["pipeline"].BakeSettings(**{"order": 3, "rays": 64, **kw})
-    return mods["pipeline"].BakeJob(bpy.context, objects, s).run()
+    s = mods["settings"].BakeSettings(**{"order": 3, "rays": 64, "suns": "OFF", **kw}) \
+        if "suns" in mods["settings"].BakeSettings.__dataclass_fields__ else \
+        mods["settings"].BakeSettings(**{"order": 3, "rays": 64, **kw})
+    return mods["job"].BakeJob(bpy.context, objects, s).run()
 
 
 def hdri_world(mods):
@@ -307,13 +308,13 @@ def test_adaptive_rays_on_a_mesh(mods):
 
 
 def _ground_rays(mods, ball, ground):
-    P = mods["pipeline"]
-    kw = {"suns": "OFF"} if "suns" in P.BakeSettings.__dataclass_fields__ else {}
-    job = P.BakeJob(bpy.context, [ground], P.BakeSettings(order=3, rays=512, noise_target=0.004,
+    S = mods["settings"]
+    kw = {"suns": "OFF"} if "suns" in S.BakeSettings.__dataclass_fields__ else {}
+    job = mods["job"].BakeJob(bpy.context, [ground], S.BakeSettings(order=3, rays=512, noise_target=0.004,
                                                            skip_unchanged=False, **kw), share=(0, 1))
     for _ in job.steps():
         pass
-    return job.results[ground.name]["rays"]
+    return job.results[ground.name].share.rays
 
 
 def test_constant_world_auto_order_bakes_band_zero(mods):
@@ -380,7 +381,7 @@ def test_unchanged_bake_is_skipped_and_changes_are_not(mods):
 
 
 def test_relight_keeps_the_transfer_in_memory(mods):
-    P, R = mods["pipeline"], mods["relight_job"]
+    R = mods["relight_job"]
     hdri_world(mods)
     ball = uv_sphere("Ball", segments=12, rings=6)
     bake(mods, [ball], mode='UNSHADOWED', order=3)
@@ -405,7 +406,7 @@ def test_relight_keeps_the_transfer_in_memory(mods):
     bmesh.ops.delete(bm, geom=[bm.verts[0]], context="VERTS")
     bm.to_mesh(ball.data)
     bm.free()
-    with pytest.raises(P.BakeInputError, match="topology|re-bake|changed"):
+    with pytest.raises(mods["PRTError"], match="topology|re-bake|changed"):
         R.relight_objects(scene, [ball])
 
 
@@ -423,14 +424,14 @@ def test_operator_auto_order_and_noise_target(mods):
 
 def test_steps_stay_short_at_any_ray_count(mods):
     """The modal bake yields between steps; a step casts at most about STEP_RAYS rays."""
-    P = mods["pipeline"]
+    S = mods["settings"]
     hdri_world(mods)
     ball = uv_sphere("Ball", segments=16, rings=8, location=(0, 0, 1.1))
     bpy.ops.mesh.primitive_grid_add(x_subdivisions=8, y_subdivisions=8, size=4.0)
-    kw = {"suns": "OFF"} if "suns" in P.BakeSettings.__dataclass_fields__ else {}
-    job = P.BakeJob(bpy.context, [ball], P.BakeSettings(order=2, rays=8192, skip_unchanged=False, **kw))
+    kw = {"suns": "OFF"} if "suns" in S.BakeSettings.__dataclass_fields__ else {}
+    job = mods["job"].BakeJob(bpy.context, [ball], S.BakeSettings(order=2, rays=8192, skip_unchanged=False, **kw))
     steps = sum(1 for _ in job.steps())
-    rep = job.results["Ball"]["report"]
-    per_step = P.STEP_RAYS // 8192                       # 8 vertices
+    rep = job.results["Ball"].report
+    per_step = mods["shadowed"].STEP_RAYS // 8192                       # 8 vertices
     assert rep["rays_cast"] > 0
     assert steps >= rep["vertices"] / per_step           # one yield per 8 vertices at least

@@ -6,7 +6,7 @@ the diffuse response over all normals is the map's power / 4 pi; the band-0
 coefficient of a two-texel map), scipy.special.sph_harm_y for the basis, and the
 float32 path of the same map for the other file formats.
 
-The Blender tests bake through pipeline.BakeJob (what the operators and the CLI
+The Blender tests bake through job.BakeJob (what the operators and the CLI
 run) or the operators themselves, where what the user sees is the point.
 """
 import gc
@@ -76,7 +76,7 @@ def B(ext):
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     mods = {name: module(ext, name)
-            for name in ("pipeline", "relight_job", "world", "storage")}
+            for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry")}
     mods["world"].clear_projection_cache()
     mods["relight_job"].clear_transfer_cache()
     ns = type("B", (), mods)()
@@ -127,7 +127,7 @@ def ground(B, half=4.0, z=-1.2, n=9):
 def bake(B, objects, **kw):
     """Run a BakeJob as the operators do; returns (report, job)."""
     kw.setdefault("suns", 'OFF')
-    job = B.pipeline.BakeJob(B.bpy.context, objects, B.pipeline.BakeSettings(**kw))
+    job = B.job.BakeJob(B.bpy.context, objects, B.settings.BakeSettings(**kw))
     return job.run(), job
 
 
@@ -201,7 +201,7 @@ def test_sun_shadowed_bake_clamps_as_last_resort_and_counts_it(B, tmp_path, deri
     for o in (obj, plane):
         values = relit(o)
         assert np.all(np.isfinite(values)) and values.min() >= 0.0
-        raw = core_relight.relight(job.results[o.name]["transfer"], job.lighting, np.ones(3))
+        raw = core_relight.relight(job.results[o.name].transfer, job.lighting, np.ones(3))
         count = entry(report, o.name)["clamped_values"]
         assert count == int(np.count_nonzero(raw < 0))
         assert json.loads(o.data["_prt_lighting"])["last_bake"]["clamped_values"] == count
@@ -399,8 +399,8 @@ def test_tiny_maps(B, tmp_path, shape):
     assert np.all(np.isfinite(values)) and values.min() >= 0.0
     # the mean over the sphere's normals of the diffuse response is c_00 / sqrt(4 pi)
     normals = fibonacci_sphere(20000)
-    resp = core_relight.relight(transfer.unshadowed_transfer(normals, 5), B.pipeline.world_lighting(
-        B.scene, 5, 'AUTO')[0]).astype(np.float64)
+    resp = core_relight.relight(transfer.unshadowed_transfer(normals, 5), B.world.world_lighting(
+        B.scene, 5, dering='AUTO')[0]).astype(np.float64)
     np.testing.assert_allclose(resp.mean(axis=0), c[0] / SQRT4PI, rtol=1e-3)
 
 
@@ -592,11 +592,11 @@ def test_order_above_the_maximum_is_refused_before_any_work(B, monkeypatch):
     obj = sphere(B)
     calls = []
     monkeypatch.setattr(B.world, "world_lighting", lambda *a, **k: calls.append(a))
-    monkeypatch.setattr(B.pipeline.geometry.SceneGeometry, "from_depsgraph",
+    monkeypatch.setattr(B.geometry.SceneGeometry, "from_depsgraph",
                         classmethod(lambda cls, *a: calls.append(a)))
     order = MAX_ORDER + 1
-    with pytest.raises(B.pipeline.BakeInputError) as info:
-        B.pipeline.BakeJob(B.bpy.context, [obj], B.pipeline.BakeSettings(mode='UNSHADOWED', order=order))
+    with pytest.raises(B.errors.BakeInputError) as info:
+        B.job.BakeJob(B.bpy.context, [obj], B.settings.BakeSettings(mode='UNSHADOWED', order=order))
     msg = str(info.value)
     n = order * order
     nv = len(obj.data.vertices)

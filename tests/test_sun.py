@@ -262,7 +262,8 @@ _CACHE = {}
 
 @pytest.fixture(scope="module")
 def mods(ext):
-    names = ("references", "demo_scene", "storage", "pipeline", "relight_job", "world", "geometry", "suns")
+    names = ("references", "demo_scene", "storage", "settings", "errors", "relight_job", "world", "geometry",
+             "materials", "suns", "live")
     out = {n: module(ext, n) for n in names}
     out["rel_rmse"] = importlib.import_module(f"{ext.__name__}.core.error").rel_rmse
     out["hdri"] = importlib.import_module(f"{ext.__name__}.core.hdri")
@@ -426,7 +427,7 @@ def test_storage_report_and_clear(mods):
 
 
 def test_relight_strength_and_rotation(mods):
-    storage, pipeline, suns = mods["storage"], mods["pipeline"], mods["suns"]
+    storage, world, suns = mods["storage"], mods["world"], mods["suns"]
     relight_job = mods["relight_job"]
     rel_fn = mods["relight"].relight
     scene, objects = _scene(mods, mods["demo_scene"].bundled_hdri("sunrise"))
@@ -451,11 +452,11 @@ def test_relight_strength_and_rotation(mods):
     assert np.count_nonzero(vis1 != vis0) > 5                  # the shadow moved
     meta = storage.read_meta(plane.data)
     s_new = mods["core_sun"].Sun.from_dict(meta["sun"]["suns"][0])
-    lighting, info = pipeline.world_lighting(scene, 3, 'AUTO', 'AUTO')
+    lighting, info = world.world_lighting(scene, 3, dering='AUTO', suns='AUTO')
     assert suns.same_suns([s_new], suns.world_suns(info))
     # The relit colours are the residual SH plus the re-cast sun, as stored.
     t, _ = storage.read_transfer(plane.data)
-    albedo = mods["pipeline"].materials.vertex_albedo(plane, plane.data)[0]
+    albedo = mods["materials"].vertex_albedo(plane, plane.data)[0]
     want = np.maximum(rel_fn(t, lighting, albedo).astype(np.float64)
                       + suns.sun_part(normals.astype(np.float64), [s_new], vis1, albedo), 0)
     np.testing.assert_allclose(relit_colors(plane.data), want, rtol=1e-4, atol=1e-5)
@@ -465,7 +466,7 @@ def test_relight_strength_and_rotation(mods):
     again = relight_job.relight_objects(scene, objects)
     assert next(o for o in again["objects"] if o["name"] == "Ground")["suns"]["visibility"] == "stored"
     # Live relighting (live.py) follows the same policy.
-    live = importlib.import_module(mods["pipeline"].__name__.rsplit(".", 1)[0] + ".live")
+    live = mods["live"]
     mapping.inputs["Rotation"].default_value = (0.0, 0.0, -0.4)
     live.relight_scene(scene, force=True)
     live_relit = relit_colors(plane.data)
@@ -478,14 +479,14 @@ def test_relight_strength_and_rotation(mods):
 
 
 def test_settings_and_cli(mods, ext):
-    pipeline = mods["pipeline"]
+    settings, errors = mods["settings"], mods["errors"]
     for bad in (7, "many", -1):
-        with pytest.raises(pipeline.BakeInputError, match="AUTO, OFF or a count"):
-            pipeline.BakeSettings(suns=bad).validate()
-    with pytest.raises(pipeline.BakeInputError, match="Sun rays"):
-        pipeline.BakeSettings(sun_rays=0).validate()
-    assert pipeline.BakeSettings().sun_mode == "AUTO"
-    assert pipeline.BakeSettings(mode='INTERREFLECTED', suns='2').sun_mode == "OFF"
+        with pytest.raises(errors.BakeInputError, match="AUTO, OFF or a count"):
+            settings.BakeSettings(suns=bad).validate()
+    with pytest.raises(errors.BakeInputError, match="Sun rays"):
+        settings.BakeSettings(sun_rays=0).validate()
+    assert settings.BakeSettings().sun_mode == "AUTO"
+    assert settings.BakeSettings(mode='INTERREFLECTED', suns='2').sun_mode == "OFF"
     cli = importlib.import_module(ext.__name__ + ".cli")
     args = cli.build_parser().parse_args(["bake", "--suns", "off", "--sun-rays", "3"])
     assert (args.suns, args.sun_rays) == ("OFF", 3)

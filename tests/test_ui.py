@@ -96,13 +96,12 @@ def test_panel_shows_the_rays_left_uncast(ext, scene):
 def _modal_driver(ext, context, **settings):
     """An object that runs PRT_OT_bake's invoke-time state and modal() unchanged."""
     bake = ext.operators.bake
-    pipeline = ext.bake.pipeline
     from_progress = ext.blender.progress
     op = types.SimpleNamespace(reports=[])
     op.report = lambda kinds, msg: op.reports.append((set(kinds), msg))
     for name in ("_cleanup", "_fail", "_finished", "modal"):
         setattr(op, name, types.MethodType(getattr(bake.PRT_OT_bake, name), op))
-    op._job = pipeline.BakeJob(context, context.selected_objects, pipeline.BakeSettings(**settings))
+    op._job = ext.bake.job.BakeJob(context, context.selected_objects, ext.bake.settings.BakeSettings(**settings))
     op._steps = op._job.steps()
     op._progress = from_progress.Progress(context, "PRT bake")
     op._timer = context.window_manager.event_timer_add(0.5, window=context.window)
