@@ -425,7 +425,7 @@ def test_storage_report_and_clear(mods):
         assert not storage.is_baked(obj.data)
 
 
-def test_relight_strength_and_rotation(mods):
+def test_relight_strength_and_rotation(mods, ext):
     storage, pipeline, suns = mods["storage"], mods["pipeline"], mods["suns"]
     relight_job = mods["relight_job"]
     rel_fn = mods["relight"].relight
@@ -465,7 +465,7 @@ def test_relight_strength_and_rotation(mods):
     again = relight_job.relight_objects(scene, objects)
     assert next(o for o in again["objects"] if o["name"] == "Ground")["suns"]["visibility"] == "stored"
     # Live relighting (live.py) follows the same policy.
-    live = importlib.import_module(mods["pipeline"].__name__.rsplit(".", 1)[0] + ".live")
+    live = module(ext, "live")
     mapping.inputs["Rotation"].default_value = (0.0, 0.0, -0.4)
     live.relight_scene(scene, force=True)
     live_relit = relit_colors(plane.data)
