@@ -42,7 +42,7 @@ import numpy as np
 
 from .core import relight as core_relight
 from .bake import relight_job
-from .blender import materials, storage, world
+from .blender import materials, storage, world, world_nodes
 
 _log = logging.getLogger(__name__)
 
@@ -282,12 +282,12 @@ def environment_texture(world_):
     if world_ is None or world_.node_tree is None:
         return None
     try:
-        out = world._find_output(world_.node_tree, world_)
-        src = world._linked_from(out.inputs["Surface"], out)
+        out = world_nodes.find_output(world_.node_tree, world_)
+        src = world_nodes.linked_from(out.inputs["Surface"], out)
         if src is None or src[0].bl_idname != "ShaderNodeBackground":
             return None
-        src = world._linked_from(src[0].inputs["Color"], src[0])
-    except world.WorldError:
+        src = world_nodes.linked_from(src[0].inputs["Color"], src[0])
+    except world_nodes.WorldError:
         return None
     if src is not None and src[0].bl_idname == "ShaderNodeTexEnvironment":
         return src[0]
@@ -301,8 +301,8 @@ def rotation_mapping(world_):
     if tex is None:
         return None
     try:
-        src = world._linked_from(world._input(tex, "Vector"), tex)
-    except world.WorldError:
+        src = world_nodes.linked_from(world_nodes.input_socket(tex, "Vector"), tex)
+    except world_nodes.WorldError:
         return None
     if src is not None and src[0].bl_idname == "ShaderNodeMapping":
         return src[0]
@@ -318,9 +318,9 @@ def add_rotation_mapping(world_):
         return found
     tex = environment_texture(world_)
     if tex is None:
-        raise world.WorldError("The world has no Environment Texture feeding its Background to rotate")
+        raise world_nodes.WorldError("The world has no Environment Texture feeding its Background to rotate")
     tree = world_.node_tree
-    vec = world._input(tex, "Vector")
+    vec = world_nodes.input_socket(tex, "Vector")
     mapping = tree.nodes.new("ShaderNodeMapping")
     mapping.name = mapping.label = "PRT Rotation"
     mapping.location = (tex.location.x - 200.0, tex.location.y)

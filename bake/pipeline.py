@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import adaptive
+from ..core import adaptive, dering as core_dering
 from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sampling, transfer
@@ -275,7 +275,7 @@ class BakeJob:
 
         def lighting_for(order):
             if order not in cache:
-                cache[order] = world.dering_for_diffuse(raw[:order * order], s.dering)[0]
+                cache[order] = core_dering.dering_for_diffuse(raw[:order * order], s.dering)[0]
             return cache[order]
 
         normals = np.concatenate([t.normals for t in targets])

@@ -33,8 +33,10 @@ import numpy as np
 
 from .projection import _order_of, reconstruct_equirect
 from .sh import band_of, eval_sh
+from .transfer import clamped_cosine_zonal
 
-__all__ = ["WINDOWS", "MODES", "window_weights", "apply_window", "reconstruction_minimum", "dering"]
+__all__ = ["WINDOWS", "MODES", "window_weights", "apply_window", "reconstruction_minimum", "dering",
+           "dering_for_diffuse", "apply_decision"]
 
 WINDOWS = ("SINC4", "LANCZOS", "HANNING")
 MODES = ("NONE", "AUTO", "HANNING", "LANCZOS")
@@ -299,3 +301,45 @@ def dering(coeffs, mode="AUTO", window="SINC4", max_cutoff=None):
         if (m >= -tol).all():
             return result(out, m, window, math.exp(g), h)
     return result(out_lo, m_lo, window, lo, h_lo)
+
+
+def dering_for_diffuse(coeffs, mode):
+    """Dering judged where it matters: on the diffuse response, not the radiance.
+
+    Relit values are transfer . lighting, and the transfer is the clamped cosine
+    (shadowed or not), so ringing in the radiance itself is harmless as long as
+    the diffuse response E_lm = (A_l / pi) L_lm stays non-negative. The window
+    is found on E (AUTO windows only when E's minimum is below 0) and the same
+    per-band weights are applied to the lighting. A sun makes radiance ring
+    strongly (forest: radiance minimum -0.96) where E does not ring at all.
+    Returns (lighting float64, info) as ``dering`` does, with
+    ``info["judged_on"] = "diffuse response"``.
+    """
+    order = int(round(np.sqrt(coeffs.shape[0])))
+    kernel = clamped_cosine_zonal(order) / np.pi
+    response = apply_window(coeffs, kernel)
+    _, info = dering(response, mode)
+    info = dict(info, judged_on="diffuse response")
+    if info.get("weights") is None:
+        return np.array(coeffs, dtype=np.float64), info
+    return apply_window(coeffs, info["weights"]), info
+
+
+def apply_decision(decision, coeffs, strength):
+    """A ``dering_for_diffuse`` decision made on image coefficients c_img
+    (unturned, Strength 1), applied to ``coeffs`` = D(R)^T c_img x strength.
+
+    A window scales each band, so it commutes with the SH rotation (block
+    diagonal per band) and with a positive Strength, and the minimum of the
+    reconstruction is the same for every rotation and scales with Strength: the
+    weights found for c_img are the weights for every turn and strength.  So a
+    turned world costs a rotate_coeffs, not a minimum search (about 20-50 ms at
+    order 5, measured).  Returns (lighting float64, info): the decision's info
+    with its minima scaled by ``strength``."""
+    info = dict(decision, decided_on="the unrotated image coefficients at Strength 1")
+    for k in ("min_before", "min_after"):
+        if isinstance(info.get(k), float):
+            info[k] = info[k] * strength
+    if info.get("weights") is None:
+        return np.array(coeffs, dtype=np.float64), info
+    return apply_window(coeffs, info["weights"]), info

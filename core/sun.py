@@ -130,6 +130,14 @@ class Detection:
     residual: np.ndarray
     info: dict = field(default_factory=dict)
 
+    def facts(self):
+        """The search's summary for a report: median, level, peak, note (those
+        known) and the number of compact clusters judged."""
+        out = {k: self.info.get(k) for k in ("median", "level", "peak", "note")
+               if self.info.get(k) is not None}
+        out["clusters"] = len(self.info.get("candidates", []))
+        return out
+
 
 def parse_mode(value):
     """'AUTO', 'OFF' or a count 1..MAX_SUNS (int or digits); 0 means 'OFF'.

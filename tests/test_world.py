@@ -476,7 +476,8 @@ def test_exr_blender_fallback_matches_openexr(clean_scene, world_mod, core, tmp_
     core.hdri.write_exr(path, img)
     build_world(clean_scene, load_image(path))
     a = world_mod.read_environment(clean_scene)
-    monkeypatch.setattr(world_mod, "exr_reader_available", lambda: False)
+    monkeypatch.setattr(importlib.import_module(world_mod.__package__ + ".world_images"),
+                        "exr_reader_available", lambda: False)
     b = world_mod.read_environment(clean_scene)
     assert (a.source["reader"], b.source["reader"]) == ("OpenEXR", "blender")
     np.testing.assert_array_equal(a.image, b.image)
@@ -500,7 +501,8 @@ def test_exr_colour_space_converted_like_blender(clean_scene, world_mod, core, t
         assert not np.allclose(a.image, img, rtol=1e-2)
         return
     assert a.source["reader"] == "OpenEXR" and a.source["colorspace"] == "ACEScg"
-    monkeypatch.setattr(world_mod, "exr_reader_available", lambda: False)
+    monkeypatch.setattr(importlib.import_module(world_mod.__package__ + ".world_images"),
+                        "exr_reader_available", lambda: False)
     b = world_mod.read_environment(clean_scene)
     assert not np.allclose(a.image, img, rtol=1e-2)          # really converted
     np.testing.assert_allclose(a.image, b.image, rtol=2e-3, atol=1e-4)
