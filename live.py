@@ -41,8 +41,9 @@ import bpy
 import numpy as np
 
 from .core import relight as core_relight
+from .core.errors import PRTError
 from .bake import relight_job
-from .blender import storage, targets, world
+from .blender import storage, targets, world, world_nodes
 
 _log = logging.getLogger(__name__)
 
@@ -196,7 +197,7 @@ def _guarded(scene, **kwargs):
     _STATE["busy"] = True
     try:
         return relight_scene(scene, **kwargs)
-    except world.WorldError as exc:
+    except PRTError as exc:                       # a world PRT cannot read, a stale bake
         return _event(kwargs.get("reason", ""), error=str(exc))
     except Exception as exc:                      # a handler must never raise
         _log.exception("PRT live relight failed")
@@ -282,12 +283,12 @@ def environment_texture(world_):
     if world_ is None or world_.node_tree is None:
         return None
     try:
-        out = world._find_output(world_.node_tree, world_)
-        src = world._linked_from(out.inputs["Surface"], out)
+        out = world_nodes.find_output(world_.node_tree, world_)
+        src = world_nodes.linked_from(out.inputs["Surface"], out)
         if src is None or src[0].bl_idname != "ShaderNodeBackground":
             return None
-        src = world._linked_from(src[0].inputs["Color"], src[0])
-    except world.WorldError:
+        src = world_nodes.linked_from(src[0].inputs["Color"], src[0])
+    except world_nodes.WorldError:
         return None
     if src is not None and src[0].bl_idname == "ShaderNodeTexEnvironment":
         return src[0]
@@ -301,8 +302,8 @@ def rotation_mapping(world_):
     if tex is None:
         return None
     try:
-        src = world._linked_from(world._input(tex, "Vector"), tex)
-    except world.WorldError:
+        src = world_nodes.linked_from(world_nodes.input_socket(tex, "Vector"), tex)
+    except world_nodes.WorldError:
         return None
     if src is not None and src[0].bl_idname == "ShaderNodeMapping":
         return src[0]
@@ -318,9 +319,9 @@ def add_rotation_mapping(world_):
         return found
     tex = environment_texture(world_)
     if tex is None:
-        raise world.WorldError("The world has no Environment Texture feeding its Background to rotate")
+        raise world_nodes.WorldError("The world has no Environment Texture feeding its Background to rotate")
     tree = world_.node_tree
-    vec = world._input(tex, "Vector")
+    vec = world_nodes.input_socket(tex, "Vector")
     mapping = tree.nodes.new("ShaderNodeMapping")
     mapping.name = mapping.label = "PRT Rotation"
     mapping.location = (tex.location.x - 200.0, tex.location.y)

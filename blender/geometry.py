@@ -32,10 +32,11 @@ from mathutils.bvhtree import BVHTree
 
 from ..core import corners
 from ..core.culling import BoxCull
+from ..core.errors import PRTError
 from . import storage, targets
 
 
-class GeometryError(Exception):
+class GeometryError(PRTError):
     """A scene or object that cannot be baked; the message is meant for the user."""
 
 

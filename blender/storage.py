@@ -36,6 +36,8 @@ import zlib
 
 import numpy as np
 
+from ..core.errors import PRTError
+
 TRANSFER_PREFIX = ".prt_transfer_"
 RELIT = "prt_relit"
 SUN = ".prt_sun"
@@ -52,7 +54,7 @@ BASE_ITEM = ".prt_base_item"
 RENDERED = (RELIT,)
 
 
-class StorageError(Exception):
+class StorageError(PRTError):
     """User-facing problem with stored PRT data (not baked, stale, corrupt)."""
 
 

@@ -19,7 +19,7 @@ import bmesh  # noqa: E402
 def P(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
-    for name in ("pipeline", "relight_job", "world", "storage", "parts", "live", "demo_scene"):
+    for name in ("job", "settings", "relight_job", "world", "storage", "parts", "live", "demo_scene"):
         setattr(ns, name, module(ext, name))
     ns.world.clear_projection_cache()
     ns.relight_job.clear_transfer_cache()
@@ -126,20 +126,20 @@ def test_chunks_merge_to_the_one_process_bake(P, tmp_path):
     one process (fixed seed)."""
     P.demo_scene.make_world(P.scene, P.demo_scene.bundled_hdri("forest"))
     box, ground = scene_objects(P)
-    settings = P.pipeline.BakeSettings(mode='SHADOWED', order=3, rays=32, seed=3, suns='OFF')
-    P.pipeline.BakeJob(bpy.context, [box, ground], settings).run()
+    settings = P.settings.BakeSettings(mode='SHADOWED', order=3, rays=32, seed=3, suns='OFF')
+    P.job.BakeJob(bpy.context, [box, ground], settings).run()
     one = {a.name: colors(box.data, a.name, 4) for a in box.data.color_attributes if "prt" in a.name}
     P.storage.clear(box.data)
     P.storage.clear(ground.data)
     parts = []
     for i in range(3):
-        job = P.pipeline.BakeJob(bpy.context, [box, ground], settings, share=(i, 3))
+        job = P.job.BakeJob(bpy.context, [box, ground], settings, share=(i, 3))
         for _ in job.steps():
             pass
         path = str(tmp_path / f"p{i}.npz")
         job.write_part(path)
         parts.append(P.parts.read_part(path))
-    rep = P.pipeline.BakeJob(bpy.context, [box, ground], settings, parts=parts).run()
+    rep = P.job.BakeJob(bpy.context, [box, ground], settings, parts=parts).run()
     assert next(o for o in rep["objects"] if o["name"] == "Box")["domain"] == 'CORNER'
     for name, values in one.items():
         np.testing.assert_array_equal(colors(box.data, name, 4), values, err_msg=name)

@@ -30,8 +30,9 @@ def P(ext):
     """Fresh empty scene and the extension's adapters (caches cleared)."""
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
-    for name in ("pipeline", "relight_job", "world", "storage", "geometry"):
+    for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry"):
         setattr(ns, name, module(ext, name))
+    ns.PRTError = module(ext, "core.errors").PRTError
     ns.world.clear_projection_cache()
     ns.relight_job.clear_transfer_cache()
     ns.scene = bpy.context.scene
@@ -131,7 +132,7 @@ def pydata_mesh(name, verts, edges, faces):
 
 def bake(P, objects, **kw):
     kw.setdefault("noise_target", 0.0)       # every vertex casts all its rays: deterministic
-    job = P.pipeline.BakeJob(bpy.context, objects, P.pipeline.BakeSettings(**kw))
+    job = P.job.BakeJob(bpy.context, objects, P.settings.BakeSettings(**kw))
     return job.run()
 
 
@@ -378,7 +379,7 @@ def test_zero_scale_is_refused(P):
     constant_world(P.scene)
     obj = link(P, "Flat", sphere_mesh("Flat"), scale=(1, 1, 0))
     before = snapshot(obj.data)
-    with pytest.raises(P.pipeline.BakeInputError, match="zero scale"):
+    with pytest.raises(P.PRTError, match="zero scale"):
         bake(P, [obj], mode='UNSHADOWED', order=2)
     assert snapshot(obj.data) == before
 
@@ -396,7 +397,7 @@ def test_linked_duplicates_bake_apart_after_make_single_user(P, tmp_path):
     b = link(P, "B", mesh, (6, 0, 0))
     wall = link(P, "Wall", grid_mesh("Wall", 2.0, 3), (7.2, 0, 0))
     wall.rotation_euler = (0, math.pi / 2, 0)
-    with pytest.raises(P.pipeline.BakeInputError, match="Make Single User"):
+    with pytest.raises(P.errors.BakeInputError, match="Make Single User"):
         bake(P, [a, b], mode='SHADOWED', order=3, rays=32)
     select([a, b])
     bpy.ops.object.make_single_user(type='SELECTED_OBJECTS', object=True, obdata=True)
@@ -431,28 +432,7 @@ def sort_elements_group():
     return ng
 
 
-@pytest.mark.parametrize("kind", ["SUBSURF", "ARRAY", "MIRROR", "DECIMATE", "SORT"])
-def test_topology_changing_modifiers_are_refused_by_name(P, kind):
-    constant_world(P.scene)
-    obj = link(P, "Mod", sphere_mesh("Mod"))
-    if kind == "SORT":
-        if not hasattr(bpy.types, "GeometryNodeSortElements"):
-            pytest.skip("no Sort Elements node in this Blender")
-        mod = obj.modifiers.new("Sorted", 'NODES')
-        mod.node_group = sort_elements_group()
-    else:
-        mod = obj.modifiers.new(f"My {kind.title()}", kind)
-        if kind == "DECIMATE":
-            mod.ratio = 0.5
-        if kind == "MIRROR":
-            mod.use_bisect_axis[0] = True
-    select([obj])
-    before = snapshot(obj.data)
-    with pytest.raises(RuntimeError) as info:
-        bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
-    msg = str(info.value)
-    assert f"'{mod.name}'" in msg and "Apply" in msg, msg
-    assert snapshot(obj.data) == before
+# Topology-changing modifiers are baked on the evaluated mesh: tests/test_modifiers.py.
 
 
 def test_vertex_preserving_modifiers_bake_the_evaluated_mesh(P, tmp_path):
@@ -532,7 +512,7 @@ def test_property_random_small_meshes(P, tmp_path, seed, nverts, nfaces, order, 
     before = snapshot(obj.data)
     try:
         rep = bake(P, [obj], mode=mode, order=order, rays=8)
-    except P.pipeline.BakeInputError as exc:
+    except P.PRTError as exc:
         assert str(exc)
         assert snapshot(obj.data) == before
         return

@@ -21,7 +21,7 @@ import bmesh  # noqa: E402
 def P(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
-    for name in ("pipeline", "relight_job", "world", "storage", "geometry", "live", "targets",
+    for name in ("job", "settings", "relight_job", "world", "storage", "geometry", "live", "targets",
                  "evaluated"):
         setattr(ns, name, module(ext, name))
     ns.hdri = module(ext, "core.hdri")
@@ -211,7 +211,7 @@ def test_editing_the_modifier_flags_the_bake_stale(P, tmp_path):
 def test_other_render_levels_are_warned_about(P, tmp_path):
     obj, _ = subdivided_sphere(P, tmp_path, levels=1, render_levels=2)
     select_only(bpy.context, [obj])
-    job = P.pipeline.BakeJob(bpy.context, [obj], P.pipeline.BakeSettings(mode='UNSHADOWED', order=3))
+    job = P.job.BakeJob(bpy.context, [obj], P.settings.BakeSettings(mode='UNSHADOWED', order=3))
     rep = job.run()
     assert any("Subdivision" in w and "render" in w for w in rep["warnings"]), rep["warnings"]
 
