@@ -34,6 +34,7 @@ from ..core import corners
 from ..core.culling import BoxCull
 from ..core.errors import PRTError
 from . import storage, targets
+from .contact import contact_state
 
 
 class GeometryError(PRTError):
@@ -110,7 +111,7 @@ def _object_key(obj):
 class _Record:
     """What the scene build keeps of one original (non-instanced) mesh object."""
     __slots__ = ("name", "start", "stop", "matrix", "positions", "triangles",
-                 "normals_local", "vertex_count", "edges", "local", "corners", "signature")
+                 "normals_local", "vertex_count", "edges", "local", "corners", "signature", "box")
 
     def __init__(self, name, start, stop, matrix, positions, triangles, normals_local, edges=None,
                  local=None, corners=None, signature=None):
@@ -126,6 +127,7 @@ class _Record:
         self.local = local          # evaluated local coordinates (V, 3)
         self.corners = corners      # targets.read_corners of the evaluated mesh (None: smooth)
         self.signature = signature  # storage.topology_signature of it, when modifiers are on
+        self.box = None             # its index in the scene's boxes (SceneGeometry.boxes)
 
 
 class SceneGeometry:
@@ -180,11 +182,12 @@ class SceneGeometry:
             if not inst.is_instance:
                 original = ob.original
                 modified = bool(_enabled_modifiers(original, depsgraph.mode))
-                records[_object_key(original)] = _Record(
+                rec = records[_object_key(original)] = _Record(
                     original.name, ntri, ntri + len(tri), matrix, world, tri,
                     mesh_vertex_normals(mesh), _edge_pairs(mesh) if modified else None,
                     co, targets.read_corners(mesh),
                     storage.topology_signature(mesh) if modified else None)
+                rec.box = len(lows)
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
                 lows.append(faced.min(axis=0))
@@ -226,6 +229,12 @@ class SceneGeometry:
             self._bvh_source = None
             self.seconds += time.perf_counter() - t0
         return self._bvh
+
+    def boxes(self):
+        """(lows (B, 3), highs (B, 3)): the world box of every instance with faces."""
+        if self._box_source is None:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return self._box_source
 
     @property
     def cull(self):
@@ -400,7 +409,8 @@ class BakeTarget:
         self.offsets = scene.ray_offset(self.positions, self.normals)
         self._nudges = None if layout.per_vertex else corners.contact_nudges(
             self.positions, self.normals, tri, self.offsets)
-        self._pressed = None
+        self._box = rec.box
+        self._pressed = self._pressed_tri = self._shifts = None
 
     @property
     def _bvh(self):
@@ -430,63 +440,56 @@ class BakeTarget:
     #    is stepped past; every other triangle blocks, the neighbours across a sharp
     #    edge included (a concave corner shadows itself, as in Cycles).  In the POINT
     #    layout the own triangles are all those around the vertex, as before.
-    # 3. Contact: a CORNER element whose point lies on another surface that faces it
+    # 3. Pressed: an element whose own faces lie on another surface that faces them
     #    (a face lying on another: a cube's bottom on the ground) is blocked in every
-    #    direction (``pressed``): one probe ray, back along its normal.
-    # POINT elements (smooth meshes) keep rules 1-2 exactly as before.
+    #    direction: zero transfer, no sun (``pressed``; blender/contact.py).
+    # 4. Behind: an element touching a surface it partly faces (the rim of a smooth
+    #    box on the ground) gets its origin moved back in front of that surface, one
+    #    offset above it (blender/contact.py), so the rays that go under it are
+    #    blocked by it and the others leave.
+    # POINT elements (smooth meshes) keep rules 1-2 exactly as before; rules 3-4 touch
+    # only the ones inside another object's box that do touch it.
 
-    def ray_origins(self, vertex_ids):
+    @property
+    def nudges(self):
+        """Rule 1's moves into the own faces (E, 3), or None (the POINT layout)."""
+        return self._nudges
+
+    def own_triangles(self):
+        """This object's loop triangles as element ids (T, 3); global index = local + start."""
+        return self._triangles
+
+    def ray_origins(self, vertex_ids, shifted=True):
         ids = np.asarray(vertex_ids, dtype=np.int64)
         origins = self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
         if self._nudges is not None:
             origins += self._nudges[ids]
+        if shifted:
+            self._contact()
+            if self._shifts is not None:
+                origins += self._shifts[ids]
         return origins
+
+    def _contact(self):
+        """Rules 3-4, found once (blender/contact.py; needs the scene's BVH)."""
+        if self._pressed is None:
+            self._pressed, self._pressed_tri, self._shifts = contact_state(self, self.scene, self._box)
 
     @property
     def pressed(self):
-        """Rule 3 (E,) bool: the element lies on another surface facing it: within 2
-        offsets of its point (moved into its own faces) lies a triangle that is not
-        around the element's vertex and whose normal opposes the element's."""
-        if self._pressed is None:
-            self._pressed = np.zeros(self.vertex_count, dtype=bool)
-            if self._nudges is not None and self.vertex_count:
-                self._pressed = self._probe_pressed()
+        """Rule 3 (E,) bool: the element lies on another surface facing it."""
+        self._contact()
         return self._pressed
 
     @property
     def contact_count(self):
-        """Elements found lying on another surface (rule 3) so far: 0 until tested."""
+        """Elements found pressed against another surface (rule 3) so far: 0 until tested."""
         return 0 if self._pressed is None else int(self._pressed.sum())
 
     def _pressed_rows(self, ids):
         """Which of these elements are pressed (rule 3), or None when none is."""
-        if self._nudges is None:
-            return None
         rows = self.pressed[ids]
         return rows if rows.any() else None
-
-    def _probe_pressed(self):
-        ids = np.flatnonzero((self.normals * self.normals).sum(axis=1) > 0)
-        points = self.positions[ids] + self._nudges[ids]
-        reach = 2.0 * self.offsets[ids]
-        vertex = self.layout.vertex
-        start, stop = self.triangle_range
-        around = vertex[self._triangles]                          # (T, 3) vertex ids
-        near = self._bvh.find_nearest_range
-        out = np.zeros(self.vertex_count, dtype=bool)
-        self._pressed_tri = np.zeros(self.vertex_count, dtype=np.int64)
-        for i, p, n, dist in zip(ids.tolist(), points.tolist(), self.normals[ids].tolist(),
-                                 reach.tolist()):
-            n = Vector(n)
-            for _, normal, idx, _ in near(p, dist):
-                if idx == SENTINEL or (start <= idx < stop and (around[idx - start] == vertex[i]).any()):
-                    continue            # one of the faces at this vertex (a back-to-back face too)
-                if normal.dot(n) < -1e-6:
-                    out[i] = True
-                    self._pressed_tri[i] = idx
-                    break
-        self.cast_count += len(ids)
-        return out
 
     def occlusion(self, vertex_ids, cull=True):
         """A callback ``occluded(dirs (K, R, 3)) -> (K, R) bool`` for these K vertices.
