@@ -117,7 +117,8 @@ def element_albedo(obj, target):
     (a POINT element is a vertex: the faces around it, as before; a CORNER element
     the faces of its corners)."""
     layout = target.layout
-    mesh = target.evaluated_mesh() or obj.data
+    mesh = target.evaluated_mesh()
+    mesh = obj.data if mesh is None else mesh
     if _domain_count(mesh, layout.domain) != layout.items:
         raise storage.StorageError(f"'{obj.name}' changed while it was being baked; bake it again")
     values, notes = _items_albedo(obj, mesh, layout.domain)

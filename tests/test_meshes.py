@@ -106,6 +106,27 @@ def test_per_vertex_cube_was_far_off(M):
     assert err > 0.25
 
 
+def test_smooth_box_resting_on_the_ground_against_cycles(M):
+    """A smooth-shaded box resting on the ground, per vertex against Cycles' POINT
+    bake (its corners averaged): contact rules 3-4 put the bottom rim's ray origins
+    above the ground and black out the vertices pressed on it.  What is left is
+    Cycles' per-corner average at the rim, which one origin per vertex cannot give
+    (docs/meshes.md: 11% overall, against 14% before the contact rules)."""
+    forest(M)
+    ground, cube = ground_and_cube(M, 0.0)
+    cube.data.shade_smooth()
+    select_only(bpy.context, [ground, cube])
+    bpy.ops.prt.bake(mode='SHADOWED', order=8, rays=128, suns='OFF')
+    assert "domain" not in M.storage.read_meta(cube.data)
+    got = colors(cube.data)
+    ref = M.references.cycles_bake(M.scene, [cube], samples=128, with_color=True)["Cube"]
+    err = M.error.rel_rmse(got, ref)
+    low = np.array([v.co.z < 0 for v in cube.data.vertices])
+    err_low = M.error.rel_rmse(got[low], ref[low])
+    print(f"\nsmooth box resting on the ground, per vertex: {err:.1%}, bottom vertices {err_low:.0%}")
+    assert err < 0.13 and err_low < 0.72          # before the contact rules: 14% and 82%
+
+
 def test_unapplied_subdivision_against_cycles_of_an_applied_copy(M):
     """Suzanne with an unapplied Subdivision Surface (level 2) over a ground: the
     evaluated mesh's relit colours (what renders) within 8% of a Cycles bake of a
