@@ -109,25 +109,30 @@ def _corner_slot_albedo(mesh, colors):
     return colors[np.repeat(mat_index, loop_total)]
 
 
+def _uniform_albedo(colors, count, mesh):
+    """The (count, 3) albedo where it is the same everywhere (no material, one slot,
+    no faces), else None."""
+    if colors is None:
+        return np.ones((count, 3))
+    if len(colors) == 1 or len(mesh.polygons) == 0:
+        return np.repeat(colors[:1], count, axis=0)
+    return None
+
+
 def corner_albedo(obj, mesh):
     """(C, 3) albedo per face corner: each corner its face's material."""
     colors, notes = _slot_albedo(obj)
-    nl = len(mesh.loops)
-    if colors is None:
-        return np.ones((nl, 3)), notes
-    if len(colors) == 1 or len(mesh.polygons) == 0:
-        return np.repeat(colors[:1], nl, axis=0), notes
-    return _corner_slot_albedo(mesh, colors), notes
+    same = _uniform_albedo(colors, len(mesh.loops), mesh)
+    return (_corner_slot_albedo(mesh, colors) if same is None else same), notes
 
 
 def vertex_albedo(obj, mesh):
     """(V, 3) albedo: each vertex averages the albedo of the faces around it."""
     colors, notes = _slot_albedo(obj)
     nv = len(mesh.vertices)
-    if colors is None:
-        return np.ones((nv, 3)), notes
-    if len(colors) == 1 or len(mesh.polygons) == 0:
-        return np.repeat(colors[:1], nv, axis=0), notes
+    same = _uniform_albedo(colors, nv, mesh)
+    if same is not None:
+        return same, notes
     corner_color = _corner_slot_albedo(mesh, colors)
     corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
     mesh.loops.foreach_get("vertex_index", corner_vert)

@@ -531,6 +531,9 @@ def write_relit(mesh, relit, placement=None):
     if relit.shape != (stored_items(mesh, meta), 3) or not np.all(np.isfinite(relit)):
         raise StorageError(f"Mesh '{mesh.name}': relit colours are invalid; nothing was written")
     _write_relit_attr(mesh, relit, meta)
+    if placement is not None and placement.evaluated is not None and placement.obj is not None:
+        from . import evaluated        # a skipped re-bake: put a deleted "PRT Lighting" back
+        evaluated.link(placement.obj, _where(mesh, meta)[0], placement.domain, RENDERED)
     mesh.update()
 
 

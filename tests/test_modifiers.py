@@ -25,6 +25,7 @@ def P(ext):
                  "evaluated"):
         setattr(ns, name, module(ext, name))
     ns.hdri = module(ext, "core.hdri")
+    ns.ext = ext
     ns.world.clear_projection_cache()
     ns.relight_job.clear_transfer_cache()
     ns.scene = bpy.context.scene
@@ -191,12 +192,17 @@ def test_editing_the_modifier_flags_the_bake_stale(P, tmp_path):
     re-bake puts it right."""
     obj, mod = subdivided_sphere(P, tmp_path)
     bake([obj], mode='UNSHADOWED', order=3, dering='NONE')
-    targets = P.targets
-    assert targets.describe_store(obj, P.storage.read_meta(obj.data))[1] == 'MODIFIER'
+    from test_ui import draw
+
+    def panel_lines():
+        select_only(bpy.context, [obj])
+        return [e[1] for e in draw(P.ext.panels.object_data.PRT_PT_object_data, bpy.context)
+                if e[0] == "label"]
+    assert any(t.startswith("On the evaluated mesh") for t in panel_lines())
     mod.levels = 2
     with pytest.raises(RuntimeError, match="re-bake"):
         bpy.ops.prt.relight()
-    assert targets.describe_store(obj, P.storage.read_meta(obj.data))[1] == 'ERROR'
+    assert any("re-bake" in t for t in panel_lines())
     values, domain = evaluated_relit(obj)
     assert domain == 'POINT' and len(values) == len(evaluated(obj).vertices)
     # the base-level colours, interpolated by the subdivision: within the baked range
