@@ -47,7 +47,8 @@ import numpy as np
 from ..core import projection
 from ..core.error import rel_rmse
 from ..core.errors import PRTError
-from ..blender import geometry, targets, world
+from ..blender import geometry, world
+from ..blender import targets as mesh_targets
 from ..blender.compat import ensure_node_tree
 
 __all__ = ["ReferenceInputError", "cycles_bake", "exact_reference", "noise_of_cycles",
@@ -421,7 +422,7 @@ def exact_reference(scene, objects, resolution=DEFAULT_RESOLUTION, with_color=Fa
                 cos = np.clip(normals[ids] @ dirs.T, 0.0, None)
                 values[ids] = cos @ (radiance * omega[:, None]) / math.pi
         if with_color:
-            albedo, _ = targets.element_albedo(obj, target)
+            albedo, _ = mesh_targets.element_albedo(obj, target)
             values *= albedo
         out[obj.name] = target.placement.to_items(values)
     return out

@@ -136,7 +136,7 @@ def test_unapplied_subdivision_against_cycles_of_an_applied_copy(M):
     mod = suzanne.modifiers.new("Subdivision", 'SUBSURF')
     mod.levels = mod.render_levels = 2
     select_only(bpy.context, [suzanne, ground])
-    bpy.ops.prt.bake(mode='SHADOWED', order=5, rays=64, suns='OFF')
+    bpy.ops.prt.bake(mode='SHADOWED', order=8, rays=128, suns='OFF')
     got = colors(suzanne.evaluated_get(bpy.context.evaluated_depsgraph_get()).data)
     copy = suzanne.copy()
     copy.data = suzanne.data.copy()
