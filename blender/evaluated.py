@@ -25,7 +25,6 @@ writes the store, which re-evaluates the modifier; all of it is saved with the
 file.  This module builds and removes those data-blocks; storage.py decides when.
 """
 import bpy
-import numpy as np
 
 MODIFIER = "PRT Lighting"
 GROUPS = {'POINT': ".PRT Lighting (points)", 'CORNER': ".PRT Lighting (corners)"}
@@ -220,18 +219,3 @@ def _build_group(group, domain, names):
     L.new(_socket(switch.outputs, "Output", 'GEOMETRY'), g_out.inputs[0])
     for i, node in enumerate(N):
         node.location = (200.0 * i, 0.0)
-
-
-def evaluated_items(obj, domain, depsgraph=None):
-    """Items (vertices or corners) of the object's evaluated mesh now."""
-    depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()
-    mesh = obj.evaluated_get(depsgraph).data
-    return len(mesh.vertices) if domain == 'POINT' else len(mesh.loops)
-
-
-def read_colors(mesh, name):
-    """(N, 3) float64 of a colour attribute (a test and benchmark helper)."""
-    attr = mesh.attributes.get(name)
-    buf = np.empty(len(attr.data) * 4, dtype=np.float32)
-    attr.data.foreach_get("color", buf)
-    return buf.reshape(-1, 4)[:, :3].astype(np.float64)

@@ -106,7 +106,8 @@ class Placement:
         return FORMAT_VERSION if self.domain == 'POINT' and self.evaluated is None else FORMAT_CORNERS
 
 
-def _domain_count(mesh, domain):
+def domain_count(mesh, domain):
+    """Values per attribute of ``mesh`` in ``domain`` (vertices or corners)."""
     return len(mesh.loops) if domain == 'CORNER' else len(mesh.vertices)
 
 
@@ -124,7 +125,7 @@ def _where(mesh, meta=None):
 def stored_items(mesh, meta=None):
     """How many values each PRT attribute of a baked mesh holds."""
     where, domain = _where(mesh, meta)
-    return _domain_count(where, domain)
+    return domain_count(where, domain)
 
 
 def _placement_of(mesh, placement):
@@ -237,9 +238,9 @@ def check_writable(mesh, transfer, relit, sun=None, placement=None):
     ``placement`` (default: per vertex)."""
     placement = _placement_of(mesh, placement)
     nv = placement.elements
-    if placement.evaluated is None and _domain_count(mesh, placement.domain) != placement.items:
+    if placement.evaluated is None and domain_count(mesh, placement.domain) != placement.items:
         raise StorageError(f"Mesh '{mesh.name}': the bake has {placement.items} values per "
-                           f"{placement.domain.lower()}, the mesh {_domain_count(mesh, placement.domain)}")
+                           f"{placement.domain.lower()}, the mesh {domain_count(mesh, placement.domain)}")
     if sun is not None:
         check_sun(mesh, sun, nv)
     if transfer.ndim != 2 or transfer.shape[0] != nv:
@@ -465,7 +466,7 @@ def _write_relit_attr(mesh, relit, meta=None):
 def _read_colors(mesh, meta, names, what):
     """Flat float32 RGBA rows (D, 4) of each colour attribute ``names`` of a baked mesh."""
     where, domain = _where(mesh, meta)
-    count = _domain_count(where, domain)
+    count = domain_count(where, domain)
     out = []
     for name in names:
         attr = where.color_attributes.get(name)

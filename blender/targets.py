@@ -66,7 +66,7 @@ def render_differences(obj):
     as phrases ("'Subdivision' renders at level 2, the viewport shows 1")."""
     out = []
     for mod in obj.modifiers:
-        if mod.name == evaluated_modifier_name():
+        if mod.name == MODIFIER:
             continue
         if bool(mod.show_viewport) != bool(mod.show_render):
             out.append(f"'{mod.name}' is {'on' if mod.show_render else 'off'} in renders and "
@@ -91,16 +91,13 @@ def report_entry(obj, target):
         entry["elements_in_contact"] = int(target.contact_count)
     differ = render_differences(getattr(obj, "original", None) or obj)
     if differ:
+        shows = ("the base-level colours the modifiers interpolate" if placement.evaluated is not None
+                 else "the colours the modifiers interpolate")
         entry["mesh_warnings"] = [
             f"'{obj.name}': {'; '.join(differ)}. The bake follows the viewport, so a render shows "
-            f"{'the base-level colours the modifiers interpolate' if placement.evaluated is not None else 'the colours the modifiers interpolate'}"
-            f" where its mesh differs: set the render settings equal to the viewport's before baking "
-            f"to bake exactly what renders"]
+            f"{shows} where its mesh differs: set the render settings equal to the viewport's "
+            f"before baking to bake exactly what renders"]
     return entry
-
-
-def _domain_count(mesh, domain):
-    return len(mesh.loops) if domain == 'CORNER' else len(mesh.vertices)
 
 
 # --- albedo ---------------------------------------------------------------------------
@@ -119,7 +116,7 @@ def element_albedo(obj, target):
     layout = target.layout
     mesh = target.evaluated_mesh()
     mesh = obj.data if mesh is None else mesh
-    if _domain_count(mesh, layout.domain) != layout.items:
+    if storage.domain_count(mesh, layout.domain) != layout.items:
         raise storage.StorageError(f"'{obj.name}' changed while it was being baked; bake it again")
     values, notes = _items_albedo(obj, mesh, layout.domain)
     if layout.per_vertex:
@@ -154,14 +151,10 @@ def describe_store(obj, meta):
             return ("Modifiers or mesh changed since the bake: re-bake", 'ERROR')
         per = "corner" if meta.get("domain") == 'CORNER' else "vertex"
         return (f"On the evaluated mesh: {meta.get('items', 0):,} values, one per {per} "
-                f"(modifier '{evaluated_modifier_name()}')", 'MODIFIER')
+                f"(modifier '{MODIFIER}')", 'MODIFIER')
     if meta.get("domain") == 'CORNER':
         return (f"Per face corner ({len(obj.data.loops):,} values): flat or sharp shading", 'MESH_DATA')
     return None
-
-
-def evaluated_modifier_name():
-    return MODIFIER
 
 
 # --- evaluated bakes ------------------------------------------------------------------
