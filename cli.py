@@ -57,34 +57,9 @@ def build_parser():
     p = argparse.ArgumentParser(prog="prt", description="PRT Lighting: bake and relight SH transfer")
     sub = p.add_subparsers(dest="command", required=True)
 
-    def bake_options(sp):
-        sp.add_argument("--mode", choices=("SHADOWED", "UNSHADOWED", "INTERREFLECTED"), default="SHADOWED")
-        sp.add_argument("--bounces", type=int, default=2,
-                        help="diffuse bounces between the baked objects (INTERREFLECTED), default 2")
-        sp.add_argument("--order", type=_order_arg, default=5,
-                        help="SH order (bands 0..order-1), default 5; 'auto' picks the smallest "
-                             "order whose estimated error meets --tolerance")
-        sp.add_argument("--rays", type=int, default=256, help="visibility rays per vertex, default 256")
-        sp.add_argument("--dering", choices=("AUTO", "NONE", "HANNING", "LANCZOS"), default="AUTO")
-        sp.add_argument("--seed", type=int, default=0)
-        sp.add_argument("--suns", default="AUTO", type=str.upper, metavar="AUTO|OFF|N",
-                        help="sun-aware PRT: take compact suns out of the SH and shadow them with "
-                             "rays (AUTO, OFF or a count 1-4), default AUTO")
-        sp.add_argument("--sun-rays", type=int, default=8,
-                        help="shadow rays per vertex and sun, jittered over its disc, default 8")
-        # Leave-out and speed (README "Leave-out and speed").
-        sp.add_argument("--tolerance", type=float, default=0.05,
-                        help="--order auto: the estimated relative error to meet, default 0.05")
-        sp.add_argument("--noise-target", type=float, default=0.0,
-                        help="adaptive rays: a vertex stops casting once its estimated relit error "
-                             "is below this fraction of the object's RMS level, e.g. 0.005 "
-                             "(default 0: --rays at every vertex the bound test leaves)")
-        sp.add_argument("--first-rays", type=int, default=32,
-                        help="rays of the first adaptive round, default 32")
-        sp.add_argument("--no-leave-out", action="store_true",
-                        help="cast rays even where nothing can occlude (no bound test)")
-        sp.add_argument("--force", action="store_true",
-                        help="bake even when nothing changed since the stored bake")
+    def bake_options(sp):       # every bake setting on the command line (bake/settings.py)
+        for flag, kw in _bake_settings().argparse_options():
+            sp.add_argument(flag, **kw)
 
     sp = sub.add_parser("bake", help="bake transfer on meshes of a .blend and relight them")
     sp.add_argument("file", nargs="?", help=".blend to open (default: the file Blender has open)")
@@ -176,13 +151,20 @@ class CliError(PRTError):
     """A bad command line or a failed worker; the message says what to change."""
 
 
-def _order_arg(text):
-    if str(text).strip().lower() == "auto":
-        return "AUTO"
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"order must be a whole number or 'auto', got '{text}'") from None
+def _bake_settings():
+    """bake/settings.py, the table of the bake settings: the package's, or when this
+    file runs as a script (python cli.py, before bpy is imported) the checkout's,
+    imported without bpy under a package name of its own."""
+    import importlib
+    if __package__:
+        return importlib.import_module(f"{__package__}.bake.settings")
+    name = "_prt_checkout_without_bpy"
+    if name not in sys.modules:
+        import types
+        package = types.ModuleType(name)
+        package.__path__ = [os.path.dirname(os.path.abspath(__file__))]
+        sys.modules[name] = package
+    return importlib.import_module(f"{name}.bake.settings")
 
 
 def _open(path):
@@ -216,13 +198,7 @@ def _write_report(path, report):
 
 
 def _settings(args):
-    from .bake.settings import BakeSettings
-    return BakeSettings(mode=args.mode, order=args.order, rays=args.rays,
-                        dering=args.dering, seed=args.seed, bounces=args.bounces,
-                        tolerance=args.tolerance, noise_target=args.noise_target,
-                        first_rays=args.first_rays, leave_out=not args.no_leave_out,
-                        skip_unchanged=not args.force,
-                        suns=args.suns, sun_rays=args.sun_rays)
+    return _bake_settings().from_arguments(args)
 
 
 def _bake(context, objects, args):
@@ -314,7 +290,7 @@ def _worker_command(blend, args, indices, count, part, binary=None):
     objects = getattr(args, "worker_objects", None)   # as this process resolved them, or
     if objects is None and args.objects:               # as given (the selection is the file's)
         objects = [n.strip() for n in args.objects.split(",") if n.strip()]
-    return head + ["bake"] + file_args + _forwarded_options(args) + (
+    return head + ["bake"] + file_args + _bake_settings().cli_arguments(args) + (
         ["--objects", ",".join(objects)] if objects else []) + [
         "--chunk", f"{','.join(str(int(i)) for i in indices)}/{count}", "--chunk-out", part]
 
@@ -417,26 +393,6 @@ def split_shares(workers, vertices, rays, startup=WORKER_STARTUP_SECONDS):
     rest = sorted(set(range(count)) - set(mine))
     per = [rest[i::others] for i in range(others)]
     return mine, per, count
-
-
-def _forwarded_options(args):
-    """Every option of `bake` with this run's value, except those that only concern
-    this process (the file, objects, outputs, chunking): what a worker needs to bake
-    exactly the same way, whatever options the parser has."""
-    own = {"file", "objects", "output", "report", "chunk", "chunk_out", "workers", "func", "command",
-           "help", "worker_objects"}
-    bake_parser = build_parser()._subparsers._group_actions[0].choices["bake"]
-    out = []
-    for action in bake_parser._actions:
-        if action.dest in own or not action.option_strings:
-            continue
-        value = getattr(args, action.dest, None)
-        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
-            if value != action.default:
-                out.append(action.option_strings[0])
-        elif value is not None:
-            out += [action.option_strings[0], repr(value) if isinstance(value, float) else str(value)]
-    return out
 
 
 def _bake_parallel(context, objects, args, workers=None):

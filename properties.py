@@ -4,57 +4,40 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-from .core.sh import MAX_ORDER
+from .bake.settings import SETTINGS
 
-MODE_ITEMS = (
-    ('SHADOWED', "Shadowed", "Cast rays for self- and scene shadowing (Sloan 2002)"),
-    ('UNSHADOWED', "Unshadowed", "Analytic cosine transfer, no rays"),
-    ('INTERREFLECTED', "Interreflected",
-     "Shadowed plus diffuse light bounced between the baked objects (Sloan 2002)"),
-)
-SUN_ITEMS = (
-    ('AUTO', "Auto", "Take compact, very bright suns out of the SH and shadow them with rays "
-                     "(a wide bright sky stays in the SH)"),
-    ('OFF', "Off", "Everything in the SH"),
-    ('1', "1 Sun", "The brightest compact cluster"),
-    ('2', "2 Suns", "The two brightest compact clusters"),
-    ('3', "3 Suns", "The three brightest compact clusters"),
-    ('4', "4 Suns", "The four brightest compact clusters"),
-)
-DERING_ITEMS = (
-    ('AUTO', "Auto", "Window the lighting only when its reconstruction goes negative"),
-    ('NONE', "None", "Use the projected coefficients as they are"),
-    ('HANNING', "Hanning", "Always apply a Hanning window"),
-    ('LANCZOS', "Lanczos", "Always apply a Lanczos (sinc) window"),
-)
+
+def bake_properties(operator=False):
+    """The bpy properties of the bake settings (bake/settings.py SETTINGS), as
+    annotations: the Scene's, or with ``operator`` the prt.bake operator's (its
+    wider hard limits, ``Setting.accept``)."""
+    out = {}
+    for s in SETTINGS:
+        if not s.ui:
+            continue
+        kw = {"name": s.label, "description": s.help, "default": s.default}
+        if s.items:
+            out[s.name] = EnumProperty(items=s.items, **kw)
+            continue
+        if s.type is bool:
+            out[s.name] = BoolProperty(**kw)
+            continue
+        low, high = s.accept if operator and s.accept else (s.min, s.max)
+        for key, value in (("min", low), ("max", high), ("soft_min", s.soft_min),
+                           ("soft_max", s.soft_max), ("precision", s.precision)):
+            if value is not None:
+                kw[key] = value
+        out[s.name] = (FloatProperty if s.type is float else IntProperty)(**kw)
+    return out
 
 
 class PRT_SceneSettings(bpy.types.PropertyGroup):
-    mode: EnumProperty(name="Mode", items=MODE_ITEMS, default='SHADOWED')
-    order: IntProperty(name="Order", description="SH bands 0..order-1 (order 5 = 25 coefficients)",
-                       default=5, min=1, max=MAX_ORDER, soft_max=12)
-    rays: IntProperty(name="Rays", description="Visibility rays per vertex", default=256, min=1,
-                      soft_max=4096, max=65536)
-    dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
-    seed: IntProperty(name="Seed", description="Seed of the per-vertex sample sets", default=0, min=0)
-    auto_order: BoolProperty(name="Auto Order", default=False,
-                             description="Bake the smallest order whose estimated error meets the "
-                                         "tolerance (a constant world needs band 0 only)")
-    tolerance: FloatProperty(name="Tolerance", default=0.05, min=0.001, max=0.5, precision=3,
-                             description="Auto order: the estimated relative error to meet")
-    noise_target: FloatProperty(name="Noise Target", default=0.0, min=0.0, max=0.5, precision=4,
-                                description="Adaptive rays: a vertex stops casting once its estimated "
-                                            "error is below this fraction of the object's level "
-                                            "(0: every vertex casts all its rays)")
-    bounces: IntProperty(name="Bounces", description="Diffuse bounces between the baked objects "
-                         "(Interreflected mode; 0 = shadowed)", default=2, min=0, max=64, soft_max=8)
-    suns: EnumProperty(name="Suns", items=SUN_ITEMS, default='AUTO',
-                       description="Sun-aware PRT: suns as directional lights with their own shadow rays")
-    sun_rays: IntProperty(name="Sun Rays", description="Shadow rays per vertex and sun, over its disc",
-                          default=8, min=1, max=1024, soft_max=64)
-    live: BoolProperty(name="Live", description="Relight the baked objects whenever the world's "
-                       "rotation, strength or image changes, and on every frame", default=False,
-                       update=lambda self, context: _live_toggled(self, context))
+    __annotations__ = {
+        **bake_properties(),
+        "live": BoolProperty(name="Live", description="Relight the baked objects whenever the world's "
+                             "rotation, strength or image changes, and on every frame", default=False,
+                             update=lambda self, context: _live_toggled(self, context)),
+    }
 
 
 def _live_toggled(settings, context):

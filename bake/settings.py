@@ -1,15 +1,30 @@
-"""The bake's settings (BakeSettings) and their validation."""
+"""The bake settings, once: one table (SETTINGS) of every field's name, type,
+default, range, enum items, label, help and CLI flag.  From it are built
+BakeSettings (here), the Scene properties and the prt.bake operator's properties
+(properties.bake_properties), the panel's copy onto the operator (UI_NAMES) and
+the bake command's argparse options and worker command lines (cli.py,
+``argparse_options`` / ``cli_arguments``); tests/test_settings.py proves they agree.
+
+This module imports core/ only (no bpy, no blender/), so that ``python cli.py``
+can build its parser before bpy is imported.
+"""
+import argparse
+import dataclasses
 from dataclasses import dataclass
 
 from ..core import interreflection
 from ..core import sun as core_sun
-from ..core.sh import check_order
-from . import suns as sun_shadows
+from ..core.sh import MAX_ORDER, check_order
 from .errors import BakeInputError
 
 MODES = ('UNSHADOWED', 'SHADOWED', 'INTERREFLECTED')
 RAY_MODES = ('SHADOWED', 'INTERREFLECTED')      # modes that cast rays
 MAX_RAYS = 65536
+#: Default shadow rays per vertex and sun (measured: 8 jittered rays beat 1 by up to
+#: 2% of rel_rmse under a one-texel sun at 64x128, where Cycles' bilinear
+#: footprint makes a penumbra; at 1024x512 sunrise they are within 0.1%).
+SUN_RAYS = 8
+MAX_SUN_RAYS = 1024
 #: ``BakeSettings.order`` for the Auto order (core.adaptive.choose_order).
 AUTO = 'AUTO'
 #: Orders the Auto order chooses from.
@@ -17,19 +32,123 @@ AUTO_ORDERS = range(1, 17)
 NO_SHARES_MESSAGE = ("Chunked bakes (--chunk, --workers, merge) support SHADOWED and UNSHADOWED "
                      "only: bounce light needs the whole scene's transfer")
 
+MODE_ITEMS = (
+    ('SHADOWED', "Shadowed", "Cast rays for self- and scene shadowing (Sloan 2002)"),
+    ('UNSHADOWED', "Unshadowed", "Analytic cosine transfer, no rays"),
+    ('INTERREFLECTED', "Interreflected",
+     "Shadowed plus diffuse light bounced between the baked objects (Sloan 2002)"),
+)
+SUN_ITEMS = (
+    ('AUTO', "Auto", "Take compact, very bright suns out of the SH and shadow them with rays "
+                     "(a wide bright sky stays in the SH)"),
+    ('OFF', "Off", "Everything in the SH"),
+    ('1', "1 Sun", "The brightest compact cluster"),
+    ('2', "2 Suns", "The two brightest compact clusters"),
+    ('3', "3 Suns", "The three brightest compact clusters"),
+    ('4', "4 Suns", "The four brightest compact clusters"),
+)
+DERING_ITEMS = (
+    ('AUTO', "Auto", "Window the lighting only when its reconstruction goes negative"),
+    ('NONE', "None", "Use the projected coefficients as they are"),
+    ('HANNING', "Hanning", "Always apply a Hanning window"),
+    ('LANCZOS', "Lanczos", "Always apply a Lanczos (sinc) window"),
+)
 
-@dataclass
-class BakeSettings:
-    mode: str = 'SHADOWED'
-    order: int = 5
-    rays: int = 256
-    dering: str = 'AUTO'
-    seed: int = 0
-    chunk: int = 256
-    bounces: int = 2        # INTERREFLECTED only
-    # Sun-aware (core.sun, bake/suns.py; README "Sun-aware PRT"):
-    suns: object = 'AUTO'   # 'AUTO', 'OFF' or a count 1..4 (core.sun.parse_mode)
-    sun_rays: int = sun_shadows.DEFAULT_RAYS   # shadow rays per vertex and sun, over its disc
+
+def parse_order(text):
+    """--order: a whole number or 'auto'."""
+    if str(text).strip().lower() == "auto":
+        return AUTO
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"order must be a whole number or 'auto', got '{text}'") from None
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One bake setting.  ``min``/``max``, ``soft_min``/``soft_max``: the panel's
+    (Scene property's) range; ``accept``: the prt.bake operator's wider hard limits,
+    so that an out-of-range value from a script gets the bake's clear error
+    (BakeSettings.validate) instead of being clamped silently."""
+    name: str                   # BakeSettings field, property name, argparse dest
+    default: object
+    type: type = int            # int, float, bool or str (an enum of ``items``)
+    label: str = ""             # the property's name in the UI
+    help: str = ""              # its tooltip
+    items: tuple = None         # enum items: (identifier, name, description)
+    min: object = None
+    max: object = None
+    soft_min: object = None
+    soft_max: object = None
+    precision: int = None
+    accept: tuple = None        # (min, max) of the operator's property
+    cli: str = None             # the flag of `prt bake` / `prt demo`; None: not on the command line
+    cli_help: str = None
+    cli_type: object = None     # argparse type (default: ``type``; enums: choices)
+    cli_metavar: str = None
+    cli_negate: bool = False    # a flag that sets the field False (store_true)
+    ui: bool = True             # a Scene.prt_lighting and prt.bake property
+    field: bool = True          # a BakeSettings field
+
+    @property
+    def dest(self):
+        """The argparse dest of the flag."""
+        return self.cli[2:].replace("-", "_")
+
+
+SETTINGS = (
+    Setting("mode", 'SHADOWED', str, "Mode", items=MODE_ITEMS, cli="--mode"),
+    Setting("order", 5, int, "Order", "SH bands 0..order-1 (order 5 = 25 coefficients)",
+            min=1, max=MAX_ORDER, soft_min=1, soft_max=12, accept=(0, 100000), cli="--order",
+            cli_type=parse_order,
+            cli_help="SH order (bands 0..order-1), default 5; 'auto' picks the smallest "
+                     "order whose estimated error meets --tolerance"),
+    Setting("auto_order", False, bool, "Auto Order",
+            "Bake the smallest order whose estimated error meets the tolerance (a constant world "
+            "needs band 0 only)", field=False),
+    Setting("rays", 256, int, "Rays", "Visibility rays per vertex", min=1, max=MAX_RAYS, soft_min=1,
+            soft_max=4096, accept=(0, 10 ** 9), cli="--rays", cli_help="visibility rays per vertex, default 256"),
+    Setting("dering", 'AUTO', str, "Deringing", items=DERING_ITEMS, cli="--dering"),
+    Setting("seed", 0, int, "Seed", "Seed of the per-vertex sample sets", min=0, cli="--seed"),
+    Setting("chunk", 256, ui=False),        # vertices per step of the ray loop, at most
+    Setting("bounces", 2, int, "Bounces", "Diffuse bounces between the baked objects "
+            "(Interreflected mode; 0 = shadowed)", min=0, max=interreflection.MAX_BOUNCES, soft_max=8,
+            accept=(0, 10 ** 6), cli="--bounces",
+            cli_help="diffuse bounces between the baked objects (INTERREFLECTED), default 2"),
+    # Sun-aware (core.sun, bake/suns.py): 'AUTO', 'OFF' or a count 1..4 (core.sun.parse_mode).
+    Setting("suns", 'AUTO', str, "Suns", "Sun-aware PRT: suns as directional lights with their own "
+            "shadow rays", items=SUN_ITEMS, cli="--suns", cli_type=str.upper, cli_metavar="AUTO|OFF|N",
+            cli_help="sun-aware PRT: take compact suns out of the SH and shadow them with "
+                     "rays (AUTO, OFF or a count 1-4), default AUTO"),
+    Setting("sun_rays", SUN_RAYS, int, "Sun Rays", "Shadow rays per vertex and sun, over its disc",
+            min=1, max=MAX_SUN_RAYS, soft_min=1, soft_max=64, accept=(0, 10 ** 9), cli="--sun-rays",
+            cli_help="shadow rays per vertex and sun, jittered over its disc, default 8"),
+    # Leave-out and speed (core.adaptive; docs "Leave-out and speed"):
+    Setting("tolerance", 0.05, float, "Tolerance", "Auto order: the estimated relative error to meet",
+            min=0.001, max=0.5, precision=3, accept=(0.0, 1.0), cli="--tolerance",
+            cli_help="--order auto: the estimated relative error to meet, default 0.05"),
+    Setting("noise_target", 0.0, float, "Noise Target",
+            "Adaptive rays: a vertex stops casting once its estimated error is below this fraction "
+            "of the object's level (0: every vertex casts all its rays)",
+            min=0.0, max=0.5, precision=4, accept=(0.0, 1.0), cli="--noise-target",
+            cli_help="adaptive rays: a vertex stops casting once its estimated relit error "
+                     "is below this fraction of the object's RMS level, e.g. 0.005 "
+                     "(default 0: --rays at every vertex the bound test leaves)"),
+    Setting("first_rays", 32, ui=False, cli="--first-rays", cli_help="rays of the first adaptive round, default 32"),
+    Setting("leave_out", True, bool, ui=False, cli="--no-leave-out", cli_negate=True,
+            cli_help="cast rays even where nothing can occlude (no bound test)"),
+    Setting("skip_unchanged", True, bool, ui=False, cli="--force", cli_negate=True,
+            cli_help="bake even when nothing changed since the stored bake"),
+    Setting("ray_batch", 256, ui=False),    # rays per occlusion call (results depend on it: fixed)
+)
+BY_NAME = {s.name: s for s in SETTINGS}
+#: The properties the panel copies from Scene.prt_lighting onto the prt.bake operator.
+UI_NAMES = tuple(s.name for s in SETTINGS if s.ui)
+
+
+class _Rules:
+    """What BakeSettings knows beyond its fields (which come from SETTINGS)."""
 
     @property
     def sun_mode(self):
@@ -38,15 +157,6 @@ class BakeSettings:
         cannot be split from)."""
         mode = core_sun.parse_mode(self.suns)
         return 'OFF' if self.mode == 'INTERREFLECTED' else mode
-    # Leave-out and speed (core.adaptive; README "Leave-out and speed"):
-    tolerance: float = 0.05     # order 'AUTO': the estimated error to meet
-    noise_target: float = 0.0   # adaptive rays: stop a vertex once its estimated relit error is
-    #                             below this fraction of the object's RMS relit level; 0 (the
-    #                             default) casts `rays` at every vertex the bound test leaves
-    first_rays: int = 32        # rays of the first adaptive round
-    leave_out: bool = True      # exact open-hemisphere test: analytic transfer, no rays
-    skip_unchanged: bool = True  # skip a bake whose inputs all match the stored fingerprint
-    ray_batch: int = 256        # rays per occlusion call (results depend on it: fixed)
 
     @property
     def auto_order(self):
@@ -85,13 +195,76 @@ class BakeSettings:
             core_sun.parse_mode(self.suns)
         except ValueError as exc:
             raise BakeInputError(str(exc)) from exc
-        if isinstance(self.sun_rays, bool) or not 1 <= int(self.sun_rays) <= sun_shadows.MAX_RAYS:
-            raise BakeInputError(f"Sun rays per vertex must be between 1 and {sun_shadows.MAX_RAYS}, "
+        if isinstance(self.sun_rays, bool) or not 1 <= int(self.sun_rays) <= MAX_SUN_RAYS:
+            raise BakeInputError(f"Sun rays per vertex must be between 1 and {MAX_SUN_RAYS}, "
                                  f"got {self.sun_rays}")
         if self.mode == 'INTERREFLECTED' and not 0 <= int(self.bounces) <= interreflection.MAX_BOUNCES:
             raise BakeInputError(f"Bounces must be between 0 and {interreflection.MAX_BOUNCES}, "
                                  f"got {self.bounces}")
 
 
+BakeSettings = dataclasses.make_dataclass(
+    "BakeSettings", [(s.name, object if s.items else s.type, dataclasses.field(default=s.default))
+                     for s in SETTINGS if s.field],
+    bases=(_Rules,), namespace={"__module__": __name__,
+                                "__doc__": "The settings of one bake: the fields of SETTINGS."})
+
+
 def megabytes(n):
     return f"{n / 2 ** 20:,.1f} MB" if n < 2 ** 30 else f"{n / 2 ** 30:,.1f} GB"
+
+
+def from_properties(props):
+    """BakeSettings from Scene.prt_lighting or the prt.bake operator (Auto Order on:
+    order 'AUTO')."""
+    settings = BakeSettings(**{s.name: getattr(props, s.name) for s in SETTINGS if s.ui and s.field})
+    if props.auto_order:
+        settings.order = AUTO
+    return settings
+
+
+def from_arguments(args):
+    """BakeSettings from the parsed options of `prt bake` (argparse_options)."""
+    values = {}
+    for s in SETTINGS:
+        if s.cli:
+            value = getattr(args, s.dest)
+            values[s.name] = (not value) if s.cli_negate else value
+    return BakeSettings(**values)
+
+
+def argparse_options():
+    """(flag, keyword arguments of ArgumentParser.add_argument) of every setting on
+    the command line, in table order."""
+    out = []
+    for s in SETTINGS:
+        if not s.cli:
+            continue
+        if s.cli_negate:
+            kw = {"action": "store_true"}
+        elif s.items and s.cli_type is None:
+            kw = {"choices": tuple(i[0] for i in s.items), "default": s.default}
+        else:
+            kw = {"type": s.cli_type or s.type, "default": s.default}
+        if s.cli_metavar:
+            kw["metavar"] = s.cli_metavar
+        if s.cli_help:
+            kw["help"] = s.cli_help
+        out.append((s.cli, kw))
+    return out
+
+
+def cli_arguments(args):
+    """The flags that give a worker process these parsed settings (every setting
+    on the command line, with this run's value)."""
+    out = []
+    for s in SETTINGS:
+        if not s.cli:
+            continue
+        value = getattr(args, s.dest)
+        if s.cli_negate:
+            if value:
+                out.append(s.cli)
+        elif value is not None:
+            out += [s.cli, repr(value) if isinstance(value, float) else str(value)]
+    return out

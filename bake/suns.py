@@ -30,14 +30,10 @@ from ..core import sampling, transfer
 from ..core import sun as core_sun
 from ..core.error import truncation_order
 from ..blender import materials, storage
+from .settings import SUN_RAYS
 
 #: Salt that separates the sun rays' per-vertex seeds from the transfer's.
 SUN_SEED_SALT = 0x5A17_5EED
-#: Default rays per vertex and sun (measured: 8 jittered rays beat 1 by up to
-#: 2% of rel_rmse under a one-texel sun at 64x128, where Cycles' bilinear
-#: footprint makes a penumbra; at 1024x512 sunrise they are within 0.1%).
-DEFAULT_RAYS = 8
-MAX_RAYS = 1024
 #: Vertices per occlusion call.
 CHUNK = 1024
 #: A sun counts as moved (its visibility is re-cast) beyond this angle (rad).
@@ -117,7 +113,7 @@ def stored_suns(meta):
     info = (meta or {}).get("sun")
     if not info or info.get("mode", "OFF") == "OFF":
         return None
-    return info["mode"], int(info.get("rays", DEFAULT_RAYS)), [core_sun.Sun.from_dict(d) for d in info.get("suns", [])]
+    return info["mode"], int(info.get("rays", SUN_RAYS)), [core_sun.Sun.from_dict(d) for d in info.get("suns", [])]
 
 
 def same_suns(a, b):

@@ -9,14 +9,13 @@ import time
 import traceback
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
 from ..core.errors import PRTError
 from ..bake.job import BakeJob
-from ..bake.settings import AUTO, BakeSettings
+from ..bake.settings import from_properties
 from ..blender import display
 from ..blender.progress import Progress
-from ..properties import DERING_ITEMS, MODE_ITEMS, SUN_ITEMS, remember_world
+from ..properties import bake_properties, remember_world
 
 STEP_SECONDS = 0.08   # work per timer tick; keeps the UI responsive
 
@@ -27,30 +26,13 @@ class PRT_OT_bake(bpy.types.Operator):
     bl_description = "Bake spherical-harmonic transfer on the selected meshes and relight them"
     bl_options = {'REGISTER', 'UNDO'}
 
-    mode: EnumProperty(name="Mode", items=MODE_ITEMS, default='SHADOWED')
-    # Wide hard limits: out-of-range values get a clear error from the bake's
-    # validation instead of being clamped silently.
-    order: IntProperty(name="Order", default=5, min=0, max=100000, soft_min=1, soft_max=12)
-    rays: IntProperty(name="Rays", default=256, min=0, max=10 ** 9, soft_min=1, soft_max=4096)
-    dering: EnumProperty(name="Deringing", items=DERING_ITEMS, default='AUTO')
-    seed: IntProperty(name="Seed", default=0, min=0)
-    auto_order: BoolProperty(name="Auto Order", default=False,
-                             description="Bake the smallest order whose estimated error meets the tolerance")
-    tolerance: FloatProperty(name="Tolerance", default=0.05, min=0.0, max=1.0, precision=3)
-    noise_target: FloatProperty(name="Noise Target", default=0.0, min=0.0, max=1.0, precision=4)
-    bounces: IntProperty(name="Bounces", description="Diffuse bounces (Interreflected mode)",
-                         default=2, min=0, max=10 ** 6, soft_max=8)
-    suns: EnumProperty(name="Suns", items=SUN_ITEMS, default='AUTO')
-    sun_rays: IntProperty(name="Sun Rays", default=8, min=0, max=10 ** 9, soft_min=1, soft_max=64)
+    # Built from the one table of bake settings (bake/settings.py), with wide hard
+    # limits: out-of-range values get a clear error from the bake's validation
+    # instead of being clamped silently.
+    __annotations__ = bake_properties(operator=True)
 
     def _make_job(self, context):
-        settings = BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
-                                dering=self.dering, seed=self.seed, bounces=self.bounces,
-                                suns=self.suns, sun_rays=self.sun_rays)
-        if self.auto_order:
-            settings.order = AUTO
-        settings.tolerance, settings.noise_target = self.tolerance, self.noise_target
-        return BakeJob(context, context.selected_objects, settings)
+        return BakeJob(context, context.selected_objects, from_properties(self))
 
     def _finished(self, context, report):
         remember_world(context, report["world"])

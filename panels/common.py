@@ -1,6 +1,7 @@
 """Drawing shared by the panels."""
 import json
 
+from ..bake.settings import UI_NAMES
 from ..blender import storage
 
 
@@ -45,12 +46,8 @@ def draw_actions(layout, context):
     if draw_progress(layout, context):
         return
     op = layout.operator("prt.bake", icon='RENDER_STILL')
-    op.mode, op.order, op.rays = settings.mode, settings.order, settings.rays
-    op.dering, op.seed = settings.dering, settings.seed
-    op.bounces = settings.bounces
-    op.auto_order, op.tolerance = settings.auto_order, settings.tolerance
-    op.noise_target = settings.noise_target
-    op.suns, op.sun_rays = settings.suns, settings.sun_rays
+    for name in UI_NAMES:           # every bake setting of the panel (bake/settings.py)
+        setattr(op, name, getattr(settings, name))
     row = layout.row(align=True)
     row.operator("prt.relight", icon='LIGHT_SUN')
     row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')
