@@ -2,6 +2,7 @@
 import bpy
 
 from . import live, operators, panels, properties
+from .blender import cache
 
 # One class list, registered in this order and unregistered in reverse.
 classes = (*properties.classes, *operators.classes, *panels.classes)
@@ -30,6 +31,7 @@ def unregister():
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None
     live.unregister()
+    cache.clear_all()       # every in-memory cache of the extension (blender/cache.py)
     properties.detach()
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

@@ -43,14 +43,14 @@ import numpy as np
 from .core import relight as core_relight
 from .core.errors import PRTError
 from .bake import relight_job
-from .blender import materials, storage, world, world_nodes
+from .blender import cache, materials, storage, world, world_nodes
 
 _log = logging.getLogger(__name__)
 
 #: object session_uid -> albedo, (3,) when uniform else (V, 3)
-_ALBEDO = {}
+_ALBEDO = cache.Cache("live albedos")
 #: scene session_uid -> signature of the lighting last applied
-_APPLIED = {}
+_APPLIED = cache.Cache("live lighting applied")
 _STATE = {"busy": False, "last": None, "relights": 0}
 
 _WATCHED = ('WORLD', 'NODETREE', 'IMAGE', 'SCENE')
@@ -71,13 +71,6 @@ def _uid(idblock):
     return uid if uid is not None else idblock.as_pointer()
 
 
-def clear_caches():
-    """Forget the albedos and what was applied (the transfers are
-    relight_job.cached_transfer's, checked by bake id on every use)."""
-    _ALBEDO.clear()
-    _APPLIED.clear()
-
-
 def baked(obj):
     """The object's stored transfer (relight_job.cached_transfer: in memory while the
     bake id and the mesh's counts are unchanged); StorageError if stale."""
@@ -93,7 +86,7 @@ def albedo(obj):
     alb, _ = materials.vertex_albedo(obj, obj.data)
     if len(alb) and np.all(alb == alb[:1]):
         alb = np.array(alb[0])
-    _ALBEDO[key] = alb
+    _ALBEDO.put(key, alb)
     return alb
 
 
@@ -161,7 +154,7 @@ def relight_scene(scene, force=False, source=None, reason="manual"):
         suns.write(obj)
         t_write += time.perf_counter() - t2
         t_relight += t2 - t1
-    _APPLIED[key] = sig
+    _APPLIED.put(key, sig)
     _STATE["relights"] += 1
     return _event(reason, objects=[o.name for o, _ in entries], skipped=skipped, clamped=clamped,
                   cache_hit=bool(info.get("cache_hit")), kind=info.get("kind"),
@@ -234,7 +227,7 @@ def on_frame_change(scene, depsgraph=None):
 
 @bpy.app.handlers.persistent
 def on_load(*_args):
-    clear_caches()
+    cache.clear_all()       # a new file: every cache of the extension (blender/cache.py)
 
 
 _HANDLERS = (("depsgraph_update_post", on_depsgraph_update),
@@ -263,7 +256,6 @@ def unregister():
         handlers = getattr(bpy.app.handlers, lst)
         for f in [f for f in handlers if _ours(f, fn.__name__)]:
             handlers.remove(f)
-    clear_caches()
     _STATE.update(busy=False, last=None)
 
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..core import interreflection
 from ..core import relight as core_relight
-from ..blender import geometry, materials, storage, world
+from ..blender import cache, geometry, materials, storage, world
 from . import suns as sun_shadows
 from .errors import BakeInputError
 from .results import jsonable, report_warnings
@@ -17,10 +17,10 @@ from .results import jsonable, report_warnings
 
 # --- the transfer kept in memory between relights --------------------------------
 
-#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
-_TRANSFER_CACHE = {}
 #: Bytes of transfer kept at most (oldest entries dropped first).
 TRANSFER_CACHE_BYTES = 1 << 30
+#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
+_TRANSFER_CACHE = cache.Cache("relight transfers", max_bytes=TRANSFER_CACHE_BYTES)
 
 
 def _mesh_counts(mesh):
@@ -33,15 +33,7 @@ def _mesh_counts(mesh):
 def remember_transfer(mesh, bake_id, transfer_values):
     t32 = np.array(transfer_values, dtype=np.float32)
     t32.setflags(write=False)
-    key = mesh.as_pointer()
-    _TRANSFER_CACHE.pop(key, None)
-    _TRANSFER_CACHE[key] = (bake_id, _mesh_counts(mesh), t32)
-    while sum(e[2].nbytes for e in _TRANSFER_CACHE.values()) > TRANSFER_CACHE_BYTES and len(_TRANSFER_CACHE) > 1:
-        _TRANSFER_CACHE.pop(next(iter(_TRANSFER_CACHE)))
-
-
-def clear_transfer_cache():
-    _TRANSFER_CACHE.clear()
+    _TRANSFER_CACHE.put(mesh.as_pointer(), (bake_id, _mesh_counts(mesh), t32), size=t32.nbytes)
 
 
 def cached_transfer(mesh):

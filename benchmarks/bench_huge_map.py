@@ -39,6 +39,7 @@ def main(argv=None):
     import cli
     ext = cli.load_checkout_as_extension()
     world = sys.modules[ext.__name__ + ".blender.world"]
+    cache = sys.modules[ext.__name__ + ".blender.cache"]
     hdri = sys.modules[ext.__name__ + ".core.hdri"]
 
     folder = tempfile.mkdtemp(prefix="prt_huge_")
@@ -55,7 +56,7 @@ def main(argv=None):
 
     for suns in ('OFF', 'AUTO'):
         bpy.ops.wm.read_homefile(use_empty=True)
-        world.clear_projection_cache()
+        cache.clear_all()
         scene = bpy.context.scene
         w = bpy.data.worlds.new("W")
         scene.world = w

@@ -70,3 +70,8 @@ def clear_all():
 
 def names():
     return sorted(_CACHES)
+
+
+def sizes():
+    """{name: number of entries} of every cache."""
+    return {name: len(c) for name, c in sorted(_CACHES.items())}

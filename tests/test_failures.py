@@ -29,13 +29,13 @@ import bmesh  # noqa: E402
 def F(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = types.SimpleNamespace(ext=ext, scene=bpy.context.scene)
-    for name in ("job", "settings", "suns", "relight_job", "estimate", "world", "storage", "geometry"):
+    for name in ("job", "settings", "suns", "relight_job", "estimate", "world", "storage", "geometry",
+                 "cache"):
         setattr(ns, name, module(ext, name))
     ns.PRTError = module(ext, "core.errors").PRTError
     ns.bake_op = importlib.import_module(f"{ext.__name__}.operators.bake")
     ns.transfer = importlib.import_module(f"{ext.__name__}.core.transfer")
-    ns.world.clear_projection_cache()
-    ns.relight_job.clear_transfer_cache()
+    ns.cache.clear_all()
     return ns
 
 
@@ -300,8 +300,7 @@ def test_interrupted_then_rerun_equals_one_clean_bake(F, tmp_path, monkeypatch, 
     rerun = [prt_state(o.data) for o in objs]
 
     bpy.ops.wm.read_homefile(use_empty=True)
-    F.world.clear_projection_cache()
-    F.relight_job.clear_transfer_cache()
+    F.cache.clear_all()
     F.scene = bpy.context.scene
     (tmp_path / "clean").mkdir()
     clean_objs = scene_objects(F, tmp_path / "clean")
@@ -326,8 +325,7 @@ def test_save_and_reload_keep_the_transfer_bit_for_bit(F, tmp_path):
     path = str(tmp_path / "baked.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
     bpy.ops.wm.read_homefile(use_empty=True)
-    F.relight_job.clear_transfer_cache()
-    F.world.clear_projection_cache()
+    F.cache.clear_all()
     bpy.ops.wm.open_mainfile(filepath=path)
     scene = bpy.context.scene
     for name, state in saved.items():
@@ -391,7 +389,7 @@ def test_topology_edit_makes_relight_refuse_and_write_nothing(F, tmp_path, edit,
     if cached:
         F.relight_job.relight_objects(F.scene, [tri, other])           # fills the transfer cache
     else:
-        F.relight_job.clear_transfer_cache()
+        F.cache.clear_all()
     fn = {"delete a vertex": lambda bm: (bm.verts.ensure_lookup_table(),
                                          bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')),
           "rotate an edge (counts unchanged)": rotate_one_edge,

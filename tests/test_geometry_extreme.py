@@ -30,11 +30,10 @@ def P(ext):
     """Fresh empty scene and the extension's adapters (caches cleared)."""
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
-    for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry"):
+    for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry", "cache"):
         setattr(ns, name, module(ext, name))
     ns.PRTError = module(ext, "core.errors").PRTError
-    ns.world.clear_projection_cache()
-    ns.relight_job.clear_transfer_cache()
+    ns.cache.clear_all()
     ns.scene = bpy.context.scene
     return ns
 
@@ -208,7 +207,7 @@ def test_scale_and_placement_give_the_unit_scale_result(P, tmp_path, unit_scene_
     """1e-3 scale, 1e3 scale 1e4 away, unit scale 1e4 and 1e5 away: the same relit
     colours (per object, rel RMSE) as at unit scale within 1%."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    P.world.clear_projection_cache()
+    P.cache.clear_all()
     P.scene = bpy.context.scene
     sky_world(P, tmp_path)
     objs = small_scene(P, scale, offset)
@@ -528,7 +527,7 @@ def test_property_random_small_meshes(P, tmp_path, seed, nverts, nfaces, order, 
         assert snapshot(obj.data) == before
         return
     finally:
-        P.world.clear_projection_cache()
+        P.cache.clear_all()
     values = relit(obj)
     assert np.all(np.isfinite(values)) and values.min() >= 0.0
     assert np.all(np.isfinite(stored_transfer(P, obj)))

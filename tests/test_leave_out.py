@@ -202,7 +202,7 @@ from blender_helpers import module, constant_world, relit_colors, select_only, u
 @pytest.fixture
 def mods(ext):
     out = {name: module(ext, name)
-           for name in ("job", "settings", "shadowed", "relight_job", "demo_scene", "storage")}
+           for name in ("job", "settings", "shadowed", "relight_job", "demo_scene", "storage", "cache")}
     out["PRTError"] = module(ext, "core.errors").PRTError
     return out
 
@@ -387,7 +387,7 @@ def test_relight_keeps_the_transfer_in_memory(mods):
     bake(mods, [ball], mode='UNSHADOWED', order=3)
     scene = bpy.context.scene
     assert R.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 1      # kept at commit
-    R.clear_transfer_cache()
+    mods["cache"].clear_all()
     assert R.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 0
     assert R.relight_objects(scene, [ball])["cache_hits"]["transfer"] == 1
     before = relit_colors(ball.data)

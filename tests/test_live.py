@@ -30,7 +30,8 @@ def mods(ext):
         "storage": "blender.storage", "relight_job": "bake.relight_job",
         "materials": "blender.materials", "projection": "core.projection",
         "rotation": "core.rotation", "hdri": "core.hdri", "relight": "core.relight",
-        "uim": "operators.use_in_material", "demo_scene": "evaluation.demo_scene"}.items()}
+        "uim": "operators.use_in_material", "demo_scene": "evaluation.demo_scene",
+        "cache": "blender.cache"}.items()}
 
 
 def _coeffs(seed):
@@ -71,7 +72,7 @@ def _euler(mods, e):
 def live_scene(ext, mods, tmp_path):
     """A shadowed bake of a sphere over a plane under the band-limited world, Live on."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    mods["world"].clear_projection_cache()
+    mods["cache"].clear_all()
     scene = bpy.context.scene
     c = _coeffs(1)
     img = _exr(mods, tmp_path, "a", _image(mods, c))
@@ -304,7 +305,7 @@ def test_render_animation_shows_the_relit_colours(ext, mods, tmp_path):
     pixels are the relit colour of that frame (Use in material + frame handler
     with the render depsgraph, whose original data keep the unanimated values)."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    mods["world"].clear_projection_cache()
+    mods["cache"].clear_all()
     scene = bpy.context.scene
     c = _coeffs(4)
     mapping, env, bg = _world(mods, scene, _exr(mods, tmp_path, "anim", _image(mods, c)))

@@ -186,7 +186,7 @@ def bake(tag):
     for o in scene.objects:
         o.select_set(o in objects)
     bpy.context.view_layer.objects.active = objects[0]
-    world.clear_projection_cache()
+    importlib.import_module(name + ".blender.cache").clear_all()
     bpy.ops.prt.bake(mode="SHADOWED", order=3, rays=32)
     mesh = objects[0].data
     attr = mesh.color_attributes["prt_relit"]

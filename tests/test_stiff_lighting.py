@@ -76,9 +76,8 @@ def B(ext):
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     mods = {name: module(ext, name)
-            for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry")}
-    mods["world"].clear_projection_cache()
-    mods["relight_job"].clear_transfer_cache()
+            for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry", "cache")}
+    mods["cache"].clear_all()
     ns = type("B", (), mods)()
     ns.bpy = bpy
     ns.scene = bpy.context.scene
@@ -181,7 +180,7 @@ def test_sun_unshadowed_bake_needs_no_clamping(B, tmp_path, order):
     assert entry(report, "Sphere")["clamped_values"] == 0
     assert report["world"]["dering"]["window"] is not None      # deringing did the work
     # without deringing the same bake rings below zero, and that is clamped and counted
-    B.world.clear_projection_cache()
+    B.cache.clear_all()
     report_none, _ = bake(B, [obj], mode='UNSHADOWED', order=order, dering='NONE', skip_unchanged=False)
     assert entry(report_none, "Sphere")["clamped_values"] > 0
     assert relit(obj).min() >= 0.0
@@ -565,7 +564,7 @@ def test_packed_image_survives_the_file_being_deleted(B, tmp_path):
     B.bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     os.remove(path)
     B.bpy.ops.wm.open_mainfile(filepath=str(blend))
-    B.world.clear_projection_cache()
+    B.cache.clear_all()
     scene = B.bpy.context.scene
     c, info = B.world.world_lighting(scene, 5, dering='NONE')
     assert info["source"].get("packed") is True

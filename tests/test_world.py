@@ -23,7 +23,7 @@ from blender_helpers import ensure_node_tree
 @pytest.fixture
 def world_mod(ext):
     mod = importlib.import_module(ext.__name__ + ".blender.world")
-    mod.clear_projection_cache()
+    importlib.import_module(ext.__name__ + ".blender.cache").clear_all()
     return mod
 
 
