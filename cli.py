@@ -263,9 +263,7 @@ def _bake_chunk(context, objects, args):
     share = bake_parts.parse_chunk(args.chunk)
     spec = bake_parts.format_chunk(*share)
     job = BakeJob(context, objects, _settings(args), share=share)
-    progress = Progress(context, f"PRT bake share {spec}")
-    for fraction, text in job.steps():
-        progress.update(fraction, text)
+    Progress(context, f"PRT bake share {spec}").follow(job.steps())
     header = job.write_part(args.chunk_out)
     rays = sum(o["rays_cast"] for o in header["objects"])
     print(f"share {spec}: {rays} rays; wrote {args.chunk_out}")
@@ -425,9 +423,7 @@ def _bake_parallel(context, objects, args, workers=None):
                                                 settings.rays if settings.mode != 'UNSHADOWED' else 1)
             workers = Workers(blend, args, count, own, theirs, nshares, scene_copy=True)
         job = BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
-        progress = Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}")
-        for fraction, text in job.steps():
-            progress.update(fraction, text)
+        Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}").follow(job.steps())
         job.write_part(workers.parts[0])
         t_own = time.perf_counter() - t_start
         failed = workers.wait()

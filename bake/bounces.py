@@ -40,7 +40,7 @@ def gather_hits(target, receivers, ids, dirs, tri, loc, objs, offsets, albedos):
     return tuple(np.concatenate(x) for x in out)
 
 
-def bounce_pass(job, targets):
+def bounce_pass(job, targets, span):
     """Sloan's interreflected transfer over the objects of this bake.
 
     After the per-object (shadowed) transfer: one gather pass of ``rays``
@@ -51,7 +51,8 @@ def bounce_pass(job, targets):
     together: a ray that hits any other object, or the back of a face, brings
     no light back (black).  Updates each object's result in place: the
     per-channel transfer (``channels`` 1 or 3 in the metadata), the relit
-    colours and an "interreflection" entry in its report.
+    colours and an "interreflection" entry in its report.  Progress in ``span`` (a
+    progress.Range): the gather over all vertices, then each bounce over it again.
     """
     s = job.settings
     if s.mode != 'INTERREFLECTED':
@@ -81,7 +82,7 @@ def bounce_pass(job, targets):
                                           objs, offsets, albedos))
             rays_per[off + ids] = s.rays
             gather_rays += ids.size * s.rays
-            yield (off + ids[-1] + 1) / nv_all, f"bounce light: gathering on '{obj.name}'"
+            yield span.at((off + ids[-1] + 1) / nv_all), f"bounce light: gathering on '{obj.name}'"
         gather_culled += target.culled_count - culled0
     rec, cor, bar, alb = (np.concatenate([p[i] for p in parts]) if parts else
                           np.zeros((0,) + shape) for i, shape in
@@ -103,7 +104,7 @@ def bounce_pass(job, targets):
                 prev = done.value
                 break
             spent = time.perf_counter() - t1
-            yield fraction, f"bounce light: bounce {b + 1} of {s.bounces}"
+            yield span.at(fraction), f"bounce light: bounce {b + 1} of {s.bounces}"
             t1 = time.perf_counter() - spent          # the time outside this generator is not ours
         total += prev
         per_bounce.append(time.perf_counter() - t1)

@@ -18,7 +18,7 @@ import time
 import uuid
 
 from ..core import adaptive
-from ..blender import geometry, storage
+from ..blender import geometry, progress, storage
 from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
@@ -27,9 +27,11 @@ from .results import JobReport, jsonable
 from .settings import AUTO, NO_SHARES_MESSAGE, RAY_MODES
 
 #: The passes run on each object in turn: (job, obj, target, result so far or None,
-#: vertices done, vertices in all) -> generator returning the object's ObjectResult.
+#: the object's progress.Range of the job) -> generator of (fraction, text) returning
+#: the object's ObjectResult.
 OBJECT_PASSES = (shadowed.transfer_pass, sun_shadows.sun_pass)
-#: The passes run over all objects together, after the object passes: (job, targets).
+#: The passes run over all objects together, after the object passes: (job, targets,
+#: the job's progress.Range).
 SCENE_PASSES = (bounces.bounce_pass,)
 
 
@@ -127,17 +129,19 @@ class BakeJob:
         if s.auto_order:
             yield 0.0, "choosing the order"
             lighting.choose_order(self, targets)
+        whole = progress.Range()
         total = sum(t.vertex_count for t in targets) or 1
         done = 0
-        for obj, target in zip(self.objects, targets):
-            yield done / total, f"baking '{obj.name}'"
-            res = None
-            for run_pass in OBJECT_PASSES:
-                res = yield from run_pass(self, obj, target, res, done, total)
+        for obj, target in zip(self.objects, targets):      # each object its share of the job
+            with whole.range(done / total, (done + target.vertex_count) / total) as span:
+                yield span.at(0.0), f"baking '{obj.name}'"
+                res = None
+                for run_pass in OBJECT_PASSES:
+                    res = yield from run_pass(self, obj, target, res, span)
             self.results[obj.name] = res
             done += target.vertex_count
         for run_pass in SCENE_PASSES:
-            yield from run_pass(self, targets)
+            yield from run_pass(self, targets, whole)
         yield 1.0, "done"
 
     def all_unchanged(self):
@@ -157,11 +161,10 @@ class BakeJob:
         return all(bake_fingerprint.matches(obj, bake_fingerprint.bake_fingerprint(self, target))
                    for obj, target in zip(self.objects, targets))
 
-    def run(self, progress=None):
-        """Synchronous path (background mode, CLI, scripts)."""
-        for fraction, text in self.steps():
-            if progress is not None:
-                progress.update(fraction, text)
+    def run(self, shown=None):
+        """Synchronous path (background mode, CLI, scripts); ``shown``: a
+        progress.Progress (or Range) to show the steps in."""
+        (shown or progress.Range()).follow(self.steps())
         return self.commit()
 
     # -- commit ------------------------------------------------------------------

@@ -97,9 +97,10 @@ def leave_out_stats(per_vertex, open_, valid, s, tol):
     }
 
 
-def transfer_pass(job, obj, target, res, done, total):
+def transfer_pass(job, obj, target, res, span):
     """The object's transfer (``res`` is None: this is the first pass); a generator
-    of (fraction, text) that returns the object's ObjectResult."""
+    of (fraction, text) in ``span`` (a progress.Range) that returns the object's
+    ObjectResult."""
     s = job.settings
     normals = target.normals
     nv = target.vertex_count
@@ -138,8 +139,7 @@ def transfer_pass(job, obj, target, res, done, total):
             t_bound += tb
             coeffs[ids], noise[ids], per_vertex[ids] = r.transfer, r.noise, r.rays
             miss[ids], open_[ids], valid[ids] = r.miss, r.open, r.valid
-            yield (done + (start + len(ids)) * nv / max(len(ids_all), 1)) / total, \
-                f"baking '{obj.name}'"
+            yield span.at((start + len(ids)) / max(len(ids_all), 1)), f"baking '{obj.name}'"
         job.object_seconds.setdefault(obj.name, {})["bound_test"] = t_bound
         job.culled[obj.name] = target.culled_count - culled0
     job.add_seconds("rays", t0, obj)

@@ -181,9 +181,10 @@ def rms(x):
 
 # --- the sun pass of a bake ------------------------------------------------------------
 
-def sun_pass(job, obj, target, res, done, total):
+def sun_pass(job, obj, target, res, span):
     """The suns' part of one object's bake, after its transfer (an ObjectResult,
-    updated in place and returned; a share of a chunked bake has none): per vertex
+    updated in place and returned; a share of a chunked bake has none; progress in
+    ``span``, a progress.Range): per vertex
     and sun the visible fraction of the sun's disc (``sun_rays`` jittered rays; V = 1
     without rays in UNSHADOWED mode), the relit colours with the suns added
     (albedo (T . L_residual + sum P_s max(N.s, 0) V_s) / pi), and in the report
@@ -212,7 +213,7 @@ def sun_pass(job, obj, target, res, done, total):
         if shadowed:
             vis, cast = yield from relabel(
                 cast_visibility(target, job.suns, s.sun_rays, s.seed),
-                lambda f: ((done + f * nv) / total, f"sun shadows on '{obj.name}'"))
+                lambda f: (span.at(f), f"sun shadows on '{obj.name}'"))
         else:
             vis = unshadowed_visibility(target, job.suns)
         res.sun_changed = True

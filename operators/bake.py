@@ -52,13 +52,11 @@ class PRT_OT_bake(bpy.types.Operator):
         return {'CANCELLED'}
 
     def execute(self, context):
-        progress = Progress(context, "PRT bake")
-        try:
-            report = self._make_job(context).run(progress)
-        except Exception as exc:  # report every failure; the job wrote nothing
-            return self._fail(exc)
-        finally:
-            progress.end()
+        with Progress(context, "PRT bake") as progress:
+            try:
+                report = self._make_job(context).run(progress)
+            except Exception as exc:  # report every failure; the job wrote nothing
+                return self._fail(exc)
         self._finished(context, report)
         return {'FINISHED'}
 
