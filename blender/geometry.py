@@ -25,6 +25,7 @@ import math
 import time
 from itertools import chain, repeat
 from operator import itemgetter
+from typing import NamedTuple
 
 import numpy as np
 from mathutils import Vector
@@ -105,6 +106,29 @@ def _mesh_arrays(mesh):
     return co.reshape(nv, 3).astype(np.float64), tri, None if used.all() else used
 
 
+class Surface(NamedTuple):
+    """One instance's part of the tree: its original object's name, BVH triangles
+    [tri_start, tri_stop), tree vertices [vert_start, vert_start + vert_count)
+    (rows of ``SceneGeometry.points``), and whether it is an instance."""
+    name: str
+    tri_start: int
+    tri_stop: int
+    vert_start: int
+    vert_count: int
+    instanced: bool
+
+
+def _smooth_flags(mesh, count, cache):
+    """Per loop triangle of ``mesh``: smooth shaded (cached per mesh in ``cache``)."""
+    key = ("smooth", mesh.as_pointer(), count)
+    if key not in cache:
+        flags = np.zeros(count, dtype=bool)
+        if count:
+            mesh.loop_triangles.foreach_get("use_smooth", flags)
+        cache[key] = flags
+    return cache[key]
+
+
 def _to_world(matrix, co):
     return co @ matrix[:3, :3].T + matrix[:3, 3]
 
@@ -166,6 +190,7 @@ class SceneGeometry:
         verts, tris = [], []
         lows, highs = [], []
         nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
+        surfaces, smooth = [], [np.zeros(1, dtype=bool)]      # see ``surfaces`` below
         for inst in depsgraph.object_instances:
             if not inst.show_self:
                 continue
@@ -194,6 +219,9 @@ class SceneGeometry:
                 highs.append(faced.max(axis=0))
                 verts.append(world)
                 tris.append(tri + nvert)
+                surfaces.append(Surface(ob.original.name, ntri, ntri + len(tri), nvert, len(world),
+                                        bool(inst.is_instance)))
+                smooth.append(_smooth_flags(mesh, len(tri), cache))
                 nvert += len(world)
                 ntri += len(tri)
         if verts:
@@ -216,6 +244,11 @@ class SceneGeometry:
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
         geo.points = all_verts[:-1]
         geo.triangles = all_tris[1:]
+        # Where each instance's triangles and vertices lie in the tree (``Surface``),
+        # and per BVH triangle whether it is smooth shaded: the bounce light reads
+        # the surfaces that are not baked (bake/bounce_sources.py).
+        geo.surfaces = surfaces
+        geo.smooth = np.concatenate(smooth)
         return geo
 
     @property

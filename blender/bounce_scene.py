@@ -1,0 +1,152 @@
+"""The scene as the bounce light reads it (issue 16): every surface in the tree,
+baked or not, and rays from any point of it.
+
+``surfaces(geo, baked)`` gives the ``core.bounce_sources.Surfaces`` of a
+``SceneGeometry``: its triangles, per tree vertex a normal and an albedo (read
+with ``materials``, as for the baked objects), and per triangle its shading.
+``SourceRays(geo)`` casts the rays of the bounce's sources: from a point lifted
+off its surface, skipping hits on the triangles around the point's own
+vertices (the self-hit rule of ``geometry.BakeTarget``), with the same box
+culling.
+"""
+import gc
+
+import bpy
+import numpy as np
+from mathutils import Vector
+
+from ..core.bounce_sources import Surfaces, vertex_normals
+from . import materials
+from .geometry import MAX_RECASTS, SENTINEL
+
+
+def _object_albedo(obj, count):
+    """(count, 3) albedo of an object outside the bake (an instance of it, or
+    the mesh it evaluates to): per vertex where its mesh has those vertices,
+    else its materials' mean; an object without material has Cycles' default
+    surface (``materials.material_albedo(None)``), as it renders."""
+    if obj is None or not obj.material_slots:
+        return np.broadcast_to(materials.material_albedo(None)[0], (count, 3))
+    mesh = obj.data if obj.type == 'MESH' else None
+    if mesh is not None and len(mesh.vertices) == count:
+        return materials.vertex_albedo(obj, mesh)[0]
+    colours = [materials.material_albedo(s.material)[0] for s in obj.material_slots]
+    return np.broadcast_to(np.mean(colours, axis=0), (count, 3))
+
+
+def surfaces(geo, baked):
+    """(Surfaces, receivers): the scene's surfaces, and per baked object the tree
+    vertices of its vertices (first row of ``geo.points`` of each).
+
+    baked: (object, BakeTarget, albedo (V, 3)) of each baked object; their
+    normals and albedo are the bake's own.
+    """
+    normals = vertex_normals(geo.points, geo.triangles)
+    albedo = np.ones((len(geo.points), 3))
+    for surf in geo.surfaces:
+        obj = bpy.data.objects.get(surf.name)
+        albedo[surf.vert_start:surf.vert_start + surf.vert_count] = _object_albedo(obj, surf.vert_count)
+    starts = []
+    own = {surf.name: surf for surf in geo.surfaces if not surf.instanced}
+    for obj, target, alb in baked:
+        surf = own.get(obj.name)
+        if surf is None or surf.vert_count != target.vertex_count:
+            raise ValueError(f"'{obj.name}' is not in the scene's tree as one surface")
+        rows = slice(surf.vert_start, surf.vert_start + surf.vert_count)
+        normals[rows] = target.normals
+        albedo[rows] = alb
+        starts.append(surf.vert_start)
+    return Surfaces(geo.points, geo.triangles, geo.smooth[1:], normals, albedo), starts
+
+
+class SourceRays:
+    """Rays from the bounce's sources; ``cast_count`` and ``culled_count`` count
+    what they cast and what the box test left out."""
+
+    def __init__(self, geo):
+        self.geo = geo
+        self.cast_count = 0
+        self.culled_count = 0
+
+    def caster(self, positions, lift, normals, own, cull=True):
+        """``cast(dirs (K, R, 3)) -> (triangles (K, R), locations (K, R, 3), distances (K, R))``
+        for K points: ``positions`` (K, 3) on their surface, lifted along ``lift``
+        (K, 3) unit (the side they are seen from) by ``geo.ray_offset``; rays in
+        the hemisphere of ``normals`` (K, 3); hits on a triangle that has one of
+        ``own`` (K, k) tree vertices (-1: none) are stepped past (at most
+        ``MAX_RECASTS`` times; then the last such hit is reported).  Triangles are
+        BVH indices, ``SENTINEL`` (0) for no hit; non-finite directions are not
+        cast."""
+        geo = self.geo
+        pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        lift = np.asarray(lift, dtype=np.float64).reshape(-1, 3)
+        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        own = np.asarray(own, dtype=np.int64).reshape(len(pos), -1)
+        step = geo.ray_offset(pos, lift)
+        origins = pos + lift * step[:, None]
+        plan = None
+        boxes = geo.cull
+        if cull and len(boxes) and len(pos):
+            candidates, cullable = boxes.plan(origins, nrm)
+            rows = np.flatnonzero(cullable)
+            if rows.size:
+                plan = (rows, candidates[rows])
+
+        def cast(dirs):
+            dirs = np.asarray(dirs, dtype=np.float64)
+            k, r = dirs.shape[:2]
+            length = np.sqrt((dirs * dirs).sum(axis=2))
+            ok = np.isfinite(length) & (length > 0)
+            unit = np.where(ok[..., None], dirs / np.where(ok, length, 1.0)[..., None], 0.0)
+            if plan is not None:
+                rows, cand = plan
+                may = boxes.may_hit(origins[rows], nrm[rows], unit[rows], cand)
+                before = int(np.count_nonzero(ok))
+                ok[rows] &= may
+                self.culled_count += before - int(np.count_nonzero(ok))
+            tri = np.zeros((k, r), dtype=np.int64)
+            dist = np.zeros((k, r))
+            kk, rr = np.nonzero(ok)
+            if kk.size:
+                tri[kk, rr], dist[kk, rr] = self._first_hits(origins[kk], unit[kk, rr], own[kk], step[kk])
+            loc = origins[:, None, :] + unit * dist[..., None]
+            loc[tri == SENTINEL] = 0.0
+            return tri, loc, dist
+
+        return cast
+
+    def _first_hits(self, origins, dirs, own, step):
+        """(triangle (M,), distance from the origin (M,)) of each ray's first hit
+        on a triangle that has none of its ``own`` vertices."""
+        tri_rows = self.geo.triangles
+        t = np.zeros(len(origins))
+        out_tri = np.zeros(len(origins), dtype=np.int64)
+        out_t = np.zeros(len(origins))
+        live = np.arange(len(origins))
+        for _ in range(MAX_RECASTS + 1):
+            if not live.size:
+                break
+            idx, dist = self._cast(origins[live] + dirs[live] * t[live, None], dirs[live])
+            hit = idx != SENTINEL
+            out_tri[live] = idx
+            out_t[live] = t[live] + dist
+            corners = tri_rows[np.maximum(idx, 1) - 1]
+            mine = hit & (corners[:, :, None] == own[live][:, None, :]).any(axis=(1, 2))
+            live = live[mine]
+            t[live] = out_t[live] + step[live]
+        return out_tri, out_t
+
+    def _cast(self, origins, dirs):
+        """One ``ray_cast`` per row: (BVH index (M,), 0 on a miss; distance (M,))."""
+        cast = self.geo.bvh.ray_cast
+        paused = gc.isenabled()
+        gc.disable()
+        try:
+            res = list(map(cast, [Vector(o) for o in origins.tolist()], dirs.tolist()))
+        finally:
+            if paused:
+                gc.enable()
+        self.cast_count += len(res)
+        idx = np.array([h[2] or 0 for h in res], dtype=np.int64)
+        dist = np.array([h[3] or 0.0 for h in res], dtype=np.float64)
+        return idx, dist
