@@ -31,7 +31,7 @@ from ..blender import bounce_scene, geometry, materials
 #: Rays per vertex source and per point source (each at most the bake's rays):
 #: their transfer is read only through the bounces, averaged over many hits.
 SOURCE_RAYS = 64
-POINT_RAYS = 16
+POINT_RAYS = 8
 GATHER_RAY_BATCH = 256
 GATHER_CHUNK = 64           # receivers per step of the gather (a step stays well under 0.1 s)
 SOURCE_STEP_RAYS = 16384    # rays per step of the sources
@@ -80,7 +80,9 @@ def bounce_pass(job, targets):
     rec, cor, bar, alb = nodes.gather_entries()
     g = interreflection.build_gather(rec, cor, bar, alb, rays_per, nodes.count)
     job.seconds["bounce_gather"] = job.seconds.get("bounce_gather", 0.0) + time.perf_counter() - t_start
-    total, per_bounce = yield from _bounces(g, t0_all, bounces)
+    # Bounce b is read at depth <= N - b only (the last one by the receivers alone).
+    total, per_bounce = yield from _bounces(g, t0_all, nv, [nodes.count_through(bounces - b)
+                                                            for b in range(1, bounces + 1)])
     job.seconds["bounces"] = job.seconds.get("bounces", 0.0) + sum(per_bounce)
     sources = {
         "vertex_sources": nodes.kinds[nodes_mod.VERTEX], "point_sources": nodes.kinds[nodes_mod.POINT],
@@ -153,14 +155,16 @@ def _source_rays(s, caster, nodes, level, rays, record, depth):
     return out
 
 
-def _bounces(g, t0_all, bounces):
-    """Step 3: ``T^0 + T^1 + ... + T^N`` (nodes, n, 3) and the seconds per bounce."""
-    total = np.repeat(t0_all[:, :, None], 3, axis=2)
+def _bounces(g, t0_all, receivers, rows):
+    """Step 3: the receivers' ``T^0 + T^1 + ... + T^N`` (receivers, n, 3) and the
+    seconds per bounce; bounce b is computed on the first ``rows[b - 1]`` nodes."""
+    bounces = len(rows)
+    total = np.repeat(t0_all[:receivers, :, None], 3, axis=2)
     per_bounce = []
     prev = t0_all
     for b in range(bounces):
         t1 = time.perf_counter()
-        steps = interreflection.iter_gather(g, prev)
+        steps = interreflection.iter_gather(g, prev, rows=rows[b])
         while True:
             try:
                 fraction = next(steps)
@@ -170,7 +174,7 @@ def _bounces(g, t0_all, bounces):
             spent = time.perf_counter() - t1
             yield fraction, f"bounce light: bounce {b + 1} of {bounces}"
             t1 = time.perf_counter() - spent          # the time outside this generator is not ours
-        total += prev
+        total += prev[:receivers]
         per_bounce.append(time.perf_counter() - t1)
     return total, per_bounce
 

@@ -44,7 +44,7 @@ RECEIVER, VERTEX, POINT = 0, 1, 2
 #: A hit becomes a point source where its triangle's longest edge is more than
 #: POINT_RATIO times the length of the ray (benchmarks/bench_bounce.py measures
 #: the choice).
-POINT_RATIO = 0.5
+POINT_RATIO = 2.0
 #: A flat-shaded corner shares its vertex's node when the vertex normal is within
 #: this cosine of the face normal (a flat grid's vertices are; a cube's are not).
 SAME_NORMAL = 0.9999
@@ -143,6 +143,12 @@ class Nodes:
 
     def level(self, depth):
         return self._levels.setdefault(depth, _Level())
+
+    def count_through(self, depth):
+        """How many nodes have depth <= ``depth``: they are the first ids, since a
+        node of depth d + 1 is made only while the rays of depth d are read."""
+        return self.n_receivers + sum(len(ids) for d, lv in self._levels.items() if d <= depth
+                                      for ids, *_ in lv.parts)
 
     def classify(self, senders, own, triangles, locations, dirs, distances, depth, points=False):
         """Gather entries of hits and the nodes they read (made at ``depth``).

@@ -157,10 +157,12 @@ def gather(g, t_prev):
             return done.value
 
 
-def iter_gather(g, t_prev):
+def iter_gather(g, t_prev, rows=None):
     """``gather`` as a generator: yields the fraction done after each block of
     entries (so a modal bake can draw progress and stay responsive) and returns
-    the bounce (``result = yield from iter_gather(...)``)."""
+    the bounce (``result = yield from iter_gather(...)``).  With ``rows``, only
+    the first ``rows`` rows are computed (the others stay 0): the rows a later
+    bounce, or the result, reads."""
     t = np.asarray(t_prev, dtype=np.float64)
     if t.ndim not in (2, 3) or t.shape[0] != g.n_vertices or (t.ndim == 3 and t.shape[2] != 3):
         raise ValueError(f"transfer must be ({g.n_vertices}, n) or ({g.n_vertices}, n, 3), got {t.shape}")
@@ -168,7 +170,8 @@ def iter_gather(g, t_prev):
     out = np.zeros((g.n_vertices, n, 3))
     if g.nnz == 0:
         return out
-    rec, src, w = g.receivers, g.sources, g.weights
+    nnz = g.nnz if rows is None else int(np.searchsorted(g.receivers, int(rows)))
+    rec, src, w = g.receivers[:nnz], g.sources[:nnz], g.weights[:nnz]
     if t.ndim == 3 and g.grey and np.array_equal(t[..., 0], t[..., 1]) and np.array_equal(t[..., 0], t[..., 2]):
         t = t[..., 0]            # grey all the way: one channel is enough
     grey = t.ndim == 2 and g.grey
@@ -177,22 +180,24 @@ def iter_gather(g, t_prev):
     # and sum the runs of equal receivers (they are sorted).
     block = max(1, _BLOCK_VALUES // n)
     channels = 1 if grey else 3
-    blocks = -(-g.nnz // block)
+    blocks = max(1, -(-nnz // block))
+    # Coefficient-major (n, V): the sums then run along contiguous rows
+    # (measured 3-4x faster than reducing (entries, n) blocks along axis 0).
     for c in range(channels):
-        tc = t if t.ndim == 2 else np.ascontiguousarray(t[:, :, c])
-        acc = np.zeros((g.n_vertices, n))
-        for i, s0 in enumerate(range(0, g.nnz, block)):
-            s1 = min(g.nnz, s0 + block)
+        tc = np.ascontiguousarray((t if t.ndim == 2 else t[:, :, c]).T)
+        acc = np.zeros((n, g.n_vertices))
+        for i, s0 in enumerate(range(0, nnz, block)):
+            s1 = min(nnz, s0 + block)
             r = rec[s0:s1]
-            contrib = tc[src[s0:s1]]
-            contrib *= w[s0:s1, c:c + 1]
+            contrib = tc[:, src[s0:s1]]
+            contrib *= w[s0:s1, c]
             starts = np.flatnonzero(np.concatenate([[True], r[1:] != r[:-1]]))
-            acc[r[starts]] += np.add.reduceat(contrib, starts, axis=0)
+            acc[:, r[starts]] += np.add.reduceat(contrib, starts, axis=1)
             yield (c * blocks + i + 1) / (channels * blocks)
         if grey:
-            out[:] = acc[:, :, None]
+            out[:] = acc.T[:, :, None]
         else:
-            out[:, :, c] = acc
+            out[:, :, c] = acc.T
     return out
 
 
