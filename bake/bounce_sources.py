@@ -57,7 +57,7 @@ def bounce_pass(job, targets):
     bounces = int(s.bounces)
     rays = {nodes_mod.RECEIVER: int(s.rays), nodes_mod.VERTEX: min(int(s.rays), SOURCE_RAYS),
             nodes_mod.POINT: min(int(s.rays), POINT_RAYS)}
-    caster = bounce_scene.SourceRays(job.geometry)
+    caster = bounce_scene.SourceRays(job.geometry, surfaces)
     t0_parts = [(np.arange(nv), np.concatenate([job.results[o.name]["transfer"] for o, _ in objs]))]
     rays_of = [(np.arange(nv), np.where(gather["cast"], rays[nodes_mod.RECEIVER], 0))]
     levels = []

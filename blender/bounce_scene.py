@@ -15,7 +15,7 @@ import bpy
 import numpy as np
 from mathutils import Vector
 
-from ..core.bounce_sources import Surfaces, vertex_normals
+from ..core.bounce_sources import Surfaces, own_triangle, vertex_normals
 from . import materials
 from .geometry import MAX_RECASTS, SENTINEL
 
@@ -63,8 +63,9 @@ class SourceRays:
     """Rays from the bounce's sources; ``cast_count`` and ``culled_count`` count
     what they cast and what the box test left out."""
 
-    def __init__(self, geo):
+    def __init__(self, geo, surfaces):
         self.geo = geo
+        self.face_normals = surfaces.face_normals
         self.cast_count = 0
         self.culled_count = 0
 
@@ -72,9 +73,10 @@ class SourceRays:
         """``cast(dirs (K, R, 3)) -> (triangles (K, R), locations (K, R, 3), distances (K, R))``
         for K points: ``positions`` (K, 3) on their surface, lifted along ``lift``
         (K, 3) unit (the side they are seen from) by ``geo.ray_offset``; rays in
-        the hemisphere of ``normals`` (K, 3); hits on a triangle that has one of
-        ``own`` (K, k) tree vertices (-1: none) are stepped past (at most
-        ``MAX_RECASTS`` times; then the last such hit is reported).  Triangles are
+        the hemisphere of ``normals`` (K, 3); hits on the back of a triangle that
+        has one of ``own`` (K, k) tree vertices (-1: none) are stepped past
+        (``core.bounce_sources.own_triangle``; at most ``MAX_RECASTS`` times, then
+        the last such hit is reported).  Triangles are
         BVH indices, ``SENTINEL`` (0) for no hit; non-finite directions are not
         cast."""
         geo = self.geo
@@ -117,7 +119,7 @@ class SourceRays:
 
     def _first_hits(self, origins, dirs, own, step):
         """(triangle (M,), distance from the origin (M,)) of each ray's first hit
-        on a triangle that has none of its ``own`` vertices."""
+        that is not a self-hit (the back of a triangle around its ``own`` vertices)."""
         tri_rows = self.geo.triangles
         t = np.zeros(len(origins))
         out_tri = np.zeros(len(origins), dtype=np.int64)
@@ -130,8 +132,9 @@ class SourceRays:
             hit = idx != SENTINEL
             out_tri[live] = idx
             out_t[live] = t[live] + dist
-            corners = tri_rows[np.maximum(idx, 1) - 1]
-            mine = hit & (corners[:, :, None] == own[live][:, None, :]).any(axis=(1, 2))
+            rows = np.maximum(idx, 1) - 1
+            back = (dirs[live] * self.face_normals[rows]).sum(axis=1) > 0.0
+            mine = hit & back & own_triangle(tri_rows[rows], own[live])
             live = live[mine]
             t[live] = out_t[live] + step[live]
         return out_tri, out_t

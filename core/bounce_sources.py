@@ -36,7 +36,7 @@ import numpy as np
 
 from .interreflection import barycentric
 
-__all__ = ["Surfaces", "Nodes", "vertex_normals", "FRONT", "BACK", "POINT_RATIO",
+__all__ = ["Surfaces", "Nodes", "vertex_normals", "own_triangle", "FRONT", "BACK", "POINT_RATIO",
            "RECEIVER", "VERTEX", "POINT"]
 
 FRONT, BACK = 0, 1
@@ -48,6 +48,8 @@ POINT_RATIO = 2.0
 #: A flat-shaded corner shares its vertex's node when the vertex normal is within
 #: this cosine of the face normal (a flat grid's vertices are; a cube's are not).
 SAME_NORMAL = 0.9999
+#: How far a flat corner's node sits inside its triangle, towards its centre.
+INSET = 0.01
 
 
 def _unit_rows(v):
@@ -75,6 +77,19 @@ def vertex_normals(points, triangles):
         for c in range(3):
             out[:, c] += np.bincount(tri[:, j], weights=face[:, c] * angle, minlength=len(p))
     return _unit_rows(out)
+
+
+def own_triangle(corners, own):
+    """(M,) bool: triangle ``corners`` (M, 3) has one of the ``own`` (M, k) vertices.
+
+    The self-hit rule of the sources: a ray that meets the *back* of such a
+    triangle leaves through the surface around its own origin (a curved
+    surface below its normal's hemisphere) and is cast on past it; a ray that
+    meets the *front* of one is blocked by it, as by any surface: in a concave
+    corner (a room's edge) the other wall is a real occluder, and casting on
+    past it would leak the light outside into the room.
+    """
+    return (corners[:, :, None] == own[:, None, :]).any(axis=(1, 2))
 
 
 class Surfaces:
@@ -153,9 +168,10 @@ class Nodes:
     def classify(self, senders, own, triangles, locations, dirs, distances, depth, points=False):
         """Gather entries of hits and the nodes they read (made at ``depth``).
 
-        senders (M,) the node each ray was cast from; own (M, k) the tree
-        vertices whose triangles that node never sees (-1 pads: the receiver's
-        vertex, a point source's triangle): such hits send nothing; triangles
+        senders (M,) the node each ray was cast from; own (M, k) its own tree
+        vertices (-1 pads: the receiver's vertex, a point source's triangle's
+        corners): a hit on the back of a triangle that has one of them is a
+        self-hit and sends nothing (``own_triangle``); triangles
         (M,) BVH indices of the hits (not 0); locations (M, 3); dirs (M, 3)
         unit ray directions; distances (M,) ray lengths; points: make point
         sources on coarse triangles.  Appends (senders, corner nodes (M, 3),
@@ -165,17 +181,19 @@ class Nodes:
         t = np.asarray(triangles, dtype=np.int64).reshape(-1) - 1
         corners = s.triangles[t]
         own = np.asarray(own, dtype=np.int64).reshape(len(t), -1)
-        keep = ~(corners[:, :, None] == own[:, None, :]).any(axis=(1, 2))
-        t, corners = t[keep], corners[keep]
+        d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+        back = (d * s.face_normals[t]).sum(axis=1) > 0.0                 # the ray meets the back
+        keep = ~(back & own_triangle(corners, own))
+        t, corners, back = t[keep], corners[keep], back[keep]
         senders = np.asarray(senders, dtype=np.int64).reshape(-1)[keep]
         loc = np.asarray(locations, dtype=np.float64).reshape(-1, 3)[keep]
-        d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)[keep]
+        d = d[keep]
         dist = np.asarray(distances, dtype=np.float64).reshape(-1)[keep]
         p = s.points[corners]
         bary = barycentric(loc, p[:, 0], p[:, 1], p[:, 2])
         albedo = np.einsum("mj,mjc->mc", bary, s.albedo[corners])
         face = s.face_normals[t]
-        side = ((d * face).sum(axis=1) > 0.0).astype(np.int64)          # the ray meets the back
+        side = back.astype(np.int64)
         sign = (1 - 2 * side)[:, None].astype(np.float64)
         nodes = np.empty((len(t), 3), dtype=np.int64)
         coarse = (s.longest[t] > POINT_RATIO * dist) if points else np.zeros(len(t), dtype=bool)
@@ -218,10 +236,17 @@ class Nodes:
             m = at // 3
             sgn = (1 - 2 * side[m])[:, None].astype(np.float64)
             normal = np.where(same.ravel()[at][:, None], s.normals[v], face[m]) * sgn
+            # A flat corner's node sits just inside its own triangle: at a concave
+            # edge (a room's corner) the vertex itself lies on the other wall's
+            # plane, where a ray towards that wall would start inside it.
+            pos = s.points[v].copy()
+            flat = ~same.ravel()[at]
+            centre = s.points[s.triangles[t[m[flat]]]].mean(axis=1)
+            pos[flat] += INSET * (centre - pos[flat])
             ids = self._new(missing.size, VERTEX)
             own = np.full((missing.size, 3), -1, dtype=np.int64)
             own[:, 0] = v
-            self.level(depth).add(ids, np.full(missing.size, VERTEX, dtype=np.int8), s.points[v],
+            self.level(depth).add(ids, np.full(missing.size, VERTEX, dtype=np.int8), pos,
                                   normal, normal, own)
             found[missing] = ids
             self._ids.update(zip(uniq[missing].tolist(), ids.tolist()))

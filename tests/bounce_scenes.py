@@ -48,40 +48,48 @@ def sphere_wall_floor(bpy, cuts=0, wall_faces_sphere=False, segments=24, rings=1
     return sphere, wall, floor
 
 
-def cornell_room(bpy, cuts=5):
-    """A closed room 2 x 2 x 2 m (walls are ``cuts``-subdivided grids, normals
-    inward), red wall at x = -1, green at x = +1, the rest white-grey, a square
-    opening in the ceiling; two boxes inside.  Returns the list of objects."""
-    from blender_helpers import diffuse_material
-    objs = []
-    specs = [  # name, size, location, rotation (normal inward), colour
-        ("Floor", (2, 2), (0, 0, 0), (0, 0, 0), (0.7, 0.7, 0.7)),
-        ("Back", (2, 2), (0, 1, 1), (np.pi / 2, 0, 0), (0.7, 0.7, 0.7)),
-        ("Front", (2, 2), (0, -1, 1), (-np.pi / 2, 0, 0), (0.7, 0.7, 0.7)),
-        ("Red", (2, 2), (-1, 0, 1), (0, np.pi / 2, 0), (0.75, 0.08, 0.06)),
-        ("Green", (2, 2), (1, 0, 1), (0, -np.pi / 2, 0), (0.1, 0.6, 0.1)),
-    ]
-    for name, size, loc, rot, col in specs:
-        objs.append(_plane(bpy, name, size, loc, rot, cuts, col))
-    # The ceiling: a grid with its middle faces removed (the opening), normal down.
-    ceiling = _plane(bpy, "Ceiling", (2, 2), (0, 0, 2), (np.pi, 0, 0), cuts, (0.7, 0.7, 0.7))
+def cornell_room(bpy, cuts=5, opening=0.35, lift=0.02):
+    """A closed room 2 x 2 x 2 m, one mesh (a subdivided cube with ``cuts`` cuts
+    per edge, normals inward, flat shaded): the wall at x = -1 red, at x = +1
+    green, the rest light grey, a square opening of half-size ``opening`` in the
+    ceiling that lets the world in; two boxes, each face with its own vertices,
+    ``lift`` above the floor.  One mesh, so that the room's corners share their
+    vertices (a vertex on another object's plane is a contact case of its own).
+    Returns [room, box, box]."""
     import bmesh
+    from blender_helpers import diffuse_material
     bm = bmesh.new()
-    bm.from_mesh(ceiling.data)
-    middle = [f for f in bm.faces if abs(f.calc_center_median().x) < 0.35
-              and abs(f.calc_center_median().y) < 0.35]
-    bmesh.ops.delete(bm, geom=middle, context='FACES_ONLY')
-    bm.to_mesh(ceiling.data)
+    bmesh.ops.create_cube(bm, size=2.0)
+    bmesh.ops.subdivide_edges(bm, edges=bm.edges[:], cuts=cuts, use_grid_fill=True)
+    bmesh.ops.translate(bm, verts=bm.verts[:], vec=(0.0, 0.0, 1.0))
+    bmesh.ops.reverse_faces(bm, faces=bm.faces[:])
+    bm.normal_update()
+    top = [f for f in bm.faces if f.calc_center_median().z > 1.999
+           and abs(f.calc_center_median().x) < opening and abs(f.calc_center_median().y) < opening]
+    bmesh.ops.delete(bm, geom=top, context='FACES_ONLY')
+    for f in bm.faces:
+        f.material_index = 1 if f.normal.x > 0.99 else 2 if f.normal.x < -0.99 else 0
+    me = bpy.data.meshes.new("Room")
+    bm.to_mesh(me)
     bm.free()
-    objs.append(ceiling)
-    for name, size, loc, col in (("BoxA", (0.5, 0.5, 0.6), (-0.4, 0.3, 0.3), (0.7, 0.7, 0.7)),
-                                 ("BoxB", (0.45, 0.45, 0.45), (0.45, -0.35, 0.225), (0.7, 0.7, 0.7))):
-        bpy.ops.mesh.primitive_cube_add(size=1.0, location=loc)
+    room = bpy.data.objects.new("Room", me)
+    bpy.context.scene.collection.objects.link(room)
+    for name, rgb in (("Grey", (0.7, 0.7, 0.7)), ("Red", (0.75, 0.08, 0.06)), ("Green", (0.1, 0.6, 0.1))):
+        diffuse_material(room, rgb, name=name)
+    objs = [room]
+    for name, size, loc in (("BoxA", (0.5, 0.5, 0.8), (-0.4, 0.35, 0.4)),
+                            ("BoxB", (0.5, 0.5, 0.5), (0.4, -0.35, 0.25))):
+        bpy.ops.mesh.primitive_cube_add(size=1.0, location=(loc[0], loc[1], loc[2] + lift))
         box = bpy.context.object
         box.name = name
         box.scale = size
         bpy.ops.object.transform_apply(location=False, rotation=False, scale=True)
-        diffuse_material(box, col)
+        bm = bmesh.new()
+        bm.from_mesh(box.data)
+        bmesh.ops.split_edges(bm, edges=bm.edges[:])
+        bm.to_mesh(box.data)
+        bm.free()
+        diffuse_material(box, (0.7, 0.7, 0.7))
         objs.append(box)
     bpy.context.view_layer.update()
     return objs
