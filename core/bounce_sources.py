@@ -179,6 +179,8 @@ class Nodes:
         """
         s = self.surfaces
         t = np.asarray(triangles, dtype=np.int64).reshape(-1) - 1
+        if not t.size:
+            return
         corners = s.triangles[t]
         own = np.asarray(own, dtype=np.int64).reshape(len(t), -1)
         d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)

@@ -11,8 +11,10 @@ irradiance under lighting L is ``T(hit) . L``, so bounce b adds::
 
 The rays have density cos/pi, so each carries the weight pi / R and the pi
 cancels the 1/pi of the BRDF.  ``T^(b-1)(hit)`` is interpolated barycentrically
-from the hit triangle's vertex transfer (Sloan's scheme) and ``rho(hit)`` is the
-hit surface's albedo at the hit point.  The total is ``T^0 + T^1 + ... + T^N``.
+from the hit triangle's vertex transfer (Sloan's scheme), or read at the hit
+point itself on a coarse triangle, on whichever side the ray meets, for baked
+and unbaked surfaces alike (core.bounce_sources), and ``rho(hit)`` is the hit
+surface's albedo at the hit point.  The total is ``T^0 + T^1 + ... + T^N``.
 Each bounce uses only the bounce before it (never the running sum), so no path
 is counted twice: T^b is exactly the light that has been reflected b times
 before it reaches v.  The relit value stays ``albedo(v) (T . L) / pi``; the
@@ -108,9 +110,9 @@ def build_gather(receivers, corners, bary, hit_albedo, rays, n_vertices):
     coordinates on them; hit_albedo (M, 3): the diffuse albedo at the hit;
     rays: rays cast per receiver, an int or (n_vertices,) (the estimator's R:
     every ray cast counts, hit or not); n_vertices: V.  All vertex indices are
-    in one numbering 0..V-1 (several objects concatenated).  Rays that hit
-    nothing, or hit something that cannot send light back (an unbaked object,
-    a back face), are simply not passed.
+    in one numbering 0..V-1 (several objects concatenated, and the sources of
+    core.bounce_sources after them).  Rays that hit nothing, or hit something
+    that cannot send light back (a self-hit), are simply not passed.
     """
     rec = np.asarray(receivers, dtype=np.int64).ravel()
     m = rec.size

@@ -31,12 +31,13 @@ def world_normal(obj):
     return n / np.linalg.norm(n)
 
 
-def sphere_wall_floor(bpy, cuts=0, wall_faces_sphere=False, segments=24, rings=12):
-    """(sphere, wall, floor): sphere r = 0.5 resting on the floor at the origin,
-    wall 2 m high at x = -0.8 (normal -X, away from the sphere, unless
-    ``wall_faces_sphere``), floor 4 x 4 m; ``cuts`` subdivides wall and floor."""
+def sphere_wall_floor(bpy, cuts=0, wall_faces_sphere=False, segments=24, rings=12, lift=0.0):
+    """(sphere, wall, floor): sphere r = 0.5 resting on the floor at the origin
+    (``lift`` above it), wall 2 m high at x = -0.8 (normal -X, away from the
+    sphere, unless ``wall_faces_sphere``), floor 4 x 4 m; ``cuts`` subdivides
+    wall and floor."""
     from blender_helpers import diffuse_material, uv_sphere
-    sphere = uv_sphere(segments=segments, rings=rings, radius=0.5, location=(0.0, 0.0, 0.5))
+    sphere = uv_sphere(segments=segments, rings=rings, radius=0.5, location=(0.0, 0.0, 0.5 + lift))
     diffuse_material(sphere, (0.8, 0.8, 0.8))
     # A plane's normal is +Z; turned by -90 deg about Y it is -X, by +90 deg +X.
     turn = np.pi / 2 if wall_faces_sphere else -np.pi / 2

@@ -308,19 +308,6 @@ def test_white_furnace_cavity_conserves_energy(bpy_mod, mods):
     assert direct.mean() == pytest.approx(0.5 * 0.25, rel=0.04)
 
 
-def test_unbaked_objects_send_no_light_back(bpy_mod, mods):
-    """Bounces gather only from the baked objects: a lone convex sphere next to an
-    unbaked wall gets exactly its shadowed transfer."""
-    bpy = bpy_mod
-    _constant_world(bpy, bpy.context.scene)
-    sphere, wall = _wall_scene(bpy)
-    shadowed = _bake(bpy, [sphere], mode='SHADOWED', order=3, rays=64)["Sphere"]
-    inter = _bake(bpy, [sphere], mode='INTERREFLECTED', order=3, rays=64, bounces=2)["Sphere"]
-    np.testing.assert_allclose(inter, shadowed, rtol=1e-6, atol=1e-7)
-    both = _bake(bpy, [sphere, wall], mode='INTERREFLECTED', order=3, rays=64, bounces=2)["Sphere"]
-    assert (both - shadowed)[:, 0].max() > 0.05              # the baked red wall lights it
-
-
 def _wall_scene(bpy):
     from blender_helpers import uv_sphere
     sphere = uv_sphere(segments=24, rings=12, radius=0.5)
