@@ -54,6 +54,7 @@ def bounce_pass(job, targets):
     tree_ids = np.concatenate([start + np.arange(t.vertex_count) for start, (_, t) in zip(starts, objs)])
     nodes = nodes_mod.Nodes(surfaces, tree_ids)
     gather = yield from _receivers_rays(s, objs, offsets, tree_ids, nodes)
+    t_sources = time.perf_counter()
     bounces = int(s.bounces)
     rays = {nodes_mod.RECEIVER: int(s.rays), nodes_mod.VERTEX: min(int(s.rays), SOURCE_RAYS),
             nodes_mod.POINT: min(int(s.rays), POINT_RAYS)}
@@ -71,6 +72,7 @@ def bounce_pass(job, targets):
                                                  depth < bounces, depth)):
                 t0_parts.append(part[:2])
                 rays_of.append((part[0], np.full(len(part[0]), rays[kind])))
+    t_sources = time.perf_counter() - t_sources
     n = s.order * s.order
     t0_all = np.zeros((nodes.count, n))
     rays_per = np.zeros(nodes.count)
@@ -88,6 +90,7 @@ def bounce_pass(job, targets):
         "vertex_sources": nodes.kinds[nodes_mod.VERTEX], "point_sources": nodes.kinds[nodes_mod.POINT],
         "vertex_source_rays": rays[nodes_mod.VERTEX], "point_source_rays": rays[nodes_mod.POINT],
         "rays_cast": int(caster.cast_count), "rays_culled": int(caster.culled_count), "levels": levels,
+        "seconds": round(t_sources, 6),
     }
     for (obj, target), off, albedo in zip(objs, offsets[:-1], albedos):
         _finish(job, obj, target, albedo, total[off:off + target.vertex_count], g, gather, sources,

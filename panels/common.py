@@ -91,6 +91,10 @@ def draw_last_bake(layout, obj):
         per = inter.get("seconds_per_bounce") or []
         col.label(text=f"{inter['bounces']} bounce(s), gather {inter.get('seconds_gather', 0):.2f} s, "
                        f"{(sum(per) / len(per) if per else 0.0):.3f} s per bounce")
+        src = inter.get("sources")
+        if src:
+            col.label(text=f"Bounce sources {src['vertex_sources']:,} vertices, {src['point_sources']:,} "
+                           f"points, {src['rays_cast']:,} rays")
     col.label(text=f"Showing {meta.get('display', 'RELIT').lower()} colours")
 
 
