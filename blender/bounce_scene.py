@@ -110,42 +110,45 @@ class SourceRays:
             dist = np.zeros((k, r))
             kk, rr = np.nonzero(ok)
             if kk.size:
-                tri[kk, rr], dist[kk, rr] = self._first_hits(origins[kk], unit[kk, rr], own[kk], step[kk])
+                tri[kk, rr], dist[kk, rr] = self._first_hits(origins, kk, unit[kk, rr], own, step)
             loc = origins[:, None, :] + unit * dist[..., None]
             loc[tri == SENTINEL] = 0.0
             return tri, loc, dist
 
         return cast
 
-    def _first_hits(self, origins, dirs, own, step):
+    def _first_hits(self, origins, rows, dirs, own, step):
         """(triangle (M,), distance from the origin (M,)) of each ray's first hit
-        that is not a self-hit (the back of a triangle around its ``own`` vertices)."""
+        that is not a self-hit (the back of a triangle around its ``own``
+        vertices); ray m starts at ``origins[rows[m]]``."""
         tri_rows = self.geo.triangles
-        t = np.zeros(len(origins))
-        out_tri = np.zeros(len(origins), dtype=np.int64)
-        out_t = np.zeros(len(origins))
-        live = np.arange(len(origins))
-        for _ in range(MAX_RECASTS + 1):
+        starts = [Vector(o) for o in origins.tolist()]      # one per point: parsed once
+        idx, out_t = self._cast(map(starts.__getitem__, rows.tolist()), dirs)
+        out_tri = idx.copy()
+        live = np.arange(len(dirs))
+        for _ in range(MAX_RECASTS):
+            back = (dirs[live] * self.face_normals[np.maximum(idx, 1) - 1]).sum(axis=1) > 0.0
+            mine = (idx != SENTINEL) & back & own_triangle(tri_rows[np.maximum(idx, 1) - 1],
+                                                           own[rows[live]])
+            live = live[mine]
             if not live.size:
                 break
-            idx, dist = self._cast(origins[live] + dirs[live] * t[live, None], dirs[live])
-            hit = idx != SENTINEL
+            t = out_t[live] + step[rows[live]]
+            from_ = origins[rows[live]] + dirs[live] * t[:, None]
+            idx, dist = self._cast(map(Vector, from_.tolist()), dirs[live])
             out_tri[live] = idx
-            out_t[live] = t[live] + dist
-            rows = np.maximum(idx, 1) - 1
-            back = (dirs[live] * self.face_normals[rows]).sum(axis=1) > 0.0
-            mine = hit & back & own_triangle(tri_rows[rows], own[live])
-            live = live[mine]
-            t[live] = out_t[live] + step[live]
+            out_t[live] = t + dist
         return out_tri, out_t
 
     def _cast(self, origins, dirs):
-        """One ``ray_cast`` per row: (BVH index (M,), 0 on a miss; distance (M,))."""
+        """One ``ray_cast`` per ray, from ``origins`` (an iterable) along ``dirs``
+        (M, 3): (BVH index (M,), 0 on a miss; distance (M,))."""
         cast = self.geo.bvh.ray_cast
+        x, y, z = dirs.T.tolist()
         paused = gc.isenabled()
         gc.disable()
         try:
-            res = list(map(cast, [Vector(o) for o in origins.tolist()], dirs.tolist()))
+            res = list(map(cast, origins, zip(x, y, z)))
         finally:
             if paused:
                 gc.enable()
