@@ -1,5 +1,5 @@
 """What the bounce light costs against the shadowed bake, in the same run
-(prints only; nothing is asserted).  Issue 16: bake/bounce_sources.py.
+(prints only; nothing is asserted).  Issue 16: bake/bounces.py.
 
 Scenes (tests/bounce_scenes.py):
   issue  a white sphere (24 x 12, 266 vertices) beside a red wall (a single quad
@@ -16,7 +16,7 @@ interreflected bake's parts (receivers' rays + sources = "gather", bounces) and
 counts (point and vertex sources, their rays).  ``--cycles`` adds the error
 of both against a Cycles DIFFUSE DIRECT+INDIRECT+COLOR bake (256 spp, the
 same bounce count).  ``--sweep`` measures, on the issue scene, what the two
-choices of core/bounce_sources.POINT_RATIO and bake/bounce_sources.POINT_RAYS
+choices of core/bounce_sources.POINT_RATIO and bake/bounces.POINT_RAYS
 cost and give (against Cycles).
 
 Run: .venv/bin/python benchmarks/bench_bounce.py [--scenes issue,demo,room] [--repeat 3] [--cycles] [--sweep]
@@ -65,8 +65,8 @@ def build(ext, name):
 def bake(ext, objs, **kw):
     """(CPU seconds, wall seconds, report) of one bake through BakeJob."""
     import bpy
-    P = mod(ext, "bake.pipeline")
-    job = P.BakeJob(bpy.context, objs, P.BakeSettings(skip_unchanged=False, **kw))
+    job = mod(ext, "bake.job").BakeJob(bpy.context, objs,
+                                       mod(ext, "bake.settings").BakeSettings(skip_unchanged=False, **kw))
     c0, w0 = time.process_time(), time.perf_counter()
     report = job.run()
     return time.process_time() - c0, time.perf_counter() - w0, report
@@ -123,7 +123,7 @@ def run_scene(ext, name, repeat, with_cycles):
 def sweep(ext):
     """POINT_RATIO and POINT_RAYS on the issue scene: error against Cycles, cost."""
     nodes = mod(ext, "core.bounce_sources")
-    bpass = mod(ext, "bake.bounce_sources")
+    bpass = mod(ext, "bake.bounces")
     rel = mod(ext, "core.error").rel_rmse
     saved = nodes.POINT_RATIO, bpass.POINT_RAYS
     print("\n[sweep] issue scene, order 5, 128 rays, 2 bounces; error against Cycles 256 spp")

@@ -32,9 +32,10 @@ from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
 from ..core.culling import BoxCull
+from ..core.errors import PRTError
 
 
-class GeometryError(Exception):
+class GeometryError(PRTError):
     """A scene or object that cannot be baked; the message is meant for the user."""
 
 
@@ -246,7 +247,7 @@ class SceneGeometry:
         geo.triangles = all_tris[1:]
         # Where each instance's triangles and vertices lie in the tree (``Surface``),
         # and per BVH triangle whether it is smooth shaded: the bounce light reads
-        # the surfaces that are not baked (bake/bounce_sources.py).
+        # the surfaces that are not baked (blender/bounce_scene.py).
         geo.surfaces = surfaces
         geo.smooth = np.concatenate(smooth)
         return geo

@@ -1,5 +1,5 @@
 """Bounce light off the whole visible scene (issue 16; core/bounce_sources.py,
-blender/bounce_scene.py, bake/bounce_sources.py).
+blender/bounce_scene.py, bake/bounces.py).
 
 * Pure numpy: vertex normals in closed form, the classification of hits
   (sides, point sources on coarse triangles, flat corners, self-hits), the

@@ -1,5 +1,6 @@
-"""The bounce pass of an Interreflected bake: Sloan's gather over the whole
-visible scene (core.interreflection, core.bounce_sources; issue 16).
+"""The bounce pass (mode INTERREFLECTED): Sloan's interreflected transfer, the
+light bouncing off the whole visible scene (core.interreflection,
+core.bounce_sources; issue 16).
 
 After the per-object (shadowed) transfer:
 
@@ -42,9 +43,11 @@ _SOURCE_SEED = 0xB0C5
 def bounce_pass(job, targets):
     """Generator of (fraction, text): the bounces of ``job`` (a BakeJob whose
     per-object transfer is done); updates each object's result in place: the
-    per-channel transfer, the relit colours and an "interreflection" entry in
-    its report."""
+    per-channel transfer (``channels`` 1 or 3 in the metadata), the relit
+    colours and an "interreflection" entry in its report."""
     s = job.settings
+    if s.mode != 'INTERREFLECTED':
+        return
     objs = list(zip(job.objects, targets))
     offsets = np.cumsum([0] + [t.vertex_count for _, t in objs])
     nv = int(offsets[-1])
@@ -59,7 +62,7 @@ def bounce_pass(job, targets):
     rays = {nodes_mod.RECEIVER: int(s.rays), nodes_mod.VERTEX: min(int(s.rays), SOURCE_RAYS),
             nodes_mod.POINT: min(int(s.rays), POINT_RAYS)}
     caster = bounce_scene.SourceRays(job.geometry, surfaces)
-    t0_parts = [(np.arange(nv), np.concatenate([job.results[o.name]["transfer"] for o, _ in objs]))]
+    t0_parts = [(np.arange(nv), np.concatenate([job.results[o.name].transfer for o, _ in objs]))]
     rays_of = [(np.arange(nv), np.where(gather["cast"], rays[nodes_mod.RECEIVER], 0))]
     levels = []
     for depth in range(1, bounces + 1):
@@ -81,7 +84,7 @@ def bounce_pass(job, targets):
         rays_per[ids] = r
     rec, cor, bar, alb = nodes.gather_entries()
     g = interreflection.build_gather(rec, cor, bar, alb, rays_per, nodes.count)
-    job.seconds["bounce_gather"] = job.seconds.get("bounce_gather", 0.0) + time.perf_counter() - t_start
+    job.add_seconds("bounce_gather", t_start)
     # Bounce b is read at depth <= N - b only (the last one by the receivers alone).
     total, per_bounce = yield from _bounces(g, t0_all, nv, [nodes.count_through(bounces - b)
                                                             for b in range(1, bounces + 1)])
@@ -190,11 +193,10 @@ def _finish(job, obj, target, albedo, total, g, gather, sources, per_bounce):
     packed, channels = interreflection.pack_channels(total)
     relit = interreflection.relight(packed, job.lighting, albedo, channels).astype(np.float64)
     relit, clamped = core_relight.clamp_negative(relit)
-    seconds = job.object_seconds.setdefault(obj.name, {})
-    seconds["relight"] = seconds.get("relight", 0.0) + time.perf_counter() - t1
-    res["transfer"], res["relit"] = packed, relit
-    res.setdefault("meta", {}).update(channels=int(channels), bounces=int(s.bounces))
-    rep = res["report"]
+    job.add_seconds("relight", t1, obj)
+    res.transfer, res.relit = packed, relit
+    res.meta.update(channels=int(channels), bounces=int(s.bounces))
+    rep = res.report
     rep["clamped_values"] = int(clamped)
     if not rep.get("rays"):
         rep["rays"] = int(s.rays)
