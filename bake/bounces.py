@@ -32,7 +32,7 @@ from ..blender import bounce_scene, geometry, materials
 #: Rays per vertex source and per point source (each at most the bake's rays):
 #: their transfer is read only through the bounces, averaged over many hits.
 SOURCE_RAYS = 64
-POINT_RAYS = 8
+POINT_RAYS = 32
 GATHER_RAY_BATCH = 256
 GATHER_CHUNK = 64           # receivers per step of the gather (a step stays well under 0.1 s)
 SOURCE_STEP_RAYS = 16384    # rays per step of the sources

@@ -15,8 +15,8 @@ time): the shadowed bake, the interreflected bake and their ratio; the
 interreflected bake's parts (receivers' rays + sources = "gather", bounces) and
 counts (point and vertex sources, their rays).  ``--cycles`` adds the error
 of both against a Cycles DIFFUSE DIRECT+INDIRECT+COLOR bake (256 spp, the
-same bounce count).  ``--sweep`` measures, on the issue scene, what the two
-choices of core/bounce_sources.POINT_RATIO and bake/bounces.POINT_RAYS
+same bounce count).  ``--sweep`` measures, on the issue scene, what the
+choices of core/bounce_sources.POINT_RATIO and CELL and bake/bounces.POINT_RAYS
 cost and give (against Cycles).
 
 Run: .venv/bin/python benchmarks/bench_bounce.py [--scenes issue,demo,room] [--repeat 3] [--cycles] [--sweep]
@@ -121,35 +121,34 @@ def run_scene(ext, name, repeat, with_cycles):
 
 
 def sweep(ext):
-    """POINT_RATIO and POINT_RAYS on the issue scene: error against Cycles, cost."""
-    nodes = mod(ext, "core.bounce_sources")
-    bpass = mod(ext, "bake.bounces")
-    rel = mod(ext, "core.error").rel_rmse
-    saved = nodes.POINT_RATIO, bpass.POINT_RAYS
-    print("\n[sweep] issue scene, order 5, 128 rays, 2 bounces; error against Cycles 256 spp")
+    """POINT_RATIO, CELL and POINT_RAYS on the issue scene: error against Cycles, cost."""
     import bpy
     import bounce_scenes
+    nodes = mod(ext, "core.bounce_sources")
+    bpass = mod(ext, "bake.bounces")
     demo = mod(ext, "evaluation.demo_scene")
-    bounces, order = 2, 5
+    rel = mod(ext, "core.error").rel_rmse
+    saved = nodes.POINT_RATIO, nodes.CELL, bpass.POINT_RAYS
+    print("\n[sweep] the issue scene, order 5, 128 rays, 2 bounces; error against Cycles 256 spp; "
+          "(ratio, cell, point rays)")
+    choices = [(np.inf, 0.5, 32)] + [(r, 0.5, 32) for r in (8.0, 4.0, 2.0, 1.0)] + \
+        [(2.0, c, 32) for c in (0.125, 0.25, 1.0)] + [(2.0, 0.5, k) for k in (8, 16, 64)]
     for cuts in (0, 6):
         bpy.ops.wm.read_homefile(use_empty=True)
         sphere, wall, floor = bounce_scenes.sphere_wall_floor(bpy, cuts=cuts)
         demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
         objs = [sphere, wall, floor] if cuts else [sphere]
-        compared = [sphere]
-        ref = cycles(ext, compared, bounces)
-        cpu, _, _ = bake(ext, objs, mode='SHADOWED', order=order, rays=128)
-        print(f"  wall and floor {'single quads' if not cuts else f'{cuts + 1} x {cuts + 1} grids'}"
-              f"{'' if not cuts else ', all baked'}: shadowed {float(rel(relit(compared), ref)):.4f} "
-              f"({cpu:.2f} s CPU)")
-        for ratio, rays in ((np.inf, 8), (8.0, 8), (4.0, 8), (2.0, 8), (1.0, 8), (0.5, 8),
-                            (2.0, 4), (2.0, 16), (2.0, 32)):
-            nodes.POINT_RATIO, bpass.POINT_RAYS = ratio, rays
-            cpu, _, report = bake(ext, objs, mode='INTERREFLECTED', order=order, rays=128, bounces=bounces)
+        ref = cycles(ext, [sphere], 2)
+        cpu, _, _ = bake(ext, objs, mode='SHADOWED', order=5, rays=128)
+        what = "single quads, the sphere baked" if not cuts else f"{cuts + 1} x {cuts + 1} grids, all baked"
+        print(f"  wall and floor {what}: shadowed {float(rel(relit([sphere]), ref)):.4f} ({cpu:.2f} s CPU)")
+        for ratio, cell, rays in choices:
+            nodes.POINT_RATIO, nodes.CELL, bpass.POINT_RAYS = ratio, cell, rays
+            cpu, _, report = bake(ext, objs, mode='INTERREFLECTED', order=5, rays=128, bounces=2)
             src = report["objects"][0]["interreflection"]["sources"]
-            print(f"    ratio {ratio:>4}, point rays {rays:2d}: {float(rel(relit(compared), ref)):.4f}, "
+            print(f"    ({ratio:>4}, {cell:5}, {rays:2d}): {float(rel(relit([sphere]), ref)):.4f}, "
                   f"{cpu:.2f} s CPU, {src['point_sources']:,} points, {src['rays_cast']:,} source rays")
-    nodes.POINT_RATIO, bpass.POINT_RAYS = saved
+    nodes.POINT_RATIO, nodes.CELL, bpass.POINT_RAYS = saved
 
 
 def main():

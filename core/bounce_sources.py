@@ -48,6 +48,9 @@ POINT_RATIO = 2.0
 #: A flat-shaded corner shares its vertex's node when the vertex normal is within
 #: this cosine of the face normal (a flat grid's vertices are; a cube's are not).
 SAME_NORMAL = 0.9999
+#: A point source stands for the hits in a square of CELL times their ray
+#: length (rounded down to a power of 2) on their triangle.
+CELL = 0.5
 #: How far a flat corner's node sits inside its triangle, towards its centre.
 INSET = 0.01
 
@@ -150,6 +153,10 @@ class Nodes:
         self._span = len(surfaces.triangles) + 1
         keys = self._key(rec, np.full(len(rec), FRONT), np.zeros(len(rec), dtype=np.int64))
         self._ids = dict(zip(keys.tolist(), range(len(rec))))
+        self._points = {}           # (triangle, side, level, cell x, cell y) -> point source
+        pts = surfaces.points
+        self.scale = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) if len(pts) else 1.0
+        self.scale = self.scale or 1.0
         self._levels = {}
         self.entries = []
 
@@ -201,13 +208,7 @@ class Nodes:
         coarse = (s.longest[t] > POINT_RATIO * dist) if points else np.zeros(len(t), dtype=bool)
         c = np.flatnonzero(coarse)
         if c.size:
-            smooth_n = _unit_rows(np.einsum("mj,mjc->mc", bary[c], s.normals[corners[c]]))
-            shade = np.where(s.smooth[t[c], None] & smooth_n.any(axis=1)[:, None], smooth_n, face[c])
-            ids = self._new(c.size, POINT)
-            self.level(depth).add(ids, np.full(c.size, POINT, dtype=np.int8),
-                                  np.einsum("mj,mjc->mc", bary[c], p[c]), shade * sign[c],
-                                  face[c] * sign[c], corners[c])
-            nodes[c] = ids[:, None]
+            nodes[c] = self._point_nodes(t[c], side[c], loc[c], dist[c], depth)[:, None]
             bary[c] = (1.0, 0.0, 0.0)
         f = np.flatnonzero(~coarse)
         if f.size:
@@ -219,6 +220,48 @@ class Nodes:
         self.count += n
         self.kinds[kind] += n
         return ids
+
+    def _point_nodes(self, t, side, loc, dist, depth):
+        """Point-source ids (M,) of hits on coarse triangles; new ones at ``depth``.
+
+        Hits share a point source when they fall in the same cell of a square
+        grid on their triangle's plane, on the same side, whose size is ``CELL``
+        times their ray length rounded down to a power of 2 (of the scene's
+        size): hits from far share wide cells, hits from close by get fine
+        ones.  So the sources follow where the light can vary, and their number
+        is bounded by the surface, not by the rays.  A source sits at its
+        cell's centre, moved onto the triangle where the cell crosses an edge.
+        """
+        s = self.surfaces
+        p = s.points[s.triangles[t]]
+        face = s.face_normals[t]
+        level = np.floor(np.log2(np.maximum(dist, 1e-12 * self.scale) / self.scale)).astype(np.int64)
+        cell = CELL * self.scale * np.exp2(level)
+        e1 = _unit_rows(p[:, 1] - p[:, 0])
+        e2 = np.cross(face, e1)
+        rel = loc - p[:, 0]
+        ix = np.floor((rel * e1).sum(axis=1) / cell).astype(np.int64)
+        iy = np.floor((rel * e2).sum(axis=1) / cell).astype(np.int64)
+        rows = np.stack([t, side, level, ix, iy], axis=1)
+        uniq, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+        found = np.array([self._points.get(k, -1) for k in map(tuple, uniq.tolist())], dtype=np.int64)
+        missing = np.flatnonzero(found < 0)
+        if missing.size:
+            at = first[missing]
+            centre = (p[at, 0] + (e1[at] * ((ix[at] + 0.5) * cell[at])[:, None])
+                      + (e2[at] * ((iy[at] + 0.5) * cell[at])[:, None]))
+            bary = barycentric(centre, p[at, 0], p[at, 1], p[at, 2])
+            corners = s.triangles[t[at]]
+            smooth_n = _unit_rows(np.einsum("mj,mjc->mc", bary, s.normals[corners]))
+            use = s.smooth[t[at], None] & smooth_n.any(axis=1)[:, None]
+            sign = (1 - 2 * side[at])[:, None].astype(np.float64)
+            ids = self._new(missing.size, POINT)
+            self.level(depth).add(ids, np.full(missing.size, POINT, dtype=np.int8),
+                                  np.einsum("mj,mjc->mc", bary, p[at]),
+                                  np.where(use, smooth_n, face[at]) * sign, face[at] * sign, corners)
+            found[missing] = ids
+            self._points.update(zip(map(tuple, uniq[missing].tolist()), ids.tolist()))
+        return found[inverse.ravel()]
 
     def _vertex_nodes(self, corners, t, side, depth):
         """Node ids (M, 3) of hit triangles' corners seen from ``side``; new

@@ -81,7 +81,8 @@ def test_classify_sides_points_and_corners():
     np.testing.assert_allclose(bar[2], [1, 0, 0])
     np.testing.assert_allclose(nrm[point], down)                  # seen from below: -z
     np.testing.assert_allclose(lift[point], down)
-    np.testing.assert_allclose(pos[point], [1, 1, 1], atol=1e-12)
+    # at the centre of its cell (at most CELL x the ray length wide) on the plane z = 1
+    assert pos[point][2] == pytest.approx(1.0) and np.abs(pos[point][:2] - 1).max() <= bs.CELL * 0.5
     assert own_v[point].tolist() == [3, 4, 5]                     # its triangle's corners
     far = [row[int(i)] for i in cor[3]]                           # a long ray: the corners
     assert (kind[far] == bs.VERTEX).all()
@@ -89,6 +90,25 @@ def test_classify_sides_points_and_corners():
     # Without points, the same coarse hit reads the corners.
     nodes.classify([2], [[-1]], [2], [[1, 1, 1]], [up], [0.5], depth=2)
     assert nodes.gather_entries()[1][-1].tolist() == cor[3].tolist()
+
+
+def test_point_sources_are_shared_within_a_cell():
+    """Hits on a coarse triangle share a source per cell, the cell's size set by
+    the ray length: close to one another from afar, one source; from close by,
+    several; the two sides never share."""
+    s = _scene()
+    nodes = bs.Nodes(s, receivers=np.array([0, 1, 2]))
+    up = np.array([0, 0, 1.0])
+    near = np.array([[0.0, 0.0, 1], [0.01, 0.0, 1], [0.3, 0.0, 1]])
+    for dist in (1.0, 0.02):
+        nodes.classify([0, 0, 0], np.full((3, 1), -1), [2, 2, 2], near, np.tile(up, (3, 1)),
+                       np.full(3, dist), depth=1, points=True)
+    far, close = nodes.gather_entries()[1][:3, 0], nodes.gather_entries()[1][3:, 0]
+    assert far[0] == far[1] == far[2]                             # cells of 0.25-0.5 from 1 away
+    assert close[0] != close[2] and not set(close) & set(far)
+    nodes.classify([0], [[-1]], [2], near[:1], [-up], [1.0], depth=1, points=True)
+    assert nodes.gather_entries()[1][-1, 0] not in set(far)       # the front side: another node
+    assert nodes.kinds[bs.POINT] == len(set(far) | set(close)) + 1
 
 
 def test_flat_corners_and_self_hits():
