@@ -205,7 +205,7 @@ class Nodes:
         side = back.astype(np.int64)
         sign = (1 - 2 * side)[:, None].astype(np.float64)
         nodes = np.empty((len(t), 3), dtype=np.int64)
-        coarse = (s.longest[t] > POINT_RATIO * dist) if points else np.zeros(len(t), dtype=bool)
+        coarse = (s.longest[t] / POINT_RATIO > dist) if points else np.zeros(len(t), dtype=bool)
         c = np.flatnonzero(coarse)
         if c.size:
             nodes[c] = self._point_nodes(t[c], side[c], loc[c], dist[c], depth)[:, None]
