@@ -67,7 +67,7 @@ def cornell_room(bpy, cuts=5, opening=0.35, lift=0.02):
     bm.normal_update()
     top = [f for f in bm.faces if f.calc_center_median().z > 1.999
            and abs(f.calc_center_median().x) < opening and abs(f.calc_center_median().y) < opening]
-    bmesh.ops.delete(bm, geom=top, context='FACES_ONLY')
+    bmesh.ops.delete(bm, geom=top, context='FACES')
     for f in bm.faces:
         f.material_index = 1 if f.normal.x > 0.99 else 2 if f.normal.x < -0.99 else 0
     me = bpy.data.meshes.new("Room")
