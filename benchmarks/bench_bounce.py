@@ -22,7 +22,6 @@ cost and give (against Cycles).
 Run: .venv/bin/python benchmarks/bench_bounce.py [--scenes issue,demo,room] [--repeat 3] [--cycles] [--sweep]
 """
 import argparse
-import importlib
 import os
 import sys
 import tempfile
@@ -35,9 +34,7 @@ sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="prt_user_"))
 
-
-def mod(ext, name):
-    return importlib.import_module(f"{ext.__name__}.{name}")
+from blender_helpers import module  # noqa: E402  (the extension's modules by name)
 
 
 def build(ext, name):
@@ -45,7 +42,7 @@ def build(ext, name):
     import bpy
     import bounce_scenes
     from blender_helpers import constant_world
-    demo = mod(ext, "evaluation.demo_scene")
+    demo = module(ext, "evaluation.demo_scene")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     if name == "issue":
@@ -65,8 +62,8 @@ def build(ext, name):
 def bake(ext, objs, **kw):
     """(CPU seconds, wall seconds, report) of one bake through BakeJob."""
     import bpy
-    job = mod(ext, "bake.job").BakeJob(bpy.context, objs,
-                                       mod(ext, "bake.settings").BakeSettings(skip_unchanged=False, **kw))
+    job = module(ext, "bake.job").BakeJob(bpy.context, objs,
+                                       module(ext, "bake.settings").BakeSettings(skip_unchanged=False, **kw))
     c0, w0 = time.process_time(), time.perf_counter()
     report = job.run()
     return time.process_time() - c0, time.perf_counter() - w0, report
@@ -82,7 +79,7 @@ def cycles(ext, objs, bounces, samples=256):
     c = bpy.context.scene.cycles
     c.max_bounces = c.diffuse_bounces = bounces
     c.glossy_bounces = c.transmission_bounces = c.volume_bounces = c.transparent_max_bounces = 0
-    ref = mod(ext, "evaluation.references").cycles_bake(bpy.context.scene, objs, samples=samples,
+    ref = module(ext, "evaluation.references").cycles_bake(bpy.context.scene, objs, samples=samples,
                                                         with_color=True, indirect=True)
     return np.concatenate([ref[o.name] for o in objs])
 
@@ -91,7 +88,7 @@ def run_scene(ext, name, repeat, with_cycles):
     objs, compared, bounces, order = build(ext, name)
     nv = sum(len(o.data.vertices) for o in objs)
     ref = cycles(ext, compared, bounces) if with_cycles else None
-    rel = mod(ext, "core.error").rel_rmse
+    rel = module(ext, "core.error").rel_rmse
     best = {}
     errors = {}
     for _ in range(repeat):
@@ -124,10 +121,10 @@ def sweep(ext):
     """POINT_RATIO, CELL and POINT_RAYS on the issue scene: error against Cycles, cost."""
     import bpy
     import bounce_scenes
-    nodes = mod(ext, "core.bounce_sources")
-    bpass = mod(ext, "bake.bounces")
-    demo = mod(ext, "evaluation.demo_scene")
-    rel = mod(ext, "core.error").rel_rmse
+    nodes = module(ext, "core.bounce_sources")
+    bpass = module(ext, "bake.bounces")
+    demo = module(ext, "evaluation.demo_scene")
+    rel = module(ext, "core.error").rel_rmse
     saved = nodes.POINT_RATIO, nodes.CELL, bpass.POINT_RAYS
     print("\n[sweep] the issue scene, order 5, 128 rays, 2 bounces; error against Cycles 256 spp; "
           "(ratio, cell, point rays)")
