@@ -7,6 +7,8 @@ import time
 
 import numpy as np
 
+from ..core import dering as core_dering
+
 from ..core import adaptive
 from ..core import sun as core_sun
 from ..core.error import truncation_order
@@ -54,7 +56,7 @@ def choose_order(job, targets):
 
     def lighting_for(order):
         if order not in cache:
-            cache[order] = world.dering_for_diffuse(raw[:order * order], s.dering)[0]
+            cache[order] = core_dering.dering_for_diffuse(raw[:order * order], s.dering)[0]
         return cache[order]
 
     normals = np.concatenate([t.normals for t in targets])
