@@ -183,13 +183,14 @@ def _bake(bpy, objs, read, **kw):
     return {o.name: relit_colors(o.data) for o in read}, seconds
 
 
-def _cycles(bpy, refs, objs, bounces, samples=256):
+def _cycles(bpy, refs, objs, bounces, samples=256, seed=0):
     from blender_helpers import select_only
     select_only(bpy.context, objs)
     c = bpy.context.scene.cycles
     c.max_bounces = c.diffuse_bounces = bounces
     c.glossy_bounces = c.transmission_bounces = c.volume_bounces = c.transparent_max_bounces = 0
-    return refs.cycles_bake(bpy.context.scene, objs, samples=samples, with_color=True, indirect=True)
+    return refs.cycles_bake(bpy.context.scene, objs, samples=samples, with_color=True, indirect=True,
+                            seed=seed)
 
 
 def _rel(a, b):
@@ -305,7 +306,7 @@ def test_issue_scene_sphere_alone_against_cycles(bpy_mod, ext):
     refs, demo = _mods(ext)
     sphere, _, _ = sphere_wall_floor(bpy)
     demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
-    cycles = _cycles(bpy, refs, [sphere], 2)["Sphere"]
+    cycles = _cycles(bpy, refs, [sphere], 2, samples=128)["Sphere"]          # noise about 1.4%
     shadowed, t_sh = _bake(bpy, [sphere], [sphere], mode='SHADOWED', order=5, rays=128)
     inter, t_in = _bake(bpy, [sphere], [sphere], mode='INTERREFLECTED', order=5, rays=128, bounces=2)
     e_sh, e_in = _rel(shadowed["Sphere"], cycles), _rel(inter["Sphere"], cycles)
@@ -319,31 +320,46 @@ def test_issue_scene_sphere_alone_against_cycles(bpy_mod, ext):
 def test_closed_room_all_baked_against_cycles(bpy_mod, ext):
     """A closed room (one mesh, red and green walls, an opening in the ceiling)
     with two boxes, everything baked, 4 bounces, uniform world: within 10% of
-    Cycles.  The room's vertices on its concave edges are reported apart: their
-    own rays leave through the other wall (the receivers' self-hit rule in
-    geometry.py, a contact case of issue 15)."""
+    Cycles.  The reference is the mean of two Cycles bakes with other seeds,
+    whose difference measures its own noise (a few % in this room, more on the
+    boxes' dark faces); the error is taken net of that noise.  The room's
+    vertices on its concave edges are reported apart: their own rays leave
+    through the other wall (the receivers' self-hit rule in geometry.py, a
+    contact case of issue 15)."""
     from blender_helpers import constant_world
     from bounce_scenes import cornell_room
     bpy = bpy_mod
     refs, _ = _mods(ext)
     objs = cornell_room(bpy, cuts=4, opening=0.5)
     constant_world(bpy.context.scene)
-    cycles = _cycles(bpy, refs, objs, 4, samples=1024)
+    runs = [_cycles(bpy, refs, objs, 4, samples=512, seed=k) for k in (0, 1)]
+    cycles = {o.name: 0.5 * (runs[0][o.name] + runs[1][o.name]) for o in objs}
     shadowed, _ = _bake(bpy, objs, objs, mode='SHADOWED', order=3, rays=128)
     inter, seconds = _bake(bpy, objs, objs, mode='INTERREFLECTED', order=3, rays=128, bounces=4)
     room = objs[0]
     n = np.array([v.normal for v in room.data.vertices])
     edge = np.abs(n).max(axis=1) < 0.999
     pick = {o.name: (~edge if o is room else slice(None)) for o in objs}
-    errors = {o.name: (_rel(shadowed[o.name][pick[o.name]], cycles[o.name][pick[o.name]]),
-                       _rel(inter[o.name][pick[o.name]], cycles[o.name][pick[o.name]])) for o in objs}
-    every = [np.concatenate([d[o.name][pick[o.name]] for o in objs]) for d in (inter, cycles)]
-    level = every[0].mean(axis=0) / every[1].mean(axis=0)
+
+    def picked(d, names):
+        return np.concatenate([d[name][pick[name]] for name in names])
+
+    def net(result, names):
+        """(error, the reference's noise, the error net of it) over objects ``names``."""
+        e = _rel(picked(result, names), picked(cycles, names))
+        noise = 0.5 * _rel(picked(runs[0], names), picked(runs[1], names))   # of the mean of two
+        return e, noise, float(np.sqrt(max(e * e - noise * noise, 0.0)))
+
+    names = [o.name for o in objs]
+    errors = {name: (round(_rel(shadowed[name][pick[name]], cycles[name][pick[name]]), 4),
+                     *(round(x, 4) for x in net(inter, [name]))) for name in names}
+    every = net(inter, names)
+    level = picked(inter, names).mean(axis=0) / picked(cycles, names).mean(axis=0)
     print(f"\nroom ({sum(len(o.data.vertices) for o in objs)} vertices, {int(edge.sum())} on the room's "
-          f"edges): bake {seconds:.2f} s; (shadowed, interreflected) {errors}; all "
-          f"{_rel(*every):.4f}, level {level}; the edges "
-          f"{_rel(inter['Room'][edge], cycles['Room'][edge]):.3f}; {_info(room)}")
-    assert _rel(*every) < 0.10
+          f"edges): bake {seconds:.2f} s; (shadowed, interreflected, Cycles' noise, net) {errors}; all "
+          f"{every}, level {level}; the edges {_rel(inter['Room'][edge], cycles['Room'][edge]):.3f}; "
+          f"{_info(room)}")
+    assert every[2] < 0.10 and every[0] < 0.10
     np.testing.assert_allclose(level, 1.0, atol=0.05)
-    for name, (e_sh, e_in) in errors.items():
-        assert e_in < 0.10 and e_in < 0.3 * e_sh, name
+    for name, (e_sh, e_in, _, e_net) in errors.items():
+        assert e_net < 0.10 and e_in < 0.3 * e_sh, name
