@@ -62,8 +62,9 @@ def bounce_pass(job, targets):
     rays = {nodes_mod.RECEIVER: int(s.rays), nodes_mod.VERTEX: min(int(s.rays), SOURCE_RAYS),
             nodes_mod.POINT: min(int(s.rays), POINT_RAYS)}
     caster = bounce_scene.SourceRays(job.geometry, surfaces)
-    t0_parts = [(np.arange(nv), np.concatenate([job.results[o.name].transfer for o, _ in objs]))]
-    rays_of = [(np.arange(nv), np.where(gather["cast"], rays[nodes_mod.RECEIVER], 0))]
+    # (node ids, their shadowed transfer, rays each cast): the receivers', then the sources'.
+    t0_parts = [(np.arange(nv), np.concatenate([job.results[o.name].transfer for o, _ in objs]),
+                 np.where(gather["cast"], rays[nodes_mod.RECEIVER], 0))]
     levels = []
     for depth in range(1, bounces + 1):
         level = nodes.level(depth).arrays()
@@ -71,17 +72,15 @@ def bounce_pass(job, targets):
                        "point_sources": int((level[1] == nodes_mod.POINT).sum())})
         for kind in (nodes_mod.VERTEX, nodes_mod.POINT):
             pick = np.flatnonzero(level[1] == kind)
-            for part in (yield from _source_rays(s, caster, nodes, [a[pick] for a in level], rays[kind],
-                                                 depth < bounces, depth)):
-                t0_parts.append(part[:2])
-                rays_of.append((part[0], np.full(len(part[0]), rays[kind])))
+            for ids, rows in (yield from _source_rays(s, caster, nodes, [a[pick] for a in level],
+                                                      rays[kind], depth < bounces, depth)):
+                t0_parts.append((ids, rows, rays[kind]))
     t_sources = time.perf_counter() - t_sources
-    n = s.order * s.order
-    t0_all = np.zeros((nodes.count, n))
+    t0_all = np.zeros((nodes.count, s.order * s.order))
     rays_per = np.zeros(nodes.count)
-    for (ids, rows), (_, r) in zip(t0_parts, rays_of):
+    for ids, rows, count in t0_parts:
         t0_all[ids] = rows
-        rays_per[ids] = r
+        rays_per[ids] = count
     rec, cor, bar, alb = nodes.gather_entries()
     g = interreflection.build_gather(rec, cor, bar, alb, rays_per, nodes.count)
     job.add_seconds("bounce_gather", t_start)

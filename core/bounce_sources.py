@@ -11,8 +11,9 @@ row of one square sparse gather, so the bounces stay one sparse product each:
   the back side of any vertex (``BACK``: the flipped normal, as Cycles shades
   the back of a face), or a corner of a flat-shaded face whose vertex normal is
   not the face's (a cube's corner gets one node per face);
-- **point sources**: a hit point itself, on a triangle that is coarse
-  compared with the distance the ray travelled (``coarse``).
+- **point sources**: a place on a triangle that is coarse compared with the
+  distance the ray travelled; the hits in one cell of the triangle (its size
+  set by that distance, ``CELL``) share one.
 
 A hit on a fine triangle reads its corners' nodes, interpolated
 barycentrically (Sloan's scheme).  A hit on a coarse triangle reads the light
@@ -37,7 +38,7 @@ import numpy as np
 from .interreflection import barycentric
 
 __all__ = ["Surfaces", "Nodes", "vertex_normals", "own_triangle", "FRONT", "BACK", "POINT_RATIO",
-           "RECEIVER", "VERTEX", "POINT"]
+           "CELL", "RECEIVER", "VERTEX", "POINT"]
 
 FRONT, BACK = 0, 1
 RECEIVER, VERTEX, POINT = 0, 1, 2
