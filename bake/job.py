@@ -30,8 +30,8 @@ from .settings import AUTO, NO_SHARES_MESSAGE, RAY_MODES
 #: the object's progress.Range of the job) -> generator of (fraction, text) returning
 #: the object's ObjectResult.
 OBJECT_PASSES = (shadowed.transfer_pass, sun_shadows.sun_pass)
-#: The passes run over all objects together, after the object passes: (job, targets,
-#: the job's progress.Range).
+#: The passes run over all objects together, after the object passes: (job, targets)
+#: -> generator of (fraction of the whole job, text).
 SCENE_PASSES = (bounces.bounce_pass,)
 
 
@@ -141,7 +141,7 @@ class BakeJob:
             self.results[obj.name] = res
             done += target.vertex_count
         for run_pass in SCENE_PASSES:
-            yield from run_pass(self, targets, whole)
+            yield from run_pass(self, targets)
         yield 1.0, "done"
 
     def all_unchanged(self):
