@@ -466,12 +466,8 @@ class BakeTarget:
         self-hit test and the re-casts are vectorised, so the per-ray cost stays
         close to a bare loop's.
         """
-        ids, origin_arr, origins, steps_arr = self._ray_setup(vertex_ids)
-        count = len(ids)
-        start, stop = self.triangle_range
-        triangles = self._triangles
-        cast = self._bvh.ray_cast
-        may_hit = self._box_test(ids, origin_arr) if cull else None
+        ids, origin_arr, origins, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
+        count, (start, stop), triangles, cast = len(ids), self.triangle_range, self._triangles, self._bvh.ray_cast
 
         def occluded(dirs):
             dirs = _ray_batch(dirs, count)
@@ -601,11 +597,13 @@ class BakeTarget:
         return out.tolist()
 
     # -- hit recording (interreflection) --------------------------------------------
-    def _ray_setup(self, vertex_ids):
-        """(ids, origins array, origins as Vectors (parsed fastest), re-cast steps)."""
+    def _ray_setup(self, vertex_ids, cull):
+        """(ids, origins array, origins as Vectors (parsed fastest), re-cast steps,
+        the box test with ``cull`` else None)."""
         ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
         origin_arr = self.ray_origins(ids)
-        return ids, origin_arr, [Vector(o) for o in origin_arr.tolist()], self.offsets[ids]
+        may_hit = self._box_test(ids, origin_arr) if cull else None
+        return ids, origin_arr, [Vector(o) for o in origin_arr.tolist()], self.offsets[ids], may_hit
 
     def hits(self, vertex_ids, cull=True):
         """Like ``occlusion``, but says what each ray hits (for the bounce gather).
@@ -620,12 +618,8 @@ class BakeTarget:
         not cast (misses), as in ``occlusion``. A separate function, so the boolean
         callback of the shadowed bake keeps its speed.
         """
-        ids, origin_arr, origins, steps_arr = self._ray_setup(vertex_ids)
-        count = len(ids)
-        start, stop = self.triangle_range
-        triangles = self._triangles
-        cast = self._bvh.ray_cast
-        may_hit = self._box_test(ids, origin_arr) if cull else None
+        ids, origin_arr, origins, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
+        count, (start, stop), triangles, cast = len(ids), self.triangle_range, self._triangles, self._bvh.ray_cast
 
         def cast_hits(dirs):
             dirs = _ray_batch(dirs, count)
