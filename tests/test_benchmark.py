@@ -7,12 +7,13 @@ seeds), rel_rmse against the exact reference: order 2 27% (8 rays) and 25% (64),
 order 5 17% and 5.8%; Cycles 19% at 4 spp and 8.7% at 16.
 """
 import csv
-import importlib
 import json
 import struct
 
 import numpy as np
 import pytest
+
+from blender_helpers import module
 
 bpy = pytest.importorskip("bpy")
 
@@ -22,7 +23,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def small_scene(ext, path):
-    demo = importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
+    demo = module(ext, "demo_scene")
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     demo.make_world(scene, demo.bundled_hdri("forest"), rotation=(0.0, 0.0, 0.6))

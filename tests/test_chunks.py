@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from blender_helpers import select_only, uv_sphere
+from blender_helpers import module, select_only, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
@@ -33,8 +33,7 @@ def ok(proc):
 
 @pytest.fixture(scope="module")
 def scene_file(ext, tmp_path_factory):
-    import importlib
-    demo = importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
+    demo = module(ext, "demo_scene")
     folder = tmp_path_factory.mktemp("chunks")
     bpy.ops.wm.read_homefile(use_empty=True)
     demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"), rotation=(0.0, 0.0, 0.6))
@@ -176,9 +175,8 @@ def test_merge_refuses_bad_parts(scene_file, tmp_path):
 
 
 def test_share_ids_cover_every_vertex_once(ext):
-    import importlib
-    P = importlib.import_module(ext.__name__ + ".bake.parts")
-    bake_input_error = importlib.import_module(ext.__name__ + ".bake.errors").BakeInputError
+    P = module(ext, "parts")
+    bake_input_error = module(ext, "errors").BakeInputError
     for nv, n, off in ((1, 1, 0), (1000, 3, 0), (1000, 3, 5), (130, 8, 2)):
         ids = np.concatenate([P.share_ids(nv, i, n, off) for i in range(n)])
         assert np.array_equal(np.sort(ids), np.arange(nv))
@@ -193,8 +191,7 @@ def test_share_ids_cover_every_vertex_once(ext):
 
 
 def test_split_shares_give_this_process_its_head_start(ext):
-    import importlib
-    C = importlib.import_module(ext.__name__ + ".cli")
+    C = module(ext, "cli")
     for workers, verts, rays in ((2, 15000, 256), (2, 15000, 4096), (3, 100, 16), (4, 10 ** 6, 1024)):
         own, theirs, n = C.split_shares(workers, verts, rays)
         assert n == 16 * workers and len(theirs) == workers - 1 and all(theirs)

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from blender_helpers import relit_colors, select_only, uv_sphere
+from blender_helpers import module, relit_colors, select_only, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
@@ -38,8 +38,7 @@ def check_ok(proc):
 
 @pytest.fixture
 def demo_mod(ext):
-    import importlib
-    return importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
+    return module(ext, "demo_scene")
 
 
 @pytest.fixture

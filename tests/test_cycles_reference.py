@@ -14,12 +14,11 @@ Blender's bundled forest HDRI (1024x512) turned 0.6 rad about Z, or a constant
 world.  Cycles bakes are cached per module (the scenes are rebuilt the same way
 in every test).
 """
-import importlib
-
 import numpy as np
 import pytest
 
-from blender_helpers import constant_world, ensure_node_tree, relit_colors, select_only, snapshot, uv_sphere
+from blender_helpers import (constant_world, ensure_node_tree, module, relit_colors, select_only, snapshot,
+                             uv_sphere)
 
 bpy = pytest.importorskip("bpy")
 
@@ -33,17 +32,17 @@ _CYCLES = {}        # (scene key, what) -> Cycles bake
 
 @pytest.fixture(scope="module")
 def refs(ext):
-    return importlib.import_module(ext.__name__ + ".evaluation.references")
+    return module(ext, "references")
 
 
 @pytest.fixture(scope="module")
 def demo(ext):
-    return importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
+    return module(ext, "demo_scene")
 
 
 @pytest.fixture(scope="module")
 def rel_rmse(ext):
-    return importlib.import_module(ext.__name__ + ".core.error").rel_rmse
+    return module(ext, "core.error").rel_rmse
 
 
 @pytest.fixture
@@ -307,7 +306,7 @@ def test_constant_world_occlusion_against_cycles(scene, demo, refs, rel_rmse):
 def test_mirror_ball_world_matches_equirect(scene, ext, refs, rel_rmse, tmp_path):
     """The same smooth sky as a mirror ball and as an equirect map gives the same
     exact reference (no Cycles: the two readers of one function)."""
-    core = importlib.import_module(ext.__name__ + ".core")
+    core = module(ext, "core")
     proj = core.projection
     b = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
 

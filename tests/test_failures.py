@@ -9,7 +9,6 @@ relight refuse; undo restores the attributes of the step before.
 ("Byte-identical" is tests/blender_helpers.snapshot: every attribute's data hash,
 the custom properties, the active and render colour, the element counts.)
 """
-import importlib
 import inspect
 import json
 import math
@@ -33,8 +32,8 @@ def F(ext):
                  "cache"):
         setattr(ns, name, module(ext, name))
     ns.PRTError = module(ext, "core.errors").PRTError
-    ns.bake_op = importlib.import_module(f"{ext.__name__}.operators.bake")
-    ns.transfer = importlib.import_module(f"{ext.__name__}.core.transfer")
+    ns.bake_op = module(ext, "operators.bake")
+    ns.transfer = module(ext, "core.transfer")
     ns.cache.clear_all()
     return ns
 

@@ -4,11 +4,12 @@ Runs the bpy module headless. The numbers checked are physical: the view factor
 of a square occluder, zero self-shadow on convex objects at extreme scales and
 placements, and shadows cast by instances, modifiers and other objects.
 """
-import importlib
 import math
 
 import numpy as np
 import pytest
+
+from blender_helpers import module
 
 bpy = pytest.importorskip("bpy")
 import bmesh  # noqa: E402
@@ -16,7 +17,7 @@ import bmesh  # noqa: E402
 
 @pytest.fixture(scope="module")
 def G(ext):
-    return importlib.import_module(ext.__name__ + ".blender.geometry")
+    return module(ext, "geometry")
 
 
 # --- helpers ---------------------------------------------------------------------------

@@ -10,7 +10,6 @@ The Blender tests bake through job.BakeJob (what the operators and the CLI
 run) or the operators themselves, where what the user sees is the point.
 """
 import gc
-import importlib
 import json
 import math
 import os
@@ -156,7 +155,7 @@ def test_sun_diffuse_response_is_non_negative_and_keeps_the_power(ext, order):
     """AUTO deringing judged on the diffuse response: over 20k normals the
     unshadowed relit value is >= 0, and its mean is the map's power / (4 pi)
     (deringing never touches band 0), an identity independent of the SH code."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".core.dering").dering_for_diffuse
+    dering_for_diffuse = module(ext, "core.dering").dering_for_diffuse
     img = sun_map()
     c = projection.project_equirect(img, order, downsample=False)
     raw_min = core_relight.relight(transfer.unshadowed_transfer(fibonacci_sphere(4000), order), c).min()
@@ -494,7 +493,7 @@ def test_rgba_exr(B, tmp_path, alpha_mode, scale):
     """Alpha is ignored for Premultiplied and Channel Packed images; a Straight image
     is multiplied by alpha in the Blender releases where Cycles does so
     (compat.cycles_premultiplied_alpha_modes)."""
-    compat = importlib.import_module(B.ext.__name__ + ".blender.compat")
+    compat = module(B.ext, "compat")
     img = format_map()
     rgba = np.concatenate([img, np.full(img.shape[:2] + (1,), 0.5, np.float32)], axis=2)
     path = tmp_path / "rgba.exr"
@@ -676,7 +675,7 @@ def test_property_extreme_maps_relight_finite_and_non_negative(ext, H, W, order,
     texels), sanitized, projected, deringed on the diffuse response, relit on random
     (shadowed and unshadowed) transfer of random normals, then clamped: always
     finite and >= 0, and unshadowed relit needs no clamping in AUTO mode."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".core.dering").dering_for_diffuse
+    dering_for_diffuse = module(ext, "core.dering").dering_for_diffuse
     rng = np.random.default_rng(seed)
     exps = rng.uniform(-30, 30, size=(H, W, 3))
     img = (10.0 ** exps) * (rng.random((H, W, 3)) < 0.7)

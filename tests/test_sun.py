@@ -8,7 +8,6 @@ subdivision, 507 vertices) 0.55 over a 16x16 grid plane of size 4 (289
 vertices), worlds turned 0.6 rad about Z; PRT order 5 (8 where said), 256 rays,
 8 sun rays; every error is core.error.rel_rmse over both objects together.
 """
-import importlib
 import math
 import os
 
@@ -265,10 +264,10 @@ def mods(ext):
     names = ("references", "demo_scene", "storage", "settings", "errors", "relight_job", "world", "geometry",
              "materials", "suns", "live")
     out = {n: module(ext, n) for n in names}
-    out["rel_rmse"] = importlib.import_module(f"{ext.__name__}.core.error").rel_rmse
-    out["hdri"] = importlib.import_module(f"{ext.__name__}.core.hdri")
-    out["core_sun"] = importlib.import_module(f"{ext.__name__}.core.sun")
-    out["relight"] = importlib.import_module(f"{ext.__name__}.core.relight")
+    out["rel_rmse"] = module(ext, "core.error").rel_rmse
+    out["hdri"] = module(ext, "core.hdri")
+    out["core_sun"] = module(ext, "core.sun")
+    out["relight"] = module(ext, "core.relight")
     return out
 
 
@@ -487,7 +486,7 @@ def test_settings_and_cli(mods, ext):
         settings.BakeSettings(sun_rays=0).validate()
     assert settings.BakeSettings().sun_mode == "AUTO"
     assert settings.BakeSettings(mode='INTERREFLECTED', suns='2').sun_mode == "OFF"
-    cli = importlib.import_module(ext.__name__ + ".cli")
+    cli = module(ext, "cli")
     args = cli.build_parser().parse_args(["bake", "--suns", "off", "--sun-rays", "3"])
     assert (args.suns, args.sun_rays) == ("OFF", 3)
     assert cli.build_parser().parse_args(["bake"]).suns == "AUTO"

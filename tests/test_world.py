@@ -14,7 +14,7 @@ import zlib
 import numpy as np
 import pytest
 
-from blender_helpers import ensure_node_tree
+from blender_helpers import ensure_node_tree, module
 
 
 # --------------------------------------------------------------------------
@@ -22,8 +22,8 @@ from blender_helpers import ensure_node_tree
 
 @pytest.fixture
 def world_mod(ext):
-    mod = importlib.import_module(ext.__name__ + ".blender.world")
-    importlib.import_module(ext.__name__ + ".blender.cache").clear_all()
+    mod = module(ext, "world")
+    module(ext, "cache").clear_all()
     return mod
 
 
@@ -283,7 +283,7 @@ def test_alpha_as_cycles_samples_it(ext, clean_scene, world_mod, core, tmp_path,
                                     premultiplied, as_stored):
     """A uniform map with alpha 0.5: the Environment's value equals a Cycles bake.
     Which modes Cycles premultiplies depends on the Blender version (compat)."""
-    compat = importlib.import_module(ext.__name__ + ".blender.compat")
+    compat = module(ext, "compat")
     modes = compat.cycles_premultiplied_alpha_modes(fmt == "exr")
     expect = premultiplied if mode in modes else as_stored
     img = np.concatenate([np.full((8, 16, 3), code), np.full((8, 16, 1), 0.5)], axis=2)
