@@ -108,7 +108,8 @@ SETTINGS = (
             "Bake the smallest order whose estimated error meets the tolerance (a constant world "
             "needs band 0 only)", field=False),
     Setting("rays", 256, int, "Rays", "Visibility rays per vertex", min=1, max=MAX_RAYS, soft_min=1,
-            soft_max=4096, accept=(0, 10 ** 9), cli="--rays", cli_help="visibility rays per vertex, default 256"),
+            soft_max=4096, accept=(0, 10 ** 9), cli="--rays",
+            cli_help="visibility rays per vertex, default 256"),
     Setting("dering", 'AUTO', str, "Deringing", items=DERING_ITEMS, cli="--dering"),
     Setting("seed", 0, int, "Seed", "Seed of the per-vertex sample sets", min=0, cli="--seed"),
     Setting("chunk", 256, ui=False),        # vertices per step of the ray loop, at most
@@ -135,7 +136,8 @@ SETTINGS = (
             cli_help="adaptive rays: a vertex stops casting once its estimated relit error "
                      "is below this fraction of the object's RMS level, e.g. 0.005 "
                      "(default 0: --rays at every vertex the bound test leaves)"),
-    Setting("first_rays", 32, ui=False, cli="--first-rays", cli_help="rays of the first adaptive round, default 32"),
+    Setting("first_rays", 32, ui=False, cli="--first-rays",
+            cli_help="rays of the first adaptive round, default 32"),
     Setting("leave_out", True, bool, ui=False, cli="--no-leave-out", cli_negate=True,
             cli_help="cast rays even where nothing can occlude (no bound test)"),
     Setting("skip_unchanged", True, bool, ui=False, cli="--force", cli_negate=True,
