@@ -31,14 +31,10 @@ from ..core import sun as core_sun
 from ..core.error import truncation_order
 from ..blender import storage
 from ..blender import targets as mesh_targets
+from .settings import SUN_RAYS
 
 #: Salt that separates the sun rays' per-vertex seeds from the transfer's.
 SUN_SEED_SALT = 0x5A17_5EED
-#: Default rays per vertex and sun (measured: 8 jittered rays beat 1 by up to
-#: 2% of rel_rmse under a one-texel sun at 64x128, where Cycles' bilinear
-#: footprint makes a penumbra; at 1024x512 sunrise they are within 0.1%).
-DEFAULT_RAYS = 8
-MAX_RAYS = 1024
 #: Vertices per occlusion call.
 CHUNK = 1024
 #: A sun counts as moved (its visibility is re-cast) beyond this angle (rad).
@@ -118,7 +114,7 @@ def stored_suns(meta):
     info = (meta or {}).get("sun")
     if not info or info.get("mode", "OFF") == "OFF":
         return None
-    return info["mode"], int(info.get("rays", DEFAULT_RAYS)), [core_sun.Sun.from_dict(d) for d in info.get("suns", [])]
+    return info["mode"], int(info.get("rays", SUN_RAYS)), [core_sun.Sun.from_dict(d) for d in info.get("suns", [])]
 
 
 def same_suns(a, b):
@@ -186,9 +182,10 @@ def rms(x):
 
 # --- the sun pass of a bake ------------------------------------------------------------
 
-def sun_pass(job, obj, target, res, done, total):
+def sun_pass(job, obj, target, res, span):
     """The suns' part of one object's bake, after its transfer (an ObjectResult,
-    updated in place and returned; a share of a chunked bake has none): per vertex
+    updated in place and returned; a share of a chunked bake has none; progress in
+    ``span``, a progress.Range): per vertex
     and sun the visible fraction of the sun's disc (``sun_rays`` jittered rays; V = 1
     without rays in UNSHADOWED mode), the relit colours with the suns added
     (albedo (T . L_residual + sum P_s max(N.s, 0) V_s) / pi), and in the report
@@ -217,7 +214,7 @@ def sun_pass(job, obj, target, res, done, total):
         if shadowed:
             vis, cast = yield from relabel(
                 cast_visibility(target, job.suns, s.sun_rays, s.seed),
-                lambda f: ((done + f * nv) / total, f"sun shadows on '{obj.name}'"))
+                lambda f: (span.at(f), f"sun shadows on '{obj.name}'"))
         else:
             vis = unshadowed_visibility(target, job.suns)
         res.sun_changed = True

@@ -77,6 +77,25 @@ def render_differences(obj):
     return out
 
 
+def per_vertex(target, normals, albedo):
+    """A target's per-element normals and albedo (E, 3) as one per vertex of its mesh
+    (the bounce's sources read surfaces per vertex): a CORNER layout's elements at a
+    vertex averaged (the normal renormalised)."""
+    layout = target.layout
+    if layout.per_vertex:
+        return normals, albedo
+    count = np.bincount(layout.vertex, minlength=target.mesh_vertex_count).astype(np.float64)[:, None]
+    out = []
+    for values in (normals, np.broadcast_to(albedo, (layout.elements, 3))):
+        acc = np.zeros((target.mesh_vertex_count, 3))
+        np.add.at(acc, layout.vertex, values)
+        out.append(acc / np.maximum(count, 1.0))
+    n = out[0]
+    length = np.sqrt((n * n).sum(axis=1))[:, None]
+    out[0] = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+    return out[0], out[1]
+
+
 def report_entry(obj, target):
     """What a bake report says about where an object's results went, and what the
     user should know about it (``mesh_warnings``)."""

@@ -10,7 +10,6 @@ The Blender tests bake through job.BakeJob (what the operators and the CLI
 run) or the operators themselves, where what the user sees is the point.
 """
 import gc
-import importlib
 import json
 import math
 import os
@@ -76,9 +75,8 @@ def B(ext):
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     mods = {name: module(ext, name)
-            for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry")}
-    mods["world"].clear_projection_cache()
-    mods["relight_job"].clear_transfer_cache()
+            for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry", "cache")}
+    mods["cache"].clear_all()
     ns = type("B", (), mods)()
     ns.bpy = bpy
     ns.scene = bpy.context.scene
@@ -157,7 +155,7 @@ def test_sun_diffuse_response_is_non_negative_and_keeps_the_power(ext, order):
     """AUTO deringing judged on the diffuse response: over 20k normals the
     unshadowed relit value is >= 0, and its mean is the map's power / (4 pi)
     (deringing never touches band 0), an identity independent of the SH code."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".core.dering").dering_for_diffuse
+    dering_for_diffuse = module(ext, "core.dering").dering_for_diffuse
     img = sun_map()
     c = projection.project_equirect(img, order, downsample=False)
     raw_min = core_relight.relight(transfer.unshadowed_transfer(fibonacci_sphere(4000), order), c).min()
@@ -181,7 +179,7 @@ def test_sun_unshadowed_bake_needs_no_clamping(B, tmp_path, order):
     assert entry(report, "Sphere")["clamped_values"] == 0
     assert report["world"]["dering"]["window"] is not None      # deringing did the work
     # without deringing the same bake rings below zero, and that is clamped and counted
-    B.world.clear_projection_cache()
+    B.cache.clear_all()
     report_none, _ = bake(B, [obj], mode='UNSHADOWED', order=order, dering='NONE', skip_unchanged=False)
     assert entry(report_none, "Sphere")["clamped_values"] > 0
     assert relit(obj).min() >= 0.0
@@ -495,7 +493,7 @@ def test_rgba_exr(B, tmp_path, alpha_mode, scale):
     """Alpha is ignored for Premultiplied and Channel Packed images; a Straight image
     is multiplied by alpha in the Blender releases where Cycles does so
     (compat.cycles_premultiplied_alpha_modes)."""
-    compat = importlib.import_module(B.ext.__name__ + ".blender.compat")
+    compat = module(B.ext, "compat")
     img = format_map()
     rgba = np.concatenate([img, np.full(img.shape[:2] + (1,), 0.5, np.float32)], axis=2)
     path = tmp_path / "rgba.exr"
@@ -565,7 +563,7 @@ def test_packed_image_survives_the_file_being_deleted(B, tmp_path):
     B.bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     os.remove(path)
     B.bpy.ops.wm.open_mainfile(filepath=str(blend))
-    B.world.clear_projection_cache()
+    B.cache.clear_all()
     scene = B.bpy.context.scene
     c, info = B.world.world_lighting(scene, 5, dering='NONE')
     assert info["source"].get("packed") is True
@@ -677,7 +675,7 @@ def test_property_extreme_maps_relight_finite_and_non_negative(ext, H, W, order,
     texels), sanitized, projected, deringed on the diffuse response, relit on random
     (shadowed and unshadowed) transfer of random normals, then clamped: always
     finite and >= 0, and unshadowed relit needs no clamping in AUTO mode."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".core.dering").dering_for_diffuse
+    dering_for_diffuse = module(ext, "core.dering").dering_for_diffuse
     rng = np.random.default_rng(seed)
     exps = rng.uniform(-30, 30, size=(H, W, 3))
     img = (10.0 ** exps) * (rng.random((H, W, 3)) < 0.7)
