@@ -22,7 +22,7 @@ def P(ext):
     for name in ("job", "settings", "relight_job", "world", "storage", "parts", "live", "demo_scene"):
         setattr(ns, name, module(ext, name))
     ns.world.clear_projection_cache()
-    ns.relight_job.clear_transfer_cache()
+    module(ext, "cache").clear_all()
     ns.scene = bpy.context.scene
     return ns
 

@@ -30,7 +30,7 @@ def M(ext):
         setattr(ns, name, module(ext, name))
     ns.error = module(ext, "core.error")
     ns.world.clear_projection_cache()
-    ns.relight_job.clear_transfer_cache()
+    module(ext, "cache").clear_all()
     ns.scene = bpy.context.scene
     return ns
 

@@ -27,7 +27,7 @@ def P(ext):
     ns.hdri = module(ext, "core.hdri")
     ns.ext = ext
     ns.world.clear_projection_cache()
-    ns.relight_job.clear_transfer_cache()
+    module(ext, "cache").clear_all()
     ns.scene = bpy.context.scene
     return ns
 
