@@ -14,7 +14,9 @@ element's point, among the triangles that are not around its own vertex:
   out and down), so lifting the ray origin along the normal would put it under
   that surface, where every upward ray hits the surface from below.  The origin
   is moved back in front of the surface, one offset above it: the rays that go
-  under the surface are blocked by it, the others leave.
+  under the surface are blocked by it, the others leave.  A point already
+  behind the surface (a chin dipping through the ground) is left alone: it
+  sees what is behind, as it does in Cycles.
 
 Elements of the CORNER layout are all tested (self-contact too: two parts of one
 mesh).  POINT elements (smooth meshes) are tested only where they lie inside
@@ -77,9 +79,14 @@ def contact_state(target, scene, own_box):
             pressed[i] = True
             facing_tri[i] = best[3]
             continue
-        # rule 4: the origin in front of the most opposed surface, one offset above it
+        # rule 4: the origin in front of the most opposed surface, one offset above it,
+        # unless the point itself is behind it (geometry passing through a surface:
+        # it sees what is behind, as in Cycles)
         n_s = np.array(best[2])
-        height = float((origins[row] - np.array(best[1])) @ n_s)
+        loc = np.array(best[1])
+        if float((np.asarray(p) - loc) @ n_s) < -ON_SURFACE * off:
+            continue
+        height = float((origins[row] - loc) @ n_s)
         if height < off:
             shifts[i] = (off - height) * n_s
     target.cast_count += len(ids)

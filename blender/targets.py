@@ -53,6 +53,16 @@ def mesh_layout(vertex_normals, triangles, corner_data):
     return corners.element_layout(cv, cn, vertex_normals, tl, triangles)
 
 
+def mesh_domain(mesh):
+    """'POINT' or 'CORNER': where a bake of ``mesh`` (no modifiers) stores its results."""
+    data = read_corners(mesh)
+    if data is None:
+        return 'POINT'
+    normals = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertex_normals.foreach_get("vector", normals)
+    return 'CORNER' if corners.needs_corners(data[0], data[1], normals.reshape(-1, 3)) else 'POINT'
+
+
 def placement_for(layout, obj=None, evaluated=None):
     """The storage.Placement of a layout: per vertex or per corner of the mesh, or
     (``evaluated``: the signature and base map of the evaluated mesh) on the store

@@ -200,7 +200,8 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
     """Cycles DIFFUSE vertex bake of ``objects``: {obj.name: (V, 3) float64}, or with
     ``domain`` 'CORNER' a bake per face corner, {obj.name: (C, 3)} (FIELD_NOTES: Cycles
     bakes into the active colour attribute's domain; each corner gets its own face's
-    value, the reference for flat faces and sharp edges).
+    value, the reference for flat faces and sharp edges); 'AUTO' bakes each object in
+    the domain a PRT bake of it stores (targets.mesh_domain).
 
     DIRECT gives (1/pi) integral L V max(N.w, 0) dw; with_color=True adds the
     COLOR pass (the diffuse albedo); indirect=True adds bounced light.  The
@@ -216,8 +217,8 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
         raise ReferenceInputError(f"cycles_bake bakes the context scene '{bpy.context.scene.name}', "
                               f"not '{scene.name}'")
     samples = int(samples)
-    if domain not in ('POINT', 'CORNER'):
-        raise ReferenceInputError(f"domain must be 'POINT' or 'CORNER', got {domain!r}")
+    if domain not in ('POINT', 'CORNER', 'AUTO'):
+        raise ReferenceInputError(f"domain must be 'POINT', 'CORNER' or 'AUTO', got {domain!r}")
     if samples < 1:
         raise ReferenceInputError(f"samples must be at least 1, got {samples}")
     passes = {'DIRECT'}
@@ -235,7 +236,8 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
             mesh = obj.data
             colors = _color_state(mesh)
             name = _unique_name(mesh.attributes, _TMP_ATTRIBUTE)
-            attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', domain)
+            here = mesh_targets.mesh_domain(mesh) if domain == 'AUTO' else domain
+            attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', here)
             added = False
             temps.append([mesh, name, colors, added])
             mesh.color_attributes.active_color = attr

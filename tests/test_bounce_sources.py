@@ -190,7 +190,7 @@ def _cycles(bpy, refs, objs, bounces, samples=256, seed=0):
     c.max_bounces = c.diffuse_bounces = bounces
     c.glossy_bounces = c.transmission_bounces = c.volume_bounces = c.transparent_max_bounces = 0
     return refs.cycles_bake(bpy.context.scene, objs, samples=samples, with_color=True, indirect=True,
-                            seed=seed)
+                            seed=seed, domain='AUTO')
 
 
 def _rel(a, b):
@@ -339,6 +339,8 @@ def test_closed_room_all_baked_against_cycles(bpy_mod, ext):
     room = objs[0]
     n = np.array([v.normal for v in room.data.vertices])
     edge = np.abs(n).max(axis=1) < 0.999
+    if len(shadowed[room.name]) == len(room.data.loops):       # flat walls: stored per corner (issue 15)
+        edge = edge[[loop.vertex_index for loop in room.data.loops]]
     pick = {o.name: (~edge if o is room else slice(None)) for o in objs}
 
     def picked(d, names):

@@ -18,8 +18,10 @@ from blender_helpers import module, select_only
 bpy = pytest.importorskip("bpy")
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-#: main before issue 15: the per-vertex bake that smooth meshes must still give bit for bit.
-BEFORE = "9547874"
+#: main as this branch last merged it, without issue 15's geometry: the per-vertex bake
+#: that smooth meshes must still give bit for bit.  A later change that moves per-vertex
+#: results on purpose updates it.
+BEFORE = "c3d7eef"
 
 
 @pytest.fixture
@@ -165,7 +167,8 @@ def _git_has(commit):
 def test_smooth_meshes_bake_bit_for_bit_as_before(M, tmp_path):
     """Smooth Suzanne over a (flat, one-normal) ground, shadowed with suns: every PRT
     attribute bit for bit what the code before issue 15 stores (its checkout baked
-    the same file in another process)."""
+    the same file in another process).  Suzanne's chin dips 1 cm through the ground:
+    a point behind a surface keeps its rays (contact rule 4 leaves it alone)."""
     M.demo_scene.make_world(M.scene, M.demo_scene.bundled_hdri("sunset"), rotation=(0.0, 0.0, 0.6))
     suzanne, ground = M.demo_scene.suzanne_over_plane(0, grid=8)
     scene_path = str(tmp_path / "scene.blend")
