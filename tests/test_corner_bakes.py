@@ -7,24 +7,12 @@ the linear world a + b z (a + (2/3) b N_z per corner normal) is the reference.
 import numpy as np
 import pytest
 
-from blender_helpers import module, select_only
+from blender_helpers import select_only
 from test_geometry_extreme import A, B_, bm_mesh, linear_world, snapshot
-from test_modifiers import turn_world
+from test_modifiers import P, relight_or_turn_live, turn_world  # noqa: F401 (P: the fixture)
 
 bpy = pytest.importorskip("bpy")
 import bmesh  # noqa: E402
-
-
-@pytest.fixture
-def P(ext):
-    bpy.ops.wm.read_homefile(use_empty=True)
-    ns = type("P", (), {})()
-    for name in ("job", "settings", "relight_job", "world", "storage", "parts", "live", "demo_scene"):
-        setattr(ns, name, module(ext, name))
-    ns.world.clear_projection_cache()
-    module(ext, "cache").clear_all()
-    ns.scene = bpy.context.scene
-    return ns
 
 
 def colors(mesh, name="prt_relit", channels=3):
@@ -82,13 +70,7 @@ def test_flat_box_is_stored_per_corner_and_relights_exactly(P, tmp_path):
     # a relight after a turn about X, then a live turn: the closed form at R^T z
     for step, angle in enumerate((0.9, -0.5)):
         turn_world(P, angle)
-        if step == 0:
-            bpy.ops.prt.relight()
-        else:
-            P.scene.prt_lighting.live = True
-            bpy.context.view_layer.update()
-            ev = P.live.last_event()
-            assert ev and not ev.get("error") and "Box" in ev["objects"], ev
+        relight_or_turn_live(P, step, "Box")
         axis = np.array([0.0, np.sin(angle), np.cos(angle)])
         np.testing.assert_allclose(colors(box.data)[:, 0], A + 2 * B_ / 3 * (world_normals(box) @ axis),
                                    rtol=1e-5, atol=1e-6)

@@ -90,16 +90,22 @@ def test_flat_cube_per_corner_against_cycles(M, height, tol):
         assert np.abs(ref[on_ground]).max() < 1e-3           # Cycles: black too
 
 
+def smooth_cube_bake(M, height, rays):
+    """The cube of ground_and_cube, smooth-shaded (so baked per vertex), baked."""
+    forest(M)
+    ground, cube = ground_and_cube(M, height)
+    cube.data.shade_smooth()
+    select_only(bpy.context, [ground, cube])
+    bpy.ops.prt.bake(mode='SHADOWED', order=8, rays=rays, suns='OFF')
+    assert "domain" not in M.storage.read_meta(cube.data)
+    return cube
+
+
 def test_per_vertex_cube_was_far_off(M):
     """The case of the issue: the same cube baked per vertex (smooth shading, so one
     averaged normal per vertex) is far from Cycles' per-corner bake; the CORNER
     layout is what fixes it (the figure behind the 53% of the issue)."""
-    forest(M)
-    ground, cube = ground_and_cube(M, 0.3)
-    cube.data.shade_smooth()
-    select_only(bpy.context, [ground, cube])
-    bpy.ops.prt.bake(mode='SHADOWED', order=8, rays=64, suns='OFF')
-    assert "domain" not in M.storage.read_meta(cube.data)
+    cube = smooth_cube_bake(M, 0.3, rays=64)
     per_vertex = colors(cube.data)[[loop.vertex_index for loop in cube.data.loops]]
     cube.data.shade_flat()
     ref = M.references.cycles_bake(M.scene, [cube], samples=64, with_color=True, domain='CORNER')["Cube"]
@@ -114,12 +120,7 @@ def test_smooth_box_resting_on_the_ground_against_cycles(M):
     above the ground and black out the vertices pressed on it.  What is left is
     Cycles' per-corner average at the rim, which one origin per vertex cannot give
     (docs/meshes.md: 11% overall, against 14% before the contact rules)."""
-    forest(M)
-    ground, cube = ground_and_cube(M, 0.0)
-    cube.data.shade_smooth()
-    select_only(bpy.context, [ground, cube])
-    bpy.ops.prt.bake(mode='SHADOWED', order=8, rays=128, suns='OFF')
-    assert "domain" not in M.storage.read_meta(cube.data)
+    cube = smooth_cube_bake(M, 0.0, rays=128)
     got = colors(cube.data)
     ref = M.references.cycles_bake(M.scene, [cube], samples=128, with_color=True)["Cube"]
     err = M.error.rel_rmse(got, ref)

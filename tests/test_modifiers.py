@@ -22,7 +22,7 @@ def P(ext):
     bpy.ops.wm.read_homefile(use_empty=True)
     ns = type("P", (), {})()
     for name in ("job", "settings", "relight_job", "world", "storage", "geometry", "live", "targets",
-                 "evaluated"):
+                 "evaluated", "parts", "demo_scene"):
         setattr(ns, name, module(ext, name))
     ns.hdri = module(ext, "core.hdri")
     ns.ext = ext
@@ -140,6 +140,18 @@ def turn_world(P, angle, axis=0):
     mapping.inputs["Rotation"].default_value = euler
 
 
+def relight_or_turn_live(P, step, name):
+    """Step 0: prt.relight; later steps: Live on and a depsgraph update (the
+    handler relights ``name``)."""
+    if step == 0:
+        bpy.ops.prt.relight()
+        return
+    P.scene.prt_lighting.live = True
+    bpy.context.view_layer.update()         # runs depsgraph_update_post
+    ev = P.live.last_event()
+    assert ev and not ev.get("error") and name in ev["objects"], ev
+
+
 def test_relight_and_a_live_turn_follow_on_the_evaluated_mesh(P, tmp_path):
     """Turn the linear world about X: the response becomes a + (2/3) b (N . R^T z)
     at the evaluated normals, after prt.relight and after a live turn alike."""
@@ -151,13 +163,7 @@ def test_relight_and_a_live_turn_follow_on_the_evaluated_mesh(P, tmp_path):
     n = n.reshape(-1, 3).astype(np.float64)
     for step, angle in enumerate((0.7, -1.1)):
         turn_world(P, angle)
-        if step == 0:
-            bpy.ops.prt.relight()
-        else:
-            P.scene.prt_lighting.live = True
-            bpy.context.view_layer.update()         # runs depsgraph_update_post
-            ev = P.live.last_event()
-            assert ev and not ev.get("error") and obj.name in ev["objects"], ev
+        relight_or_turn_live(P, step, obj.name)
         # Mapping (Point) looks the world direction w up at R w: L(w) = a + b (R w)_z
         c, s = np.cos(angle), np.sin(angle)
         axis = np.array([0.0, s, c])                  # R^T z for a rotation about X
