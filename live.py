@@ -42,7 +42,7 @@ import numpy as np
 
 from .core import relight as core_relight
 from .bake import relight_job
-from .blender import materials, storage, world, world_nodes
+from .blender import materials, storage, world, world_nodes, world_render
 
 _log = logging.getLogger(__name__)
 
@@ -100,28 +100,63 @@ def baked_objects(scene):
     return [o for o in scene.objects if o.type == 'MESH' and storage.is_baked(o.data)]
 
 
-def _signature(source, order, dering):
+def _signature(env, order, dering):
     """What the relit colours depend on in the world, without reading pixels."""
-    env = world.read_environment(source, load_image=False)
     color = None if env.color is None else np.asarray(env.color, dtype=np.float64).tobytes()
     return (env.kind, env.key, np.asarray(env.rotation, dtype=np.float64).round(12).tobytes(),
             float(env.strength), color, int(order), str(dering))
 
 
 class _WorldSource:
-    """A stand-in scene for world.read_environment: a name and a (possibly
-    evaluated) world."""
-    __slots__ = ("name", "world")
+    """A stand-in scene for world.read_environment: a name, a (possibly
+    evaluated) world, the frame, and the quality of a rendered world's map
+    ("PREVIEW" while the user drags, see relight_scene)."""
+    __slots__ = ("name", "world", "frame_current", "prt_world_quality")
 
-    def __init__(self, name, world_):
+    def __init__(self, name, world_, frame=None, quality="FULL"):
         self.name = name
         self.world = world_
+        self.frame_current = frame
+        self.prt_world_quality = quality
 
 
-def relight_scene(scene, force=False, source=None, reason="manual"):
+#: Seconds after the last change of a rendered world before its full-resolution
+#: render (the UI shows a PREVIEW render meanwhile).
+FULL_RENDER_DELAY = 0.5
+
+
+def use_preview():
+    """Whether a rendered world that is not cached is first relit from a
+    PREVIEW render, the full one following on a timer: in the UI only (in
+    background mode timers never run, so the full render is made at once)."""
+    return not bpy.app.background
+
+
+def schedule_full_render(scene_name):
+    """Relight ``scene_name`` with the full-resolution render FULL_RENDER_DELAY
+    seconds after the last call (each call restarts the wait)."""
+    _STATE["full_for"] = scene_name
+    if bpy.app.timers.is_registered(finish_preview):
+        bpy.app.timers.unregister(finish_preview)
+    bpy.app.timers.register(finish_preview, first_interval=FULL_RENDER_DELAY)
+
+
+def finish_preview():
+    """The timer's work: relight the scene that was shown a PREVIEW render with
+    the full one (renders it now).  Returns None (a one-shot timer)."""
+    scene = bpy.data.scenes.get(_STATE.pop("full_for", None) or "")
+    if scene is not None and _live(scene):
+        _guarded(scene, reason="full render", preview=False)
+    return None
+
+
+def relight_scene(scene, force=False, source=None, reason="manual", preview=True):
     """Relight the scene's baked meshes if the world lighting changed since the
     last live relight (always with ``force``).  ``source``: where the world is
     read (default the scene; the frame handler passes the evaluated world).
+    A world rendered by Cycles whose map is not cached is, with ``preview`` and
+    in the UI (``use_preview``), first relit from a PREVIEW render, and the
+    full render follows on a timer (``schedule_full_render``).
     Returns the event dict (also ``last_event()``), or None when nothing was to do."""
     objs = baked_objects(scene)
     if not objs:
@@ -139,10 +174,17 @@ def relight_scene(scene, force=False, source=None, reason="manual"):
     dering = settings.dering if settings is not None else 'AUTO'
     order = max(e.order for _, e in entries)
     src = source if source is not None else scene
-    sig = _signature(src, order, dering)
+    env = world.read_environment(src, load_image=False, order=order)
+    sig = _signature(env, order, dering)
     key = _uid(scene)
     if not force and _APPLIED.get(key) == sig:
         return None
+    if (preview and env.source.get("path") == "render" and not world_render.is_cached(env.key)
+            and use_preview()):
+        # Responsive: a coarse render now, the full one when the user stops.
+        src = _WorldSource(scene.name, src.world, getattr(src, "frame_current", None), "PREVIEW")
+        sig = _signature(world.read_environment(src, load_image=False, order=order), order, dering)
+        schedule_full_render(scene.name)
     t0 = time.perf_counter()
     lighting, info = world.world_lighting(src, order, dering)
     t_world = time.perf_counter() - t0
@@ -162,8 +204,11 @@ def relight_scene(scene, force=False, source=None, reason="manual"):
         t_relight += t2 - t1
     _APPLIED[key] = sig
     _STATE["relights"] += 1
+    render = info.get("render") or {}
     return _event(reason, objects=[o.name for o, _ in entries], skipped=skipped, clamped=clamped,
-                  cache_hit=bool(info.get("cache_hit")), kind=info.get("kind"),
+                  cache_hit=bool(info.get("cache_hit")), kind=info.get("kind"), path=info.get("path"),
+                  render={k: render.get(k) for k in ("quality", "resolution", "seconds", "cache_hit")}
+                  if render else None,
                   rotation_matrix=info.get("rotation_matrix"), strength=info.get("strength"),
                   seconds={"world": t_world, "relight": t_relight, "attribute_writes": t_write,
                            "total": time.perf_counter() - t_start})
@@ -227,7 +272,7 @@ def on_frame_change(scene, depsgraph=None):
     if depsgraph is not None and scene.world is not None:
         # The evaluated world carries this frame's animated values, also in a
         # render, where the original data are not updated.
-        source = _WorldSource(scene.name, scene.world.evaluated_get(depsgraph))
+        source = _WorldSource(scene.name, scene.world.evaluated_get(depsgraph), scene.frame_current)
     _guarded(scene, source=source, reason="frame")
 
 
@@ -258,6 +303,8 @@ def register():
 
 
 def unregister():
+    if bpy.app.timers.is_registered(finish_preview):
+        bpy.app.timers.unregister(finish_preview)
     for lst, fn in _HANDLERS:
         handlers = getattr(bpy.app.handlers, lst)
         for f in [f for f in handlers if _ours(f, fn.__name__)]:

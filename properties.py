@@ -68,8 +68,12 @@ classes = (PRT_SceneSettings,)
 def remember_world(context, world_info):
     """Keep a short summary of the last projection for the World panel (not saved)."""
     import json
-    keys = ("kind", "image", "resolution", "order", "bands_used", "strength", "reader", "sanitized")
+    keys = ("kind", "image", "resolution", "order", "bands_used", "strength", "reader", "sanitized",
+            "path", "reason")
     summary = {k: world_info.get(k) for k in keys}
+    render = world_info.get("render") or {}
+    summary["render"] = {k: render.get(k) for k in ("quality", "resolution", "samples", "seconds",
+                                                    "cache_hit", "renders")} if render else None
     dering = world_info.get("dering") or {}
     summary["dering"] = {k: dering.get(k) for k in ("mode", "window", "min_before", "min_after")}
     wm = context.window_manager

@@ -878,6 +878,7 @@ def report_warnings(report):
         what = ", ".join(f"{n} {label}" for n, label in bad if n)
         where = f"image '{world_info['image']}'" if world_info.get("image") else "colour"
         out.append(f"World {where}: {what} texel value(s) replaced by 0")
+    out.extend(world_info.get("warnings") or [])       # a rendered world's (blender/world_tree.py)
     for o in report.get("objects", []):
         if o.get("clamped_values"):
             out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "

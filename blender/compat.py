@@ -11,6 +11,19 @@ nobody has to re-check them):
   ``from_rec2020_linear_to_scene_linear`` in 4.2; images in those spaces are
   then read through Blender's loader, which converts them itself.
 * ``World.use_nodes`` is deprecated in 5.x (see ensure_node_tree).
+* The Sky Texture (measured on 4.2.23 and 5.3.1): 4.2 has ``sky_type``
+  PREETHAM, HOSEK_WILKIE and NISHITA (the default); 5.3 has
+  SINGLE_SCATTERING (4.2's NISHITA), MULTIPLE_SCATTERING (the default),
+  PREETHAM and HOSEK_WILKIE.  The sun-disc types (NISHITA; SINGLE_ and
+  MULTIPLE_SCATTERING) have ``sun_disc``, ``sun_size``, ``sun_intensity``,
+  ``sun_elevation``, ``sun_rotation``, ``altitude``, ``air_density``,
+  ``ozone_density`` and 4.2's ``dust_density``, named ``aerosol_density`` in
+  5.3; ``altitude`` defaults to 0 in 4.2 and 100 in 5.3.  PREETHAM and
+  HOSEK_WILKIE use ``sun_direction`` and ``turbidity`` (and ground_albedo)
+  and ignore ``sun_rotation``.  In both versions a sun-disc sky with
+  ``sun_rotation`` phi is the sky at 0 turned about Z: L_phi(w) = L_0(Rz(phi) w)
+  (rendered, within the render's noise), with the sun at +Y for rotation 0.
+  See sky_types_with_sun_disc.
 * bpy *as a Python module* (not Blender itself) before 5.0 fails in its own
   exit code once a property with a Python ``update`` callback was registered
   (even if unregistered again), or while a Python function is in
@@ -35,6 +48,14 @@ def ensure_node_tree(idblock):
     if getattr(idblock, "node_tree", None) is None:
         idblock.use_nodes = True
     return idblock.node_tree
+
+
+def sky_types_with_sun_disc():
+    """The Sky Texture types with a sun disc turned by ``sun_rotation`` (see
+    the module doc): every type this Blender has except PREETHAM and
+    HOSEK_WILKIE (NISHITA in 4.2; SINGLE_SCATTERING and MULTIPLE_SCATTERING in 5.x)."""
+    prop = bpy.types.ShaderNodeTexSky.bl_rna.properties["sky_type"]
+    return frozenset(e.identifier for e in prop.enum_items) - {"PREETHAM", "HOSEK_WILKIE"}
 
 
 def cycles_premultiplied_alpha_modes(is_float):

@@ -41,8 +41,10 @@ from ..core import dering as _dering
 from ..core import hdri, projection, rotation, sh
 from ..core import sun as _sun
 from . import cache as _cache
+from . import world_render
 from .world_images import exr_reader_available, plan_image
-from .world_nodes import WorldError, describe, find_output, input_socket, linked_from
+from .world_nodes import (NeedsRender, WorldError, describe, find_output, follow_vector,
+                          linked_from, unsupported)
 
 __all__ = [
     "WorldError",
@@ -69,10 +71,6 @@ _DERING_CACHE = _cache.Cache("world dering decisions", max_entries=4 * CACHE_MAX
 #: detecting again.  Few entries: each holds a residual image.
 SUN_CACHE_MAX_ENTRIES = 3
 _SUN_CACHE = _cache.Cache("world sun detections", max_entries=SUN_CACHE_MAX_ENTRIES)
-
-# A Mapping's Location must be exactly zero; its scales may differ by round-off.
-_SCALE_RTOL = 1e-6
-
 
 @dataclass(eq=False)
 class Environment:
@@ -114,14 +112,6 @@ class Environment:
 # --------------------------------------------------------------------------
 # The direct chain
 
-def _unsupported(node, role, world):
-    return WorldError(
-        f"World '{world.name}': node {describe(node)} feeds the {role}; PRT Lighting "
-        "can only follow World Output <- Background <- Environment Texture <- "
-        "Mapping <- Texture Coordinate (Generated). Bake the world to an "
-        "equirectangular image, or simplify the node tree")
-
-
 def _check_texture_mapping(node):
     """The Environment Texture's hidden legacy texture mapping must be identity."""
     tm = getattr(node, "texture_mapping", None)
@@ -135,93 +125,27 @@ def _check_texture_mapping(node):
         and (tm.mapping_x, tm.mapping_y, tm.mapping_z) == ("X", "Y", "Z")
     )
     if not identity:
-        raise WorldError(
-            f"Environment Texture '{node.name}' has a non-identity built-in texture "
-            "mapping; reset it and use a Mapping node instead")
-
-
-def _mapping_rotation(node, world):
-    """R of one Mapping node (direction w is looked up at R @ w), or a WorldError."""
-    socks = {name: input_socket(node, name) for name in ("Location", "Rotation", "Scale")}
-    for name, sock in socks.items():
-        if not sock.enabled:
-            continue
-        src = linked_from(sock, node)
-        if src is not None:
-            raise WorldError(
-                f"World '{world.name}': the {name} of Mapping node '{node.name}' is linked "
-                f"(from {describe(src[0])}); only constant Mapping values can be followed")
-    vtype = node.vector_type
-
-    def value(name, default):
-        sock = socks[name]
-        return np.array(sock.default_value if sock.enabled else default, dtype=np.float64)
-    euler = value("Rotation", (0.0, 0.0, 0.0))
-    scale = value("Scale", (1.0, 1.0, 1.0))
-    loc = value("Location", (0.0, 0.0, 0.0))
-    if not (np.all(np.isfinite(euler)) and np.all(np.isfinite(scale)) and np.all(np.isfinite(loc))):
-        raise WorldError(f"Mapping node '{node.name}' has non-finite values")
-    if vtype in ("POINT", "TEXTURE") and np.any(loc != 0.0):
-        raise WorldError(
-            f"Mapping node '{node.name}' ({vtype.title()}) has a non-zero Location "
-            f"{tuple(round(float(x), 6) for x in loc)}: a world texture looks up "
-            "directions, and a translated direction is not a rotation of the "
-            "environment; set Location to 0")
-    s0 = float(scale[0])
-    if not (s0 > 0.0 and np.all(np.abs(scale - s0) <= _SCALE_RTOL * abs(s0))):
-        raise WorldError(
-            f"Mapping node '{node.name}' has scale {tuple(round(float(x), 6) for x in scale)}: "
-            "only a uniform positive scale leaves directions unchanged (a non-uniform "
-            "or negative scale distorts or mirrors the environment); set Scale to 1")
-    E = rotation.euler_to_matrix(euler)
-    R = E.T if vtype == "TEXTURE" else E
-    return R, {"node": node.name, "vector_type": vtype, "rotation_euler": euler.tolist()}
-
-
-def _follow_vector(env_node, world, source):
-    """Compose the Mapping chain feeding the texture's Vector input."""
-    R = np.eye(3)
-    mappings = []
-    sock, owner = input_socket(env_node, "Vector"), env_node
-    while True:
-        src = linked_from(sock, owner)
-        if src is None:
-            source["texture_coordinate"] = "unlinked (Generated)"
-            break
-        node, out = src
-        if node.bl_idname == "ShaderNodeMapping":
-            if node.mute:
-                mappings.append({"node": node.name, "muted": True})
-            else:
-                Rm, desc = _mapping_rotation(node, world)
-                R = R @ Rm          # the nearest the texture is applied last
-                mappings.append(desc)
-            sock, owner = input_socket(node, "Vector"), node
-            continue
-        if node.bl_idname == "ShaderNodeTexCoord" and not node.mute:
-            if out.identifier != "Generated":
-                raise WorldError(
-                    f"World '{world.name}': Texture Coordinate '{node.name}' is used through its "
-                    f"'{out.name}' output; only Generated (the view direction) can be followed")
-            source["texture_coordinate"] = node.name
-            break
-        if node.mute:
-            raise WorldError(f"World '{world.name}': node {describe(node)} in the texture's "
-                             "vector chain is muted; unmute or remove it")
-        raise _unsupported(node, f"vector of Environment Texture '{env_node.name}'", world)
-    source["mapping"] = mappings
-    return R, mappings
+        raise NeedsRender(
+            f"Environment Texture '{node.name}' has a non-identity built-in texture mapping")
 
 
 # --------------------------------------------------------------------------
 # Public API
 
-def read_environment(scene, load_image=True):
+def read_environment(scene, load_image=True, order=None):
     """The scene world's lighting as an Environment (see module doc).
 
     load_image=False defers reading the image (``env.image`` is None until
     ``env.load_image()``), so a cached projection can skip it; the key and
     every node check are computed either way.
+
+    A world that is not the direct chain is rendered by Cycles
+    (world_render): its Environment is an equirect IMAGE with
+    ``source["path"] == "render"`` and ``source["reason"]`` naming the node
+    the direct chain has no place for; ``order`` sets the render's resolution
+    (None: enough for orders up to 16).  A stand-in scene (live.py) may carry
+    ``frame_current`` and ``prt_world_quality`` ("PREVIEW": a coarse, quick
+    render while the user drags a value).
     """
     world = scene.world
     if world is None:
@@ -235,6 +159,18 @@ def read_environment(scene, load_image=True):
 
     out = find_output(tree, world)
     source["output"] = out.name
+    try:
+        env = _direct(world, out, source)
+    except NeedsRender as why:
+        env = _rendered(scene, world, out, str(why), order)
+    if load_image:
+        env.load_image()
+    return env
+
+
+def _direct(world, out, source):
+    """The Environment of the direct chain (module doc), image not read yet;
+    NeedsRender (naming the node) when the tree is not that chain."""
     vol = out.inputs.get("Volume")
     if vol is not None and linked_from(vol, out) is not None:
         source["warning"] = "the world volume is ignored"
@@ -244,15 +180,15 @@ def read_environment(scene, load_image=True):
         return _constant((0.0, 0.0, 0.0), 1.0, source)
     bg = src[0]
     if bg.bl_idname != "ShaderNodeBackground":
-        raise _unsupported(bg, f"Surface of World Output '{out.name}'", world)
+        raise unsupported(bg, f"Surface of World Output '{out.name}'", world)
     if bg.mute:
-        raise WorldError(f"World '{world.name}': Background '{bg.name}' is muted")
+        raise NeedsRender(f"World '{world.name}': Background '{bg.name}' is muted")
     source["background"] = bg.name
     s_src = linked_from(bg.inputs["Strength"], bg)
     if s_src is not None:
-        raise WorldError(
+        raise NeedsRender(
             f"World '{world.name}': the Strength of Background '{bg.name}' is linked from "
-            f"node {describe(s_src[0])}; only a constant Strength can be followed")
+            f"node {describe(s_src[0])}")
     strength = float(bg.inputs["Strength"].default_value)
     if not math.isfinite(strength):
         raise WorldError(f"Background '{bg.name}' has a non-finite Strength")
@@ -262,9 +198,9 @@ def read_environment(scene, load_image=True):
         return _constant(bg.inputs["Color"].default_value[:3], strength, source)
     tex = c_src[0]
     if tex.bl_idname != "ShaderNodeTexEnvironment":
-        raise _unsupported(tex, f"Color of Background '{bg.name}'", world)
+        raise unsupported(tex, f"Color of Background '{bg.name}'", world)
     if tex.mute:
-        raise WorldError(f"World '{world.name}': Environment Texture '{tex.name}' is muted")
+        raise NeedsRender(f"World '{world.name}': Environment Texture '{tex.name}' is muted")
     source["environment"] = tex.name
     if tex.projection not in PROJECTIONS:
         raise WorldError(f"Environment Texture '{tex.name}' has projection {tex.projection}")
@@ -272,16 +208,42 @@ def read_environment(scene, load_image=True):
     image = tex.image
     if image is None:
         raise WorldError(f"Environment Texture '{tex.name}' has no image")
-    R, _ = _follow_vector(tex, world, source)
+    R, _ = follow_vector(tex, world, source, f"vector of Environment Texture '{tex.name}'")
     R = rotation.check_rotation(R)
     key_part, facts, reader = plan_image(image, tex)
     source.update(facts)
-    env = Environment(kind="IMAGE", projection=tex.projection, rotation=R,
-                      strength=strength, source=source,
-                      key=(key_part, tex.projection), _loader=_make_loader(reader))
-    if load_image:
-        env.load_image()
-    return env
+    return Environment(kind="IMAGE", projection=tex.projection, rotation=R,
+                       strength=strength, source=source,
+                       key=(key_part, tex.projection), _loader=_make_loader(reader))
+
+
+def _rendered(scene, world, out, reason, order):
+    """The Environment of a world rendered by Cycles (world_render), not rendered yet."""
+    quality = getattr(scene, "prt_world_quality", "FULL")
+    plan = world_render.plan(world, out, order=order, quality=quality,
+                             frame=getattr(scene, "frame_current", None))
+    source = {"world": world.name, "output": out.name, "path": "render", "reason": reason,
+              "render": plan.facts(), "warnings": list(plan.capture.warnings)}
+    turn = plan.capture.rotation_source
+    if turn and turn.get("what") == "mapping rotation":
+        source["mapping"] = [{k: turn[k] for k in ("node", "vector_type", "rotation_euler")}]
+    return Environment(kind="IMAGE", projection="EQUIRECTANGULAR", rotation=plan.rotation,
+                       strength=1.0, source=source, key=plan.key, _loader=_render_loader(plan))
+
+
+def _render_loader(plan):
+    def load(env):
+        rgb, facts = plan.load()
+        _log.info("World '%s' rendered by Cycles at %dx%d (%s)", env.source.get("world"),
+                  rgb.shape[1], rgb.shape[0], "cached" if facts.get("cache_hit") else
+                  f"{facts.get('seconds', 0.0):.2f} s")
+        clean, counts = hdri.sanitize(rgb)          # a copy: the cached map stays as rendered
+        env.image = np.ascontiguousarray(clean, dtype=np.float32)
+        env.source["reader"] = "Cycles render"
+        env.source["size"] = [int(env.image.shape[1]), int(env.image.shape[0])]
+        env.source["sanitized"] = dict(counts)
+        env.source["render"] = facts
+    return load
 
 
 def _make_loader(reader):
@@ -354,6 +316,11 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
 
     World coefficients = D(R)^T @ c_image x Strength (README), then deringed.
     cache: None/True = the module cache, False = none, or a dict to use.
+    ``info["path"]`` is "direct" (the Environment Texture chain, read as data)
+    or "render" (Cycles rendered the world: ``info["render"]`` has its
+    resolution, samples, refined crops, seconds and cache_hit; ``info["reason"]``
+    why; ``info["warnings"]`` what it could not evaluate for diffuse rays);
+    ``info["seconds"]["render"]`` is the time this call spent rendering.
     The image projection (before rotation and strength) is cached under
     (env.key, order), so turning the Mapping or changing Strength re-uses it.
 
@@ -375,7 +342,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     sun_note = None
     sun_facts = None
     t0 = time.perf_counter()
-    env = read_environment(scene, load_image=False)
+    env = read_environment(scene, load_image=False, order=order)
     seconds = {"capture": 0.0, "projection": 0.0, "dering": 0.0}
     hit = False
     if env.kind == "CONSTANT":
@@ -398,10 +365,16 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
             suns_image = meta.get("_suns", [])
             sun_facts = meta.get("_sun_facts")
             env.source.update({k: v for k, v in meta.items() if not k.startswith("_")})
+            if "render" in meta:
+                env.source["render"] = dict(meta["render"], cache_hit=True)
             seconds["capture"] = time.perf_counter() - t0
         else:
             env.load_image()
             seconds["capture"] = time.perf_counter() - t0
+            rendered = env.source.get("render")
+            if rendered is not None and not rendered.get("cache_hit"):
+                seconds["render"] = float(rendered.get("seconds", 0.0))
+                seconds["capture"] = max(0.0, seconds["capture"] - seconds["render"])
             image = env.image
             if sun_mode != "OFF":
                 t1 = time.perf_counter()
@@ -419,7 +392,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
             seconds["projection"] = time.perf_counter() - t1
             if store is not None:
                 meta = {k: env.source[k] for k in
-                        ("reader", "size", "sanitized", "alpha_below_one") if k in env.source}
+                        ("reader", "size", "sanitized", "alpha_below_one", "render") if k in env.source}
                 if sun_mode != "OFF":
                     meta["_suns"] = list(suns_image)
                     meta["_sun_facts"] = sun_facts
@@ -446,6 +419,7 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
     active = [m for m in mappings if not m.get("muted")]
     info = {
         "kind": env.kind,
+        "path": src.get("path", "direct"),
         "projection": env.projection if env.kind == "IMAGE" else None,
         "image": src.get("image"),
         "filepath": src.get("filepath"),
@@ -476,4 +450,8 @@ def world_lighting(scene, order, dering="AUTO", cache=None, suns="OFF"):
         info["sun_detection"] = sun_facts
     if sun_note:
         info["sun_note"] = sun_note
+    if info["path"] == "render":
+        info["reason"] = src.get("reason")
+        info["render"] = src.get("render")
+        info["warnings"] = list(src.get("warnings") or [])
     return coeffs, info

@@ -32,7 +32,9 @@ OpenEXR to Blender's loader because OpenEXR cannot be imported is a WARNING here
 (once per file and session; INFO after that).
 
 ``plan_image`` decides how an image is read without reading it (unless its
-pixels only exist in memory) and gives the identity a cache can key on.
+pixels only exist in memory) and gives the identity a cache can key on;
+``image_identity`` is such an identity alone, for any image texture of a
+rendered world (world_tree's fingerprint).
 """
 import hashlib
 import logging
@@ -42,9 +44,9 @@ import numpy as np
 
 from ..core import hdri
 from . import cache, compat
-from .world_nodes import WorldError
+from .world_nodes import NeedsRender, WorldError, describe
 
-__all__ = ["plan_image", "exr_reader_available", "abspath", "working_space"]
+__all__ = ["plan_image", "image_identity", "exr_reader_available", "abspath", "working_space"]
 
 _log = logging.getLogger(__name__)
 #: EXR paths already warned about (the warning is given once per file and session).
@@ -224,9 +226,9 @@ def plan_image(image, node):
              "image_source": image.source}
     space_key = (name, is_data, facts["working_space"], image.alpha_mode)
     if image.source not in ("FILE", "GENERATED"):
-        raise WorldError(
+        raise NeedsRender(
             f"Image '{image.name}' in Environment Texture '{node.name}' is a {image.source} "
-            "image; only single still images can be used as world lighting")
+            "image, not a single still image")
 
     def blender():
         rgb, ab = _blender_pixels(image)
@@ -278,3 +280,38 @@ def plan_image(image, node):
             return blender()
         return ident + ("blender",), facts, fallback
     return ident + ("blender",), facts, blender
+
+
+def image_identity(image, node):
+    """What an image texture's pixels depend on, without reading a file: the
+    file (real path, modification time, size), the packed data's hash, the
+    generator's settings, or the pixels' hash of an image edited in Blender;
+    with its colour space and alpha mode.  A file that does not exist is a
+    WorldError naming the image and the node."""
+    name, is_data = _colorspace(image)
+    space = (name, is_data, working_space(), image.alpha_mode, image.source)
+    if image.is_dirty:
+        n = len(image.pixels)
+        buf = np.empty(n, dtype=np.float32)
+        if n:
+            image.pixels.foreach_get(buf)
+        return ("pixels", image.name, hashlib.sha1(buf.tobytes()).hexdigest(), space)
+    if image.source == "GENERATED":
+        return ("generated", image.name, image.generated_type, tuple(image.generated_color),
+                tuple(image.size), bool(image.use_generated_float), space)
+    if image.packed_file is not None:
+        return ("packed", hashlib.sha1(image.packed_file.data).hexdigest(), space)
+    if image.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED"):
+        return (image.source, image.name, space)
+    if not image.filepath:
+        raise WorldError(f"Image '{image.name}' ({describe(node)}) has no file path and is not "
+                         "packed")
+    path = abspath(image)
+    if image.source == "TILED":
+        return ("tiled", path, space)
+    if not os.path.isfile(path):
+        raise WorldError(
+            f"The image file '{path}' of image '{image.name}' ({describe(node)}) does not "
+            "exist; fix the path or pack the image")
+    st = os.stat(path)
+    return ("file", os.path.realpath(path), st.st_mtime_ns, st.st_size, space)

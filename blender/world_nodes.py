@@ -8,11 +8,20 @@ target Cycles, else All, the active one among equals, else the first
 
 ``WorldError`` is the one error of everything that reads the world: the world
 cannot light the scene, and the message names the node, image or file involved.
+``NeedsRender`` (a WorldError) says a valid tree is not the chain the direct
+reader follows; the reader catches it and renders the world instead.
+
+The Mapping helpers give the rotation R of a chain of Mapping nodes that only
+turn the lookup direction (world direction w looks the texture up at R @ w;
+world.py's module doc has the conventions).
 """
+import numpy as np
+
+from ..core import rotation
 from ..core.errors import PRTError
 
-__all__ = ["WorldError", "describe", "linked_from", "find_output", "input_socket",
-           "upstream_nodes"]
+__all__ = ["WorldError", "NeedsRender", "describe", "linked_from", "find_output", "input_socket",
+           "upstream_nodes", "unsupported", "mapping_rotation", "follow_vector"]
 
 #: Reroute chains longer than this are a loop.
 _MAX_REROUTES = 1000
@@ -111,3 +120,103 @@ def upstream_nodes(node, inputs=None):
         found.append((n, (owner, sock)))
         todo.extend((n, s) for s in n.inputs)
     return found
+
+
+# --------------------------------------------------------------------------
+# The direct chain's vector: Mapping nodes that only turn the lookup direction
+
+class NeedsRender(WorldError):
+    """The tree is valid but is not the chain a reader follows (the message says
+    which node, and why); the world reader then renders the world with Cycles
+    instead (world_render)."""
+
+
+def unsupported(node, role, world):
+    """NeedsRender: ``node`` feeds ``role`` where the direct chain has no place for it."""
+    return NeedsRender(
+        f"World '{world.name}': node {describe(node)} feeds the {role}, which is not the "
+        "World Output <- Background <- Environment Texture <- Mapping <- Texture "
+        "Coordinate (Generated) chain")
+
+
+# A Mapping's Location must be exactly zero; its scales may differ by round-off.
+_SCALE_RTOL = 1e-6
+
+
+def mapping_rotation(node, world):
+    """R of one Mapping node (direction w is looked up at R @ w) and a
+    description; NeedsRender when the node does more than turn a direction
+    (linked values, a Location, a non-uniform or negative scale: see world.py)."""
+    socks = {name: input_socket(node, name) for name in ("Location", "Rotation", "Scale")}
+    for name, sock in socks.items():
+        if not sock.enabled:
+            continue
+        src = linked_from(sock, node)
+        if src is not None:
+            raise NeedsRender(
+                f"World '{world.name}': the {name} of Mapping node '{node.name}' is linked "
+                f"(from {describe(src[0])}); only constant Mapping values can be followed")
+    vtype = node.vector_type
+
+    def value(name, default):
+        sock = socks[name]
+        return np.array(sock.default_value if sock.enabled else default, dtype=np.float64)
+    euler = value("Rotation", (0.0, 0.0, 0.0))
+    scale = value("Scale", (1.0, 1.0, 1.0))
+    loc = value("Location", (0.0, 0.0, 0.0))
+    if not (np.all(np.isfinite(euler)) and np.all(np.isfinite(scale)) and np.all(np.isfinite(loc))):
+        raise WorldError(f"Mapping node '{node.name}' has non-finite values")
+    if vtype in ("POINT", "TEXTURE") and np.any(loc != 0.0):
+        raise NeedsRender(
+            f"Mapping node '{node.name}' ({vtype.title()}) has a non-zero Location "
+            f"{tuple(round(float(x), 6) for x in loc)}: a world texture looks up "
+            "directions, and a translated direction is not a rotation of the "
+            "environment")
+    s0 = float(scale[0])
+    if not (s0 > 0.0 and np.all(np.abs(scale - s0) <= _SCALE_RTOL * abs(s0))):
+        raise NeedsRender(
+            f"Mapping node '{node.name}' has scale {tuple(round(float(x), 6) for x in scale)}: "
+            "only a uniform positive scale leaves directions unchanged (a non-uniform "
+            "or negative scale distorts or mirrors the environment)")
+    E = rotation.euler_to_matrix(euler)
+    R = E.T if vtype == "TEXTURE" else E
+    return R, {"node": node.name, "vector_type": vtype, "rotation_euler": euler.tolist()}
+
+
+def follow_vector(tex_node, world, source, role):
+    """Compose the Mapping chain feeding a texture's Vector input up to Texture
+    Coordinate . Generated (or an unlinked Vector): (R, mapping descriptions),
+    also stored in ``source["mapping"]`` and ``source["texture_coordinate"]``.
+    NeedsRender names the node that is not such a chain; ``role`` names the
+    texture in that message (e.g. "vector of Environment Texture 'X'")."""
+    R = np.eye(3)
+    mappings = []
+    sock, owner = input_socket(tex_node, "Vector"), tex_node
+    while True:
+        src = linked_from(sock, owner)
+        if src is None:
+            source["texture_coordinate"] = "unlinked (Generated)"
+            break
+        node, out = src
+        if node.bl_idname == "ShaderNodeMapping":
+            if node.mute:
+                mappings.append({"node": node.name, "muted": True})
+            else:
+                Rm, desc = mapping_rotation(node, world)
+                R = R @ Rm          # the nearest the texture is applied last
+                mappings.append(desc)
+            sock, owner = input_socket(node, "Vector"), node
+            continue
+        if node.bl_idname == "ShaderNodeTexCoord" and not node.mute:
+            if out.identifier != "Generated":
+                raise NeedsRender(
+                    f"World '{world.name}': Texture Coordinate '{node.name}' is used through its "
+                    f"'{out.name}' output; only Generated (the view direction) can be followed")
+            source["texture_coordinate"] = node.name
+            break
+        if node.mute:
+            raise NeedsRender(f"World '{world.name}': node {describe(node)} in the texture's "
+                              "vector chain is muted")
+        raise unsupported(node, role, world)
+    source["mapping"] = mappings
+    return R, mappings

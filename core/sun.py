@@ -65,7 +65,8 @@ from .projection import equirect_uv_to_direction, fejer_row_weights
 
 __all__ = [
     "MAX_SUNS", "THRESHOLD", "MAX_RADIUS", "MIN_SHARE", "LUMA",
-    "Sun", "Detection", "parse_mode", "detect_suns", "in_world", "texel_solid_angles",
+    "Sun", "Detection", "parse_mode", "detect_suns", "bright_clusters", "in_world",
+    "texel_solid_angles",
     "disc_directions", "sun_term", "visibility_std",
 ]
 
@@ -399,6 +400,29 @@ def detect_suns(image, mode="AUTO", *, threshold=THRESHOLD, max_radius=MAX_RADIU
     if isinstance(mode, int) and len(keep) < mode:
         info["note"] = f"{mode} sun(s) asked for, {len(keep)} compact cluster(s) found"
     return Detection([f[0] for f in keep], residual, info)
+
+
+def bright_clusters(image, threshold=THRESHOLD):
+    """The candidate texels of ``detect_suns`` (luminance above ``threshold`` x
+    the solid-angle weighted median and above PEAK_FLOOR x the peak), grouped
+    into connected clusters as it groups them (8-neighbours, wrapping in phi
+    and across the poles), before any compactness test: a list of sorted flat
+    texel ids, the most powerful cluster first.  A black or uniform map has none."""
+    img = np.asarray(image)[..., :3]
+    H, W = img.shape[:2]
+    lum = np.clip(img.astype(np.float64) @ LUMA, 0.0, None)
+    omega_row = texel_solid_angles(H, W)
+    peak = float(lum.max(initial=0.0))
+    level = max(threshold * _weighted_median_rows(lum, omega_row), PEAK_FLOOR * peak)
+    ids = np.flatnonzero(lum.ravel() > level)
+    if not ids.size:
+        return []
+    labels = _components(ids, H, W)
+    order = np.argsort(labels, kind="stable")
+    cuts = np.flatnonzero(np.diff(labels[order])) + 1
+    parts = [np.sort(p) for p in np.split(ids[order], cuts)]
+    power = [float(lum.ravel()[p] @ omega_row[p // W]) for p in parts]
+    return [parts[i] for i in np.argsort(power)[::-1]]
 
 
 def in_world(suns, rotation, strength=1.0):

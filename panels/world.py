@@ -21,7 +21,14 @@ class PRT_PT_world(bpy.types.Panel):
             layout.label(text="Nothing projected yet")
             return
         col = layout.column(align=True)
-        col.label(text=f"Projected: {info.get('image') or info.get('kind')}")
+        render = info.get("render")
+        if info.get("path") == "render" and render:
+            col.label(text="Path: Cycles render of the world", icon='RENDER_STILL')
+            res = render.get("resolution") or [0, 0]
+            took = "cached" if render.get("cache_hit") else f"{render.get('seconds') or 0.0:.2f} s"
+            col.label(text=f"Rendered {res[0]}x{res[1]}, {took}")
+        else:
+            col.label(text=f"Path: direct ({info.get('image') or info.get('kind')})")
         if info.get("resolution"):
             col.label(text=f"At {info['resolution'][1]}x{info['resolution'][0]}, order {info.get('order')}")
         dering = info.get("dering") or {}

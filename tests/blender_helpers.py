@@ -142,11 +142,12 @@ def fast_uv_sphere(name, segments, rings):
 
 #: Where each module of the extension lives (see docs/design.md), by its short name.
 MODULES = {
-    **{n: "blender." + n for n in ("world", "world_nodes", "world_images", "geometry",
+    **{n: "blender." + n for n in ("world", "world_nodes", "world_images", "world_tree",
+                                   "world_render", "geometry",
                                    "materials", "storage", "compat", "progress", "display",
                                    "cache")},
     **{n: "bake." + n for n in ("pipeline", "relight_job", "estimate", "parts", "suns")},
-    **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene")},
+    **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene", "worlds")},
     "live": "live", "properties": "properties", "cli": "cli",
 }
 

@@ -7,6 +7,7 @@ Cycles DIFFUSE/DIRECT vertex bake.
 import importlib
 import math
 import os
+import re
 import struct
 import types
 import zlib
@@ -337,18 +338,32 @@ def test_no_world(clean_scene, world_mod):
         world_mod.world_lighting(clean_scene, 3)
 
 
-def test_unsupported_nodes_are_named(clean_scene, world_mod, core, tmp_path):
+def test_other_chains_are_rendered_naming_the_node(clean_scene, world_mod, core, tmp_path):
+    """Every tree the direct chain cannot follow goes to the Cycles render
+    (blender/world_render.py, issue 14); the reason names the node.  Read with
+    load_image=False: nothing is rendered here."""
     path = tmp_path / "e.exr"
     core.hdri.write_exr(path, test_image())
     world, nodes = build_world(clean_scene, load_image(path), euler=EULER)
     nt = nodes.tree
 
+    def rendered_because(pattern):
+        env = world_mod.read_environment(clean_scene, load_image=False)
+        assert env.source["path"] == "render", env.source
+        assert env.kind == "IMAGE" and env.projection == "EQUIRECTANGULAR"
+        assert re.search(pattern, env.source["reason"]), env.source["reason"]
+        return env
+
+    def direct():
+        env = world_mod.read_environment(clean_scene, load_image=False)
+        assert env.source.get("path", "direct") == "direct", env.source
+        return env
+
     # Sky Texture in place of the environment.
     sky = nt.nodes.new("ShaderNodeTexSky")
     sky.name = "My Sky"
     nt.links.new(sky.outputs["Color"], nodes.background.inputs["Color"])
-    with pytest.raises(world_mod.WorldError, match=r"'My Sky' \(ShaderNodeTexSky\)"):
-        world_mod.read_environment(clean_scene)
+    rendered_because(r"'My Sky' \(ShaderNodeTexSky\)")
 
     # A Mix between the texture and the Background.
     mix = nt.nodes.new("ShaderNodeMix")
@@ -356,69 +371,69 @@ def test_unsupported_nodes_are_named(clean_scene, world_mod, core, tmp_path):
     mix.name = "Tint"
     nt.links.new(nodes.env.outputs["Color"], mix.inputs[6])
     nt.links.new(mix.outputs[2], nodes.background.inputs["Color"])
-    with pytest.raises(world_mod.WorldError, match=r"'Tint' \(ShaderNodeMix\)"):
-        world_mod.read_environment(clean_scene)
+    rendered_because(r"'Tint' \(ShaderNodeMix\)")
     nt.links.new(nodes.env.outputs["Color"], nodes.background.inputs["Color"])
-    world_mod.read_environment(clean_scene, load_image=False)       # valid again
+    direct()                                                          # the chain again
 
     # A linked Strength.
     val = nt.nodes.new("ShaderNodeValue")
     val.name = "Power"
     link = nt.links.new(val.outputs[0], nodes.background.inputs["Strength"])
-    with pytest.raises(world_mod.WorldError, match=r"Strength .*'Power'"):
-        world_mod.read_environment(clean_scene)
+    rendered_because(r"Strength .*'Power'")
     link.is_muted = True                                              # muted = unlinked
-    world_mod.read_environment(clean_scene, load_image=False)
+    direct()
     nt.links.remove(link)
 
     # Mapping: location on Point, non-uniform and negative scales, linked rotation.
     mp = nodes.mapping
     mp.inputs["Location"].default_value = (0.0, 0.5, 0.0)
-    with pytest.raises(world_mod.WorldError, match=f"Mapping node '{mp.name}'.*Location"):
-        world_mod.read_environment(clean_scene)
+    rendered_because(f"Mapping node '{mp.name}'.*Location")
     mp.vector_type = "TEXTURE"
-    with pytest.raises(world_mod.WorldError, match="Location"):
-        world_mod.read_environment(clean_scene)
+    rendered_because("Location")
     mp.vector_type = "POINT"
     mp.inputs["Location"].default_value = (0.0, 0.0, 0.0)
     for scale in ((1.0, 2.0, 1.0), (-1.0, -1.0, -1.0), (0.0, 0.0, 0.0)):
         mp.inputs["Scale"].default_value = scale
-        with pytest.raises(world_mod.WorldError, match=f"Mapping node '{mp.name}'.*scale"):
-            world_mod.read_environment(clean_scene)
+        rendered_because(f"Mapping node '{mp.name}'.*scale")
     mp.inputs["Scale"].default_value = (1.0, 1.0, 1.0)
     comb = nt.nodes.new("ShaderNodeCombineXYZ")
     link = nt.links.new(comb.outputs[0], mp.inputs["Rotation"])
-    with pytest.raises(world_mod.WorldError, match="Rotation of Mapping node"):
-        world_mod.read_environment(clean_scene)
+    rendered_because("Rotation of Mapping node")
     nt.links.remove(link)
 
     # Texture Coordinate through another output.
     nt.links.new(nodes.texcoord.outputs["Object"], mp.inputs["Vector"])
-    with pytest.raises(world_mod.WorldError, match="'Object' output"):
-        world_mod.read_environment(clean_scene)
+    rendered_because("'Object' output")
     # Something else in the vector chain.
     vr = nt.nodes.new("ShaderNodeVectorRotate")
     nt.links.new(vr.outputs[0], mp.inputs["Vector"])
-    with pytest.raises(world_mod.WorldError, match="ShaderNodeVectorRotate"):
-        world_mod.read_environment(clean_scene)
+    rendered_because("ShaderNodeVectorRotate")
     nt.links.new(nodes.texcoord.outputs["Generated"], mp.inputs["Vector"])
 
     # A muted Mapping passes the vector through; a reroute is transparent.
     mp.mute = True
-    np.testing.assert_allclose(world_mod.read_environment(clean_scene, load_image=False).rotation,
-                               np.eye(3))
+    np.testing.assert_allclose(direct().rotation, np.eye(3))
     mp.mute = False
     rr = nt.nodes.new("NodeReroute")
     nt.links.new(nodes.env.outputs["Color"], rr.inputs[0])
     nt.links.new(rr.outputs[0], nodes.background.inputs["Color"])
-    env = world_mod.read_environment(clean_scene, load_image=False)
+    env = direct()
     np.testing.assert_allclose(env.rotation, core.rotation.euler_to_matrix(EULER), atol=1e-12)
 
     # An emission shader instead of the Background.
     em = nt.nodes.new("ShaderNodeEmission")
     nt.links.new(em.outputs[0], nodes.output.inputs["Surface"])
-    with pytest.raises(world_mod.WorldError, match="ShaderNodeEmission"):
-        world_mod.read_environment(clean_scene)
+    rendered_because("ShaderNodeEmission")
+
+    # What stays an error: an image texture without an image, or with a missing file.
+    nt.links.new(nodes.background.outputs[0], nodes.output.inputs["Surface"])
+    img = nt.nodes.new("ShaderNodeTexImage")
+    img.name = "Empty Image"
+    mix2 = nt.nodes.new("ShaderNodeMixRGB")
+    nt.links.new(img.outputs["Color"], mix2.inputs[1])
+    nt.links.new(mix2.outputs[0], nodes.background.inputs["Color"])
+    with pytest.raises(world_mod.WorldError, match=r"'Empty Image' \(ShaderNodeTexImage\) has no image"):
+        world_mod.read_environment(clean_scene, load_image=False)
 
 
 def test_output_for_cycles_is_followed(clean_scene, world_mod):
