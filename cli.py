@@ -232,6 +232,10 @@ def _bake(context, objects, args):
 def _summary(report):
     shared = report.get("seconds", {})
     print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s")
+    render = (report.get("world") or {}).get("render")
+    if render:              # a world rendered by Cycles (blender/world_render.py)
+        took = "cached" if render.get("cache_hit") else f"{render.get('seconds', 0.0):.2f} s"
+        print(f"  world rendered by Cycles at {'x'.join(map(str, render.get('resolution') or []))}, {took}")
     for o in report["objects"]:
         est = o["error_estimate"]["total"]
         est = "unknown" if est is None else f"{est:.1%}"

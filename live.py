@@ -26,6 +26,21 @@ attributes once, checked against its bake id and counts on every use), so a reli
 is one matrix product, a clamp and one ``foreach_set`` of ``prt_relit`` per
 mesh (benchmarks/bench_live.py measures it against the bare matmul plus write).
 
+Worlds rendered by Cycles (blender/world_render.py: any world that is not the
+direct Environment Texture chain) are read the same way: the rendered map is
+cached under the tree's fingerprint, so only a change that changes the render
+renders again.  A turn of the one Mapping every direction goes through (or of
+a Sky Texture's sun rotation) is taken out of the render and applied to the
+SH, so it costs what the turn of an HDRI costs.  Any other edit (a sun's
+elevation, a colour, a ramp, an image) renders the map again: in the UI a
+PREVIEW render (a 64 x 32 coarse pass, its suns refined at 128 rows) relights
+at once and the full render follows FULL_RENDER_DELAY seconds after the last
+change (``schedule_full_render``, a timer); in background mode, where timers
+never run, the full render is made at once.  docs/worlds.md has what each
+costs.  No world can be rendered while Blender renders: a rendered world whose
+other values are animated keeps its last map during an animation render (the
+event says why).
+
 The handlers never raise: a world PRT cannot read, or a stale bake, is skipped
 and noted in ``last_event()``.  Our own writes only tag meshes, which these
 handlers ignore, so there is no update loop.  Sun-aware bakes relight with
@@ -42,7 +57,7 @@ import numpy as np
 
 from .core import relight as core_relight
 from .bake import relight_job
-from .blender import materials, storage, world, world_nodes, world_render
+from .blender import materials, storage, world, world_nodes, world_render, world_tree
 
 _log = logging.getLogger(__name__)
 
@@ -343,10 +358,12 @@ def environment_texture(world_):
 
 def rotation_mapping(world_):
     """The Mapping node nearest the world's Environment Texture (the one the
-    "Rotate lighting" control turns), or None (no such chain)."""
+    "Rotate lighting" control turns), or, for a world rendered by Cycles, the
+    Mapping whose turn its render leaves out (world_tree.turning_mapping);
+    None when there is none."""
     tex = environment_texture(world_)
     if tex is None:
-        return None
+        return world_tree.turning_mapping(world_)
     try:
         src = world_nodes.linked_from(world_nodes.input_socket(tex, "Vector"), tex)
     except world_nodes.WorldError:

@@ -51,10 +51,10 @@ import numpy as np
 from ..core import rotation
 from . import compat
 from .world_images import image_identity, working_space
-from .world_nodes import (NeedsRender, WorldError, describe, follow_vector, input_socket,
-                          linked_from, mapping_rotation, upstream_nodes)
+from .world_nodes import (NeedsRender, WorldError, describe, find_output, follow_vector,
+                          input_socket, linked_from, mapping_rotation, upstream_nodes)
 
-__all__ = ["DIFFUSE_RAY", "Capture", "analyse", "tree_nodes"]
+__all__ = ["DIFFUSE_RAY", "Capture", "analyse", "tree_nodes", "turning_mapping", "sun_direction"]
 
 #: Light Path outputs (identifiers) whose value for a diffuse ray differs from a
 #: camera ray's, with the diffuse ray's value (module doc: measured).
@@ -418,3 +418,19 @@ def analyse(world, out):
                    rotation_source=rot_desc, edits=edits, light_path=light_path,
                    warnings=warnings + camera_warnings, hints=hints, unresolved_suns=unresolved,
                    nodes=len(used), time_dependent=timed)
+
+
+def turning_mapping(world):
+    """The Mapping node whose turn the render of ``world`` leaves out and the
+    SH applies (module doc), or None: what "Rotate lighting" turns for a
+    rendered world.  Cheap enough for a panel: no fingerprint, no checks."""
+    tree = getattr(world, "node_tree", None)
+    if tree is None:
+        return None
+    try:
+        _, _, desc = _factored_rotation(world, _used(world, find_output(tree, world)))
+    except WorldError:
+        return None
+    if desc and desc.get("what") == "mapping rotation":
+        return tree.nodes.get(desc["node"])
+    return None

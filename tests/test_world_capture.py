@@ -134,6 +134,7 @@ def test_a_turn_relights_without_rendering(scene, M, tmp_path):
     world, n = graded_world(M, scene, image, turn=(0.0, 0.0, 0.0))
     c0, i0 = M.world.world_lighting(scene, 3, dering="NONE")
     assert i0["render"]["rotation_factored"]["node"] == n["mapping"].name
+    assert M.live.rotation_mapping(world) == n["mapping"]            # what "Rotate lighting" turns
     count = M.world_render.render_count()
     n["mapping"].inputs["Rotation"].default_value = turn
     c1, i1 = M.world.world_lighting(scene, 3, dering="NONE")
@@ -145,7 +146,7 @@ def test_a_turn_relights_without_rendering(scene, M, tmp_path):
     # The same turn rendered in (a tree whose turn cannot be factored).
     unfactor(n["tree"], n["background"].inputs["Color"])
     c2, i2 = M.world.world_lighting(scene, 3, dering="NONE")
-    assert i2["render"]["rotation_factored"] is None
+    assert i2["render"]["rotation_factored"] is None and M.live.rotation_mapping(world) is None
     assert rel(c2, c1) < 0.01, rel(c2, c1)
 
 
