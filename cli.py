@@ -12,6 +12,11 @@ import argparse
 import os
 import sys
 
+try:
+    from .core.errors import PRTError
+except ImportError:     # run as a script (python cli.py): only the parser and the early workers
+    PRTError = Exception
+
 EXT_ID = "prt_lighting"
 REPO_MODULE = "prt_checkout"
 
@@ -162,13 +167,13 @@ def main(argv, early_workers=None):
     args.early_workers = early_workers
     try:
         return args.func(args)
-    except CliError as exc:
+    except PRTError as exc:     # every user-fixable error, whichever part of PRT raised it
         print(f"prt {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
 
-class CliError(Exception):
-    pass
+class CliError(PRTError):
+    """A bad command line or a failed worker; the message says what to change."""
 
 
 def _order_arg(text):
@@ -373,10 +378,13 @@ def start_workers_early(argv):
     here) runs alongside this process's own, and split the shares evenly. Returns
     the Workers, or None where this does not apply (the bake then starts them itself,
     from a saved copy of the file)."""
+    import contextlib
+    import io
     if "bpy" in sys.modules:    # inside Blender (`blender --python cli.py`): the bake starts them
         return None
-    try:
-        args = build_parser().parse_args(list(argv))
+    try:    # silently: main() parses again and prints the help or the usage error, once
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            args = build_parser().parse_args(list(argv))
     except SystemExit:
         return None
     if (args.command != "bake" or args.workers <= 1 or args.chunk or args.chunk_out
