@@ -186,12 +186,47 @@ def _order_arg(text):
 
 
 def _open(path):
+    """Open the .blend (or keep the one Blender has open), after checking it is one
+    this Blender can read and save without loss (blender/files.py)."""
     import bpy
+    from .blender import files
     if path:
-        if not os.path.isfile(path):
-            raise CliError(f"no such file: {path}")
-        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path))
+        files.check_blend(path, bpy.app.version_file)
+        try:
+            bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path))
+        except RuntimeError as exc:
+            raise CliError(f"Blender could not open '{path}' (damaged or cut short?): "
+                           f"{_blender_message(exc)}") from None
+    files.check_opened(bpy.data.filepath or path, bpy.data.version, bpy.app.version_file)
     return bpy.context.scene
+
+
+def _blender_message(exc):
+    """The reason in a bpy.ops RuntimeError ("Error: Loading ... failed: reason")."""
+    text = str(exc).strip().removeprefix("Error:").strip()
+    return text.rsplit("': ", 1)[-1] if "': " in text else text
+
+
+def _check_outputs(args, blend_output=True):
+    """Before any work: every output this command writes can be written (--output
+    a .blend, --report, --chunk-out)."""
+    from .blender import files
+    if blend_output:
+        files.check_output_file(getattr(args, "output", None), "--output", suffix=".blend")
+    files.check_output_file(getattr(args, "report", None), "--report")
+    files.check_output_file(getattr(args, "chunk_out", None), "--chunk-out")
+
+
+def _save_target(output):
+    """Where the .blend will be saved (--output, else the open file, in place),
+    checked before any work."""
+    import bpy
+    from .blender import files
+    if not (output or bpy.data.filepath):
+        raise CliError("nothing to save to: give --output")
+    if not output:
+        files.check_output_file(bpy.data.filepath, "the .blend (saved in place)")
+    return output or bpy.data.filepath
 
 
 def _save(path):
@@ -200,7 +235,10 @@ def _save(path):
     if not target:
         raise CliError("nothing to save to: give --output")
     os.makedirs(os.path.dirname(os.path.abspath(target)), exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(target), check_existing=False)
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(target), check_existing=False)
+    except RuntimeError as exc:
+        raise CliError(f"Blender could not save '{target}': {_blender_message(exc)}") from None
     return target
 
 
@@ -253,8 +291,21 @@ def _print_warnings(report):
 def _named_objects(scene, names):
     missing = [n for n in names if n not in scene.objects]
     if missing:
-        raise CliError(f"no object named {', '.join(missing)} in the scene")
+        meshes = sorted(o.name for o in scene.objects if o.type == 'MESH')
+        have = ", ".join(meshes[:12]) + (", ..." if len(meshes) > 12 else "") if meshes else "none"
+        raise CliError(f"no object named {', '.join(repr(n) for n in missing)} in the scene "
+                       f"(its meshes: {have})")
     return [scene.objects[n] for n in names]
+
+
+def _object_names(text):
+    """--objects A,B as a list of names; an --objects that names none is an error,
+    not a silent fall-back to the selection."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise CliError(f"--objects {text!r} names no object: give comma-separated names, "
+                       f"or leave --objects out to bake the selected meshes")
+    return names
 
 
 def cmd_bake(args):
@@ -265,9 +316,12 @@ def cmd_bake(args):
         raise CliError("--chunk I/N and --chunk-out PART go together")
     if args.workers < 1:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
+    _check_outputs(args)
     scene = _open(args.file)
-    if args.objects:
-        objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+    if not args.chunk:
+        _save_target(args.output)
+    if args.objects is not None:
+        objects = _named_objects(scene, _object_names(args.objects))
     else:
         objects = [o for o in scene.objects if o.select_get()]
     if args.chunk:
@@ -318,7 +372,7 @@ def _worker_command(blend, args, indices, count, part, binary=None):
         file_args = [blend]
     objects = getattr(args, "worker_objects", None)   # as this process resolved them, or
     if objects is None and args.objects:               # as given (the selection is the file's)
-        objects = [n.strip() for n in args.objects.split(",") if n.strip()]
+        objects = _object_names(args.objects)
     return head + ["bake"] + file_args + _forwarded_options(args) + (
         ["--objects", ",".join(objects)] if objects else []) + [
         "--chunk", f"{','.join(str(int(i)) for i in indices)}/{count}", "--chunk-out", part]
@@ -514,6 +568,7 @@ def cmd_merge(args):
     import bpy
     from .bake import parts as bake_parts, pipeline
     from .blender.progress import Progress
+    _check_outputs(args)
     try:
         loaded = [bake_parts.read_part(p) for p in args.parts]
         settings, names = bake_parts.check_parts(loaded)
@@ -523,6 +578,7 @@ def cmd_merge(args):
     if not blend:
         raise CliError("the parts do not say which .blend they were baked from: give --blend")
     scene = _open(blend)
+    _save_target(args.output)
     objects = _named_objects(scene, names)
     try:
         job = pipeline.BakeJob(bpy.context, objects, settings, parts=loaded)
@@ -537,7 +593,9 @@ def cmd_merge(args):
 
 def cmd_relight(args):
     from .bake import pipeline, relight_job
+    _check_outputs(args)
     scene = _open(args.file)
+    _save_target(args.output)
     try:
         report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
     except pipeline.BakeInputError as exc:
@@ -550,7 +608,10 @@ def cmd_relight(args):
 
 def cmd_demo(args):
     import bpy
+    from .blender import files
     from .evaluation import demo_scene
+    _check_hdri(args.hdri)
+    files.check_output_folder(args.out, "--out")
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
     scene, objects = demo_scene.build(hdri=args.hdri)
@@ -564,7 +625,16 @@ def cmd_demo(args):
     return 0
 
 
+def _check_hdri(name):
+    from .evaluation import demo_scene
+    if name not in demo_scene.HDRIS:
+        raise CliError(f"--hdri {name!r} is not one of Blender's bundled HDRIs: "
+                       f"{', '.join(demo_scene.HDRIS)}")
+
+
 def cmd_build(args):
+    from .blender import files
+    files.check_output_folder(args.out, "--out")
     try:
         from .tools import extension_build
     except ModuleNotFoundError as exc:
@@ -614,17 +684,20 @@ def cmd_benchmark(args):
         if not sep or not key.strip():
             raise CliError(f"--bake-option needs KEY=VALUE, got '{item}'")
         options[key.strip()] = _option_value(value)
+    from .blender import files
+    files.check_output_folder(args.out, "--out")
     if args.file or bpy.data.filepath:      # a file given, or the one Blender has open
         scene = _open(args.file)
-        if args.objects:
-            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+        if args.objects is not None:
+            objects = _named_objects(scene, _object_names(args.objects))
         else:
             objects = [o for o in scene.objects if o.select_get() and o.type == 'MESH']
     else:
         from .evaluation import demo_scene
+        _check_hdri(args.hdri)
         scene, objects = demo_scene.build(hdri=args.hdri)
-        if args.objects:
-            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+        if args.objects is not None:
+            objects = _named_objects(scene, _object_names(args.objects))
     try:
         doc = benchmark.run(bpy.context, objects, os.path.abspath(args.out), orders=orders, rays=rays,
                             reference=reference, resolution=resolution, cycles_samples=cycles,

@@ -105,20 +105,57 @@ def write_part(path, header, arrays):
 
 
 def read_part(path):
-    """(header, arrays) of a part file, with clear errors for anything else."""
-    import os
-    if not os.path.isfile(path):
-        raise BakeInputError(f"No such part file: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(bytes(z["header"]).decode("utf-8"))
-            arrays = {k: z[k] for k in z.files if k != "header"}
-    except (OSError, ValueError, KeyError) as exc:
-        raise BakeInputError(f"'{path}' is not a PRT bake part ({exc})") from exc
-    if header.get("format") != PART_FORMAT or header.get("version") != PART_VERSION:
-        raise BakeInputError(f"'{path}' is not a PRT bake part of version {PART_VERSION}")
+    """(header, arrays) of a part file, with one clear line, naming the file, for
+    anything else: a missing file or a folder, a file that is not an .npz archive
+    (it says what it looks like), one damaged or cut short, an .npz that is no
+    part, a part of another format version, one without a header field or an
+    object's arrays."""
+    header, arrays = _load_npz(path)
+    if not isinstance(header, dict) or header.get("format") != PART_FORMAT:
+        raise BakeInputError(f"'{path}' is an .npz archive but not a PRT bake part")
+    if header.get("version") != PART_VERSION:
+        raise BakeInputError(f"'{path}' is a bake part of format version {header.get('version')}, "
+                             f"this PRT Lighting reads version {PART_VERSION}: bake the parts again "
+                             f"with this version")
+    objects = header.get("objects")
+    if any(k not in header for k in ("count", "shares", "settings", "order")) or \
+            not isinstance(objects, list) or \
+            any(not isinstance(o, dict) or "name" not in o or "fingerprint" not in o for o in objects):
+        raise BakeInputError(_damaged(path, "its header lacks fields"))
+    for k in range(len(objects)):
+        if any(f"{key}_{k}" not in arrays for key in ("ids",) + PER_VERTEX_ARRAYS):
+            raise BakeInputError(_damaged(path, f"the arrays of object {k} are missing"))
     header["path"] = str(path)
     return header, arrays
+
+
+def _damaged(path, why):
+    return f"'{path}' is damaged or cut short ({why}): bake its share again (bake --chunk)"
+
+
+def _load_npz(path):
+    """(decoded JSON header, other arrays) of an .npz file with a "header" array."""
+    import os
+    import zipfile
+    from ..blender.files import file_kind
+    if os.path.isdir(path):
+        raise BakeInputError(f"'{path}' is a folder, not a part file (bake --chunk-out writes those)")
+    if not os.path.isfile(path):
+        raise BakeInputError(f"No such part file: {path}")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":           # every zip (np.savez) starts so
+        kind = file_kind(path) if magic else None
+        what = ": it is empty" if not magic else f": it looks like {kind}" if kind else ""
+        raise BakeInputError(f"'{path}' is not a PRT bake part (not an .npz archive{what})")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "header" not in z.files:
+                raise BakeInputError(f"'{path}' is an .npz archive but not a PRT bake part (no header)")
+            header = json.loads(bytes(z["header"]).decode("utf-8"))
+            return header, {k: z[k] for k in z.files if k != "header"}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise BakeInputError(_damaged(path, exc)) from None
 
 
 def check_parts(parts):
