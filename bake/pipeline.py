@@ -764,6 +764,8 @@ class BakeJob:
                "world": _jsonable(self.world_info), "cache_hits": dict(self.cache_hits)}
         if self.order_requested == AUTO:
             rep["order_choice"] = self.order_choice
+        if self.geometry is not None and self.geometry.left_out:
+            rep["nonfinite_vertices"] = dict(self.geometry.left_out)
         rep["warnings"] = report_warnings(rep)
         return rep
 
@@ -878,11 +880,18 @@ def report_warnings(report):
         what = ", ".join(f"{n} {label}" for n, label in bad if n)
         where = f"image '{world_info['image']}'" if world_info.get("image") else "colour"
         out.append(f"World {where}: {what} texel value(s) replaced by 0")
+    left_out = report.get("nonfinite_vertices") or {}
+    baked = {o["name"] for o in report.get("objects", [])}
+    for name, n in sorted(left_out.items()):
+        out.append(f"'{name}': {n['vertices']} vertex(es) with a NaN or infinite coordinate left out"
+                   f"{' (zero transfer: black)' if name in baked else ''}, with the {n['triangles']} "
+                   f"triangle(s) that use them (no shadow from those); fix the mesh to have them back")
     for o in report.get("objects", []):
         if o.get("clamped_values"):
             out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "
                        f"clamped to 0")
         invalid = int((o.get("leave_out") or {}).get("vertices_invalid") or 0)
+        invalid -= (left_out.get(o["name"]) or {}).get("vertices", 0)   # told above
         if invalid:
             out.append(f"'{o['name']}': {invalid} vertex(es) without a normal (loose or degenerate "
                        f"geometry) have zero transfer and stay black")

@@ -30,6 +30,7 @@ import numpy as np
 from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
+from ..core import nonfinite
 from ..core.culling import BoxCull
 
 
@@ -106,7 +107,8 @@ def _mesh_arrays(mesh):
 
 
 def _to_world(matrix, co):
-    return co @ matrix[:3, :3].T + matrix[:3, 3]
+    with np.errstate(invalid="ignore", over="ignore"):     # inf * 0: core.nonfinite takes it out
+        return co @ matrix[:3, :3].T + matrix[:3, 3]
 
 
 def _object_key(obj):
@@ -155,6 +157,7 @@ class SceneGeometry:
         self._records = records
         self._box_source = None     # (lows, highs) per instance, until ``cull`` is first used
         self._cull = None
+        self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
 
     @classmethod
     def from_depsgraph(cls, depsgraph):
@@ -163,6 +166,7 @@ class SceneGeometry:
         t0 = time.perf_counter()
         cache = {}          # evaluated mesh pointer -> arrays: instances share meshes
         records = {}
+        left_out = {}       # object name -> vertices and triangles left out (core.nonfinite)
         verts, tris = [], []
         lows, highs = [], []
         nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
@@ -182,11 +186,17 @@ class SceneGeometry:
             co, tri, used = arrays
             matrix = np.array(inst.matrix_world, dtype=np.float64)
             world = _to_world(matrix, co)
+            bad = nonfinite.leave_out(world, tri)
+            if bad is not None:         # NaN or infinite vertices: as if deleted
+                world, tri, used = bad.points, bad.triangles, bad.used
+                left_out.setdefault(ob.original.name, {"vertices": bad.vertices, "triangles": bad.dropped})
             if not inst.is_instance:
                 original = ob.original
+                normals = mesh_vertex_normals(mesh)
+                if bad is not None and len(bad.around):    # world normals, back to local
+                    normals[bad.around] = nonfinite.vertex_normals(world, tri, bad.around) @ matrix[:3, :3]
                 records[_object_key(original)] = _Record(
-                    original.name, ntri, ntri + len(tri), matrix, world, tri,
-                    mesh_vertex_normals(mesh),
+                    original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
                     _edge_pairs(mesh) if _enabled_modifiers(original, depsgraph.mode) else None)
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
@@ -216,6 +226,7 @@ class SceneGeometry:
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
         geo.points = all_verts[:-1]
         geo.triangles = all_tris[1:]
+        geo.left_out = left_out
         return geo
 
     @property
@@ -298,6 +309,10 @@ class SceneGeometry:
             raise GeometryError(_topology_message(original, rec.vertex_count, want, self.mode))
         if rec.edges is not None and not _same_vertices(original.data, rec.edges):
             raise GeometryError(_reorder_message(original, self.mode))
+        if rec.stop == rec.start and name in self.left_out:
+            raise GeometryError(f"'{name}': every face has a vertex with a NaN or infinite coordinate "
+                                f"({self.left_out[name]['vertices']} of {rec.vertex_count} vertices): "
+                                f"fix its mesh or its transform before baking")
         if rec.stop == rec.start:
             raise GeometryError(f"'{name}' has no faces: PRT bakes surfaces, so add faces "
                                 f"or pick another mesh")
