@@ -52,34 +52,41 @@ def _raise(exc):
     raise exc
 
 
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line (with where to find the options), not the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (`{self.prog} --help` lists the options)\n")
+
+
 def build_parser():
     """The one parser for `blender -c prt ...` and `python cli.py ...`."""
-    p = argparse.ArgumentParser(prog="prt", description="PRT Lighting: bake and relight SH transfer")
+    p = _Parser(prog="prt", description="PRT Lighting: bake and relight SH transfer")
     sub = p.add_subparsers(dest="command", required=True)
 
     def bake_options(sp):
         sp.add_argument("--mode", choices=("SHADOWED", "UNSHADOWED", "INTERREFLECTED"), default="SHADOWED")
-        sp.add_argument("--bounces", type=int, default=2,
+        sp.add_argument("--bounces", type=_at_least(0), default=2,
                         help="diffuse bounces between the baked objects (INTERREFLECTED), default 2")
         sp.add_argument("--order", type=_order_arg, default=5,
                         help="SH order (bands 0..order-1), default 5; 'auto' picks the smallest "
                              "order whose estimated error meets --tolerance")
-        sp.add_argument("--rays", type=int, default=256, help="visibility rays per vertex, default 256")
+        sp.add_argument("--rays", type=_at_least(1), default=256, help="visibility rays per vertex, default 256")
         sp.add_argument("--dering", choices=("AUTO", "NONE", "HANNING", "LANCZOS"), default="AUTO")
-        sp.add_argument("--seed", type=int, default=0)
+        sp.add_argument("--seed", type=_at_least(0), default=0)
         sp.add_argument("--suns", default="AUTO", type=str.upper, metavar="AUTO|OFF|N",
                         help="sun-aware PRT: take compact suns out of the SH and shadow them with "
                              "rays (AUTO, OFF or a count 1-4), default AUTO")
-        sp.add_argument("--sun-rays", type=int, default=8,
+        sp.add_argument("--sun-rays", type=_at_least(1), default=8,
                         help="shadow rays per vertex and sun, jittered over its disc, default 8")
         # Leave-out and speed (README "Leave-out and speed").
-        sp.add_argument("--tolerance", type=float, default=0.05,
+        sp.add_argument("--tolerance", type=_finite, default=0.05,
                         help="--order auto: the estimated relative error to meet, default 0.05")
-        sp.add_argument("--noise-target", type=float, default=0.0,
+        sp.add_argument("--noise-target", type=_finite, default=0.0,
                         help="adaptive rays: a vertex stops casting once its estimated relit error "
                              "is below this fraction of the object's RMS level, e.g. 0.005 "
                              "(default 0: --rays at every vertex the bound test leaves)")
-        sp.add_argument("--first-rays", type=int, default=32,
+        sp.add_argument("--first-rays", type=_at_least(2), default=32,
                         help="rays of the first adaptive round, default 32")
         sp.add_argument("--no-leave-out", action="store_true",
                         help="cast rays even where nothing can occlude (no bound test)")
@@ -96,7 +103,7 @@ def build_parser():
                     help="bake only share I of N (0 <= I < N) and write it to --chunk-out; "
                          "the file is not saved (join the shares with `merge`)")
     sp.add_argument("--chunk-out", metavar="PART", help="where --chunk writes its share (.npz)")
-    sp.add_argument("--workers", type=int, default=1,
+    sp.add_argument("--workers", type=_at_least(1), default=1,
                     help="bake in this many processes (shares of the vertices, merged); "
                          "the same result as one process")
     sp.set_defaults(func=cmd_bake)
@@ -151,7 +158,7 @@ def build_parser():
     sp.add_argument("--bake-option", action="append", default=[], metavar="KEY=VALUE",
                     help="any other BakeSettings field for every PRT bake (e.g. noise_target=0)")
     sp.add_argument("--hdri", default="forest", help="bundled HDRI of the demo scene (default: forest)")
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--seed", type=_at_least(0), default=0)
     sp.add_argument("--no-reference-noise", action="store_true",
                     help="skip measuring the reference's own error")
     sp.add_argument("--out", default="benchmark", help="output folder (default: ./benchmark)")
@@ -174,6 +181,30 @@ def main(argv, early_workers=None):
 
 class CliError(PRTError):
     """A bad command line or a failed worker; the message says what to change."""
+
+
+def _at_least(minimum):
+    """An argparse type: a whole number, at least ``minimum`` (a bad one is a usage error)."""
+    def whole_number(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got '{text}'") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+    return whole_number
+
+
+def _finite(text):
+    """An argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got '{text}'") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got '{text}'")
+    return value
 
 
 def _order_arg(text):
@@ -249,8 +280,9 @@ def _write_report(path, report):
         return
     report = dict(report, blender=bpy.app.version_string)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(report, f, indent=2)
+    text = json.dumps(report, indent=2)     # all of it, before the file is touched
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
 
 
 def _settings(args):
@@ -314,8 +346,6 @@ def cmd_bake(args):
         raise CliError("--chunk bakes one share in this process; it cannot be combined with --workers")
     if bool(args.chunk) != bool(args.chunk_out):
         raise CliError("--chunk I/N and --chunk-out PART go together")
-    if args.workers < 1:
-        raise CliError(f"--workers must be at least 1, got {args.workers}")
     _check_outputs(args)
     scene = _open(args.file)
     if not args.chunk:
@@ -714,6 +744,10 @@ if __name__ == "__main__":
     args = sys.argv[1:]
     if "--" in args:
         args = args[args.index("--") + 1:]
+    try:            # --help and usage errors: answered before bpy loads (it takes seconds)
+        build_parser().parse_args(args)
+    except SystemExit as exc:
+        sys.exit(exc.code)
     os.environ.setdefault("BLENDER_USER_RESOURCES",
                           __import__("tempfile").mkdtemp(prefix="prt_user_"))
     early = start_workers_early(args)

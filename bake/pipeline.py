@@ -23,7 +23,7 @@ from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sampling, transfer
 from ..core.sh import MAX_ORDER, check_order
-from ..blender import geometry, materials, storage, world
+from ..blender import geometry, linked, materials, storage, world
 from . import suns as sun_shadows
 from ..core import sun as core_sun
 
@@ -188,6 +188,8 @@ class BakeJob:
         for obj in self.objects:
             if len(obj.data.polygons) == 0:
                 raise BakeInputError(f"Mesh '{obj.name}' has no faces, so it has no normals to bake")
+            if linked.mesh_message(obj):
+                raise BakeInputError(linked.mesh_message(obj))
         self.results = {}
         self.world_info = None
         self.geometry = None

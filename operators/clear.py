@@ -1,7 +1,7 @@
 """prt.clear: remove exactly what bake and relight added."""
 import bpy
 
-from ..blender import storage
+from ..blender import linked, storage
 from .toggle import baked_objects
 
 
@@ -16,6 +16,14 @@ class PRT_OT_clear(bpy.types.Operator):
         if not objs:
             self.report({'ERROR'}, "No baked mesh selected")
             return {'CANCELLED'}
+        kept = [o for o in objs if linked.not_saved(o.data)]
+        if kept:    # linked: a clear would not be saved, the bake would be back on reopening
+            level = {'ERROR'} if len(kept) == len(objs) else {'WARNING'}
+            self.report(level, "Not cleared, the change would not be saved in this file: "
+                        + "; ".join(f"'{o.name}' ({linked.not_saved(o.data)})" for o in kept))
+            if len(kept) == len(objs):
+                return {'CANCELLED'}
+            objs = [o for o in objs if o not in kept]
         for obj in objs:
             storage.clear(obj.data)
         self.report({'INFO'}, f"Cleared PRT data from {len(objs)} mesh(es)")

@@ -26,7 +26,7 @@ light their surroundings.
 import bpy
 from bpy.props import BoolProperty
 
-from ..blender import materials, storage
+from ..blender import linked, materials, storage
 from ..blender.compat import ensure_node_tree
 
 PREFIX = "PRT Relit"
@@ -163,13 +163,16 @@ class PRT_OT_use_in_material(bpy.types.Operator):
         if not objs:
             self.report({'ERROR'}, "No baked mesh is selected: bake first, then select it")
             return {'CANCELLED'}
-        changed, skipped = [], []
+        changed, skipped, not_saved = [], [], []
         baked_ids = {o.as_pointer() for o in bpy.data.objects
                      if o.type == 'MESH' and storage.is_baked(o.data)}
         for obj in objs:
+            if linked.not_saved(obj.data):      # its slots and materials cannot be changed here
+                not_saved.append(f"'{obj.name}' ({linked.not_saved(obj.data)})")
+                continue
             if self.remove:
-                changed += [s.material.name for s in obj.material_slots
-                            if s.material is not None and unwire(s.material)]
+                changed += [s.material.name for s in obj.material_slots if s.material is not None
+                            and not linked.not_saved(s.material) and unwire(s.material)]
                 continue
             if not obj.material_slots:
                 obj.data.materials.append(_new_material(obj, with_default_surface=False))
@@ -177,6 +180,9 @@ class PRT_OT_use_in_material(bpy.types.Operator):
                 if slot.material is None:
                     slot.material = _new_material(obj, with_default_surface=True)
                 mat = slot.material
+                if linked.not_saved(mat):
+                    not_saved.append(f"'{mat.name}' ({linked.not_saved(mat)})")
+                    continue
                 others = [o.name for o in _material_users(mat) if o.as_pointer() not in baked_ids]
                 if others:
                     skipped.append(f"'{mat.name}' (also used by unbaked {', '.join(sorted(others))})")
@@ -186,6 +192,10 @@ class PRT_OT_use_in_material(bpy.types.Operator):
         if skipped:
             self.report({'WARNING'}, "Left alone, they would render black on unbaked objects: "
                                      + "; ".join(skipped) + ". Give the baked object its own material")
+        if not_saved:
+            self.report({'WARNING'}, "Left alone, changes to them would not be saved in this file: "
+                                     + "; ".join(not_saved) + ". Make them local first (Object > "
+                                     "Relations > Make Local)")
         verb = "Removed PRT nodes from" if self.remove else "Wired prt_relit into"
         self.report({'INFO'}, f"{verb} {len(changed)} material(s)")
         return {'FINISHED'}
