@@ -32,9 +32,10 @@ from mathutils.bvhtree import BVHTree
 
 from ..core import nonfinite
 from ..core.culling import BoxCull
+from ..core.errors import PRTError
 
 
-class GeometryError(Exception):
+class GeometryError(PRTError):
     """A scene or object that cannot be baked; the message is meant for the user."""
 
 
