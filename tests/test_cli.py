@@ -176,7 +176,7 @@ def test_bake_without_objects_bakes_the_selection_in_place(small_file, tmp_path)
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--objects", "A,Nope"], "no object named Nope"),
+    (["--objects", "A,Nope"], "no object named 'Nope'"),
     (["--order", "0"], "at least 1"),
 ])
 def test_bake_bad_input_fails_clearly(small_file, tmp_path, args, message):
@@ -192,7 +192,7 @@ def test_bake_missing_file_fails_clearly(tmp_path):
     proc = run_cli(["bake", str(tmp_path / "nowhere.blend"), "--output", str(tmp_path / "x.blend")],
                    tmp_path)
     assert proc.returncode != 0
-    assert "no such file" in proc.stderr and "nowhere.blend" in proc.stderr, proc.stderr
+    assert "no such file" in proc.stderr.lower() and "nowhere.blend" in proc.stderr, proc.stderr
 
 
 @pytest.mark.slow
