@@ -14,7 +14,10 @@ class PRT_OT_add_world_rotation(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and context.scene.world is not None
+        if context.scene is None or context.scene.world is None:
+            cls.poll_message_set("The scene has no world: add one in the World properties first")
+            return False
+        return True
 
     def execute(self, context):
         try:
