@@ -157,9 +157,11 @@ CASES = [
     (["bake", B, *O, "--sun-rays", "0"], "--sun-rays: must be at least 1"),
     (["bake", B, *O, "--suns", "9"], "suns must be AUTO, OFF or a count"),
     (["bake", B, *O, "--tolerance", "nan"], "--tolerance: must be a finite number"),
-    (["bake", B, *O, "--order", "auto", "--tolerance", "0"], "tolerance must be between 0 and 1"),
+    (["bake", B, *O, "--order", "auto", "--tolerance", "0"], "--tolerance: must be at least 0.001, got 0"),
+    (["bake", B, *O, "--order", "auto", "--tolerance", "1.5"], "tolerance must be between 0 and 1"),
     (["bake", B, *O, "--noise-target", "inf"], "--noise-target: must be a finite number"),
-    (["bake", B, *O, "--noise-target", "-0.5"], "noise target must be between 0 and 1"),
+    (["bake", B, *O, "--noise-target", "-0.5"], "--noise-target: must be at least 0.0"),
+    (["bake", B, *O, "--noise-target", "2"], "noise target must be between 0 and 1"),
     (["bake", B, *O, "--workers", "0"], "--workers: must be at least 1"),
     (["bake", B, *O, "--mode", "SHADY"], "--mode: invalid choice"),
     # merge
