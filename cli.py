@@ -196,12 +196,11 @@ def _blender_message(exc):
     return text.rsplit("': ", 1)[-1] if "': " in text else text
 
 
-def _check_outputs(args, blend_output=True):
+def _check_outputs(args):
     """Before any work: every output this command writes can be written (--output
     a .blend, --report, --chunk-out)."""
     from .blender import files
-    if blend_output:
-        files.check_output_file(getattr(args, "output", None), "--output", suffix=".blend")
+    files.check_output_file(getattr(args, "output", None), "--output", suffix=".blend")
     files.check_output_file(getattr(args, "report", None), "--report")
     files.check_output_file(getattr(args, "chunk_out", None), "--chunk-out")
 
@@ -220,9 +219,7 @@ def _save_target(output):
 
 def _save(path):
     import bpy
-    target = path or bpy.data.filepath
-    if not target:
-        raise CliError("nothing to save to: give --output")
+    target = _save_target(path)
     os.makedirs(os.path.dirname(os.path.abspath(target)), exist_ok=True)
     try:
         bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(target), check_existing=False)
