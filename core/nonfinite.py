@@ -19,15 +19,17 @@ import numpy as np
 class LeftOut:
     """What ``leave_out`` took out of one mesh: ``bad`` (V,) bool, the vertices
     with a non-finite coordinate; ``points`` (V, 3), the positions with each bad
-    row replaced by a finite vertex of the mesh; ``triangles`` (T', 3), those
-    kept; ``dropped``, how many triangles went; ``around``, the finite vertices
-    that lost a triangle (their normals are to be recomputed)."""
+    row replaced by a finite vertex of the mesh; ``kept`` (T,) bool, which
+    triangles stay, and ``triangles`` (T', 3), those; ``dropped``, how many went;
+    ``around``, the finite vertices that lost a triangle (their normals are to be
+    recomputed)."""
 
-    def __init__(self, bad, points, triangles, dropped, around):
+    def __init__(self, bad, points, kept, triangles, around):
         self.bad = bad
         self.points = points
+        self.kept = kept
         self.triangles = triangles
-        self.dropped = dropped
+        self.dropped = int((~kept).sum())
         self.around = around
 
     @property
@@ -57,7 +59,7 @@ def leave_out(points, triangles):
     fixed = points.copy()
     finite = np.flatnonzero(~bad)
     fixed[bad] = points[finite[0]] if len(finite) else 0.0
-    return LeftOut(bad, fixed, triangles[~drop], int(drop.sum()), np.flatnonzero(around))
+    return LeftOut(bad, fixed, ~drop, triangles[~drop], np.flatnonzero(around))
 
 
 def vertex_normals(points, triangles, ids):

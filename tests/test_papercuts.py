@@ -32,7 +32,7 @@ def test_a_bad_vertex_takes_its_triangles_with_it(bad):
     out = nf.leave_out(p, t)
     assert out.vertices == 1 and out.bad.tolist() == [False] * 7 + [True]
     assert out.dropped == int((t == 7).any(axis=1).sum()) == 6       # the corner is in 6 triangles
-    assert not (out.triangles == 7).any() and len(out.triangles) == 6
+    assert not (out.triangles == 7).any() and np.array_equal(out.triangles, t[out.kept])
     assert np.isfinite(out.points).all() and np.array_equal(out.points[:7], p[:7])
     assert out.points[7].tolist() in p[:7].tolist()                   # a real vertex stands in
     assert sorted(out.around) == sorted(set(t[(t == 7).any(axis=1)].ravel()) - {7})
