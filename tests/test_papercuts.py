@@ -140,6 +140,23 @@ def test_a_nan_vertex_is_left_out_as_if_deleted(ext, deleted, bad):
         assert np.isfinite(buf).all(), attr.name
 
 
+def test_a_nan_vertex_in_an_interreflected_bake(ext):
+    """With bounce light the result equals the deleted-vertex bake within its noise,
+    not bit for bit: the bounce's sample streams are numbered by tree vertex, and
+    the left-out vertex keeps its row (measured: 0.0067 at most, against 0.027
+    between two seeds of the same bake)."""
+    results = {}
+    for key, pole, seed in (("ref", "delete", 0), ("other seed", "delete", 1), ("nan", np.nan, 0)):
+        ground, a, _ = nan_scene(pole)
+        report = bake(ext, [ground, a], mode='INTERREFLECTED', seed=seed)
+        results[key] = relit_colors(ground.data), relit_colors(a.data)[:33]
+    assert report["nonfinite_vertices"]["A"] == {"vertices": 1, "triangles": 8}
+    for k in (0, 1):
+        noise = np.abs(results["other seed"][k] - results["ref"][k]).max()
+        assert np.isfinite(results["nan"][k]).all()
+        assert np.abs(results["nan"][k] - results["ref"][k]).max() <= noise, k
+
+
 def test_an_object_moved_to_nan_is_left_out_or_refused(ext):
     """An occluder whose transform is NaN casts no shadow (warned); a baked object
     with one is refused, nothing written."""
