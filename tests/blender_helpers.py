@@ -144,7 +144,7 @@ def fast_uv_sphere(name, segments, rings):
 MODULES = {
     **{n: "blender." + n for n in ("world", "world_nodes", "world_images", "geometry",
                                    "materials", "storage", "compat", "progress", "display",
-                                   "cache")},
+                                   "cache", "files", "linked")},
     **{n: "bake." + n for n in ("job", "settings", "errors", "results", "lighting", "shadowed", "suns",
                                 "bounces", "fingerprint", "parts", "estimate", "relight_job")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene")},

@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import pytest
 
-from blender_helpers import constant_world, select_only, uv_sphere
+from blender_helpers import constant_world, module, select_only, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
@@ -273,8 +273,7 @@ def test_read_only_folders_are_refused_before_any_work(ext, files, capsys, read_
 def test_a_newer_blend_opened_by_blender_is_refused(ext):
     """`blender newer.blend -c prt bake`: Blender opens it (with a warning) before the
     command runs; the command sees bpy.data.version and refuses before anything."""
-    from importlib import import_module
-    files = import_module(ext.__name__ + ".blender.files")
+    files = module(ext, "files")
     with pytest.raises(files.FileError, match=r"saved by Blender 5\.4\.1, newer than this Blender \(5\.3\.31\)"):
         files.check_opened("x.blend", (5, 4, 1), (5, 3, 31))
     with pytest.raises(files.FileError, match=r"5\.3\.32, newer"):
@@ -287,8 +286,7 @@ def test_blend_versions_read_from_the_header(ext, files, tmp_path):
     """The version in the header, plain, gzip (old Blenders) and zstd (5.x saves
     compressed), against bpy's own numbers for the file it wrote."""
     import gzip
-    from importlib import import_module
-    mod = import_module(ext.__name__ + ".blender.files")
+    mod = module(ext, "files")
     own = tuple(bpy.app.version_file[:2])
     assert mod.blend_version(str(files / "plain.blend")) == own
     assert mod.blend_version(str(files / "scene.blend")) in (own, None)     # zstd (5.x) or plain (4.2)

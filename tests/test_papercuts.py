@@ -6,7 +6,8 @@ bake as if deleted, with a warning."""
 import numpy as np
 import pytest
 
-from blender_helpers import constant_world, diffuse_material, relit_colors, select_only, snapshot, uv_sphere
+from blender_helpers import constant_world, diffuse_material, module, relit_colors, select_only, snapshot, \
+    uv_sphere
 from core import nonfinite as nf
 
 
@@ -96,11 +97,8 @@ def nan_scene(pole):
 
 
 def bake(ext, objects, **kw):
-    from importlib import import_module
-    job = import_module(ext.__name__ + ".bake.job")
-    settings = import_module(ext.__name__ + ".bake.settings")
-    s = settings.BakeSettings(rays=64, order=3, suns='OFF', **kw)
-    return job.BakeJob(bpy.context, objects, s).run()
+    s = module(ext, "settings").BakeSettings(rays=64, order=3, suns='OFF', **kw)
+    return module(ext, "job").BakeJob(bpy.context, objects, s).run()
 
 
 @pytest.fixture(scope="module")
