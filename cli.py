@@ -12,6 +12,11 @@ import argparse
 import os
 import sys
 
+try:
+    from .core.errors import PRTError
+except ImportError:     # run as a script (python cli.py): only the parser and the early workers
+    PRTError = Exception
+
 EXT_ID = "prt_lighting"
 REPO_MODULE = "prt_checkout"
 
@@ -47,39 +52,21 @@ def _raise(exc):
     raise exc
 
 
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line (with where to find the options), not the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (`{self.prog} --help` lists the options)\n")
+
+
 def build_parser():
     """The one parser for `blender -c prt ...` and `python cli.py ...`."""
-    p = argparse.ArgumentParser(prog="prt", description="PRT Lighting: bake and relight SH transfer")
+    p = _Parser(prog="prt", description="PRT Lighting: bake and relight SH transfer")
     sub = p.add_subparsers(dest="command", required=True)
 
-    def bake_options(sp):
-        sp.add_argument("--mode", choices=("SHADOWED", "UNSHADOWED", "INTERREFLECTED"), default="SHADOWED")
-        sp.add_argument("--bounces", type=int, default=2,
-                        help="diffuse bounces between the baked objects (INTERREFLECTED), default 2")
-        sp.add_argument("--order", type=_order_arg, default=5,
-                        help="SH order (bands 0..order-1), default 5; 'auto' picks the smallest "
-                             "order whose estimated error meets --tolerance")
-        sp.add_argument("--rays", type=int, default=256, help="visibility rays per vertex, default 256")
-        sp.add_argument("--dering", choices=("AUTO", "NONE", "HANNING", "LANCZOS"), default="AUTO")
-        sp.add_argument("--seed", type=int, default=0)
-        sp.add_argument("--suns", default="AUTO", type=str.upper, metavar="AUTO|OFF|N",
-                        help="sun-aware PRT: take compact suns out of the SH and shadow them with "
-                             "rays (AUTO, OFF or a count 1-4), default AUTO")
-        sp.add_argument("--sun-rays", type=int, default=8,
-                        help="shadow rays per vertex and sun, jittered over its disc, default 8")
-        # Leave-out and speed (README "Leave-out and speed").
-        sp.add_argument("--tolerance", type=float, default=0.05,
-                        help="--order auto: the estimated relative error to meet, default 0.05")
-        sp.add_argument("--noise-target", type=float, default=0.0,
-                        help="adaptive rays: a vertex stops casting once its estimated relit error "
-                             "is below this fraction of the object's RMS level, e.g. 0.005 "
-                             "(default 0: --rays at every vertex the bound test leaves)")
-        sp.add_argument("--first-rays", type=int, default=32,
-                        help="rays of the first adaptive round, default 32")
-        sp.add_argument("--no-leave-out", action="store_true",
-                        help="cast rays even where nothing can occlude (no bound test)")
-        sp.add_argument("--force", action="store_true",
-                        help="bake even when nothing changed since the stored bake")
+    def bake_options(sp):       # every bake setting on the command line (bake/settings.py)
+        for flag, kw in _bake_settings().argparse_options():
+            sp.add_argument(flag, **kw)
 
     sp = sub.add_parser("bake", help="bake transfer on meshes of a .blend and relight them")
     sp.add_argument("file", nargs="?", help=".blend to open (default: the file Blender has open)")
@@ -91,7 +78,7 @@ def build_parser():
                     help="bake only share I of N (0 <= I < N) and write it to --chunk-out; "
                          "the file is not saved (join the shares with `merge`)")
     sp.add_argument("--chunk-out", metavar="PART", help="where --chunk writes its share (.npz)")
-    sp.add_argument("--workers", type=int, default=1,
+    sp.add_argument("--workers", type=_bake_settings().cli_number(int, 1), default=1,
                     help="bake in this many processes (shares of the vertices, merged); "
                          "the same result as one process")
     sp.set_defaults(func=cmd_bake)
@@ -146,7 +133,7 @@ def build_parser():
     sp.add_argument("--bake-option", action="append", default=[], metavar="KEY=VALUE",
                     help="any other BakeSettings field for every PRT bake (e.g. noise_target=0)")
     sp.add_argument("--hdri", default="forest", help="bundled HDRI of the demo scene (default: forest)")
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--seed", type=_bake_settings().cli_number(int, 0), default=0)
     sp.add_argument("--no-reference-noise", action="store_true",
                     help="skip measuring the reference's own error")
     sp.add_argument("--out", default="benchmark", help="output folder (default: ./benchmark)")
@@ -162,40 +149,82 @@ def main(argv, early_workers=None):
     args.early_workers = early_workers
     try:
         return args.func(args)
-    except CliError as exc:
+    except PRTError as exc:     # every user-fixable error, whichever part of PRT raised it
         print(f"prt {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
 
-class CliError(Exception):
-    pass
+class CliError(PRTError):
+    """A bad command line or a failed worker; the message says what to change."""
 
 
-def _order_arg(text):
-    if str(text).strip().lower() == "auto":
-        return "AUTO"
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"order must be a whole number or 'auto', got '{text}'") from None
+def _bake_settings():
+    """bake/settings.py, the table of the bake settings: the package's, or when this
+    file runs as a script (python cli.py, before bpy is imported) the checkout's,
+    imported without bpy under a package name of its own."""
+    import importlib
+    if __package__:
+        return importlib.import_module(f"{__package__}.bake.settings")
+    name = "_prt_checkout_without_bpy"
+    if name not in sys.modules:
+        import types
+        package = types.ModuleType(name)
+        package.__path__ = [os.path.dirname(os.path.abspath(__file__))]
+        sys.modules[name] = package
+    return importlib.import_module(f"{name}.bake.settings")
 
 
 def _open(path):
+    """Open the .blend (or keep the one Blender has open), after checking it is one
+    this Blender can read and save without loss (blender/files.py)."""
     import bpy
+    from .blender import files
     if path:
-        if not os.path.isfile(path):
-            raise CliError(f"no such file: {path}")
-        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path))
+        files.check_blend(path, bpy.app.version_file)
+        try:
+            bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path))
+        except RuntimeError as exc:
+            raise CliError(f"Blender could not open '{path}' (damaged or cut short?): "
+                           f"{_blender_message(exc)}") from None
+    files.check_opened(bpy.data.filepath or path, bpy.data.version, bpy.app.version_file)
     return bpy.context.scene
+
+
+def _blender_message(exc):
+    """The reason in a bpy.ops RuntimeError ("Error: Loading ... failed: reason")."""
+    text = str(exc).strip().removeprefix("Error:").strip()
+    return text.rsplit("': ", 1)[-1] if "': " in text else text
+
+
+def _check_outputs(args):
+    """Before any work: every output this command writes can be written (--output
+    a .blend, --report, --chunk-out)."""
+    from .blender import files
+    files.check_output_file(getattr(args, "output", None), "--output", suffix=".blend")
+    files.check_output_file(getattr(args, "report", None), "--report")
+    files.check_output_file(getattr(args, "chunk_out", None), "--chunk-out")
+
+
+def _save_target(output):
+    """Where the .blend will be saved (--output, else the open file, in place),
+    checked before any work."""
+    import bpy
+    from .blender import files
+    if not (output or bpy.data.filepath):
+        raise CliError("nothing to save to: give --output")
+    if not output:
+        files.check_output_file(bpy.data.filepath, "the .blend (saved in place)")
+    return output or bpy.data.filepath
 
 
 def _save(path):
     import bpy
-    target = path or bpy.data.filepath
-    if not target:
-        raise CliError("nothing to save to: give --output")
+    target = _save_target(path)
     os.makedirs(os.path.dirname(os.path.abspath(target)), exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(target), check_existing=False)
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(target), check_existing=False)
+    except RuntimeError as exc:
+        raise CliError(f"Blender could not save '{target}': {_blender_message(exc)}") from None
     return target
 
 
@@ -206,27 +235,19 @@ def _write_report(path, report):
         return
     report = dict(report, blender=bpy.app.version_string)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(report, f, indent=2)
+    text = json.dumps(report, indent=2)     # all of it, before the file is touched
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
 
 
 def _settings(args):
-    from .bake import pipeline
-    return pipeline.BakeSettings(mode=args.mode, order=args.order, rays=args.rays,
-                                 dering=args.dering, seed=args.seed, bounces=args.bounces,
-                                 tolerance=args.tolerance, noise_target=args.noise_target,
-                                 first_rays=args.first_rays, leave_out=not args.no_leave_out,
-                                 skip_unchanged=not args.force,
-                                 suns=args.suns, sun_rays=args.sun_rays)
+    return _bake_settings().from_arguments(args)
 
 
 def _bake(context, objects, args):
-    from .bake import pipeline
+    from .bake.job import BakeJob
     from .blender.progress import Progress
-    try:
-        return pipeline.BakeJob(context, objects, _settings(args)).run(Progress(context, "PRT bake"))
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    return BakeJob(context, objects, _settings(args)).run(Progress(context, "PRT bake"))
 
 
 def _summary(report):
@@ -252,8 +273,21 @@ def _print_warnings(report):
 def _named_objects(scene, names):
     missing = [n for n in names if n not in scene.objects]
     if missing:
-        raise CliError(f"no object named {', '.join(missing)} in the scene")
+        meshes = sorted(o.name for o in scene.objects if o.type == 'MESH')
+        have = ", ".join(meshes[:12]) + (", ..." if len(meshes) > 12 else "") if meshes else "none"
+        raise CliError(f"no object named {', '.join(repr(n) for n in missing)} in the scene "
+                       f"(its meshes: {have})")
     return [scene.objects[n] for n in names]
+
+
+def _object_names(text):
+    """--objects A,B as a list of names; an --objects that names none is an error,
+    not a silent fall-back to the selection."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise CliError(f"--objects {text!r} names no object: give comma-separated names, "
+                       f"or leave --objects out to bake the selected meshes")
+    return names
 
 
 def cmd_bake(args):
@@ -262,11 +296,12 @@ def cmd_bake(args):
         raise CliError("--chunk bakes one share in this process; it cannot be combined with --workers")
     if bool(args.chunk) != bool(args.chunk_out):
         raise CliError("--chunk I/N and --chunk-out PART go together")
-    if args.workers < 1:
-        raise CliError(f"--workers must be at least 1, got {args.workers}")
+    _check_outputs(args)
     scene = _open(args.file)
-    if args.objects:
-        objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+    if not args.chunk:
+        _save_target(args.output)
+    if args.objects is not None:
+        objects = _named_objects(scene, _object_names(args.objects))
     else:
         objects = [o for o in scene.objects if o.select_get()]
     if args.chunk:
@@ -283,18 +318,14 @@ def cmd_bake(args):
 
 def _bake_chunk(context, objects, args):
     """bake --chunk I/N --chunk-out PART: one share, written as a part; nothing saved."""
-    from .bake import parts as bake_parts, pipeline
+    from .bake import parts as bake_parts
+    from .bake.job import BakeJob
     from .blender.progress import Progress
-    try:
-        share = bake_parts.parse_chunk(args.chunk)
-        spec = bake_parts.format_chunk(*share)
-        job = pipeline.BakeJob(context, objects, _settings(args), share=share)
-        progress = Progress(context, f"PRT bake share {spec}")
-        for fraction, text in job.steps():
-            progress.update(fraction, text)
-        header = job.write_part(args.chunk_out)
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    share = bake_parts.parse_chunk(args.chunk)
+    spec = bake_parts.format_chunk(*share)
+    job = BakeJob(context, objects, _settings(args), share=share)
+    Progress(context, f"PRT bake share {spec}").follow(job.steps())
+    header = job.write_part(args.chunk_out)
     rays = sum(o["rays_cast"] for o in header["objects"])
     print(f"share {spec}: {rays} rays; wrote {args.chunk_out}")
     _write_report(args.report, {"part": header})
@@ -317,8 +348,8 @@ def _worker_command(blend, args, indices, count, part, binary=None):
         file_args = [blend]
     objects = getattr(args, "worker_objects", None)   # as this process resolved them, or
     if objects is None and args.objects:               # as given (the selection is the file's)
-        objects = [n.strip() for n in args.objects.split(",") if n.strip()]
-    return head + ["bake"] + file_args + _forwarded_options(args) + (
+        objects = _object_names(args.objects)
+    return head + ["bake"] + file_args + _bake_settings().cli_arguments(args) + (
         ["--objects", ",".join(objects)] if objects else []) + [
         "--chunk", f"{','.join(str(int(i)) for i in indices)}/{count}", "--chunk-out", part]
 
@@ -377,10 +408,13 @@ def start_workers_early(argv):
     here) runs alongside this process's own, and split the shares evenly. Returns
     the Workers, or None where this does not apply (the bake then starts them itself,
     from a saved copy of the file)."""
+    import contextlib
+    import io
     if "bpy" in sys.modules:    # inside Blender (`blender --python cli.py`): the bake starts them
         return None
-    try:
-        args = build_parser().parse_args(list(argv))
+    try:    # silently: main() parses again and prints the help or the usage error, once
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            args = build_parser().parse_args(list(argv))
     except SystemExit:
         return None
     if (args.command != "bake" or args.workers <= 1 or args.chunk or args.chunk_out
@@ -423,26 +457,6 @@ def split_shares(workers, vertices, rays, startup=WORKER_STARTUP_SECONDS):
     return mine, per, count
 
 
-def _forwarded_options(args):
-    """Every option of `bake` with this run's value, except those that only concern
-    this process (the file, objects, outputs, chunking): what a worker needs to bake
-    exactly the same way, whatever options the parser has."""
-    own = {"file", "objects", "output", "report", "chunk", "chunk_out", "workers", "func", "command",
-           "help", "worker_objects"}
-    bake_parser = build_parser()._subparsers._group_actions[0].choices["bake"]
-    out = []
-    for action in bake_parser._actions:
-        if action.dest in own or not action.option_strings:
-            continue
-        value = getattr(args, action.dest, None)
-        if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
-            if value != action.default:
-                out.append(action.option_strings[0])
-        elif value is not None:
-            out += [action.option_strings[0], repr(value) if isinstance(value, float) else str(value)]
-    return out
-
-
 def _bake_parallel(context, objects, args, workers=None):
     """bake --workers W: this process bakes its shares while W - 1 worker processes
     bake the others (`bake --chunk I,J../N`), then the shares are merged here.  Under
@@ -451,19 +465,18 @@ def _bake_parallel(context, objects, args, workers=None):
     import tempfile
     import time
     import bpy
-    from .bake import parts as bake_parts, pipeline
+    from .bake import parts as bake_parts
+    from .bake.job import BakeJob
+    from .bake.settings import NO_SHARES_MESSAGE
     from .blender.progress import Progress
     t_start = time.perf_counter()
     settings = _settings(args)
     if settings.mode == 'INTERREFLECTED':       # before any worker or copy of the scene
-        raise CliError(pipeline.NO_SHARES_MESSAGE)
+        raise CliError(NO_SHARES_MESSAGE)
     try:
-        try:
-            probe = pipeline.BakeJob(context, objects, settings)
-            if probe.all_unchanged():      # nothing to cast: relight in this process
-                return pipeline.BakeJob(context, objects, settings).run(Progress(context, "PRT bake"))
-        except pipeline.BakeInputError as exc:
-            raise CliError(str(exc)) from exc
+        probe = BakeJob(context, objects, settings)
+        if probe.all_unchanged():      # nothing to cast: relight in this process
+            return BakeJob(context, objects, settings).run(Progress(context, "PRT bake"))
         count = int(args.workers)
         if workers is None:
             args.worker_objects = [o.name for o in probe.objects]
@@ -473,25 +486,17 @@ def _bake_parallel(context, objects, args, workers=None):
             own, theirs, nshares = split_shares(count, nverts,
                                                 settings.rays if settings.mode != 'UNSHADOWED' else 1)
             workers = Workers(blend, args, count, own, theirs, nshares, scene_copy=True)
-        try:
-            job = pipeline.BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
-            progress = Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}")
-            for fraction, text in job.steps():
-                progress.update(fraction, text)
-            job.write_part(workers.parts[0])
-        except pipeline.BakeInputError as exc:
-            raise CliError(str(exc)) from exc
+        job = BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
+        Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}").follow(job.steps())
+        job.write_part(workers.parts[0])
         t_own = time.perf_counter() - t_start
         failed = workers.wait()
         if failed:
             raise CliError("\n".join(failed))
         t_workers = time.perf_counter() - t_start
-        try:
-            loaded = [bake_parts.read_part(p) for p in workers.parts]
-            merged = pipeline.BakeJob(context, probe.objects, bake_parts.check_parts(loaded)[0], parts=loaded)
-            report = merged.run(Progress(context, "PRT merge"))
-        except pipeline.BakeInputError as exc:
-            raise CliError(str(exc)) from exc
+        loaded = [bake_parts.read_part(p) for p in workers.parts]
+        merged = BakeJob(context, probe.objects, bake_parts.check_parts(loaded)[0], parts=loaded)
+        report = merged.run(Progress(context, "PRT merge"))
         report["workers"] = {"count": count, "started_early": not workers.scene_copy,
                              "seconds_own_share": round(t_own, 3),
                              "seconds_all_shares": round(t_workers, 3),
@@ -508,23 +513,19 @@ def _bake_parallel(context, objects, args, workers=None):
 def cmd_merge(args):
     """merge PARTS... --output OUT.blend: join the shares of a chunked bake."""
     import bpy
-    from .bake import parts as bake_parts, pipeline
+    from .bake import parts as bake_parts
+    from .bake.job import BakeJob
     from .blender.progress import Progress
-    try:
-        loaded = [bake_parts.read_part(p) for p in args.parts]
-        settings, names = bake_parts.check_parts(loaded)
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    _check_outputs(args)
+    loaded = [bake_parts.read_part(p) for p in args.parts]
+    settings, names = bake_parts.check_parts(loaded)
     blend = args.blend or loaded[0][0].get("blend")
     if not blend:
         raise CliError("the parts do not say which .blend they were baked from: give --blend")
     scene = _open(blend)
+    _save_target(args.output)
     objects = _named_objects(scene, names)
-    try:
-        job = pipeline.BakeJob(bpy.context, objects, settings, parts=loaded)
-        report = job.run(Progress(bpy.context, "PRT merge"))
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    report = BakeJob(bpy.context, objects, settings, parts=loaded).run(Progress(bpy.context, "PRT merge"))
     _summary(report)
     print(f"merged {len(loaded)} part(s); saved {_save(args.output)}")
     _write_report(args.report, report)
@@ -532,12 +533,11 @@ def cmd_merge(args):
 
 
 def cmd_relight(args):
-    from .bake import pipeline, relight_job
+    from .bake import relight_job
+    _check_outputs(args)
     scene = _open(args.file)
-    try:
-        report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
-    except pipeline.BakeInputError as exc:
-        raise CliError(str(exc)) from exc
+    _save_target(args.output)
+    report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
     _print_warnings(report)
     print(f"relit {len(report['objects'])} object(s); saved {_save(args.output)}")
     _write_report(args.report, report)
@@ -546,7 +546,10 @@ def cmd_relight(args):
 
 def cmd_demo(args):
     import bpy
+    from .blender import files
     from .evaluation import demo_scene
+    _check_hdri(args.hdri)
+    files.check_output_folder(args.out, "--out")
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
     scene, objects = demo_scene.build(hdri=args.hdri)
@@ -560,7 +563,16 @@ def cmd_demo(args):
     return 0
 
 
+def _check_hdri(name):
+    from .evaluation import demo_scene
+    if name not in demo_scene.HDRIS:
+        raise CliError(f"--hdri {name!r} is not one of Blender's bundled HDRIs: "
+                       f"{', '.join(demo_scene.HDRIS)}")
+
+
 def cmd_build(args):
+    from .blender import files
+    files.check_output_folder(args.out, "--out")
     try:
         from .tools import extension_build
     except ModuleNotFoundError as exc:
@@ -591,17 +603,13 @@ def _option_value(text):
 def cmd_benchmark(args):
     """benchmark: writes OUT/benchmark.csv, benchmark.json and error_vs_time.png."""
     import bpy
-    from .bake import pipeline
-    from .evaluation import benchmark, references
-    try:
-        orders = benchmark.parse_int_list(args.orders, "orders")
-        rays = benchmark.parse_int_list(args.rays, "rays")
-        cycles = ([] if args.cycles_samples.strip().lower() in ("", "none", "0")
-                  else benchmark.parse_int_list(args.cycles_samples, "cycles-samples"))
-        reference = benchmark.parse_reference(args.reference)
-        resolution = benchmark.parse_resolution(args.resolution)
-    except benchmark.BenchmarkError as exc:
-        raise CliError(str(exc)) from exc
+    from .evaluation import benchmark
+    orders = benchmark.parse_int_list(args.orders, "orders")
+    rays = benchmark.parse_int_list(args.rays, "rays")
+    cycles = ([] if args.cycles_samples.strip().lower() in ("", "none", "0")
+              else benchmark.parse_int_list(args.cycles_samples, "cycles-samples"))
+    reference = benchmark.parse_reference(args.reference)
+    resolution = benchmark.parse_resolution(args.resolution)
     modes = [m.strip().upper() for m in args.modes.split(",") if m.strip()]
     suns = [v.strip() for v in args.suns.split(",") if v.strip()] or ["OFF"]
     options = {}
@@ -610,24 +618,24 @@ def cmd_benchmark(args):
         if not sep or not key.strip():
             raise CliError(f"--bake-option needs KEY=VALUE, got '{item}'")
         options[key.strip()] = _option_value(value)
+    from .blender import files
+    files.check_output_folder(args.out, "--out")
     if args.file or bpy.data.filepath:      # a file given, or the one Blender has open
         scene = _open(args.file)
-        if args.objects:
-            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+        if args.objects is not None:
+            objects = _named_objects(scene, _object_names(args.objects))
         else:
             objects = [o for o in scene.objects if o.select_get() and o.type == 'MESH']
     else:
         from .evaluation import demo_scene
+        _check_hdri(args.hdri)
         scene, objects = demo_scene.build(hdri=args.hdri)
-        if args.objects:
-            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
-    try:
-        doc = benchmark.run(bpy.context, objects, os.path.abspath(args.out), orders=orders, rays=rays,
-                            reference=reference, resolution=resolution, cycles_samples=cycles,
-                            modes=modes, suns=suns, seed=args.seed, bake_options=options,
-                            reference_noise_check=not args.no_reference_noise)
-    except (benchmark.BenchmarkError, pipeline.BakeInputError, references.ReferenceInputError) as exc:
-        raise CliError(str(exc)) from exc
+        if args.objects is not None:
+            objects = _named_objects(scene, _object_names(args.objects))
+    doc = benchmark.run(bpy.context, objects, os.path.abspath(args.out), orders=orders, rays=rays,
+                        reference=reference, resolution=resolution, cycles_samples=cycles,
+                        modes=modes, suns=suns, seed=args.seed, bake_options=options,
+                        reference_noise_check=not args.no_reference_noise)
     print(benchmark.table(doc["rows"]))
     return 0
 
@@ -637,6 +645,10 @@ if __name__ == "__main__":
     args = sys.argv[1:]
     if "--" in args:
         args = args[args.index("--") + 1:]
+    try:            # --help and usage errors: answered before bpy loads (it takes seconds)
+        build_parser().parse_args(args)
+    except SystemExit as exc:
+        sys.exit(exc.code)
     os.environ.setdefault("BLENDER_USER_RESOURCES",
                           __import__("tempfile").mkdtemp(prefix="prt_user_"))
     early = start_workers_early(args)

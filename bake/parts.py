@@ -6,7 +6,9 @@ import json
 
 import numpy as np
 
-from .pipeline import BakeInputError, BakeSettings, _jsonable
+from .errors import BakeInputError
+from .results import jsonable
+from .settings import BakeSettings
 
 
 # --- shares, parts and merging -----------------------------------------------------
@@ -18,7 +20,7 @@ PART_FORMAT = "prt-lighting-bake-part"
 PART_VERSION = 2          # 2: parts carry their share's error-estimate draw
 
 
-def _normal_share(share):
+def normal_share(share):
     """(indices, N) from (I, N) or (iterable of I, N), checked."""
     idx, count = share
     idx = (int(idx),) if np.isscalar(idx) else tuple(sorted({int(i) for i in idx}))
@@ -31,7 +33,7 @@ def _normal_share(share):
 def share_ids(nv, index, count, block_offset=0, block=SHARE_BLOCK):
     """Vertex ids (sorted) of share ``index`` (an index or several) of ``count`` of an
     object with nv vertices whose first block is block number ``block_offset`` of the job."""
-    indices, count = _normal_share((index, count))
+    indices, count = normal_share((index, count))
     blocks = np.arange(-(-nv // block))
     mine = blocks[np.isin((blocks + block_offset) % count, indices)]
     if not len(mine):
@@ -70,11 +72,43 @@ def _blend_path():
     return bpy.data.filepath or None
 
 
-def _settings_dict(s, order_requested):
+def settings_dict(s, order_requested):
     """Every field of the settings (whatever fields BakeSettings has), as JSON."""
-    d = _jsonable(dataclasses.asdict(s))
+    d = jsonable(dataclasses.asdict(s))
     d["order"] = order_requested
     return d
+
+
+def job_part(job):
+    """A share's results as a part: (header dict, {name: numpy array})."""
+    if job.share is None:
+        raise BakeInputError("Only a share of a bake (--chunk I/N) makes a part")
+    s = job.settings
+    header = {"format": PART_FORMAT, "version": PART_VERSION,
+              "chunk": format_chunk(*job.share), "shares": list(job.share[0]),
+              "count": job.share[1],
+              "blend": _blend_path(), "objects": [], "settings": settings_dict(s, job.order_requested),
+              "order": s.order, "order_choice": job.order_choice,
+              "seconds": {k: round(v, 6) for k, v in job.seconds.items()}}
+    arrays = {}
+    for k, res in enumerate(job.results.values()):
+        rep, share = res.report, res.share
+        header["objects"].append({"name": rep["name"], "vertices": rep["vertices"],
+                                  "fingerprint": res.fingerprint, "rays_cast": rep["rays_cast"],
+                                  "rays_culled": int(job.culled.get(rep["name"], 0)),
+                                  "estimate_rays": int((share.estimate_draw or {}).get("rays", 0)),
+                                  "seconds": {a: round(b, 6) for a, b in
+                                              job.object_seconds.get(rep["name"], {}).items()}})
+        per_vertex = {"ids": share.ids, "transfer": res.transfer, "noise": share.noise, "miss": share.miss,
+                      "rays": share.rays, "open": share.open, "valid": share.valid}
+        for key in ("ids",) + PER_VERTEX_ARRAYS:
+            arrays[f"{key}_{k}"] = np.asarray(per_vertex[key])
+        draw = share.estimate_draw
+        if draw is not None:
+            for key in ("ids", "weights", "reps", "noises"):
+                if draw[key] is not None:
+                    arrays[f"est_{key}_{k}"] = np.asarray(draw[key])
+    return header, arrays
 
 
 def settings_from_part(header):
@@ -94,31 +128,73 @@ def write_part(path, header, arrays):
     and for shadowed bakes the share's error-estimate draw (estimate.draw_replicates):
     est_ids_k, est_weights_k, est_reps_k and est_noises_k."""
     import os
-    payload = {"header": np.frombuffer(json.dumps(_jsonable(header)).encode("utf-8"), dtype=np.uint8)}
+    payload = {"header": np.frombuffer(json.dumps(jsonable(header)).encode("utf-8"), dtype=np.uint8)}
     payload.update(arrays)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     tmp = os.path.abspath(path) + ".tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **payload)
-    os.replace(tmp, path)
+    try:                        # a complete part or none (no .tmp left behind either)
+        with open(tmp, "wb") as f:
+            np.savez(f, **payload)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def read_part(path):
-    """(header, arrays) of a part file, with clear errors for anything else."""
-    import os
-    if not os.path.isfile(path):
-        raise BakeInputError(f"No such part file: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(bytes(z["header"]).decode("utf-8"))
-            arrays = {k: z[k] for k in z.files if k != "header"}
-    except (OSError, ValueError, KeyError) as exc:
-        raise BakeInputError(f"'{path}' is not a PRT bake part ({exc})") from exc
-    if header.get("format") != PART_FORMAT or header.get("version") != PART_VERSION:
-        raise BakeInputError(f"'{path}' is not a PRT bake part of version {PART_VERSION}")
+    """(header, arrays) of a part file, with one clear line, naming the file, for
+    anything else: a missing file or a folder, a file that is not an .npz archive
+    (it says what it looks like), one damaged or cut short, an .npz that is no
+    part, a part of another format version, one without a header field or an
+    object's arrays."""
+    header, arrays = _load_npz(path)
+    if not isinstance(header, dict) or header.get("format") != PART_FORMAT:
+        raise BakeInputError(f"'{path}' is an .npz archive but not a PRT bake part")
+    if header.get("version") != PART_VERSION:
+        raise BakeInputError(f"'{path}' is a bake part of format version {header.get('version')}, "
+                             f"this PRT Lighting reads version {PART_VERSION}: bake the parts again "
+                             f"with this version")
+    objects = header.get("objects")
+    if any(k not in header for k in ("count", "shares", "settings", "order")) or \
+            not isinstance(objects, list) or \
+            any(not isinstance(o, dict) or "name" not in o or "fingerprint" not in o for o in objects):
+        raise BakeInputError(_damaged(path, "its header lacks fields"))
+    for k in range(len(objects)):
+        if any(f"{key}_{k}" not in arrays for key in ("ids",) + PER_VERTEX_ARRAYS):
+            raise BakeInputError(_damaged(path, f"the arrays of object {k} are missing"))
     header["path"] = str(path)
     return header, arrays
+
+
+def _damaged(path, why):
+    return f"'{path}' is damaged or cut short ({why}): bake its share again (bake --chunk)"
+
+
+def _load_npz(path):
+    """(decoded JSON header, other arrays) of an .npz file with a "header" array."""
+    import os
+    import zipfile
+    from ..blender.files import file_kind
+    if os.path.isdir(path):
+        raise BakeInputError(f"'{path}' is a folder, not a part file (bake --chunk-out writes those)")
+    if not os.path.isfile(path):
+        raise BakeInputError(f"No such part file: {path}")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":           # every zip (np.savez) starts so
+        kind = file_kind(path) if magic else None
+        what = ": it is empty" if not magic else f": it looks like {kind}" if kind else ""
+        raise BakeInputError(f"'{path}' is not a PRT bake part (not an .npz archive{what})")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "header" not in z.files:
+                raise BakeInputError(f"'{path}' is an .npz archive but not a PRT bake part (no header)")
+            header = json.loads(bytes(z["header"]).decode("utf-8"))
+            return header, {k: z[k] for k in z.files if k != "header"}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise BakeInputError(_damaged(path, exc)) from None
 
 
 def check_parts(parts):
@@ -151,11 +227,11 @@ def check_parts(parts):
     return settings_from_part(first), [o["name"] for o in first["objects"]]
 
 
-#: The per-vertex arrays of a part, in the order _merge_parts fills them.
+#: The per-vertex arrays of a part, in the order merge_parts fills them.
 PER_VERTEX_ARRAYS = ("transfer", "noise", "miss", "rays", "open", "valid")
 
 
-def _merge_parts(parts, name, fingerprint, order, out):
+def merge_parts(parts, name, fingerprint, order, out):
     """Fill ``out``, the full per-vertex arrays of object ``name`` (PER_VERTEX_ARRAYS
     order: transfer (V, n), noise, miss, rays, open, valid), from the parts (checked)."""
     nv, n = out[0].shape

@@ -2,7 +2,7 @@
 import bpy
 
 from .. import live
-from ..blender import world
+from ..core.errors import PRTError
 
 
 class PRT_OT_add_world_rotation(bpy.types.Operator):
@@ -14,12 +14,15 @@ class PRT_OT_add_world_rotation(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and context.scene.world is not None
+        if context.scene is None or context.scene.world is None:
+            cls.poll_message_set("The scene has no world: add one in the World properties first")
+            return False
+        return True
 
     def execute(self, context):
         try:
             live.add_rotation_mapping(context.scene.world)
-        except world.WorldError as exc:
+        except PRTError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         return {'FINISHED'}

@@ -145,8 +145,9 @@ MODULES = {
     **{n: "blender." + n for n in ("world", "world_nodes", "world_images", "world_tree",
                                    "world_render", "geometry",
                                    "materials", "storage", "compat", "progress", "display",
-                                   "cache")},
-    **{n: "bake." + n for n in ("pipeline", "relight_job", "estimate", "parts", "suns")},
+                                   "cache", "files", "linked")},
+    **{n: "bake." + n for n in ("job", "settings", "errors", "results", "lighting", "shadowed", "suns",
+                                "bounces", "fingerprint", "parts", "estimate", "relight_job")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene", "worlds")},
     "live": "live", "properties": "properties", "cli": "cli",
 }

@@ -6,11 +6,10 @@ the diffuse response over all normals is the map's power / 4 pi; the band-0
 coefficient of a two-texel map), scipy.special.sph_harm_y for the basis, and the
 float32 path of the same map for the other file formats.
 
-The Blender tests bake through pipeline.BakeJob (what the operators and the CLI
+The Blender tests bake through job.BakeJob (what the operators and the CLI
 run) or the operators themselves, where what the user sees is the point.
 """
 import gc
-import importlib
 import json
 import math
 import os
@@ -76,9 +75,8 @@ def B(ext):
     import bpy
     bpy.ops.wm.read_homefile(use_empty=True)
     mods = {name: module(ext, name)
-            for name in ("pipeline", "relight_job", "world", "storage")}
-    mods["world"].clear_projection_cache()
-    mods["relight_job"].clear_transfer_cache()
+            for name in ("job", "settings", "errors", "relight_job", "world", "storage", "geometry", "cache")}
+    mods["cache"].clear_all()
     ns = type("B", (), mods)()
     ns.bpy = bpy
     ns.scene = bpy.context.scene
@@ -127,7 +125,7 @@ def ground(B, half=4.0, z=-1.2, n=9):
 def bake(B, objects, **kw):
     """Run a BakeJob as the operators do; returns (report, job)."""
     kw.setdefault("suns", 'OFF')
-    job = B.pipeline.BakeJob(B.bpy.context, objects, B.pipeline.BakeSettings(**kw))
+    job = B.job.BakeJob(B.bpy.context, objects, B.settings.BakeSettings(**kw))
     return job.run(), job
 
 
@@ -157,7 +155,7 @@ def test_sun_diffuse_response_is_non_negative_and_keeps_the_power(ext, order):
     """AUTO deringing judged on the diffuse response: over 20k normals the
     unshadowed relit value is >= 0, and its mean is the map's power / (4 pi)
     (deringing never touches band 0), an identity independent of the SH code."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".core.dering").dering_for_diffuse
+    dering_for_diffuse = module(ext, "core.dering").dering_for_diffuse
     img = sun_map()
     c = projection.project_equirect(img, order, downsample=False)
     raw_min = core_relight.relight(transfer.unshadowed_transfer(fibonacci_sphere(4000), order), c).min()
@@ -181,7 +179,7 @@ def test_sun_unshadowed_bake_needs_no_clamping(B, tmp_path, order):
     assert entry(report, "Sphere")["clamped_values"] == 0
     assert report["world"]["dering"]["window"] is not None      # deringing did the work
     # without deringing the same bake rings below zero, and that is clamped and counted
-    B.world.clear_projection_cache()
+    B.cache.clear_all()
     report_none, _ = bake(B, [obj], mode='UNSHADOWED', order=order, dering='NONE', skip_unchanged=False)
     assert entry(report_none, "Sphere")["clamped_values"] > 0
     assert relit(obj).min() >= 0.0
@@ -201,7 +199,7 @@ def test_sun_shadowed_bake_clamps_as_last_resort_and_counts_it(B, tmp_path, deri
     for o in (obj, plane):
         values = relit(o)
         assert np.all(np.isfinite(values)) and values.min() >= 0.0
-        raw = core_relight.relight(job.results[o.name]["transfer"], job.lighting, np.ones(3))
+        raw = core_relight.relight(job.results[o.name].transfer, job.lighting, np.ones(3))
         count = entry(report, o.name)["clamped_values"]
         assert count == int(np.count_nonzero(raw < 0))
         assert json.loads(o.data["_prt_lighting"])["last_bake"]["clamped_values"] == count
@@ -399,8 +397,8 @@ def test_tiny_maps(B, tmp_path, shape):
     assert np.all(np.isfinite(values)) and values.min() >= 0.0
     # the mean over the sphere's normals of the diffuse response is c_00 / sqrt(4 pi)
     normals = fibonacci_sphere(20000)
-    resp = core_relight.relight(transfer.unshadowed_transfer(normals, 5), B.pipeline.world_lighting(
-        B.scene, 5, 'AUTO')[0]).astype(np.float64)
+    resp = core_relight.relight(transfer.unshadowed_transfer(normals, 5), B.world.world_lighting(
+        B.scene, 5, dering='AUTO')[0]).astype(np.float64)
     np.testing.assert_allclose(resp.mean(axis=0), c[0] / SQRT4PI, rtol=1e-3)
 
 
@@ -495,7 +493,7 @@ def test_rgba_exr(B, tmp_path, alpha_mode, scale):
     """Alpha is ignored for Premultiplied and Channel Packed images; a Straight image
     is multiplied by alpha in the Blender releases where Cycles does so
     (compat.cycles_premultiplied_alpha_modes)."""
-    compat = importlib.import_module(B.ext.__name__ + ".blender.compat")
+    compat = module(B.ext, "compat")
     img = format_map()
     rgba = np.concatenate([img, np.full(img.shape[:2] + (1,), 0.5, np.float32)], axis=2)
     path = tmp_path / "rgba.exr"
@@ -565,7 +563,7 @@ def test_packed_image_survives_the_file_being_deleted(B, tmp_path):
     B.bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     os.remove(path)
     B.bpy.ops.wm.open_mainfile(filepath=str(blend))
-    B.world.clear_projection_cache()
+    B.cache.clear_all()
     scene = B.bpy.context.scene
     c, info = B.world.world_lighting(scene, 5, dering='NONE')
     assert info["source"].get("packed") is True
@@ -592,11 +590,11 @@ def test_order_above_the_maximum_is_refused_before_any_work(B, monkeypatch):
     obj = sphere(B)
     calls = []
     monkeypatch.setattr(B.world, "world_lighting", lambda *a, **k: calls.append(a))
-    monkeypatch.setattr(B.pipeline.geometry.SceneGeometry, "from_depsgraph",
+    monkeypatch.setattr(B.geometry.SceneGeometry, "from_depsgraph",
                         classmethod(lambda cls, *a: calls.append(a)))
     order = MAX_ORDER + 1
-    with pytest.raises(B.pipeline.BakeInputError) as info:
-        B.pipeline.BakeJob(B.bpy.context, [obj], B.pipeline.BakeSettings(mode='UNSHADOWED', order=order))
+    with pytest.raises(B.errors.BakeInputError) as info:
+        B.job.BakeJob(B.bpy.context, [obj], B.settings.BakeSettings(mode='UNSHADOWED', order=order))
     msg = str(info.value)
     n = order * order
     nv = len(obj.data.vertices)
@@ -677,7 +675,7 @@ def test_property_extreme_maps_relight_finite_and_non_negative(ext, H, W, order,
     texels), sanitized, projected, deringed on the diffuse response, relit on random
     (shadowed and unshadowed) transfer of random normals, then clamped: always
     finite and >= 0, and unshadowed relit needs no clamping in AUTO mode."""
-    dering_for_diffuse = importlib.import_module(ext.__name__ + ".core.dering").dering_for_diffuse
+    dering_for_diffuse = module(ext, "core.dering").dering_for_diffuse
     rng = np.random.default_rng(seed)
     exps = rng.uniform(-30, 30, size=(H, W, 3))
     img = (10.0 ** exps) * (rng.random((H, W, 3)) < 0.7)
