@@ -88,6 +88,7 @@ def report_warnings(report):
         what = ", ".join(f"{n} {label}" for n, label in bad if n)
         where = f"image '{world_info['image']}'" if world_info.get("image") else "colour"
         out.append(f"World {where}: {what} texel value(s) replaced by 0")
+    out.extend(world_info.get("warnings") or [])       # a rendered world's (blender/world_tree.py)
     left_out = report.get("nonfinite_vertices") or {}
     baked = {o["name"] for o in report.get("objects", [])}
     for name, n in sorted(left_out.items()):

@@ -24,7 +24,7 @@ def M(ext):
         pass
     m = Mods()
     for name in ("world", "world_render", "world_tree", "compat", "storage", "live", "properties",
-                 "worlds", "pipeline", "core.hdri", "core.projection", "core.rotation"):
+                 "worlds", "job", "settings", "core.hdri", "core.projection", "core.rotation"):
         setattr(m, name.rsplit(".", 1)[-1], module(ext, name))
     return m
 
@@ -223,7 +223,7 @@ def test_camera_dependent_nodes_warn_by_name(scene, M):
     assert "'Cam' (ShaderNodeCameraData)" in text
     bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1)
     obj = bpy.context.object
-    report = M.pipeline.BakeJob(bpy.context, [obj], M.pipeline.BakeSettings(order=2, rays=8)).run()
+    report = M.job.BakeJob(bpy.context, [obj], M.settings.BakeSettings(order=2, rays=8)).run()
     assert any("'Cam' (ShaderNodeCameraData)" in w for w in report["warnings"])
 
 
@@ -364,8 +364,8 @@ def test_bake_report_and_panel_show_the_render(scene, M):
     M.worlds.procedural(scene)
     bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1)
     obj = bpy.context.object
-    settings = M.pipeline.BakeSettings(order=3, rays=8)
-    rep = M.pipeline.BakeJob(bpy.context, [obj], settings).run()
+    settings = M.settings.BakeSettings(order=3, rays=8)
+    rep = M.job.BakeJob(bpy.context, [obj], settings).run()
     w = rep["world"]
     assert w["path"] == "render" and w["render"]["resolution"] == [256, 128]
     assert w["render"]["seconds"] > 0 and not w["render"]["cache_hit"]
@@ -375,6 +375,6 @@ def test_bake_report_and_panel_show_the_render(scene, M):
     shown = json.loads(bpy.context.window_manager.prt_world_info)
     assert shown["path"] == "render" and shown["render"]["resolution"] == [256, 128]
     # Baked again: the map is cached, no render time.
-    settings = M.pipeline.BakeSettings(order=3, rays=8, skip_unchanged=False)
-    rep = M.pipeline.BakeJob(bpy.context, [obj], settings).run()
+    settings = M.settings.BakeSettings(order=3, rays=8, skip_unchanged=False)
+    rep = M.job.BakeJob(bpy.context, [obj], settings).run()
     assert rep["world"]["render"]["cache_hit"] and "world_render" not in rep["seconds"]

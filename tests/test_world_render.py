@@ -27,8 +27,7 @@ def M(ext):
         pass
     m = Mods()
     for name in ("world", "world_render", "world_tree", "compat", "references", "storage",
-                 "core.error", "core.projection", "core.sh", "core.rotation", "worlds",
-                 "bake.pipeline"):
+                 "core.error", "core.projection", "core.sh", "core.rotation", "worlds"):
         setattr(m, name.rsplit(".", 1)[-1], module(ext, name))
     return m
 
@@ -42,11 +41,13 @@ def scene(ext, M):
 
 
 def cycles(M, scene, objects, samples):
-    """The Cycles reference, with a coarser world importance map than the
-    default 1024 (the map only steers Cycles' samples: its noise, not its
-    mean; building it at 1024 for a procedural world took most of a minute
-    on the busy test machine)."""
-    scene.world.cycles.sample_map_resolution = 256
+    """The Cycles reference, its world importance map at a fixed 2048 instead
+    of Automatic (the map only steers Cycles' samples: its noise, not its mean;
+    measured on these worlds at 96 spp: within 1.2% of Automatic, and 3-7x
+    faster to build, 6 s against 20-42 s on the busy test machine; at 1024
+    sunrise's sun was 14% noisy)."""
+    scene.world.cycles.sampling_method = 'MANUAL'
+    scene.world.cycles.sample_map_resolution = 2048
     out = M.references.cycles_bake(scene, objects, samples=samples)
     return np.concatenate([out[o.name] for o in objects])
 
