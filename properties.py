@@ -1,5 +1,7 @@
 """Settings the panels show: Scene.prt_lighting (saved with the file) and the
-bake progress on the WindowManager (never saved)."""
+bake progress on the WindowManager (never saved).  The bake settings' bpy
+properties, the Scene's and the prt.bake operator's, are built here from the one
+table in bake/settings.py (``bake_properties``): bake/ itself calls no bpy."""
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
