@@ -18,7 +18,7 @@ import time
 import uuid
 
 from ..core import adaptive
-from ..blender import geometry, progress, storage
+from ..blender import geometry, linked, progress, storage
 from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
@@ -83,6 +83,8 @@ class BakeJob:
         for obj in self.objects:
             if len(obj.data.polygons) == 0:
                 raise BakeInputError(f"Mesh '{obj.name}' has no faces, so it has no normals to bake")
+            if linked.mesh_message(obj):
+                raise BakeInputError(linked.mesh_message(obj))
         self.results = {}           # object name -> results.ObjectResult
         self.world_info = None
         self.geometry = None
@@ -225,7 +227,8 @@ class BakeJob:
             objs.append(entry)
         return JobReport(objects=objs, seconds=self.seconds, world=self.world_info,
                          cache_hits=self.cache_hits, order_choice=self.order_choice,
-                         auto_order=self.order_requested == AUTO).as_dict()
+                         auto_order=self.order_requested == AUTO,
+                         nonfinite_vertices=getattr(self.geometry, "left_out", None)).as_dict()
 
     # -- chunks (bake --chunk I/N --chunk-out PART) ------------------------------
     def write_part(self, path):
