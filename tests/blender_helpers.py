@@ -148,7 +148,8 @@ MODULES = {
     **{n: "bake." + n for n in ("job", "settings", "errors", "results", "lighting", "shadowed", "suns",
                                 "bounces", "fingerprint", "parts", "estimate", "relight_job")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene")},
-    "live": "live", "properties": "properties", "cli": "cli",
+    "live": "live", "properties": "properties", "cli": "cli", "cli_commands": "cli_commands",
+    "cli_workers": "cli_workers",
 }
 
 
