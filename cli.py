@@ -104,6 +104,22 @@ def build_parser():
     sp.add_argument("--report", help="write the bake report JSON here")
     sp.set_defaults(func=cmd_merge)
 
+    sp = sub.add_parser("farm-submit", help="bake on a Flamenco render farm: submit a prt-bake job "
+                                            "(farm/flamenco/prt_bake.js, docs/farm.md)")
+    sp.add_argument("file", nargs="?", help=".blend to bake, on storage the Workers share "
+                                            "(default: the file Blender has open)")
+    sp.add_argument("--manager", default="http://localhost:8080/", help="the Manager's URL "
+                                                                         "(default: http://localhost:8080/)")
+    sp.add_argument("--objects", help="comma-separated mesh names (default: the file's selected meshes)")
+    sp.add_argument("--shares", type=int, help="bake tasks (default: the job type's, 8)")
+    sp.add_argument("--bake-args", help='further bake options, shell syntax: --bake-args="--order 5 --rays 256"')
+    sp.add_argument("--output", help="where the merged .blend is saved (default: FILE_prt.blend beside FILE)")
+    sp.add_argument("--name", help="job name (default: PRT bake FILE)")
+    sp.add_argument("--priority", type=int, default=50)
+    sp.add_argument("--wait", action="store_true", help="wait for the job's end and say how it ended")
+    sp.add_argument("--timeout", type=float, help="--wait at most this many seconds")
+    sp.set_defaults(func=cmd_farm_submit)
+
     sp = sub.add_parser("relight", help="relight baked meshes under the file's current world")
     sp.add_argument("file", nargs="?")
     sp.add_argument("--output")
@@ -525,6 +541,15 @@ def cmd_merge(args):
     print(f"merged {len(loaded)} part(s); saved {_save(args.output)}")
     _write_report(args.report, report)
     return 0
+
+
+def cmd_farm_submit(args):
+    """farm-submit: post a prt-bake job to a Flamenco Manager (farm/command.py)."""
+    from .farm import command, submit
+    try:
+        return command.farm_submit(args)
+    except submit.FarmError as exc:
+        raise CliError(str(exc)) from exc
 
 
 def cmd_relight(args):
