@@ -35,6 +35,14 @@ class FarmError(Exception):
     """The Manager cannot be reached, or refused; the message says which and why."""
 
 
+class Refused(FarmError):
+    """The Manager answered with an HTTP error: its ``code`` and message, ``detail``."""
+
+    def __init__(self, message, code, detail):
+        super().__init__(message)
+        self.code, self.detail = code, detail
+
+
 class Manager:
     """The few calls of a Flamenco Manager's HTTP API that a submitter needs."""
 
@@ -54,8 +62,9 @@ class Manager:
             with urllib.request.urlopen(req, timeout=self.timeout) as resp:
                 raw, kind = resp.read(), resp.headers.get_content_type()
         except urllib.error.HTTPError as exc:
-            raise FarmError(f"the Manager at {self.url} answered {method} {path} with "
-                            f"{exc.code}: {_message(exc)}") from None
+            detail = _message(exc)
+            raise Refused(f"the Manager at {self.url} answered {method} {path} with {exc.code}: {detail}",
+                          exc.code, detail) from None
         except (urllib.error.URLError, OSError) as exc:
             raise FarmError(f"cannot reach the Flamenco Manager at {self.url} "
                             f"({getattr(exc, 'reason', exc)})") from None
@@ -73,8 +82,12 @@ class Manager:
         and the settings as compileJob recorded them)."""
         try:
             return self.request("POST", "api/v3/jobs", job)
-        except FarmError as exc:
-            raise FarmError(f"the Manager refused the job: {_refusal(str(exc), job['type'])}") from None
+        except Refused as exc:
+            detail = exc.detail
+            if "job type unknown" in detail.lower():
+                detail = (f"it has no job type '{job['type']}': install {os.path.basename(JOB_TYPE_FILE)} "
+                          f"(in the extension's farm/flamenco/ folder) into the Manager's scripts/ folder")
+            raise FarmError(f"the Manager refused the job: {detail}") from None
 
     def job(self, job_id):
         return self.request("GET", f"api/v3/jobs/{job_id}")
@@ -114,14 +127,6 @@ def _message(http_error):
     except (ValueError, AttributeError):
         pass
     return _JS_POSITION.sub("", str(body).strip()) or http_error.reason
-
-
-def _refusal(message, job_type):
-    if "job type unknown" in message.lower() or "unknown job type" in message.lower():
-        return (f"{message} (install the job type: copy {os.path.basename(JOB_TYPE_FILE)} from the "
-                f"extension's farm/flamenco/ folder into the Manager's scripts/ folder; it is "
-                f"called {job_type})")
-    return message.split(": ", 1)[1] if message.startswith("the Manager at ") else message
 
 
 def job_settings(blendfile, objects, shares=None, bake_args=None, output=None):

@@ -11,6 +11,7 @@ variable pointing at this Python and tests/farm_blender_standin.py.
 """
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -87,10 +88,10 @@ class Farm:
         return proc
 
     def log(self, name):
-        """The log of process ``name`` (manager, worker-0, ...)."""
+        """The log of process ``name`` (manager, worker-0, ...), without its colours."""
         folder = self.folder if name == "manager" else os.path.join(self.folder, name)
         with open(os.path.join(folder, f"{name}.log"), errors="replace") as f:
-            return f.read()
+            return re.sub(r"\x1b\[[0-9;]*m", "", f.read())
 
     def start_manager(self, timeout=30.0):
         proc = self._start("manager", os.path.join(self.folder, "flamenco-manager"), self.folder)
@@ -135,22 +136,32 @@ class Farm:
     def pids(self):
         return {name: proc.pid for name, proc, _ in self.procs}
 
+    def stop_worker(self, name, grace=15.0):
+        """End Worker ``name`` (as stop does)."""
+        self._end(next(entry for entry in self.procs if entry[0] == name), grace)
+
     def stop(self, grace=15.0):
-        """End every process this farm started, Workers first: SIGTERM by its id
-        (Flamenco signs off and stops), SIGKILL if it is still there after ``grace``
-        seconds, then whatever is left in its process group (a task's process).
-        Returns the names of processes still running (none, normally)."""
-        for name, proc, log in reversed(self.procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(grace)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(5)
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)     # its own group (start_new_session)
-            except (ProcessLookupError, PermissionError):
-                pass
-            log.close()
+        """End every process this farm started, Workers first. Returns the names of
+        processes still running (none, normally)."""
+        for entry in reversed(self.procs):
+            self._end(entry, grace)
         return [name for name, proc, _ in self.procs if proc.poll() is None]
+
+    @staticmethod
+    def _end(entry, grace):
+        """SIGTERM by the process's id (Flamenco signs off and stops), SIGKILL if it is
+        still there after ``grace`` seconds, then whatever is left in its process
+        group (a task's process)."""
+        _, proc, log = entry
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(grace)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)     # its own group (start_new_session)
+        except (ProcessLookupError, PermissionError):
+            pass
+        log.close()

@@ -151,6 +151,8 @@ def test_missing_object_fails_the_job_with_the_cli_message(farm, jobs):
     ({"output": "SCENE"}, "output: give another path than blendfile"),
     ({"blendfile": ""}, "blendfile: give the .blend to bake"),
     ({"blendfile": "/tmp/scene.txt"}, "blendfile: '/tmp/scene.txt' is not a .blend file"),
+    ({"blendfile": "scenes/a.blend"}, "blendfile: 'scenes/a.blend' is a relative path; give the full path"),
+    ({"output": "out.blend"}, "output: 'out.blend' is a relative path"),
 ])
 def test_the_job_type_checks_every_setting(farm, scene_file, settings, message):
     s = {"blendfile": str(scene_file), "objects": OBJECTS,
@@ -163,13 +165,47 @@ def test_the_job_type_checks_every_setting(farm, scene_file, settings, message):
     assert " at compileJob (" not in str(exc.value)      # the engine's position is cut off
 
 
+def paused(farm, settings):
+    """Submit a job that no Worker takes (initial status paused): its compiled form."""
+    job = dict(submit.new_job("paused", settings), initial_status="paused")
+    return farm.manager.submit(job)
+
+
+def test_the_job_type_fills_in_defaults_and_compiles_one_task_per_share(farm):
+    job = paused(farm, {"blendfile": "{jobs}/shot/scene.flamenco.blend", "objects": " Ball , Ground,"})
+    assert job["status"] == "paused"
+    s = job["settings"]
+    assert (s["objects"], s["shares"], s["bake_args"]) == ("Ball,Ground", 8, "")
+    assert s["output"] == "{jobs}/shot/scene_prt.blend"       # beside the file, '.flamenco' dropped
+    assert s["parts"].startswith("{jobs}/shot/prt_parts/scene_prt_") and s["parts"].endswith(job["id"][:8])
+    tasks = {t["name"]: farm.manager.request("GET", f"api/v3/tasks/{t['id']}")
+             for t in farm.manager.tasks(job["id"])}
+    parts = [f"{s['parts']}/share_{i}.npz" for i in range(8)]
+    for i in range(8):
+        (command,) = tasks[f"bake share {i}/8"]["commands"]
+        assert command["name"] == "blender-render"
+        p = command["parameters"]
+        assert (p["exe"], p["exeArgs"], p["argsBefore"], p["blendfile"]) == (
+            "{blender}", "{blenderArgs}", [], "{jobs}/shot/scene.flamenco.blend")
+        assert p["args"] == ["--command", "prt", "bake", "--objects", "Ball,Ground",
+                             "--chunk", f"{i}/8", "--chunk-out", parts[i]]
+    (command,) = tasks["merge 8 shares"]["commands"]
+    assert command["parameters"]["blendfile"] == ""            # merge opens --blend itself
+    assert command["parameters"]["args"] == ["--command", "prt", "merge", *parts, "--blend",
+                                             "{jobs}/shot/scene.flamenco.blend", "--output", s["output"]]
+    # a Windows path is a full path too
+    assert paused(farm, {"blendfile": "C:\\proj\\a.blend", "objects": "Ball"})["settings"]["output"] == \
+        "C:/proj/a_prt.blend"
+
+
 def test_farm_submit_says_what_is_wrong(farm, scene_file, tmp_path):
     proc = subprocess.run([sys.executable, CLI, "farm-submit", str(scene_file), "--manager", farm.url,
                            "--objects", OBJECTS, "--shares", "0"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "prt farm-submit: error: the Manager refused the job: shares: " in proc.stderr
     # another job type name: the Manager does not know it, and the message says how to install it
-    with pytest.raises(submit.FarmError, match="copy prt_bake.js .* into the Manager's scripts/ folder"):
+    with pytest.raises(submit.FarmError, match=r"it has no job type 'prt-nope': install prt_bake.js "
+                                                r"\(in the extension's farm/flamenco/ folder\) into the Manager's"):
         farm.manager.submit(submit.new_job("x", {"blendfile": str(scene_file)}, job_type="prt-nope"))
     with pytest.raises(submit.FarmError, match="cannot reach the Flamenco Manager at http://127.0.0.1:9/"):
         submit.Manager("http://127.0.0.1:9/", timeout=2).version()

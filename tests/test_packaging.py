@@ -58,13 +58,14 @@ def test_one_zip_per_platform_named_by_blender(built):
 
 
 def _expected_sources():
-    """Every file that should ship: the package's Python sources."""
+    """Every file that should ship: the package's Python sources, and the Flamenco
+    job type (farm/flamenco/prt_bake.js) beside the client that submits it."""
     files = {"__init__.py", "cli.py", "blender_manifest.toml"}
-    for top in ("core", "operators", "panels"):
+    for top in ("core", "operators", "panels", "farm"):
         for folder, dirs, names in os.walk(os.path.join(ROOT, top)):
             dirs[:] = [d for d in dirs if d != "__pycache__"]
             for n in names:
-                if n.endswith(".py"):
+                if n.endswith((".py", ".js")):
                     files.add(os.path.relpath(os.path.join(folder, n), ROOT).replace(os.sep, "/"))
     return files
 
@@ -204,6 +205,11 @@ import OpenEXR
 out["openexr_file"] = OpenEXR.__file__
 cli = importlib.import_module(name + ".cli")
 out["cli_build_rc"] = cli.main(["build", "--out", os.path.join(work, "nope")])
+# farm-submit runs from the installed copy, which holds the job type too
+out["job_type_file"] = importlib.import_module(name + ".farm.submit").JOB_TYPE_FILE
+bpy.ops.wm.save_as_mainfile(filepath=os.path.join(work, "farm.blend"))
+out["farm_submit_rc"] = cli.main(["farm-submit", os.path.join(work, "farm.blend"), "--manager",
+                                  "http://127.0.0.1:9/"])
 print("PROBE " + json.dumps(out))
 # The bpy module before 5.0 crashes or hangs at exit after add-ons registered
 # callbacks; the installed extension's compat module knows.
@@ -262,3 +268,12 @@ def test_build_is_refused_from_the_installed_copy(installed):
     out, _, _, res = installed
     assert out["cli_build_rc"] == 2
     assert "source checkout" in res.stderr
+
+
+def test_farm_submit_runs_from_the_installed_copy(installed):
+    out, _, user, res = installed
+    assert os.path.isfile(out["job_type_file"])
+    assert os.path.realpath(out["job_type_file"]).startswith(os.path.realpath(user))
+    # the selected meshes of the saved demo scene, then a Manager that is not there
+    assert out["farm_submit_rc"] == 2
+    assert "prt farm-submit: error: cannot reach the Flamenco Manager at http://127.0.0.1:9/" in res.stderr

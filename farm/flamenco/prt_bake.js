@@ -114,7 +114,16 @@ function checkBlendfile(value) {
   if (!blendfile.toLowerCase().endsWith(".blend")) {
     throw `blendfile: '${blendfile}' is not a .blend file`;
   }
-  return blendfile;
+  return checkFullPath(blendfile, "blendfile");
+}
+
+// The Workers run in folders of their own: a relative path means nothing there.
+// (A path may start with a Manager variable, e.g. {jobs}/scene.blend.)
+function checkFullPath(value, key) {
+  if (!/^([\/\\]|[A-Za-z]:[\/\\]|\{)/.test(value)) {
+    throw `${key}: '${value}' is a relative path; give the full path, on storage every Worker shares`;
+  }
+  return value;
 }
 
 function checkObjects(value) {
@@ -177,6 +186,7 @@ function checkOutput(value, blendfile) {
   if (!output.toLowerCase().endsWith(".blend")) {
     throw `output: '${output}' is not a .blend file name`;
   }
+  checkFullPath(output, "output");
   if (output === blendfile) {
     throw "output: give another path than blendfile (the shares bake from that file; " +
       "the merge must not overwrite it)";
