@@ -139,7 +139,7 @@ def test_missing_object_fails_the_job_with_the_cli_message(farm, jobs):
 @pytest.mark.parametrize("settings, message", [
     ({"shares": 0}, "shares: the number of bake tasks must be a whole number of at least 1, got 0"),
     ({"shares": "many"}, 'shares: the number of bake tasks must be a whole number of at least 1, got "many"'),
-    ({"shares": 5000}, "shares: 5000 bake tasks is more than 1000"),
+    ({"shares": 300}, "shares: 300 bake tasks is more than 256"),
     ({"objects": " , "}, "objects: name the meshes to bake, comma-separated"),
     ({"objects": "Ball,Ball"}, "objects: 'Ball' is named twice"),
     ({"bake_args": "--chunk 1/2"}, "bake_args: '--chunk' would set --chunk, which the job sets itself"),
@@ -209,6 +209,29 @@ def test_farm_submit_says_what_is_wrong(farm, scene_file, tmp_path):
         farm.manager.submit(submit.new_job("x", {"blendfile": str(scene_file)}, job_type="prt-nope"))
     with pytest.raises(submit.FarmError, match="cannot reach the Flamenco Manager at http://127.0.0.1:9/"):
         submit.Manager("http://127.0.0.1:9/", timeout=2).version()
+
+
+def test_farm_submit_takes_the_selected_meshes(ext, farm, scene_file, capsys):
+    import importlib
+    cli = importlib.import_module(ext.__name__ + ".cli")
+    command = importlib.import_module(ext.__name__ + ".farm.command")
+    try:
+        assert command.selected_meshes(str(scene_file)) == "Ball"      # the file's selection
+        bpy.data.objects["Ground"].select_set(True)
+        bpy.data.objects["Ground"].name = "Ground, east"
+        with pytest.raises(command.submit.FarmError, match="'Ground, east' has a comma in its name"):
+            command.selected_meshes()
+        for o in bpy.data.objects:
+            o.select_set(False)
+        with pytest.raises(command.submit.FarmError, match="no mesh is selected in the file: give --objects"):
+            command.selected_meshes()
+        bpy.ops.wm.read_homefile(use_empty=True)
+        assert cli.main(["farm-submit", "--manager", farm.url]) == 2
+        assert "prt farm-submit: error: give the .blend to bake" in capsys.readouterr().err
+        assert cli.main(["farm-submit", str(scene_file) + ".gone", "--manager", farm.url]) == 2
+        assert "prt farm-submit: error: no such file: " in capsys.readouterr().err
+    finally:
+        bpy.ops.wm.read_homefile(use_empty=True)
 
 
 def test_addon_fills_objects_and_output_from_the_scene(farm, scene_file):

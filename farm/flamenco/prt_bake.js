@@ -16,7 +16,7 @@
 // does not), so compileJob fills in and checks every setting itself.
 
 const DEFAULT_SHARES = 8;
-const MAX_SHARES = 1000;
+const MAX_SHARES = 256;
 // `prt bake` options that the job sets itself: not allowed in bake_args
 // (argparse also takes any unambiguous abbreviation of them).
 const JOB_OPTIONS = ["--objects", "--output", "--report", "--chunk", "--chunk-out", "--workers"];
@@ -146,7 +146,8 @@ function checkShares(value) {
     throw `shares: the number of bake tasks must be a whole number of at least 1, got ${JSON.stringify(value)}`;
   }
   if (shares > MAX_SHARES) {
-    throw `shares: ${shares} bake tasks is more than ${MAX_SHARES}; each task loads the whole scene, so use fewer`;
+    throw `shares: ${shares} bake tasks is more than ${MAX_SHARES}; each task loads the whole scene ` +
+      "and the merge names every part on its command line, so use fewer";
   }
   return shares;
 }
