@@ -2,7 +2,7 @@
 the same bake in one process, as ratios measured in one run (prints only; no asserts).
 
 The scene is bench_bake's seed-paper case (Suzanne subdivided twice over an 88x88
-grid, 15,702 vertices, forest HDRI), order 5, --suns OFF, R rays per vertex.  The
+grid, 15,879 vertices, forest HDRI), order 5, --suns OFF, R rays per vertex.  The
 farm is tests/flamenco_farm.py's: a Flamenco 3.9 Manager and 2 Workers on loopback,
 whose "Blender" is tests/farm_blender_standin.py (`python cli.py`), so each task
 starts Python and bpy, as Blender would start.
@@ -83,7 +83,8 @@ def farm_run(farm, blend, options, shares, out, nv):
     parts = job["settings"]["parts"]
     size = sum(os.path.getsize(os.path.join(parts, f)) for f in os.listdir(parts))
     print(f"  {shares} shares on 2 Workers: {t:6.1f} s (load average {la:.2f} before, "
-          f"{os.getloadavg()[0]:.2f} after); a share {min(share):.0f}-{max(share):.0f} s, "
+          f"{os.getloadavg()[0]:.2f} after); a share {min(share):.0f}-{max(share):.0f} s "
+          f"({sum(share):.0f} s in all), "
           f"the merge {merge:.0f} s, Workers idle {2 * t - busy:.0f} s of {2 * t:.0f}; "
           f"parts {size / 1e6:.1f} MB ({size / nv:.0f} bytes per vertex)")
     for name in names:              # fresh Workers for the next run (see the docstring)
