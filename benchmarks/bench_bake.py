@@ -332,12 +332,12 @@ def section_parallel(M, folder):
                   f"(load average {la:.2f} before, {load_average():.2f} after)")
         t1, o1 = results[rays, 1]
         t2, o2 = results[rays, 2]
-        same = _same_bake(o1, o2)
+        same = same_bake(o1, o2)
         print(f"    speed-up {t1 / t2:.2f}x; results bit-identical: {same}")
     return results
 
 
-def _same_bake(a, b):
+def same_bake(a, b):
     import bpy
     data = []
     for path in (a, b):

@@ -123,7 +123,7 @@ def run(M, folder, rays, shares):
     base.append(one_process(blend, options, os.path.join(folder, "one_after.blend")))
     t1 = sum(base) / len(base)
     for n, (t, out) in results.items():
-        same = bench_bake._same_bake(os.path.join(folder, "one.blend"), out)
+        same = bench_bake.same_bake(os.path.join(folder, "one.blend"), out)
         print(f"  {n} shares: speed-up {t1 / t:.2f}x against one process ({t1:.1f} s, the mean of "
               f"before and after); bit-identical: {same}")
 

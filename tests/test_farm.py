@@ -14,6 +14,7 @@ import sys
 import pytest
 
 import flamenco_farm
+from blender_helpers import module
 from flamenco_farm import submit
 
 REASON = flamenco_farm.missing_binaries()
@@ -212,9 +213,7 @@ def test_farm_submit_says_what_is_wrong(farm, scene_file, tmp_path):
 
 
 def test_farm_submit_takes_the_selected_meshes(ext, farm, scene_file, capsys):
-    import importlib
-    cli = importlib.import_module(ext.__name__ + ".cli")
-    command = importlib.import_module(ext.__name__ + ".farm.command")
+    cli, command = module(ext, "cli"), module(ext, "farm.command")
     try:
         assert command.selected_meshes(str(scene_file)) == "Ball"      # the file's selection
         bpy.data.objects["Ground"].select_set(True)
