@@ -247,13 +247,32 @@ def argparse_options():
         elif s.items and s.cli_type is None:
             kw = {"choices": tuple(i[0] for i in s.items), "default": s.default}
         else:
-            kw = {"type": s.cli_type or s.type, "default": s.default}
+            kw = {"type": s.cli_type or cli_number(s.type, s.min), "default": s.default}
         if s.cli_metavar:
             kw["metavar"] = s.cli_metavar
         if s.cli_help:
             kw["help"] = s.cli_help
         out.append((s.cli, kw))
     return out
+
+
+def cli_number(kind, low=None):
+    """An argparse type: a finite number of ``kind`` (int or float), at least ``low``;
+    a bad value is a usage error naming the flag. (For the settings, the upper
+    limits and the mode-dependent rules are BakeSettings.validate's.)"""
+    def number(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            what = "a whole number" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"must be {what}, got '{text}'") from None
+        if value != value or value in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got '{text}'")
+        if low is not None and value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {text}")
+        return value
+    number.__name__ = kind.__name__             # argparse's fallback message names the type
+    return number
 
 
 def cli_arguments(args):
