@@ -1,8 +1,24 @@
-"""Albedo per vertex from the objects' materials (Principled BSDF base colour)."""
+"""The diffuse albedo of the objects' materials, per face corner and per vertex.
+
+``mesh_albedo(obj, mesh)`` reads, for every face corner, the albedo a Cycles
+DIFFUSE bake with COLOR would use there: each face takes its own material
+(``material_index``, through the object's slots, whether linked to the object
+or to the data); the shader behind the Material Output is a Principled BSDF
+(Base Color times the diffuse closure's weight, core.microfacet) or a Diffuse
+BSDF (Color).  A linked colour input is evaluated at each corner
+(blender/material_nodes.py: image textures at the corner's UV, colour nodes);
+where it cannot be, the albedo falls back to the input's own (unlinked) value
+and a warning names the node.  ``Albedo.point`` averages the corners of each
+vertex (as Cycles' POINT-domain bake averages its corners).
+
+``vertex_albedo(obj, mesh)`` is the per-vertex part, with the notes.
+"""
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from ..core import microfacet
-from . import compat
+from . import compat, material_nodes
 
 
 def _input(node, name, default):
@@ -37,34 +53,49 @@ def _surface_shader(tree):
     return None
 
 
-def principled_albedo(node):
-    """Diffuse albedo of a Principled BSDF as Cycles' DIFFUSE COLOR pass sees it:
-    Base Color times the diffuse closure's weight (the specular layer takes its
-    share: x0.9626 at the defaults), see core.microfacet."""
-    base, base_linked = _input(node, "Base Color", (0.8, 0.8, 0.8, 1.0))
+def _principled_weight(node):
+    """(weight of the diffuse closure from the unlinked inputs, names of the linked ones)."""
     values = {}
-    linked = ["Base Color"] if base_linked else []
+    linked = []
     for name, key, default in (("Roughness", "roughness", 0.5), ("IOR", "ior", 1.5),
                                ("Specular IOR Level", "specular_ior_level", 0.5),
                                ("Metallic", "metallic", 0.0), ("Transmission Weight", "transmission", 0.0)):
         values[key], is_linked = _input(node, name, default)
         if is_linked:
             linked.append(name)
-    weight = microfacet.principled_diffuse_weight(**values)
-    rgb = np.ones(3) if base_linked else np.array(base[:3], dtype=np.float64)
+    return microfacet.principled_diffuse_weight(**values), linked
+
+
+def principled_albedo(node):
+    """Diffuse albedo of a Principled BSDF as Cycles' DIFFUSE COLOR pass sees it:
+    Base Color times the diffuse closure's weight (the specular layer takes its
+    share: x0.9626 at the defaults), see core.microfacet.  A linked Base Color is
+    read as its unlinked value here (mesh_albedo evaluates it per corner)."""
+    base, base_linked = _input(node, "Base Color", (0.8, 0.8, 0.8, 1.0))
+    weight, linked = _principled_weight(node)
+    linked = (["Base Color"] if base_linked else []) + linked
     note = "principled" if not linked else f"principled; linked {', '.join(linked)} read as unlinked values"
-    if base_linked:
-        note += " (white base)"
-    return rgb * weight, note
+    return np.array(base[:3], dtype=np.float64) * weight, note
+
+
+def _shader_input(node):
+    """(the colour input that carries the albedo, its weight, linked inputs read as
+    unlinked) of a Principled or Diffuse BSDF, or None for any other shader."""
+    if node.type == 'BSDF_PRINCIPLED':
+        weight, linked = _principled_weight(node)
+        return node.inputs["Base Color"], weight, linked
+    if node.type == 'BSDF_DIFFUSE':
+        return node.inputs["Color"], 1.0, []
+    return None
 
 
 def material_albedo(material):
-    """(rgb, note): the diffuse albedo a Cycles Diffuse bake with COLOR would use.
+    """(rgb, note): the diffuse albedo a Cycles Diffuse bake with COLOR would use,
+    from the unlinked values (a linked colour reads as its own value; see
+    mesh_albedo for textures).
 
     An empty material slot renders with Cycles' default surface (a default
-    Principled BSDF, Base Color 0.8; before Blender 5.0 a diffuse 0.8, see compat). A linked input (a texture) cannot be read
-    per vertex here: its unlinked value is used (white for Base Color) and the
-    note says so.
+    Principled BSDF, Base Color 0.8; before Blender 5.0 a diffuse 0.8, see compat).
     """
     if material is None:
         if not compat.cycles_default_surface_is_principled():
@@ -80,9 +111,8 @@ def material_albedo(material):
         return principled_albedo(node)
     if node.type == 'BSDF_DIFFUSE':
         color, is_linked = _input(node, "Color", (0.8, 0.8, 0.8, 1.0))
-        if is_linked:
-            return np.ones(3), f"'{node.name}' Color is linked; white used"
-        return np.array(color[:3], dtype=np.float64), "diffuse"
+        note = f"diffuse; linked Color read as its unlinked value" if is_linked else "diffuse"
+        return np.array(color[:3], dtype=np.float64), note
     return np.ones(3), f"surface shader '{node.name}' ({node.type}) is not read; white used"
 
 
@@ -90,30 +120,107 @@ def principled_default():
     return np.full(3, 0.8) * microfacet.principled_diffuse_weight()
 
 
-def vertex_albedo(obj, mesh):
-    """(V, 3) albedo: each vertex averages the albedo of the faces around it."""
-    slots = [s.material for s in obj.material_slots]
-    nv = len(mesh.vertices)
-    if not slots:
-        return np.ones((nv, 3)), ["no material"]
-    per_slot = [material_albedo(m) for m in slots]
-    colors = np.array([c for c, _ in per_slot])
-    notes = sorted({n for _, n in per_slot})
-    if len(slots) == 1 or len(mesh.polygons) == 0:
-        return np.repeat(colors[:1], nv, axis=0), notes
-    mat_index = np.empty(len(mesh.polygons), dtype=np.int32)
-    mesh.polygons.foreach_get("material_index", mat_index)
-    mat_index = np.clip(mat_index, 0, len(slots) - 1)
-    loop_total = np.empty(len(mesh.polygons), dtype=np.int32)
+def albedo_source(material):
+    """(the shader node, its colour input that carries the albedo, the closure
+    weight) of a material whose albedo a texture can drive; None otherwise."""
+    tree = getattr(material, "node_tree", None) if material is not None else None
+    if tree is None or not getattr(material, "use_nodes", True):
+        return None
+    node = _surface_shader(tree)
+    found = _shader_input(node) if node is not None else None
+    return None if found is None else (node, found[0], found[1])
+
+
+def _slot_albedo(material, points):
+    """(albedo (N, 3) at the points, note, warnings) of one material slot."""
+    rgb, note = material_albedo(material)
+    source = albedo_source(material)
+    if source is None or not source[1].is_linked:
+        return np.broadcast_to(rgb, (points.count, 3)), note, []
+    node, socket, weight = source
+    try:
+        color = material_nodes.evaluate(socket, points)
+    except material_nodes.Unreadable as exc:
+        own = ", ".join(f"{c:.3g}" for c in socket.default_value[:3])
+        return (np.broadcast_to(rgb, (points.count, 3)), note,
+                [f"material '{material.name}': the {socket.name} of '{node.name}' comes through {exc}; "
+                 f"its own value ({own}) is used instead"])
+    feeder = material_nodes.linked_from(socket).node
+    return (np.maximum(color, 0.0) * weight, f"{note.split(';')[0]}; {socket.name} evaluated per corner "
+            f"(from '{feeder.name}')", [])
+
+
+@dataclass
+class Albedo:
+    """The albedo of one mesh: ``corner`` (L, 3) per face corner, ``point`` (V, 3)
+    the mean over each vertex's corners (1 for a vertex without faces),
+    ``corner_vert`` (L,) the vertex of each corner, and what was read (notes) or
+    could not be (warnings, each naming the material and node)."""
+    corner: np.ndarray
+    point: np.ndarray
+    corner_vert: np.ndarray
+    notes: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+
+    @property
+    def varies_within_vertices(self):
+        """True when some vertex's corners differ (texture seams, material borders):
+        one colour per vertex cannot hold the albedo there."""
+        if not len(self.corner):
+            return False
+        return not np.allclose(self.corner, self.point[self.corner_vert], rtol=1e-6, atol=1e-9)
+
+
+def _corner_vertices(mesh):
+    out = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", out)
+    return out
+
+
+def _face_slots(mesh, slots):
+    """(L,) the material slot of every corner (material_index of its face,
+    clipped to the slots)."""
+    n = len(mesh.polygons)
+    mat_index = np.zeros(n, dtype=np.int32)
+    if n:
+        mesh.polygons.foreach_get("material_index", mat_index)
+    loop_total = np.empty(n, dtype=np.int32)
     mesh.polygons.foreach_get("loop_total", loop_total)
-    corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
-    mesh.loops.foreach_get("vertex_index", corner_vert)
-    corner_color = colors[np.repeat(mat_index, loop_total)]
-    acc = np.zeros((nv, 3))
-    cnt = np.zeros(nv)
-    np.add.at(acc, corner_vert, corner_color)
-    np.add.at(cnt, corner_vert, 1.0)
-    out = np.ones((nv, 3))
+    return np.repeat(np.clip(mat_index, 0, max(slots - 1, 0)), loop_total)
+
+
+def mesh_albedo(obj, mesh):
+    """The Albedo of ``mesh`` (obj's own mesh, or its evaluated mesh) under obj's
+    material slots (see module doc)."""
+    corner_vert = _corner_vertices(mesh)
+    nv, nl = len(mesh.vertices), len(mesh.loops)
+    slots = [s.material for s in obj.material_slots]
+    if not slots:
+        return Albedo(np.ones((nl, 3)), np.ones((nv, 3)), corner_vert, ["no material"])
+    corner = np.ones((nl, 3))
+    notes, warnings = set(), []
+    slot_of = _face_slots(mesh, len(slots)) if len(slots) > 1 else np.zeros(nl, dtype=np.int32)
+    done = {}
+    for k, material in enumerate(slots):
+        ids = np.flatnonzero(slot_of == k)
+        if not len(ids) and len(slots) > 1:
+            continue
+        key = id(material) if material is not None else None
+        values, note, warn = _slot_albedo(material, material_nodes.Points(mesh, ids))
+        corner[ids] = values
+        notes.add(note)
+        if key not in done:
+            warnings.extend(warn)
+            done[key] = True
+    cnt = np.bincount(corner_vert, minlength=nv).astype(np.float64)
+    acc = np.stack([np.bincount(corner_vert, corner[:, c], minlength=nv) for c in range(3)], axis=1)
+    point = np.ones((nv, 3))
     has = cnt > 0
-    out[has] = acc[has] / cnt[has, None]
-    return out, notes
+    point[has] = acc[has] / cnt[has, None]
+    return Albedo(corner, point, corner_vert, sorted(notes), warnings)
+
+
+def vertex_albedo(obj, mesh):
+    """(V, 3) albedo: each vertex averages the albedo of its face corners; and the notes."""
+    albedo = mesh_albedo(obj, mesh)
+    return albedo.point, albedo.notes + albedo.warnings

@@ -73,6 +73,8 @@ __all__ = [
     "world_lighting",
     "clear_projection_cache",
     "exr_reader_available",
+    "image_texels",
+    "byte_to_scene_linear",
 ]
 
 PROJECTIONS = ("EQUIRECTANGULAR", "MIRROR_BALL")
@@ -405,9 +407,30 @@ def _read_exr_openexr(path, image):
     return _apply_matrix(np.asarray(rgb, dtype=np.float32), M)
 
 
-def _blender_pixels(image):
+def image_texels(image, decode=True):
+    """An image as Cycles stores it for sampling (public: image textures of
+    materials read it too): (rgb (H, W, 3) float32 rows top-down, alpha (H, W)
+    float32 or None, the count of texels whose alpha is below 1).  The colour
+    is premultiplied where Cycles premultiplies it (see _blender_pixels);
+    ``decode=False`` keeps an 8-bit image's code values / 255, which Cycles
+    interpolates before decoding an sRGB image (then decode the samples with
+    ``byte_to_scene_linear``)."""
+    alpha = []
+    rgb, below = _blender_pixels(image, decode, alpha)
+    return rgb, (alpha[0] if alpha else None), below
+
+
+def byte_to_scene_linear(rgb, image):
+    """Code values / 255 of an 8-bit image (any shape (..., 3)) -> scene linear,
+    as Cycles converts them; WorldError for a colour space it cannot convert."""
+    rgb = np.asarray(rgb, dtype=np.float32)
+    return _byte_to_scene_linear(rgb.reshape(-1, 1, 3), image).reshape(rgb.shape)
+
+
+def _blender_pixels(image, decode=True, alpha_out=None):
     """(H, W, 3) float32 scene linear, rows top-down, through image.pixels, as
-    Cycles samples it, and the number of texels whose alpha is below 1."""
+    Cycles samples it, and the number of texels whose alpha is below 1
+    (``decode``, ``alpha_out``: see image_texels)."""
     w, h = (int(x) for x in image.size)
     n = len(image.pixels)
     if w * h == 0 or n == 0 or not image.has_data:
@@ -423,6 +446,8 @@ def _blender_pixels(image):
         rgb = np.repeat(px[..., :1], 3, axis=2)
     has_alpha = ch in (2, 4)
     alpha_below = int(np.count_nonzero(px[..., -1] < 1.0)) if has_alpha else 0
+    if alpha_out is not None and has_alpha:
+        alpha_out.append(np.array(px[..., -1]))
     premultiplied = compat.cycles_premultiplied_alpha_modes(image.is_float)
     if not image.is_float:
         # Byte pixels are code values / 255.  Cycles premultiplies the stored
@@ -438,7 +463,8 @@ def _blender_pixels(image):
                 c8 = np.rint(rgb * 255.0).astype(np.int32)
                 a8 = np.rint(a * 255.0).astype(np.int32)
                 rgb = ((c8 * a8) // 255).astype(np.float32) / 255.0
-        rgb = _byte_to_scene_linear(rgb, image)
+        if decode:
+            rgb = _byte_to_scene_linear(rgb, image)
     elif has_alpha and alpha_below and image.alpha_mode == "STRAIGHT" and "STRAIGHT" not in premultiplied:
         # Float pixels are premultiplied scene-linear values, which is what
         # Cycles samples from 5.1 (measured for EXR in every alpha mode); 4.2 to
