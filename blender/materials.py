@@ -170,6 +170,18 @@ class Albedo:
             return False
         return not np.allclose(self.corner, self.point[self.corner_vert], rtol=1e-6, atol=1e-9)
 
+    def apply(self, irradiance, domain='POINT'):
+        """(relit, irradiance, domain) to store: the irradiance (lighting before the
+        albedo; (V, 3) for 'POINT', (L, 3) for 'CORNER') times the albedo.  Per
+        vertex where every vertex's corners agree; else per corner, each corner's
+        albedo times its vertex's irradiance."""
+        irr = np.asarray(irradiance, dtype=np.float64)
+        if domain == 'POINT' and not self.varies_within_vertices:
+            return irr * self.point, irr, 'POINT'
+        if domain == 'POINT':
+            irr = irr[self.corner_vert]
+        return irr * self.corner, irr, 'CORNER'
+
 
 def _corner_vertices(mesh):
     out = np.empty(len(mesh.loops), dtype=np.int32)

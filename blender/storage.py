@@ -3,8 +3,14 @@
 * Transfer: FLOAT_COLOR, POINT-domain attributes ``.prt_transfer_00``,
   ``.prt_transfer_04``, ... holding four coefficients each (RGBA = c, c+1, c+2,
   c+3; the name gives the first index). The leading "." marks them internal.
-* Relit colours: the FLOAT_COLOR POINT attribute ``prt_relit``, created before
-  the transfer attributes so it sits right after the user's own colours.
+* Relit colours: the FLOAT_COLOR attribute ``prt_relit``, created before
+  the transfer attributes so it sits right after the user's own colours; POINT,
+  or CORNER where the albedo differs between the corners of a vertex (texture
+  seams, material borders: blender/materials.py).
+* Irradiance: ``prt_irradiance`` (FLOAT_COLOR, the domain of ``prt_relit``), the
+  relit colour before the albedo, (T . L + suns) / pi, so that a material can
+  multiply its own Base Color by it (operators/use_in_material.py).  Written
+  with ``prt_relit``, in the same transaction, whenever a bake or relight writes it.
 * Suns (sun-aware bakes, core.sun): ``.prt_sun`` (FLOAT_COLOR, POINT) holds
   the visible fraction of up to four suns (RGBA = sun 0..3, in [0, 1]; 0 where
   the sun is below the vertex's horizon), and ``.prt_sun_normal`` the world
@@ -28,6 +34,8 @@ import numpy as np
 
 TRANSFER_PREFIX = ".prt_transfer_"
 RELIT = "prt_relit"
+IRRADIANCE = "prt_irradiance"
+DOMAINS = ('POINT', 'CORNER')
 SUN = ".prt_sun"
 SUN_NORMAL = ".prt_sun_normal"
 MAX_SUNS = 4
@@ -121,20 +129,42 @@ def _set_color_state(mesh, active, render):
                 break
 
 
-def _float_color_point(mesh, name):
+def _float_color_point(mesh, name, domain='POINT'):
     attr = mesh.color_attributes.get(name)
-    if attr is not None and (attr.data_type != 'FLOAT_COLOR' or attr.domain != 'POINT'):
+    if attr is not None and (attr.data_type != 'FLOAT_COLOR' or attr.domain != domain):
         mesh.color_attributes.remove(attr)
         attr = None
     if attr is None:
-        attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', 'POINT')
+        attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', domain)
     return attr
 
 
-def _rgba(values):
-    """(V, k<=4) float -> flat (V*4,) float32 RGBA, padding with 0 (alpha 1 for colours)."""
+def _domain_size(mesh, domain):
+    if domain not in DOMAINS:
+        raise StorageError(f"Mesh '{mesh.name}': unknown colour domain {domain!r}")
+    return len(mesh.vertices) if domain == 'POINT' else len(mesh.loops)
+
+
+def check_colors(mesh, relit, irradiance=None, domain='POINT'):
+    """Raise StorageError unless relit (and irradiance) are (count, 3) arrays of
+    finite values for ``domain`` ('POINT': one per vertex, 'CORNER': per face corner)."""
+    n = _domain_size(mesh, domain)
+    for what, values in (("relit colours", relit), ("irradiance", irradiance)):
+        if values is None:
+            continue
+        if np.shape(values) != (n, 3):
+            raise StorageError(f"Mesh '{mesh.name}': {what} have shape {np.shape(values)}, expected "
+                               f"({n}, 3) for the {domain} domain")
+        if not np.all(np.isfinite(values)):
+            raise StorageError(f"Mesh '{mesh.name}': {what} are invalid; nothing was written")
+
+
+def _rgba(values, alpha=0.0):
+    """(V, k<=4) float -> flat (V*4,) float32 RGBA, padding with 0 (``alpha``: 1 for colours)."""
     v = values.shape[0]
     out = np.zeros((v, 4), dtype=np.float32)
+    if values.shape[1] < 4:
+        out[:, 3] = alpha
     out[:, :values.shape[1]] = values
     return out.ravel()
 
@@ -154,16 +184,19 @@ def check_sun(mesh, sun):
         raise StorageError(f"Mesh '{mesh.name}': sun visibility outside [0, 1]; nothing was written")
 
 
-def check_writable(mesh, transfer, relit, sun=None):
-    """Raise StorageError unless transfer/relit (and the optional sun data, see
-    write_bake) can be stored on this mesh as they are."""
+def check_writable(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT'):
+    """Raise StorageError unless transfer/relit (and the optional sun data and
+    irradiance, see write_bake) can be stored on this mesh as they are."""
     if sun is not None:
         check_sun(mesh, sun)
     nv = len(mesh.vertices)
     if transfer.ndim != 2 or transfer.shape[0] != nv:
         raise StorageError(f"Mesh '{mesh.name}': transfer has shape {transfer.shape}, the mesh has {nv} vertices")
-    if relit.shape != (nv, 3):
-        raise StorageError(f"Mesh '{mesh.name}': relit colours have shape {relit.shape}, expected ({nv}, 3)")
+    n = _domain_size(mesh, domain)
+    if relit.shape != (n, 3):
+        raise StorageError(f"Mesh '{mesh.name}': relit colours have shape {relit.shape}, expected ({n}, 3)")
+    if irradiance is not None:
+        check_colors(mesh, relit, irradiance, domain)
     big = np.finfo(np.float32).max
     if not np.all(np.isfinite(transfer)) or not np.all(np.isfinite(relit)):
         if np.all(np.isfinite(transfer)) and not np.isnan(relit).any():
@@ -177,16 +210,17 @@ def check_writable(mesh, transfer, relit, sun=None):
                            f"the world is too bright, lower its Strength; nothing was written")
 
 
-def write_bake(mesh, transfer, relit, meta, sun=None):
-    """Store transfer (V, n), relit colours (V, 3) and metadata in one go.
+def write_bake(mesh, transfer, relit, meta, sun=None, irradiance=None, domain='POINT'):
+    """Store transfer (V, n), relit colours (V or L, 3) and metadata in one go.
 
     sun: None (a bake without suns: any old sun attributes are removed) or
     (visibility (V, S<=4), world normals (V, 3)) for ``.prt_sun`` and
-    ``.prt_sun_normal``.
-    The same as ``finish_bake(mesh, stage_bake(mesh, transfer, relit, sun), meta)``:
-    a failure while the data is written leaves the mesh as it was.
+    ``.prt_sun_normal``.  irradiance: the relit colours before the albedo, in
+    the same ``domain`` as relit ('POINT' or 'CORNER'), or None.
+    The same as ``finish_bake(mesh, stage_bake(...), meta)``: a failure while
+    the data is written leaves the mesh as it was.
     """
-    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun), meta)
+    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun, irradiance, domain), meta)
 
 
 # --- transactional writes: stage every new attribute, then swap them in --------------
@@ -215,11 +249,11 @@ def _remove_staging(mesh):
         mesh.color_attributes.remove(mesh.color_attributes[name])
 
 
-def stage_bake(mesh, transfer, relit, sun=None):
+def stage_bake(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT'):
     """Write a bake's attributes under staging names; nothing the user, a relight
     or a render reads changes.  Any failure on the way (memory, Ctrl-C) removes
     what was staged and re-raises, so the mesh is as it was.  Returns a Staged."""
-    check_writable(mesh, transfer, relit, sun)
+    check_writable(mesh, transfer, relit, sun, irradiance, domain)
     state = _color_state(mesh)
     _remove_staging(mesh)                   # leftovers of a crash, if any
 
@@ -228,6 +262,8 @@ def stage_bake(mesh, transfer, relit, sun=None):
         rgba[:, :3] = relit
         return rgba.ravel()
     values = [(RELIT, relit_rgba)]
+    if irradiance is not None:
+        values.append((IRRADIANCE, lambda: _rgba(np.asarray(irradiance, dtype=np.float32), alpha=1.0)))
     for k, name in enumerate(transfer_names(transfer.shape[1])):
         values.append((name, lambda k=k: _rgba(np.asarray(transfer[:, 4 * k:4 * k + 4], dtype=np.float32))))
     if sun is not None:
@@ -239,7 +275,8 @@ def stage_bake(mesh, transfer, relit, sun=None):
     try:
         for final, data in values:
             tmp = _staging_name(final)
-            attr = mesh.color_attributes.new(tmp, 'FLOAT_COLOR', 'POINT')
+            attr = mesh.color_attributes.new(tmp, 'FLOAT_COLOR', domain if final in (RELIT, IRRADIANCE)
+                                             else 'POINT')
             pairs.append((tmp, final))
             attr.data.foreach_set("color", data())
     except BaseException:
@@ -268,7 +305,7 @@ def finish_bake(mesh, staged, meta):
         active, render = staged.state
     state = staged.state
     for name in [a.name for a in mesh.color_attributes]:
-        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, SUN, SUN_NORMAL):
+        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, IRRADIANCE, SUN, SUN_NORMAL):
             mesh.color_attributes.remove(mesh.color_attributes[name])
     for tmp, final in staged.pairs:
         mesh.color_attributes[tmp].name = final
@@ -280,11 +317,18 @@ def finish_bake(mesh, staged, meta):
     mesh.update()
 
 
-def _write_relit_attr(mesh, relit):
+def _write_relit_attr(mesh, relit, irradiance=None, domain='POINT'):
+    """Write prt_relit (and prt_irradiance) in ``domain``: both buffers are made
+    before either attribute is touched; an irradiance left from an earlier
+    write that is not renewed is removed, so the two never disagree."""
     state = _color_state(mesh)
-    rgba = np.ones((relit.shape[0], 4), dtype=np.float32)
-    rgba[:, :3] = relit
-    _float_color_point(mesh, RELIT).data.foreach_set("color", rgba.ravel())
+    buffers = [(RELIT, _rgba(np.asarray(relit, dtype=np.float32), alpha=1.0))]
+    if irradiance is not None:
+        buffers.append((IRRADIANCE, _rgba(np.asarray(irradiance, dtype=np.float32), alpha=1.0)))
+    for name, rgba in buffers:
+        _float_color_point(mesh, name, domain).data.foreach_set("color", rgba)
+    if irradiance is None and IRRADIANCE in mesh.color_attributes:
+        mesh.color_attributes.remove(mesh.color_attributes[IRRADIANCE])
     _set_color_state(mesh, *state)   # creating an attribute can steal the active colour
 
 
@@ -352,11 +396,11 @@ def write_sun(mesh, visibility, normals=None):
     mesh.update()
 
 
-def write_relit(mesh, relit):
-    """Write relit colours (V, 3) into prt_relit; the mesh must already be baked."""
-    if relit.shape != (len(mesh.vertices), 3) or not np.all(np.isfinite(relit)):
-        raise StorageError(f"Mesh '{mesh.name}': relit colours are invalid; nothing was written")
-    _write_relit_attr(mesh, relit)
+def write_relit(mesh, relit, irradiance=None, domain='POINT'):
+    """Write relit colours (V or L, 3) into prt_relit and the irradiance (the same
+    shape) into prt_irradiance, in ``domain``; the mesh must already be baked."""
+    check_colors(mesh, relit, irradiance, domain)
+    _write_relit_attr(mesh, relit, irradiance, domain)
     mesh.update()
 
 
@@ -387,7 +431,7 @@ def clear(mesh):
     """Remove exactly what bake and relight added, restoring the active colours."""
     meta = read_meta(mesh) if is_baked(mesh) else None
     for name in [a.name for a in mesh.color_attributes]:
-        if name.startswith((TRANSFER_PREFIX, STAGE_PREFIX)) or name in (RELIT, SUN, SUN_NORMAL):
+        if name.startswith((TRANSFER_PREFIX, STAGE_PREFIX)) or name in (RELIT, IRRADIANCE, SUN, SUN_NORMAL):
             mesh.color_attributes.remove(mesh.color_attributes[name])
     if meta is not None:
         _set_color_state(mesh, meta.get("original_active", ""), meta.get("original_render", ""))
