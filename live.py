@@ -46,7 +46,7 @@ from .blender import materials, storage, world
 
 _log = logging.getLogger(__name__)
 
-#: object session_uid -> albedo, (3,) when uniform else (V, 3)
+#: object session_uid -> its materials.Albedo
 _ALBEDO = {}
 #: scene session_uid -> signature of the lighting last applied
 _APPLIED = {}
@@ -85,15 +85,14 @@ def baked(obj):
 
 
 def albedo(obj):
+    """The object's materials.Albedo, kept until a material changes."""
     key = _uid(obj)
     found = _ALBEDO.get(key)
-    if found is not None and (found.ndim == 1 or found.shape[0] == len(obj.data.vertices)):
+    if found is not None and found.point.shape[0] == len(obj.data.vertices) and \
+            found.corner.shape[0] == len(obj.data.loops):
         return found
-    alb, _ = materials.vertex_albedo(obj, obj.data)
-    if len(alb) and np.all(alb == alb[:1]):
-        alb = np.array(alb[0])
-    _ALBEDO[key] = alb
-    return alb
+    _ALBEDO[key] = materials.mesh_albedo(obj, obj.data)
+    return _ALBEDO[key]
 
 
 def baked_objects(scene):
@@ -151,12 +150,13 @@ def relight_scene(scene, force=False, source=None, reason="manual"):
     suns = relight_job.SunRelight(src, order, dering)      # sun-aware bakes (adapters/suns.py)
     for obj, entry in entries:
         t1 = time.perf_counter()
-        lig, sun_part, _ = suns.prepare(obj, entry.meta, lighting, albedo(obj))
-        relit = relight_job.relight_stored(entry.transfer, entry.meta, lig, albedo(obj)) + sun_part
-        relit, c = core_relight.clamp_negative(relit)
+        lig, sun_part, _ = suns.prepare(obj, entry.meta, lighting, 1.0)
+        irradiance = relight_job.relight_stored(entry.transfer, entry.meta, lig, 1.0) + sun_part
+        irradiance, c = core_relight.clamp_negative(irradiance)
         clamped += c
+        colors = albedo(obj).apply(irradiance)
         t2 = time.perf_counter()
-        storage.write_relit(obj.data, relit)
+        storage.write_relit(obj.data, *colors)
         suns.write(obj)
         t_write += time.perf_counter() - t2
         t_relight += t2 - t1

@@ -353,8 +353,9 @@ class BakeJob:
         except storage.StorageError:
             return None
         t0 = time.perf_counter()
-        relit = relight_job.relight_stored(stored, meta, self.lighting, albedo).astype(np.float64)
-        relit, clamped = core_relight.clamp_negative(relit)
+        irradiance, clamped = core_relight.clamp_negative(
+            relight_job.relight_stored(stored, meta, self.lighting, 1.0).astype(np.float64))
+        relit = irradiance * albedo
         self._time("relight", t0, obj)
         nv = target.vertex_count
         last = dict(meta.get("last_bake") or {})
@@ -366,7 +367,7 @@ class BakeJob:
                       skip_reason="mesh, placement, occluders and settings are unchanged since "
                                   "the stored bake (same fingerprint): relit only")
         report["leave_out"] = dict(report.get("leave_out") or {}, vertices_skipped=nv)
-        return {"object": obj, "transfer": stored, "relit": relit, "skipped": True,
+        return {"object": obj, "transfer": stored, "relit": relit, "irradiance": irradiance, "skipped": True,
                 "fingerprint": fingerprint, "report": report}
 
     def all_unchanged(self):
@@ -506,8 +507,9 @@ class BakeJob:
                                "share_vertices": int(len(ids_all)), **stats}}
 
         t0 = time.perf_counter()
-        relit = core_relight.relight(coeffs, self.lighting, albedo).astype(np.float64)
-        relit, clamped = core_relight.clamp_negative(relit)
+        irradiance, clamped = core_relight.clamp_negative(
+            core_relight.relight(coeffs, self.lighting, 1.0).astype(np.float64))
+        relit = irradiance * albedo
         self._time("relight", t0, obj)
         t0 = time.perf_counter()
         estimate, estimate_detail = error_estimate.estimate_error(
@@ -529,8 +531,8 @@ class BakeJob:
             report["order_choice"] = self.order_choice
         if self.parts is not None:
             report["merged_parts"] = len(self.parts)
-        return {"object": obj, "transfer": coeffs, "relit": relit, "fingerprint": fingerprint,
-                "report": report}
+        return {"object": obj, "transfer": coeffs, "relit": relit, "irradiance": irradiance,
+                "fingerprint": fingerprint, "report": report}
 
     # -- suns (sun-aware bakes; adapters/suns.py, README "Sun-aware PRT") --------
     def _add_suns(self, obj, target, res, done, total):
@@ -568,8 +570,9 @@ class BakeJob:
         self._time("sun_rays", t0, obj)
         t0 = time.perf_counter()
         albedo, _ = materials.vertex_albedo(obj, obj.data)
-        sh_part = core_relight.relight(res["transfer"], self.lighting, albedo).astype(np.float64)
-        relit, clamped = core_relight.clamp_negative(sh_part + sun_shadows.sun_part(normals, self.suns, vis, albedo))
+        sh_part = core_relight.relight(res["transfer"], self.lighting, 1.0).astype(np.float64)
+        irradiance, clamped = core_relight.clamp_negative(sh_part + sun_shadows.sun_part(normals, self.suns, vis))
+        relit = irradiance * albedo
         self._time("relight", t0, obj)
         level = sun_shadows.rms(relit)
         noise = sun_shadows.rms(sun_shadows.sun_noise(normals, self.suns, vis,
@@ -599,7 +602,7 @@ class BakeJob:
         if cast:
             rep["rays_skipped"] = int(rep.get("rays_skipped", 0)) + max(nv * len(self.suns) * int(s.sun_rays) - cast, 0)
         rep["clamped_values"] = int(clamped)
-        res["relit"] = relit
+        res["relit"], res["irradiance"] = relit, irradiance
         res["sun"] = (vis, normals)
 
     # -- interreflection (mode INTERREFLECTED) -----------------------------------
@@ -673,10 +676,11 @@ class BakeJob:
             res = self.results[obj.name]
             t1 = time.perf_counter()
             packed, channels = interreflection.pack_channels(total[off:off + target.vertex_count])
-            relit = interreflection.relight(packed, self.lighting, albedo, channels).astype(np.float64)
-            relit, clamped = core_relight.clamp_negative(relit)
+            irradiance, clamped = core_relight.clamp_negative(
+                interreflection.relight(packed, self.lighting, 1.0, channels).astype(np.float64))
+            relit = irradiance * albedo
             self._time("relight", t1, obj)
-            res["transfer"], res["relit"] = packed, relit
+            res["transfer"], res["relit"], res["irradiance"] = packed, relit, irradiance
             res.setdefault("meta", {}).update(channels=int(channels), bounces=int(s.bounces))
             rep = res["report"]
             rep["clamped_values"] = int(clamped)
@@ -704,9 +708,15 @@ class BakeJob:
         from . import relight_job
         if self.share is not None:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
+        colors = {}         # what prt_relit / prt_irradiance get: (relit, irradiance, domain)
         for res in self.results.values():
+            obj = res["object"]
+            albedo = materials.mesh_albedo(obj, obj.data)
+            colors[obj.name] = albedo.apply(res["irradiance"])
+            res["report"]["albedo_warnings"] = albedo.warnings
             try:
-                storage.check_writable(res["object"].data, res["transfer"], res["relit"], res.get("sun"))
+                storage.check_writable(obj.data, res["transfer"], colors[obj.name][0], res.get("sun"),
+                                       *colors[obj.name][1:])
             except storage.StorageError as exc:
                 raise BakeInputError(str(exc)) from exc
         s = self.settings
@@ -718,7 +728,8 @@ class BakeJob:
                 if not res.get("skipped"):
                     t0 = time.perf_counter()
                     staged[res["object"].name] = storage.stage_bake(
-                        res["object"].data, res["transfer"], res["relit"], res.get("sun"))
+                        res["object"].data, res["transfer"], *colors[res["object"].name][:1], res.get("sun"),
+                        *colors[res["object"].name][1:])
                     self._time("attribute_writes", t0, res["object"])
         except BaseException:
             for res in self.results.values():
@@ -730,7 +741,7 @@ class BakeJob:
             t0 = time.perf_counter()
             if res.get("skipped"):
                 # Unchanged since the stored bake: only the relit colours are new.
-                storage.write_relit(obj.data, res["relit"])
+                storage.write_relit(obj.data, *colors[obj.name])
                 if res.get("sun_changed"):          # the suns moved since (adapters/suns.py)
                     storage.write_sun(obj.data, *res["sun"])
                     storage.update_meta(obj.data, sun=res["meta"]["sun"])
@@ -882,6 +893,7 @@ def report_warnings(report):
         if o.get("clamped_values"):
             out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "
                        f"clamped to 0")
+        out.extend(f"'{o['name']}': {w}" for w in o.get("albedo_warnings") or ())
         invalid = int((o.get("leave_out") or {}).get("vertices_invalid") or 0)
         if invalid:
             out.append(f"'{o['name']}': {invalid} vertex(es) without a normal (loose or degenerate "

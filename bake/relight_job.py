@@ -105,18 +105,23 @@ def relight_objects(scene, objects, dering='AUTO'):
     sun_relight = SunRelight(scene, order, dering)
     for obj, t, meta in baked:
         t0 = time.perf_counter()
-        albedo, _ = materials.vertex_albedo(obj, obj.data)
-        lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, albedo)
-        relit, clamped = core_relight.clamp_negative(relight_stored(t, meta, lig, albedo) + sun_add)
-        writes.append((obj, relit))
+        albedo = materials.mesh_albedo(obj, obj.data)
+        lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, 1.0)
+        irradiance, clamped = core_relight.clamp_negative(relight_stored(t, meta, lig, 1.0) + sun_add)
+        colors = albedo.apply(irradiance)
+        try:
+            storage.check_colors(obj.data, *colors)
+        except storage.StorageError as exc:
+            raise BakeInputError(str(exc)) from exc
+        writes.append((obj, colors))
         out.append({"name": obj.name, "vertices": len(obj.data.vertices), "order": meta["order"],
-                    "mode": meta["mode"], "clamped_values": int(clamped),
+                    "mode": meta["mode"], "clamped_values": int(clamped), "albedo_warnings": albedo.warnings,
                     "seconds": {"world": t_world, "relight": time.perf_counter() - t0}})
         if sun_entry is not None:
             out[-1]["suns"] = sun_entry
-    for (obj, relit), entry in zip(writes, out):
+    for (obj, colors), entry in zip(writes, out):
         t0 = time.perf_counter()
-        storage.write_relit(obj.data, relit)
+        storage.write_relit(obj.data, *colors)
         sun_relight.write(obj)
         entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
     rep = {"objects": out, "world": _jsonable(info),

@@ -161,26 +161,25 @@ class Albedo:
     corner_vert: np.ndarray
     notes: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    #: True when some vertex's corners differ (texture seams, material borders):
+    #: one colour per vertex cannot hold the albedo there.
+    varies_within_vertices: bool = field(init=False)
 
-    @property
-    def varies_within_vertices(self):
-        """True when some vertex's corners differ (texture seams, material borders):
-        one colour per vertex cannot hold the albedo there."""
-        if not len(self.corner):
-            return False
-        return not np.allclose(self.corner, self.point[self.corner_vert], rtol=1e-6, atol=1e-9)
+    def __post_init__(self):
+        self.varies_within_vertices = bool(len(self.corner)) and not np.allclose(
+            self.corner, self.point[self.corner_vert], rtol=1e-6, atol=1e-9)
 
     def apply(self, irradiance, domain='POINT'):
         """(relit, irradiance, domain) to store: the irradiance (lighting before the
         albedo; (V, 3) for 'POINT', (L, 3) for 'CORNER') times the albedo.  Per
         vertex where every vertex's corners agree; else per corner, each corner's
         albedo times its vertex's irradiance."""
-        irr = np.asarray(irradiance, dtype=np.float64)
+        irr = np.asarray(irradiance)
         if domain == 'POINT' and not self.varies_within_vertices:
-            return irr * self.point, irr, 'POINT'
+            return irr * self.point.astype(irr.dtype, copy=False), irr, 'POINT'
         if domain == 'POINT':
             irr = irr[self.corner_vert]
-        return irr * self.corner, irr, 'CORNER'
+        return irr * self.corner.astype(irr.dtype, copy=False), irr, 'CORNER'
 
 
 def _corner_vertices(mesh):
@@ -233,6 +232,7 @@ def mesh_albedo(obj, mesh):
 
 
 def vertex_albedo(obj, mesh):
-    """(V, 3) albedo: each vertex averages the albedo of its face corners; and the notes."""
+    """(V, 3) albedo: each vertex averages the albedo of its face corners; and the
+    notes (the warnings are in mesh_albedo's Albedo)."""
     albedo = mesh_albedo(obj, mesh)
-    return albedo.point, albedo.notes + albedo.warnings
+    return albedo.point, albedo.notes
