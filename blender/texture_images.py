@@ -104,7 +104,8 @@ def read(image):
 
 def sample(node, texels, uv, alpha_linked):
     """(colour (N, 3) scene linear, alpha (N,)) of Image Texture ``node`` at uv (N, 2)."""
-    interpolation = node.interpolation if node.interpolation in textures.INTERPOLATIONS else 'LINEAR'
+    interpolation = node.interpolation.upper()          # Blender's enum: 'Linear', 'Closest', ...
+    interpolation = interpolation if interpolation in textures.INTERPOLATIONS else 'LINEAR'
     extension = node.extension if node.extension in textures.EXTENSIONS else 'REPEAT'
     s = textures.sample(texels.rgba, uv, interpolation, extension)
     rgb, alpha = s[:, :3], s[:, 3]

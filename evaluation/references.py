@@ -193,12 +193,16 @@ def _read_colors(attr):
 # ---------------------------------------------------------------------------
 # Cycles
 
-def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, seed=0):
-    """Cycles DIFFUSE vertex bake of ``objects``: {obj.name: (V, 3) float64}.
+def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, seed=0, domain='POINT',
+                color_only=False):
+    """Cycles DIFFUSE vertex bake of ``objects``: {obj.name: (V, 3) float64}
+    ((L, 3), one per face corner, with ``domain='CORNER'``).
 
     DIRECT gives (1/pi) integral L V max(N.w, 0) dw; with_color=True adds the
-    COLOR pass (the diffuse albedo); indirect=True adds bounced light.  The
-    bake goes into a temporary FLOAT_COLOR POINT attribute, active during the
+    COLOR pass (the diffuse albedo); indirect=True adds bounced light;
+    color_only=True bakes the COLOR pass alone (the albedo Cycles shades with,
+    textures included).  The
+    bake goes into a temporary FLOAT_COLOR attribute (of ``domain``), active during the
     bake; objects without a material slot get a temporary white Principled
     material.  Afterwards scene, render settings, selection, active object,
     active/render colour attributes and materials are as before.  ``scene``
@@ -212,8 +216,10 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
     samples = int(samples)
     if samples < 1:
         raise ReferenceInputError(f"samples must be at least 1, got {samples}")
-    passes = {'DIRECT'}
-    if with_color:
+    if domain not in ('POINT', 'CORNER'):
+        raise ReferenceInputError(f"domain must be POINT or CORNER, got {domain!r}")
+    passes = set() if color_only else {'DIRECT'}
+    if with_color or color_only:
         passes.add('COLOR')
     if indirect:
         passes.add('INDIRECT')
@@ -227,7 +233,7 @@ def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, se
             mesh = obj.data
             colors = _color_state(mesh)
             name = _unique_name(mesh.attributes, _TMP_ATTRIBUTE)
-            attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', 'POINT')
+            attr = mesh.color_attributes.new(name, 'FLOAT_COLOR', domain)
             added = False
             temps.append([mesh, name, colors, added])
             mesh.color_attributes.active_color = attr

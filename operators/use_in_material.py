@@ -8,6 +8,19 @@ Shader (Fac 1) puts it over whatever the material's output had before::
     your surface shader --> Mix Shader [1]
     Color Attribute (prt_relit) --> Emission --> Mix Shader [2] --> Material Output . Surface
 
+A material whose albedo a texture drives (a linked Principled Base Color or
+Diffuse Color) is wired through the lighting alone instead, so that it renders
+textured at full resolution and PRT-lit: ``prt_irradiance`` (the relit colour
+before the albedo) times the material's own colour chain, linked from the very
+socket that feeds the shader, with the diffuse closure's weight (Principled:
+x0.9626 at the defaults, blender/materials.py) as the Emission's strength::
+
+    Color Attribute (prt_irradiance) --> Mix (Multiply, Factor 1) [A]
+    your Base Color chain -------------> Mix [B] --> Emission --> Mix Shader [2]
+
+Its Emission then equals ``prt_relit`` wherever the chain is read per corner,
+and between the corners it follows the texture.
+
 Nothing of the user's tree is removed or changed: their shader stays linked,
 into the Mix's first input (Fac 0 shows it again), and the albedo PRT reads
 (blender/materials.py) looks through this Mix to it.  An output
@@ -26,12 +39,13 @@ light their surroundings.
 import bpy
 from bpy.props import BoolProperty
 
-from ..blender import materials, storage
+from ..blender import material_nodes, materials, storage
 from ..blender.compat import ensure_node_tree
 
 PREFIX = "PRT Relit"
 ATTRIBUTE_NODE = f"{PREFIX} Attribute"
 EMISSION_NODE = f"{PREFIX} Emission"
+MULTIPLY_NODE = f"{PREFIX} Multiply"
 MIX_NODE = materials.RELIT_MIX          # materials looks through it to the user shader
 
 
@@ -67,13 +81,29 @@ def is_wired(material):
     return bool(outs) and all((src := _surface_source(o)) is not None and _ours(src.node) for o in outs)
 
 
+def _socket(node, identifier):
+    return next(s for s in node.inputs if s.identifier == identifier)
+
+
+def _textured_source(material):
+    """(the output socket that feeds the material's albedo input, the closure
+    weight) when a texture or any node drives it; None for a plain colour."""
+    found = materials.albedo_source(material)
+    if found is None:
+        return None
+    src = material_nodes.linked_from(found[1])
+    return None if src is None else (src, found[2])
+
+
 def wire(material, attribute=storage.RELIT):
-    """Wire ``attribute`` into the material (see module doc); returns False if it
-    already was."""
+    """Wire the relit colours into the material (see module doc): ``attribute``
+    into the Emission, or, where a node chain drives the albedo,
+    ``prt_irradiance`` times that chain; returns False if it already was."""
     if is_wired(material):
         return False
     tree = ensure_node_tree(material)
     nodes, links = tree.nodes, tree.links
+    textured = _textured_source(material) if attribute == storage.RELIT else None
     outs = render_outputs(tree)
     if not outs:
         out = nodes.new("ShaderNodeOutputMaterial")
@@ -81,14 +111,23 @@ def wire(material, attribute=storage.RELIT):
         outs = [out]
     attr = nodes.get(ATTRIBUTE_NODE) or nodes.new("ShaderNodeVertexColor")
     attr.name = attr.label = ATTRIBUTE_NODE
-    attr.layer_name = attribute
+    attr.layer_name = attribute if textured is None else storage.IRRADIANCE
     emit = nodes.get(EMISSION_NODE) or nodes.new("ShaderNodeEmission")
     emit.name = emit.label = EMISSION_NODE
-    emit.inputs["Strength"].default_value = 1.0
-    if not emit.inputs["Color"].is_linked:
-        links.new(attr.outputs["Color"], emit.inputs["Color"])
+    emit.inputs["Strength"].default_value = 1.0 if textured is None else float(textured[1])
     x, y = outs[0].location
-    attr.location, emit.location = (x - 560.0, y - 260.0), (x - 360.0, y - 220.0)
+    if not emit.inputs["Color"].is_linked and textured is None:
+        links.new(attr.outputs["Color"], emit.inputs["Color"])
+    elif not emit.inputs["Color"].is_linked:
+        mul = nodes.get(MULTIPLY_NODE) or nodes.new("ShaderNodeMix")
+        mul.name = mul.label = MULTIPLY_NODE
+        mul.data_type, mul.blend_type, mul.clamp_result = 'RGBA', 'MULTIPLY', False
+        _socket(mul, "Factor_Float").default_value = 1.0
+        links.new(attr.outputs["Color"], _socket(mul, "A_Color"))
+        links.new(textured[0], _socket(mul, "B_Color"))
+        links.new(next(o for o in mul.outputs if o.identifier == "Result_Color"), emit.inputs["Color"])
+        mul.location = (x - 560.0, y - 120.0)
+    attr.location, emit.location = (x - 760.0, y - 260.0), (x - 360.0, y - 220.0)
     for out in outs:
         src = _surface_source(out)
         if src is not None and _ours(src.node):
@@ -152,7 +191,8 @@ class PRT_OT_use_in_material(bpy.types.Operator):
     bl_idname = "prt.use_in_material"
     bl_label = "Use in Material"
     bl_description = ("Render the relit colours: wire 'prt_relit' (Color Attribute > Emission, "
-                      "mixed over your shader) into the selected baked objects' materials")
+                      "mixed over your shader; textured materials: 'prt_irradiance' times their "
+                      "own Base Color) into the selected baked objects' materials")
     bl_options = {'REGISTER', 'UNDO'}
 
     remove: BoolProperty(name="Remove", default=False,
