@@ -143,8 +143,8 @@ def _slot_albedo(material, points):
     except material_nodes.Unreadable as exc:
         own = ", ".join(f"{c:.3g}" for c in socket.default_value[:3])
         return (np.broadcast_to(rgb, (points.count, 3)), note,
-                [f"material '{material.name}': the {socket.name} of '{node.name}' comes through {exc}; "
-                 f"its own value ({own}) is used instead"])
+                [f"material '{material.name}': the {socket.name} of '{node.name}' cannot be read per "
+                 f"corner: {exc}; its own value ({own}) is used instead"])
     feeder = material_nodes.linked_from(socket).node
     return (np.maximum(color, 0.0) * weight, f"{note.split(';')[0]}; {socket.name} evaluated per corner "
             f"(from '{feeder.name}')", [])
