@@ -1,7 +1,7 @@
 """Image Texture nodes of materials, read as Cycles samples them.
 
-The image is read once per bake through the world reader's
-``world.image_texels`` (``image.pixels``, alpha premultiplied where Cycles
+The image is read once per bake through the world images' reader
+``world_images.image_texels`` (``image.pixels``, alpha premultiplied where Cycles
 premultiplies it, colour spaces converted to scene linear), kept in a bounded
 cache keyed by the image's name and contents, and sampled per point with
 ``core.textures.sample``.
@@ -24,7 +24,8 @@ import numpy as np
 
 from ..core import textures
 from . import cache as caches
-from . import compat, world
+from . import compat, world_images
+from .world_nodes import WorldError
 
 __all__ = ["ImageUnreadable", "read", "sample"]
 
@@ -71,10 +72,8 @@ def _srgb_interpolated(image):
     """True where Cycles keeps the 8-bit image sRGB-encoded and decodes after
     interpolating (sRGB into the default Linear Rec.709 working space)."""
     cs = image.colorspace_settings
-    import bpy
-    space = getattr(getattr(bpy.data, "colorspace", None), "working_space", "Linear Rec.709")
     return (not image.is_float and cs.name == "sRGB" and not getattr(cs, "is_data", False)
-            and space == "Linear Rec.709")
+            and world_images.working_space() == "Linear Rec.709")
 
 
 def read(image):
@@ -89,8 +88,8 @@ def read(image):
             return hit
     decode_after = _srgb_interpolated(image)
     try:
-        rgb, alpha, _ = world.image_texels(image, decode=not decode_after)
-    except world.WorldError as exc:
+        rgb, alpha, _ = world_images.image_texels(image, decode=not decode_after)
+    except WorldError as exc:
         raise ImageUnreadable(str(exc)) from None
     h, w = rgb.shape[:2]
     rgba = np.empty((h, w, 4), dtype=np.float32)
@@ -114,5 +113,5 @@ def sample(node, texels, uv, alpha_linked):
             not getattr(image.colorspace_settings, "is_data", False):
         rgb = np.where((alpha > 0.0)[:, None], rgb / np.where(alpha > 0.0, alpha, 1.0)[:, None], rgb)
     if texels.decode_after:
-        rgb = world.byte_to_scene_linear(np.clip(rgb, 0.0, 1.0), image).astype(np.float64)
+        rgb = world_images.byte_to_scene_linear(np.clip(rgb, 0.0, 1.0), image).astype(np.float64)
     return rgb, alpha

@@ -17,8 +17,8 @@ def M(ext):
     class Mods:
         pass
     m = Mods()
-    for name in ("materials", "material_nodes", "references", "storage", "pipeline", "relight_job", "demo_scene",
-                 "world", "core.error", "core.color_nodes"):
+    for name in ("materials", "material_nodes", "references", "storage", "job", "settings", "relight_job",
+                 "demo_scene", "core.error", "core.color_nodes"):
         setattr(m, name.split(".")[-1], module(ext, name))
     m.use_in_material = module(ext, "operators.use_in_material")
     return m
@@ -332,7 +332,7 @@ def test_unsupported_node_is_warned_about_by_name(M, scene):
     weight = M.materials.principled_albedo(bsdf)[0] / np.array([0.2, 0.4, 0.6])
     np.testing.assert_allclose(alb.corner, np.broadcast_to([0.2, 0.4, 0.6] * weight, alb.corner.shape))
     select_only(bpy.context, [obj])
-    rep = M.pipeline.BakeJob(bpy.context, [obj], M.pipeline.BakeSettings(mode='UNSHADOWED', order=2)).run()
+    rep = M.job.BakeJob(bpy.context, [obj], M.settings.BakeSettings(mode='UNSHADOWED', order=2)).run()
     assert any("'My Noise'" in w for w in rep["warnings"]), rep["warnings"]
     rep = M.relight_job.relight_objects(scene, [obj])
     assert any("'My Noise'" in w for w in rep["warnings"]), rep["warnings"]
@@ -355,7 +355,7 @@ def test_textured_suzanne_relit_against_cycles_per_corner(M, scene, smooth=True)
     corner (smooth-shaded Suzanne: a flat-shaded one also needs the per-corner
     normals of the geometry part of issue 15)."""
     obj = textured_suzanne_scene(M, scene, smooth)
-    rep = M.pipeline.BakeJob(bpy.context, [obj], M.pipeline.BakeSettings(order=5, rays=128)).run()
+    rep = M.job.BakeJob(bpy.context, [obj], M.settings.BakeSettings(order=5, rays=128)).run()
     mesh = obj.data
     relit_attr = mesh.color_attributes[M.storage.RELIT]
     irr_attr = mesh.color_attributes[M.storage.IRRADIANCE]
@@ -381,7 +381,7 @@ def test_textured_suzanne_relit_against_cycles_per_corner(M, scene, smooth=True)
 def test_irradiance_follows_relight_and_clear_removes_it(M, scene):
     obj = textured_suzanne_scene(M, scene, smooth=True)
     mesh = obj.data
-    M.pipeline.BakeJob(bpy.context, [obj], M.pipeline.BakeSettings(mode='UNSHADOWED', order=3)).run()
+    M.job.BakeJob(bpy.context, [obj], M.settings.BakeSettings(mode='UNSHADOWED', order=3)).run()
     before = relit_colors(mesh, M.storage.IRRADIANCE)
     bg = next(n for n in scene.world.node_tree.nodes if n.type == 'BACKGROUND')
     bg.inputs["Strength"].default_value = 2.0
@@ -397,7 +397,7 @@ def test_irradiance_follows_relight_and_clear_removes_it(M, scene):
 def test_nothing_is_half_written_when_a_write_fails(M, scene, monkeypatch):
     obj = textured_suzanne_scene(M, scene, smooth=True)
     mesh = obj.data
-    M.pipeline.BakeJob(bpy.context, [obj], M.pipeline.BakeSettings(mode='UNSHADOWED', order=3)).run()
+    M.job.BakeJob(bpy.context, [obj], M.settings.BakeSettings(mode='UNSHADOWED', order=3)).run()
     before = snapshot(mesh)
     real = M.storage._rgba
     calls = {"n": 0}
@@ -415,7 +415,7 @@ def test_nothing_is_half_written_when_a_write_fails(M, scene, monkeypatch):
     assert snapshot(mesh) == before
     calls["n"] = 0
     with pytest.raises(MemoryError):
-        M.pipeline.BakeJob(bpy.context, [obj], M.pipeline.BakeSettings(mode='UNSHADOWED', order=4,
+        M.job.BakeJob(bpy.context, [obj], M.settings.BakeSettings(mode='UNSHADOWED', order=4,
                                                                         skip_unchanged=False)).run()
     assert snapshot(mesh) == before
     monkeypatch.undo()
