@@ -357,22 +357,20 @@ def test_textured_suzanne_relit_against_cycles_per_corner(M, scene, smooth=True)
     obj = textured_suzanne_scene(M, scene, smooth)
     rep = M.job.BakeJob(bpy.context, [obj], M.settings.BakeSettings(order=5, rays=128)).run()
     mesh = obj.data
-    relit_attr = mesh.color_attributes[M.storage.RELIT]
-    irr_attr = mesh.color_attributes[M.storage.IRRADIANCE]
-    assert relit_attr.domain == irr_attr.domain
+    # (attribute handles go stale when the reference bake adds its own: keep plain values)
+    domain = mesh.color_attributes[M.storage.RELIT].domain
+    assert mesh.color_attributes[M.storage.IRRADIANCE].domain == domain
     relit = relit_colors(mesh)
+    irr = relit_colors(mesh, M.storage.IRRADIANCE)
     ref = M.references.cycles_bake(scene, [obj], samples=64, with_color=True, domain='CORNER')[obj.name]
-    if relit_attr.domain == 'POINT':
-        relit = relit[M.materials.mesh_albedo(obj, mesh).corner_vert]
+    alb = corner_albedo(M, obj)
+    if domain == 'POINT':
+        relit, irr = relit[alb.corner_vert], irr[alb.corner_vert]
     err = rel(relit, ref, M)
     untextured = M.references.cycles_bake(scene, [obj], samples=64, with_color=False, domain='CORNER')[obj.name]
-    alb = corner_albedo(M, obj)
-    irr = relit_colors(mesh, M.storage.IRRADIANCE)
-    if irr_attr.domain == 'POINT':
-        irr = irr[alb.corner_vert]
     white = rel(irr * M.materials.principled_default() / 0.8, ref, M)     # the texture read as white
     print(f"{'smooth' if smooth else 'flat'} Suzanne, textured: prt_relit {err:.4f} vs Cycles per corner "
-          f"(domain {relit_attr.domain}); read as white: {white:.3f}; "
+          f"(domain {domain}); read as white: {white:.3f}; "
           f"irradiance vs Cycles DIRECT: {rel(irr, untextured, M):.4f}; warnings {rep['warnings']}")
     assert err < 0.15
     np.testing.assert_allclose(relit, irr * alb.corner, rtol=2e-6, atol=1e-7)
