@@ -20,7 +20,7 @@ to the input's own value.
 import numpy as np
 
 from ..core import color_nodes, textures
-from . import texture_images
+from . import texture_images, world_nodes
 
 __all__ = ["Unreadable", "Points", "evaluate", "linked_from"]
 
@@ -30,8 +30,7 @@ class Unreadable(Exception):
 
     def __init__(self, node, why):
         self.node = node
-        label = f"'{node.name}' ({node.bl_idname})" if node is not None else "a node"
-        super().__init__(f"{label} {why}")
+        super().__init__(f"{world_nodes.describe(node)} {why}")
 
 
 class Points:
@@ -62,18 +61,14 @@ class Points:
 
 
 def linked_from(socket):
-    """The output socket feeding ``socket`` (reroutes followed, muted links
-    ignored), or None when it is unlinked."""
-    while True:
-        links = [lk for lk in socket.links if not lk.is_muted and lk.is_valid] if socket.is_linked else []
-        if not links:
-            return None
-        out = links[0].from_socket
-        node = out.node
-        if node.bl_idname == "NodeReroute":
-            socket = node.inputs[0]
-            continue
-        return out
+    """The output socket feeding input ``socket`` (reroutes followed, muted links
+    ignored: world_nodes.linked_from), or None when it is unlinked; Unreadable
+    for an invalid link or a reroute loop."""
+    try:
+        found = world_nodes.linked_from(socket, socket.node)
+    except world_nodes.WorldError as exc:
+        raise Unreadable(socket.node, f"cannot be followed: {exc}") from None
+    return None if found is None else found[1]
 
 
 # --- values and their conversions ----------------------------------------------------

@@ -91,7 +91,10 @@ def _textured_source(material):
     found = materials.albedo_source(material)
     if found is None:
         return None
-    src = material_nodes.linked_from(found[1])
+    try:
+        src = material_nodes.linked_from(found[1])
+    except material_nodes.Unreadable:            # an invalid link: render prt_relit as before
+        return None
     return None if src is None else (src, found[2])
 
 
