@@ -21,6 +21,7 @@ def M(ext):
                  "demo_scene", "core.error", "core.color_nodes"):
         setattr(m, name.split(".")[-1], module(ext, name))
     m.use_in_material = module(ext, "operators.use_in_material")
+    m.ext = ext
     return m
 
 
@@ -292,6 +293,43 @@ def test_interpolation_extension_and_colour_spaces_match_cycles(M, scene, interp
     assert max(errs.values()) < 1e-3, errs
 
 
+def test_image_alpha_matches_cycles(M, scene):
+    """A Straight 8-bit image with alpha: its Color premultiplied where Cycles
+    premultiplies (Alpha unlinked), un-premultiplied where the Alpha output is
+    used, and the Alpha output itself."""
+    img = bpy.data.images.new("Alpha", 24, 16, alpha=True)
+    rng = np.random.default_rng(8)
+    px = rng.uniform(0.0, 1.0, (16, 24, 4)).astype(np.float32)
+    px[..., 3] = rng.uniform(0.2, 1.0, (16, 24))
+    img.pixels.foreach_set(px.ravel())
+    img.pack()
+    img.alpha_mode = 'STRAIGHT'
+    objs = []
+    for k, how in enumerate(("color", "alpha as factor", "alpha")):
+        obj = grid(f"Alpha {how}", (1.2 * k, 0.0, 0.0))
+        mat, nt, _, color = material(f"Alpha {how}")
+        tex = image_node(nt, img)
+        if how == "color":
+            nt.links.new(tex.outputs["Color"], color)
+        elif how == "alpha":
+            nt.links.new(tex.outputs["Alpha"], color)
+        else:
+            mix = nt.nodes.new("ShaderNodeMixRGB")
+            mix.inputs["Color1"].default_value = (0.9, 0.1, 0.1, 1.0)
+            nt.links.new(tex.outputs["Alpha"], mix.inputs["Fac"])
+            nt.links.new(tex.outputs["Color"], mix.inputs["Color2"])
+            nt.links.new(mix.outputs["Color"], color)
+        obj.data.materials.append(mat)
+        objs.append(obj)
+    ref = cycles_albedo(M, scene, objs)
+    errs = {o.name: rel(bake_points_albedo(M, o), ref[o.name], M) for o in objs}
+    print({k: f"{v:.1e}" for k, v in errs.items()})
+    assert max(errs.values()) < 1e-3, errs
+    # the two Color outputs differ: premultiplied, and not
+    colour = bake_points_albedo(M, objs[0])
+    assert rel(colour, ref[objs[1].name], M) > 0.1
+
+
 def test_several_materials_each_face_its_own(M, scene):
     bpy.ops.mesh.primitive_cube_add()
     cube = bpy.context.object
@@ -388,6 +426,11 @@ def test_irradiance_follows_relight_and_clear_removes_it(M, scene):
     alb = corner_albedo(M, obj)
     np.testing.assert_allclose(relit_colors(mesh), relit_colors(mesh, M.storage.IRRADIANCE) * alb.corner,
                                rtol=2e-6, atol=1e-7)
+    live = module(M.ext, "live")                       # a live relight writes both too
+    bg.inputs["Strength"].default_value = 0.5
+    live.relight_scene(scene, force=True)
+    np.testing.assert_allclose(relit_colors(mesh, M.storage.IRRADIANCE), 0.5 * before, rtol=1e-5)
+    np.testing.assert_allclose(relit_colors(mesh), 0.5 * before * alb.corner, rtol=2e-5, atol=1e-7)
     M.storage.clear(mesh)
     assert M.storage.IRRADIANCE not in mesh.color_attributes and M.storage.RELIT not in mesh.color_attributes
 
