@@ -79,8 +79,9 @@ def principled_albedo(node):
 
 
 def _shader_input(node):
-    """(the colour input that carries the albedo, its weight, linked inputs read as
-    unlinked) of a Principled or Diffuse BSDF, or None for any other shader."""
+    """(the colour input that carries the albedo, its weight, the names of the
+    other linked inputs, read as unlinked) of a Principled or Diffuse BSDF, or
+    None for any other shader."""
     if node.type == 'BSDF_PRINCIPLED':
         weight, linked = _principled_weight(node)
         return node.inputs["Base Color"], weight, linked
@@ -111,7 +112,7 @@ def material_albedo(material):
         return principled_albedo(node)
     if node.type == 'BSDF_DIFFUSE':
         color, is_linked = _input(node, "Color", (0.8, 0.8, 0.8, 1.0))
-        note = f"diffuse; linked Color read as its unlinked value" if is_linked else "diffuse"
+        note = "diffuse; linked Color read as its unlinked value" if is_linked else "diffuse"
         return np.array(color[:3], dtype=np.float64), note
     return np.ones(3), f"surface shader '{node.name}' ({node.type}) is not read; white used"
 
@@ -122,13 +123,14 @@ def principled_default():
 
 def albedo_source(material):
     """(the shader node, its colour input that carries the albedo, the closure
-    weight) of a material whose albedo a texture can drive; None otherwise."""
+    weight, the other linked inputs) of a material whose albedo a texture can
+    drive; None otherwise."""
     tree = getattr(material, "node_tree", None) if material is not None else None
     if tree is None or not getattr(material, "use_nodes", True):
         return None
     node = _surface_shader(tree)
     found = _shader_input(node) if node is not None else None
-    return None if found is None else (node, found[0], found[1])
+    return None if found is None else (node, *found)
 
 
 def _slot_albedo(material, points):
@@ -137,7 +139,7 @@ def _slot_albedo(material, points):
     source = albedo_source(material)
     if source is None or not source[1].is_linked:
         return np.broadcast_to(rgb, (points.count, 3)), note, []
-    node, socket, weight = source
+    node, socket, weight, others = source
     try:
         color = material_nodes.evaluate(socket, points)
     except material_nodes.Unreadable as exc:
@@ -146,8 +148,10 @@ def _slot_albedo(material, points):
                 [f"material '{material.name}': the {socket.name} of '{node.name}' cannot be read per "
                  f"corner: {exc}; its own value ({own}) is used instead"])
     feeder = material_nodes.linked_from(socket).node
-    return (np.maximum(color, 0.0) * weight, f"{note.split(';')[0]}; {socket.name} evaluated per corner "
-            f"(from '{feeder.name}')", [])
+    note = f"{node.type.split('_')[-1].lower()}; {socket.name} evaluated per corner (from '{feeder.name}')"
+    if others:
+        note += f"; linked {', '.join(others)} read as unlinked values"
+    return np.maximum(color, 0.0) * weight, note, []      # Cycles clamps a BSDF's colour at 0
 
 
 @dataclass

@@ -40,6 +40,7 @@ import bpy
 from bpy.props import BoolProperty
 
 from ..blender import material_nodes, materials, storage
+from ..blender.world_nodes import input_socket
 from ..blender.compat import ensure_node_tree
 
 PREFIX = "PRT Relit"
@@ -81,10 +82,6 @@ def is_wired(material):
     return bool(outs) and all((src := _surface_source(o)) is not None and _ours(src.node) for o in outs)
 
 
-def _socket(node, identifier):
-    return next(s for s in node.inputs if s.identifier == identifier)
-
-
 def _textured_source(material):
     """(the output socket that feeds the material's albedo input, the closure
     weight) when a texture or any node drives it; None for a plain colour."""
@@ -98,15 +95,16 @@ def _textured_source(material):
     return None if src is None else (src, found[2])
 
 
-def wire(material, attribute=storage.RELIT):
+def wire(material, attribute=storage.RELIT, textured=True):
     """Wire the relit colours into the material (see module doc): ``attribute``
-    into the Emission, or, where a node chain drives the albedo,
-    ``prt_irradiance`` times that chain; returns False if it already was."""
+    into the Emission, or, where a node chain drives the albedo (and
+    ``textured``: its meshes have ``prt_irradiance``), ``prt_irradiance`` times
+    that chain; returns False if it already was."""
     if is_wired(material):
         return False
     tree = ensure_node_tree(material)
     nodes, links = tree.nodes, tree.links
-    textured = _textured_source(material) if attribute == storage.RELIT else None
+    textured = _textured_source(material) if textured and attribute == storage.RELIT else None
     outs = render_outputs(tree)
     if not outs:
         out = nodes.new("ShaderNodeOutputMaterial")
@@ -125,9 +123,9 @@ def wire(material, attribute=storage.RELIT):
         mul = nodes.get(MULTIPLY_NODE) or nodes.new("ShaderNodeMix")
         mul.name = mul.label = MULTIPLY_NODE
         mul.data_type, mul.blend_type, mul.clamp_result = 'RGBA', 'MULTIPLY', False
-        _socket(mul, "Factor_Float").default_value = 1.0
-        links.new(attr.outputs["Color"], _socket(mul, "A_Color"))
-        links.new(textured[0], _socket(mul, "B_Color"))
+        input_socket(mul, "Factor_Float").default_value = 1.0
+        links.new(attr.outputs["Color"], input_socket(mul, "A_Color"))
+        links.new(textured[0], input_socket(mul, "B_Color"))
         links.new(next(o for o in mul.outputs if o.identifier == "Result_Color"), emit.inputs["Color"])
         mul.location = (x - 560.0, y - 120.0)
     attr.location, emit.location = (x - 760.0, y - 260.0), (x - 360.0, y - 220.0)
@@ -224,7 +222,9 @@ class PRT_OT_use_in_material(bpy.types.Operator):
                 if others:
                     skipped.append(f"'{mat.name}' (also used by unbaked {', '.join(sorted(others))})")
                     continue
-                if wire(mat):
+                # a bake from before prt_irradiance existed renders prt_relit until relit
+                lit = all(storage.IRRADIANCE in o.data.color_attributes for o in _material_users(mat))
+                if wire(mat, textured=lit):
                     changed.append(mat.name)
         if skipped:
             self.report({'WARNING'}, "Left alone, they would render black on unbaked objects: "

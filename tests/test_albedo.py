@@ -152,7 +152,7 @@ def bake_points_albedo(M, obj):
             return np.einsum("lk,lkc->lc", weights, uv[loops])[self.corners]
 
     mat = obj.material_slots[0].material
-    node, socket, weight = M.materials.albedo_source(mat)
+    node, socket, weight, _ = M.materials.albedo_source(mat)
     # negative channels are 0, as a BSDF's colour in Cycles and in mesh_albedo
     return np.maximum(nodes.evaluate(socket, Nudged(mesh, np.arange(len(mesh.loops)))), 0.0) * weight
 
@@ -515,3 +515,35 @@ def test_use_in_material_renders_the_texture_prt_lit(M, scene, tmp_path):
     assert corr > 0.9
     bpy.ops.prt.use_in_material(remove=True)
     assert not any(n.name.startswith(M.use_in_material.PREFIX) for n in nodes)
+
+
+def test_use_in_material_wiring_plain_textured_and_older_bakes(M, scene):
+    """An untextured material keeps the prt_relit wiring; a textured one gets
+    prt_irradiance x its chain, unless the bake predates prt_irradiance."""
+    obj = textured_suzanne_scene(M, scene, smooth=True)
+    plain, _, _, _ = material("Plain")
+    obj.data.materials.append(plain)
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
+    mesh = obj.data
+    mesh.color_attributes.remove(mesh.color_attributes[M.storage.IRRADIANCE])     # as an older bake
+    bpy.ops.prt.use_in_material()
+    attr_node = M.use_in_material.ATTRIBUTE_NODE
+    textured_tree = obj.material_slots[0].material.node_tree
+    assert textured_tree.nodes[attr_node].layer_name == M.storage.RELIT
+    assert M.use_in_material.MULTIPLY_NODE not in textured_tree.nodes
+    bpy.ops.prt.use_in_material(remove=True)
+    bpy.ops.prt.relight()
+    bpy.ops.prt.use_in_material()
+    assert textured_tree.nodes[attr_node].layer_name == M.storage.IRRADIANCE
+    mul = textured_tree.nodes[M.use_in_material.MULTIPLY_NODE]
+    assert mul.blend_type == 'MULTIPLY' and mul.inputs[0].default_value == 1.0
+    bsdf = next(n for n in textured_tree.nodes if n.type == 'BSDF_PRINCIPLED')
+    chain = bsdf.inputs["Base Color"].links[0].from_socket
+    assert any(lk.from_socket == chain for lk in textured_tree.links if lk.to_node == mul)
+    emit = textured_tree.nodes[M.use_in_material.EMISSION_NODE]
+    assert emit.inputs["Strength"].default_value == pytest.approx(M.materials.principled_default()[0] / 0.8)
+    plain_tree = plain.node_tree
+    assert plain_tree.nodes[attr_node].layer_name == M.storage.RELIT
+    assert M.use_in_material.MULTIPLY_NODE not in plain_tree.nodes
+    bpy.ops.prt.use_in_material()                      # again: nothing changes
+    assert len([n for n in textured_tree.nodes if n.name.startswith(M.use_in_material.PREFIX)]) == 4
