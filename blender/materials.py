@@ -240,3 +240,10 @@ def vertex_albedo(obj, mesh):
     notes (the warnings are in mesh_albedo's Albedo)."""
     albedo = mesh_albedo(obj, mesh)
     return albedo.point, albedo.notes
+
+
+def corner_albedo(obj, mesh):
+    """(L, 3) albedo per face corner (each corner its face's material, textures
+    read at the corner); and the notes (the warnings are in mesh_albedo's Albedo)."""
+    albedo = mesh_albedo(obj, mesh)
+    return albedo.corner, albedo.notes
