@@ -220,7 +220,7 @@ def mesh_albedo(obj, mesh):
         ids = np.flatnonzero(slot_of == k)
         if not len(ids) and len(slots) > 1:
             continue
-        key = id(material) if material is not None else None
+        key = material.as_pointer() if material is not None else None
         values, note, warn = _slot_albedo(material, material_nodes.Points(mesh, ids))
         corner[ids] = values
         notes.add(note)
