@@ -46,7 +46,7 @@ def test_bake_stores_transfer_and_metadata_and_keeps_user_colors_first(bpy_mod):
     select_only(bpy.context, [obj])
     bpy.ops.prt.bake(mode='UNSHADOWED', order=5)
     names = [a.name for a in obj.data.color_attributes]
-    ours = ["prt_relit"] + [f".prt_transfer_{i:02d}" for i in range(0, 25, 4)]
+    ours = ["prt_relit", "prt_irradiance"] + [f".prt_transfer_{i:02d}" for i in range(0, 25, 4)]
     assert [n for n in names if n != "Paint"] == ours
     # Blender 5.1+ lists in creation order (Paint first); up to 5.0 it groups by
     # domain, so the CORNER Paint follows the POINT attributes (compat doc).
