@@ -142,7 +142,10 @@ def _slot_albedo(material, points):
     node, socket, weight, others = source
     try:
         color = material_nodes.evaluate(socket, points)
-    except material_nodes.Unreadable as exc:
+    except (material_nodes.Unreadable, AttributeError, KeyError, TypeError, ValueError) as exc:
+        # (the other errors: a node this Blender version builds differently; never stop a bake)
+        if not isinstance(exc, material_nodes.Unreadable):
+            exc = f"a node on the way could not be evaluated ({type(exc).__name__}: {exc})"
         own = ", ".join(f"{c:.3g}" for c in socket.default_value[:3])
         return (np.broadcast_to(rgb, (points.count, 3)), note,
                 [f"material '{material.name}': the {socket.name} of '{node.name}' cannot be read per "
