@@ -355,7 +355,7 @@ def test_several_materials_each_face_its_own(M, scene):
     assert rel(alb.point, cycles_albedo(M, scene, [cube], domain='POINT')[cube.name], M) < 0.01
 
 
-def test_unsupported_node_is_warned_about_by_name(M, scene):
+def test_unsupported_node_is_warned_about_by_name(M, scene, monkeypatch):
     obj = grid("Noisy", (0, 0, 0))
     mat, nt, bsdf, base = material("Noisy", "ShaderNodeBsdfPrincipled")
     base.default_value = (0.2, 0.4, 0.6, 1.0)
@@ -374,6 +374,15 @@ def test_unsupported_node_is_warned_about_by_name(M, scene):
     assert any("'My Noise'" in w for w in rep["warnings"]), rep["warnings"]
     rep = M.relight_job.relight_objects(scene, [obj])
     assert any("'My Noise'" in w for w in rep["warnings"]), rep["warnings"]
+    # a node that fails in an unexpected way is a warning too, not a failed bake
+    nt.links.new(image_node(nt, color_grid(16)).outputs["Color"], mix.inputs["Color1"])
+
+    def broken(*args, **kwargs):
+        raise ValueError("simulated")
+    monkeypatch.setattr(M.material_nodes.color_nodes, "mix", broken)
+    alb = corner_albedo(M, obj)
+    assert len(alb.warnings) == 1 and "ValueError: simulated" in alb.warnings[0]
+    np.testing.assert_allclose(alb.corner, np.broadcast_to([0.2, 0.4, 0.6] * weight, alb.corner.shape))
 
 
 # --- the relit colours and the irradiance -------------------------------------------------
