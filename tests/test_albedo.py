@@ -157,6 +157,15 @@ def bake_points_albedo(M, obj):
     return np.maximum(nodes.evaluate(socket, Nudged(mesh, np.arange(len(mesh.loops)))), 0.0) * weight
 
 
+def assert_match_at_bake_points(M, scene, objs, label="", tol=1e-3):
+    """PRT's albedo at Cycles' bake points against Cycles' COLOR pass, per object."""
+    ref = cycles_albedo(M, scene, objs)
+    errs = {o.name: rel(bake_points_albedo(M, o), ref[o.name], M) for o in objs}
+    print(label, {k: f"{v:.1e}" for k, v in errs.items()})
+    assert max(errs.values()) < tol, errs
+    return ref
+
+
 # --- the albedo per corner against Cycles -------------------------------------------------
 
 def test_image_texture_albedo_matches_cycles_per_corner_and_vertex(M, scene):
@@ -261,10 +270,7 @@ def test_every_blend_mode_matches_cycles(M, scene):
             nt.links.new(next(o for o in mix.outputs if o.identifier == "Result_Color"), color)
         obj.data.materials.append(mat)
         objs.append(obj)
-    ref = cycles_albedo(M, scene, objs)
-    errs = {o.name: rel(bake_points_albedo(M, o), ref[o.name], M) for o in objs}
-    print({k: f"{v:.1e}" for k, v in errs.items()})
-    assert max(errs.values()) < 1e-3, errs
+    assert_match_at_bake_points(M, scene, objs)
 
 
 @pytest.mark.parametrize("interpolation", ['Linear', 'Closest', 'Cubic'])
@@ -287,10 +293,7 @@ def test_interpolation_extension_and_colour_spaces_match_cycles(M, scene, interp
             nt.links.new(tex.outputs["Color"], color)
             obj.data.materials.append(mat)
             objs.append(obj)
-    ref = cycles_albedo(M, scene, objs)
-    errs = {o.name: rel(bake_points_albedo(M, o), ref[o.name], M) for o in objs}
-    print(interpolation, {k: f"{v:.1e}" for k, v in errs.items()})
-    assert max(errs.values()) < 1e-3, errs
+    assert_match_at_bake_points(M, scene, objs, interpolation)
 
 
 def test_image_alpha_matches_cycles(M, scene):
@@ -321,10 +324,7 @@ def test_image_alpha_matches_cycles(M, scene):
             nt.links.new(mix.outputs["Color"], color)
         obj.data.materials.append(mat)
         objs.append(obj)
-    ref = cycles_albedo(M, scene, objs)
-    errs = {o.name: rel(bake_points_albedo(M, o), ref[o.name], M) for o in objs}
-    print({k: f"{v:.1e}" for k, v in errs.items()})
-    assert max(errs.values()) < 1e-3, errs
+    ref = assert_match_at_bake_points(M, scene, objs)
     # the two Color outputs differ: premultiplied, and not
     colour = bake_points_albedo(M, objs[0])
     assert rel(colour, ref[objs[1].name], M) > 0.1
