@@ -157,6 +157,11 @@ def check_colors(mesh, relit, irradiance=None, domain='POINT'):
         if np.shape(values) != (n, 3):
             raise StorageError(f"Mesh '{mesh.name}': {what} have shape {np.shape(values)}, expected "
                                f"({n}, 3) for the {domain} domain")
+        big = np.finfo(np.float32).max
+        if not np.isnan(values).any() and np.abs(values).max(initial=0.0) > big:
+            raise StorageError(f"Mesh '{mesh.name}': the {what} exceed the float32 range ({big:.3g}) "
+                               f"of colour attributes: the world is too bright, lower its Strength; "
+                               f"nothing was written")
         if not np.all(np.isfinite(values)):
             raise StorageError(f"Mesh '{mesh.name}': {what} are invalid; nothing was written")
 
@@ -197,8 +202,6 @@ def check_writable(mesh, transfer, relit, sun=None, irradiance=None, domain='POI
     n = _domain_size(mesh, domain)
     if relit.shape != (n, 3):
         raise StorageError(f"Mesh '{mesh.name}': relit colours have shape {relit.shape}, expected ({n}, 3)")
-    if irradiance is not None:
-        check_colors(mesh, relit, irradiance, domain)
     big = np.finfo(np.float32).max
     if not np.all(np.isfinite(transfer)) or not np.all(np.isfinite(relit)):
         if np.all(np.isfinite(transfer)) and not np.isnan(relit).any():
@@ -210,6 +213,8 @@ def check_writable(mesh, transfer, relit, sun=None, irradiance=None, domain='POI
     if np.abs(transfer).max(initial=0.0) > big or np.abs(relit).max(initial=0.0) > big:
         raise StorageError(f"Mesh '{mesh.name}': values exceed float32 range ({big:.3g}); "
                            f"the world is too bright, lower its Strength; nothing was written")
+    if irradiance is not None:
+        check_colors(mesh, relit, irradiance, domain)
 
 
 def write_bake(mesh, transfer, relit, meta, sun=None, irradiance=None, domain='POINT'):
