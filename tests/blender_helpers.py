@@ -145,7 +145,7 @@ MODULES = {
     **{n: "blender." + n for n in ("world", "world_nodes", "world_images", "world_tree",
                                    "world_render", "geometry",
                                    "materials", "storage", "compat", "progress", "display",
-                                   "cache", "files", "linked")},
+                                   "cache", "files", "linked", "material_nodes", "texture_images")},
     **{n: "bake." + n for n in ("job", "settings", "errors", "results", "lighting", "shadowed", "suns",
                                 "bounces", "fingerprint", "parts", "estimate", "relight_job")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene", "worlds")},
