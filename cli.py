@@ -8,7 +8,7 @@ From a checkout with the bpy module (the checkout is loaded as the extension)::
 
     python cli.py demo --out out/
 
-Here: the parser and the dispatch (`prt X` runs cli_commands.cmd_X); the commands
+Here: the parser and the dispatch (`prt X-Y` runs cli_commands.cmd_X_Y); the commands
 are in cli_commands.py, the worker processes of `bake --workers` in cli_workers.py.
 """
 import argparse
@@ -92,6 +92,21 @@ def build_parser():
     sp.add_argument("--output", help="where to save (default: save the .blend in place)")
     sp.add_argument("--report", help="write the bake report JSON here")
 
+    sp = sub.add_parser("farm-submit", help="bake on a Flamenco render farm: submit a prt-bake job "
+                                            "(farm/flamenco/prt_bake.js, docs/farm.md)")
+    sp.add_argument("file", nargs="?", help=".blend to bake, on storage the Workers share "
+                                            "(default: the file Blender has open)")
+    sp.add_argument("--manager", default="http://localhost:8080/", help="the Manager's URL "
+                                                                         "(default: http://localhost:8080/)")
+    sp.add_argument("--objects", help="comma-separated mesh names (default: the file's selected meshes)")
+    sp.add_argument("--shares", type=int, help="bake tasks (default: the job type's, 8)")
+    sp.add_argument("--bake-args", help='further bake options, shell syntax: --bake-args="--order 5 --rays 256"')
+    sp.add_argument("--output", help="where the merged .blend is saved (default: FILE_prt.blend beside FILE)")
+    sp.add_argument("--name", help="job name (default: PRT bake FILE)")
+    sp.add_argument("--priority", type=int, default=50)
+    sp.add_argument("--wait", action="store_true", help="wait for the job's end and say how it ended")
+    sp.add_argument("--timeout", type=float, help="--wait at most this many seconds")
+
     sp = sub.add_parser("relight", help="relight baked meshes under the file's current world")
     sp.add_argument("file", nargs="?")
     sp.add_argument("--output")
@@ -146,7 +161,7 @@ def main(argv, early_workers=None):
     args.early_workers = early_workers
     from . import cli_commands
     try:
-        return getattr(cli_commands, f"cmd_{args.command}")(args)
+        return getattr(cli_commands, "cmd_" + args.command.replace("-", "_"))(args)
     except PRTError as exc:     # every user-fixable error, whichever part of PRT raised it
         print(f"prt {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -1,6 +1,6 @@
 """The commands of `prt` (cli.py parses and dispatches: `prt X` runs ``cmd_X``):
 bake (one process, a share with --chunk, or --workers W processes), merge,
-relight, demo, build and benchmark.  Each raises a core.errors.PRTError for
+farm-submit, relight, demo, build and benchmark.  Each raises a core.errors.PRTError for
 anything the user can fix; cli.main prints it."""
 import os
 
@@ -92,6 +92,10 @@ def _bake(context, objects, args):
 def _summary(report):
     shared = report.get("seconds", {})
     print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s")
+    render = (report.get("world") or {}).get("render")
+    if render:              # a world rendered by Cycles (blender/world_render.py)
+        took = "cached" if render.get("cache_hit") else f"{render.get('seconds', 0.0):.2f} s"
+        print(f"  world rendered by Cycles at {'x'.join(map(str, render.get('resolution') or []))}, {took}")
     for o in report["objects"]:
         est = o["error_estimate"]["total"]
         est = "unknown" if est is None else f"{est:.1%}"
@@ -245,6 +249,15 @@ def cmd_merge(args):
     print(f"merged {len(loaded)} part(s); saved {_save(args.output)}")
     _write_report(args.report, report)
     return 0
+
+
+def cmd_farm_submit(args):
+    """farm-submit: post a prt-bake job to a Flamenco Manager (farm/command.py)."""
+    from .farm import command, submit
+    try:
+        return command.farm_submit(args)
+    except submit.FarmError as exc:
+        raise CliError(str(exc)) from exc
 
 
 def cmd_relight(args):

@@ -190,10 +190,11 @@ def _finish(job, obj, target, albedo, total, g, gather, sources, per_bounce):
     res = job.results[obj.name]
     t1 = time.perf_counter()
     packed, channels = interreflection.pack_channels(total)
-    relit = interreflection.relight(packed, job.lighting, albedo, channels).astype(np.float64)
-    relit, clamped = core_relight.clamp_negative(relit)
+    irradiance, clamped = core_relight.clamp_negative(
+        interreflection.relight(packed, job.lighting, 1.0, channels).astype(np.float64))
+    relit = irradiance * albedo
     job.add_seconds("relight", t1, obj)
-    res.transfer, res.relit = packed, relit
+    res.transfer, res.relit, res.irradiance = packed, relit, irradiance
     res.meta.update(channels=int(channels), bounces=int(s.bounces))
     rep = res.report
     rep["clamped_values"] = int(clamped)

@@ -18,7 +18,7 @@ import time
 import uuid
 
 from ..core import adaptive
-from ..blender import geometry, linked, progress, storage
+from ..blender import geometry, linked, materials, progress, storage
 from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
@@ -174,8 +174,13 @@ class BakeJob:
         """Write every object's bake; validates all of them before writing any."""
         if self.share is not None:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
+        colors = {}         # what prt_relit / prt_irradiance get: (relit, irradiance, domain)
         for res in self.results.values():
-            storage.check_writable(res.object.data, res.transfer, res.relit, res.sun)
+            albedo = materials.mesh_albedo(res.object, res.object.data)
+            colors[res.name] = albedo.apply(res.irradiance)
+            res.report["albedo_warnings"] = albedo.warnings
+            storage.check_writable(res.object.data, res.transfer, colors[res.name][0], res.sun,
+                                   *colors[res.name][1:])
         # Every object's new attributes first, under staging names: a failure
         # there (memory, Ctrl-C) removes them all again, so no mesh changes.
         staged = {}
@@ -183,7 +188,8 @@ class BakeJob:
             for res in self.results.values():
                 if not res.skipped:
                     t0 = time.perf_counter()
-                    staged[res.name] = storage.stage_bake(res.object.data, res.transfer, res.relit, res.sun)
+                    staged[res.name] = storage.stage_bake(res.object.data, res.transfer, colors[res.name][0],
+                                                          res.sun, *colors[res.name][1:])
                     self.add_seconds("attribute_writes", t0, res.object)
         except BaseException:
             for res in self.results.values():
@@ -194,7 +200,7 @@ class BakeJob:
             t0 = time.perf_counter()
             if res.skipped:
                 # Unchanged since the stored bake: only the relit colours are new.
-                storage.write_relit(res.object.data, res.relit)
+                storage.write_relit(res.object.data, *colors[res.name])
                 if res.sun_changed:          # the suns moved since (bake/suns.py)
                     storage.write_sun(res.object.data, *res.sun)
                     storage.update_meta(res.object.data, sun=res.meta["sun"])

@@ -31,12 +31,15 @@ class ObjectResult:
     extend; meta: metadata the passes add to the stored bake (sun, channels,
     bounces); sun: (visibility, normals) to store, or None; skipped: the stored
     bake was unchanged, only relit; sun_changed: (skipped) the sun visibility must
-    be written again."""
+    be written again; irradiance (V, 3): relit before the albedo (what
+    ``prt_irradiance`` stores; the stored relit colours are the irradiance times
+    the per-corner albedo, blender/materials.Albedo.apply)."""
     object: object
     transfer: np.ndarray
     relit: np.ndarray
     fingerprint: str
     report: dict
+    irradiance: np.ndarray = None
     share: ShareArrays = None
     skipped: bool = False
     meta: dict = field(default_factory=dict)
@@ -98,6 +101,7 @@ def report_warnings(report):
         if o.get("clamped_values"):
             out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "
                        f"clamped to 0")
+        out.extend(f"'{o['name']}': {w}" for w in o.get("albedo_warnings") or ())
         invalid = int((o.get("leave_out") or {}).get("vertices_invalid") or 0)
         invalid -= (left_out.get(o["name"]) or {}).get("vertices", 0)   # told above
         if invalid:

@@ -220,8 +220,9 @@ def sun_pass(job, obj, target, res, span):
     job.add_seconds("sun_rays", t0, obj)
     t0 = time.perf_counter()
     albedo, _ = materials.vertex_albedo(obj, obj.data)
-    sh_part = core_relight.relight(res.transfer, job.lighting, albedo).astype(np.float64)
-    relit, clamped = core_relight.clamp_negative(sh_part + sun_part(normals, job.suns, vis, albedo))
+    sh_part = core_relight.relight(res.transfer, job.lighting, 1.0).astype(np.float64)
+    irradiance, clamped = core_relight.clamp_negative(sh_part + sun_part(normals, job.suns, vis))
+    relit = irradiance * albedo
     job.add_seconds("relight", t0, obj)
     level = rms(relit)
     noise = rms(sun_noise(normals, job.suns, vis, s.sun_rays if shadowed else 1, albedo))
@@ -249,6 +250,6 @@ def sun_pass(job, obj, target, res, span):
     if cast:
         rep["rays_skipped"] = int(rep.get("rays_skipped", 0)) + max(nv * len(job.suns) * int(s.sun_rays) - cast, 0)
     rep["clamped_values"] = int(clamped)
-    res.relit = relit
+    res.relit, res.irradiance = relit, irradiance
     res.sun = (vis, normals)
     return res

@@ -32,7 +32,9 @@ OpenEXR to Blender's loader because OpenEXR cannot be imported is a WARNING here
 (once per file and session; INFO after that).
 
 ``plan_image`` decides how an image is read without reading it (unless its
-pixels only exist in memory) and gives the identity a cache can key on.
+pixels only exist in memory) and gives the identity a cache can key on;
+``image_identity`` is such an identity alone, for any image texture of a
+rendered world (world_tree's fingerprint).
 """
 import hashlib
 import logging
@@ -42,9 +44,10 @@ import numpy as np
 
 from ..core import hdri
 from . import cache, compat
-from .world_nodes import WorldError
+from .world_nodes import NeedsRender, WorldError, describe
 
-__all__ = ["plan_image", "exr_reader_available", "abspath", "working_space"]
+__all__ = ["plan_image", "image_identity", "exr_reader_available", "abspath", "working_space",
+           "image_texels", "byte_to_scene_linear"]
 
 _log = logging.getLogger(__name__)
 #: EXR paths already warned about (the warning is given once per file and session).
@@ -156,9 +159,30 @@ def _read_exr_openexr(path, image):
     return _apply_matrix(np.asarray(rgb, dtype=np.float32), M)
 
 
-def _blender_pixels(image):
+def image_texels(image, decode=True):
+    """An image as Cycles stores it for sampling (public: image textures of
+    materials read it too, blender/texture_images.py): (rgb (H, W, 3) float32
+    rows top-down, alpha (H, W) float32 or None, the count of texels whose alpha
+    is below 1).  The colour is premultiplied where Cycles premultiplies it;
+    ``decode=False`` keeps an 8-bit image's code values / 255, which Cycles
+    interpolates before decoding an sRGB image (then decode the samples with
+    ``byte_to_scene_linear``)."""
+    alpha = []
+    rgb, below = _blender_pixels(image, decode, alpha)
+    return rgb, (alpha[0] if alpha else None), below
+
+
+def byte_to_scene_linear(rgb, image):
+    """Code values / 255 of an 8-bit image (any shape (..., 3)) -> scene linear,
+    as Cycles converts them; WorldError for a colour space it cannot convert."""
+    rgb = np.asarray(rgb, dtype=np.float32)
+    return _byte_to_scene_linear(rgb.reshape(-1, 1, 3), image).reshape(rgb.shape)
+
+
+def _blender_pixels(image, decode=True, alpha_out=None):
     """(H, W, 3) float32 scene linear, rows top-down, through image.pixels, as
-    Cycles samples it, and the number of texels whose alpha is below 1."""
+    Cycles samples it, and the number of texels whose alpha is below 1
+    (``decode``, ``alpha_out``: see image_texels)."""
     w, h = (int(x) for x in image.size)
     n = len(image.pixels)
     if w * h == 0 or n == 0 or not image.has_data:
@@ -174,6 +198,8 @@ def _blender_pixels(image):
         rgb = np.repeat(px[..., :1], 3, axis=2)
     has_alpha = ch in (2, 4)
     alpha_below = int(np.count_nonzero(px[..., -1] < 1.0)) if has_alpha else 0
+    if alpha_out is not None and has_alpha:
+        alpha_out.append(np.array(px[..., -1]))
     premultiplied = compat.cycles_premultiplied_alpha_modes(image.is_float)
     if not image.is_float:
         # Byte pixels are code values / 255.  Cycles premultiplies the stored
@@ -189,7 +215,8 @@ def _blender_pixels(image):
                 c8 = np.rint(rgb * 255.0).astype(np.int32)
                 a8 = np.rint(a * 255.0).astype(np.int32)
                 rgb = ((c8 * a8) // 255).astype(np.float32) / 255.0
-        rgb = _byte_to_scene_linear(rgb, image)
+        if decode:
+            rgb = _byte_to_scene_linear(rgb, image)
     elif has_alpha and alpha_below and image.alpha_mode == "STRAIGHT" and "STRAIGHT" not in premultiplied:
         # Float pixels are premultiplied scene-linear values, which is what
         # Cycles samples from 5.1 (measured for EXR in every alpha mode); 4.2 to
@@ -224,9 +251,9 @@ def plan_image(image, node):
              "image_source": image.source}
     space_key = (name, is_data, facts["working_space"], image.alpha_mode)
     if image.source not in ("FILE", "GENERATED"):
-        raise WorldError(
+        raise NeedsRender(
             f"Image '{image.name}' in Environment Texture '{node.name}' is a {image.source} "
-            "image; only single still images can be used as world lighting")
+            "image, not a single still image")
 
     def blender():
         rgb, ab = _blender_pixels(image)
@@ -278,3 +305,38 @@ def plan_image(image, node):
             return blender()
         return ident + ("blender",), facts, fallback
     return ident + ("blender",), facts, blender
+
+
+def image_identity(image, node):
+    """What an image texture's pixels depend on, without reading a file: the
+    file (real path, modification time, size), the packed data's hash, the
+    generator's settings, or the pixels' hash of an image edited in Blender;
+    with its colour space and alpha mode.  A file that does not exist is a
+    WorldError naming the image and the node."""
+    name, is_data = _colorspace(image)
+    space = (name, is_data, working_space(), image.alpha_mode, image.source)
+    if image.is_dirty:
+        n = len(image.pixels)
+        buf = np.empty(n, dtype=np.float32)
+        if n:
+            image.pixels.foreach_get(buf)
+        return ("pixels", image.name, hashlib.sha1(buf.tobytes()).hexdigest(), space)
+    if image.source == "GENERATED":
+        return ("generated", image.name, image.generated_type, tuple(image.generated_color),
+                tuple(image.size), bool(image.use_generated_float), space)
+    if image.packed_file is not None:
+        return ("packed", hashlib.sha1(image.packed_file.data).hexdigest(), space)
+    if image.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED"):
+        return (image.source, image.name, space)
+    if not image.filepath:
+        raise WorldError(f"Image '{image.name}' ({describe(node)}) has no file path and is not "
+                         "packed")
+    path = abspath(image)
+    if image.source == "TILED":
+        return ("tiled", path, space)
+    if not os.path.isfile(path):
+        raise WorldError(
+            f"The image file '{path}' of image '{image.name}' ({describe(node)}) does not "
+            "exist; fix the path or pack the image")
+    st = os.stat(path)
+    return ("file", os.path.realpath(path), st.st_mtime_ns, st.st_size, space)
