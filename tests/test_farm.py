@@ -120,7 +120,7 @@ def test_missing_object_fails_the_job_with_the_cli_message(farm, jobs):
     assert code == 1, f"{out}\n{err}"
     job = farm.manager.job(jobs["ids"]["missing"])
     assert job["status"] == "failed"
-    message = "prt bake: error: no object named Nope in the scene"
+    message = "prt bake: error: no object named 'Nope' in the scene (its meshes: Ball, Ground)"
     failed = submit.failed_tasks(farm.manager, job["id"])
     assert failed and all(t["name"].startswith("bake share ") for t, _ in failed)
     assert message in farm.manager.log_tail(failed[0][0]["id"])     # the task's log on the Manager
