@@ -180,7 +180,21 @@ def _bake(bpy, objs, read, **kw):
     t0 = time.perf_counter()
     bpy.ops.prt.bake(**kw)
     seconds = time.perf_counter() - t0
-    return {o.name: relit_colors(o.data) for o in read}, seconds
+    return {o.name: _per_vertex(o.data, relit_colors(o.data)) for o in read}, seconds
+
+
+def _per_vertex(mesh, values):
+    """Relit values per vertex: a mesh whose albedo varies between a vertex's faces
+    (the room's red and green walls) stores prt_relit per face corner (issue 15);
+    its corners are averaged per vertex here, to compare with Cycles' POINT bake.
+    Where a vertex's corners share one normal and one albedo (every vertex off the
+    room's edges, the ones the room test compares) they are equal, so this is exact."""
+    if len(values) != len(mesh.loops) or len(values) == len(mesh.vertices):
+        return values
+    index = np.array([loop.vertex_index for loop in mesh.loops])
+    sums = np.zeros((len(mesh.vertices), values.shape[1]))
+    np.add.at(sums, index, values)
+    return sums / np.bincount(index, minlength=len(mesh.vertices))[:, None]
 
 
 def _cycles(bpy, refs, objs, bounces, samples=256, seed=0):
