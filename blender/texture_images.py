@@ -94,7 +94,7 @@ def read(image):
     h, w = rgb.shape[:2]
     rgba = np.empty((h, w, 4), dtype=np.float32)
     rgba[..., :3] = rgb[::-1]
-    rgba[..., 3] = 1.0 if alpha is None else alpha[::-1]
+    rgba[..., 3] = 1.0 if alpha is None or image.alpha_mode == "NONE" else alpha[::-1]   # None: ignored
     out = Texels(rgba, decode_after)
     if key is not None:
         _CACHE.put(key, out, out.nbytes)
