@@ -161,8 +161,9 @@ def transfer_pass(job, obj, target, res, span):
                                     "share_vertices": int(len(ids_all)), **stats})
 
     t0 = time.perf_counter()
-    relit = core_relight.relight(coeffs, job.lighting, albedo).astype(np.float64)
-    relit, clamped = core_relight.clamp_negative(relit)
+    irradiance, clamped = core_relight.clamp_negative(
+        core_relight.relight(coeffs, job.lighting, 1.0).astype(np.float64))
+    relit = irradiance * albedo
     job.add_seconds("relight", t0, obj)
     t0 = time.perf_counter()
     estimate, estimate_detail = error_estimate.estimate_error(
@@ -184,7 +185,8 @@ def transfer_pass(job, obj, target, res, span):
         report["order_choice"] = job.order_choice
     if job.parts is not None:
         report["merged_parts"] = len(job.parts)
-    return ObjectResult(object=obj, transfer=coeffs, relit=relit, fingerprint=fingerprint, report=report)
+    return ObjectResult(object=obj, transfer=coeffs, relit=relit, fingerprint=fingerprint, report=report,
+                        irradiance=irradiance)
 
 
 def _share_draw(job, obj, target, albedo, noise, noise_std, ids_all, tol):

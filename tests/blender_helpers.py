@@ -145,11 +145,12 @@ MODULES = {
     **{n: "blender." + n for n in ("world", "world_nodes", "world_images", "world_tree",
                                    "world_render", "geometry",
                                    "materials", "storage", "compat", "progress", "display",
-                                   "cache", "files", "linked")},
+                                   "cache", "files", "linked", "material_nodes", "texture_images")},
     **{n: "bake." + n for n in ("job", "settings", "errors", "results", "lighting", "shadowed", "suns",
                                 "bounces", "fingerprint", "parts", "estimate", "relight_job")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene", "worlds")},
-    "live": "live", "properties": "properties", "cli": "cli",
+    "live": "live", "properties": "properties", "cli": "cli", "cli_commands": "cli_commands",
+    "cli_workers": "cli_workers",
 }
 
 
