@@ -90,8 +90,9 @@ def unchanged(job, obj, target, fingerprint, albedo, albedo_notes):
         return None
     stored = target.layout.to_elements(stored)      # per stored item -> per bake element
     t0 = time.perf_counter()
-    relit = relight_job.relight_stored(stored, meta, job.lighting, albedo).astype(np.float64)
-    relit, clamped = core_relight.clamp_negative(relit)
+    irradiance, clamped = core_relight.clamp_negative(
+        relight_job.relight_stored(stored, meta, job.lighting, 1.0).astype(np.float64))
+    relit = irradiance * albedo
     job.add_seconds("relight", t0, obj)
     nv = target.vertex_count
     last = dict(meta.get("last_bake") or {})
@@ -104,4 +105,4 @@ def unchanged(job, obj, target, fingerprint, albedo, albedo_notes):
                               "the stored bake (same fingerprint): relit only")
     report["leave_out"] = dict(report.get("leave_out") or {}, vertices_skipped=nv)
     return ObjectResult(object=obj, transfer=stored, relit=relit, fingerprint=fingerprint,
-                        report=report, skipped=True)
+                        report=report, skipped=True, irradiance=irradiance)

@@ -18,7 +18,7 @@ import time
 import uuid
 
 from ..core import adaptive
-from ..blender import geometry, progress, storage
+from ..blender import geometry, linked, progress, storage
 from ..blender import targets as mesh_targets
 from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
@@ -84,6 +84,8 @@ class BakeJob:
         for obj in self.objects:
             if len(obj.data.polygons) == 0:
                 raise BakeInputError(f"Mesh '{obj.name}' has no faces, so it has no normals to bake")
+            if linked.mesh_message(obj):
+                raise BakeInputError(linked.mesh_message(obj))
         self.results = {}           # object name -> results.ObjectResult
         self.world_info = None
         self.geometry = None
@@ -175,8 +177,12 @@ class BakeJob:
         """Write every object's bake; validates all of them before writing any."""
         if self.share is not None:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
+        colors = {}         # what prt_relit / prt_irradiance get: (relit, irradiance, domain)
         for res in self.results.values():
-            storage.check_writable(res.object.data, res.transfer, res.relit, res.sun, res.placement)
+            colors[res.name], res.report["albedo_warnings"] = mesh_targets.stored_colors(
+                res.object, res.placement, res.irradiance)
+            storage.check_writable(res.object.data, res.transfer, colors[res.name][0], res.sun,
+                                   *colors[res.name][1:], placement=res.placement)
         # Every object's new attributes first, under staging names: a failure
         # there (memory, Ctrl-C) removes them all again, so no mesh changes.
         staged = {}
@@ -184,8 +190,9 @@ class BakeJob:
             for res in self.results.values():
                 if not res.skipped:
                     t0 = time.perf_counter()
-                    staged[res.name] = storage.stage_bake(res.object.data, res.transfer, res.relit, res.sun,
-                                                          res.placement)
+                    staged[res.name] = storage.stage_bake(res.object.data, res.transfer, colors[res.name][0],
+                                                          res.sun, *colors[res.name][1:],
+                                                          placement=res.placement)
                     self.add_seconds("attribute_writes", t0, res.object)
         except BaseException:
             for res in self.results.values():
@@ -196,7 +203,7 @@ class BakeJob:
             t0 = time.perf_counter()
             if res.skipped:
                 # Unchanged since the stored bake: only the relit colours are new.
-                storage.write_relit(res.object.data, res.relit, res.placement)
+                storage.write_relit(res.object.data, *colors[res.name], placement=res.placement)
                 if res.sun_changed:          # the suns moved since (bake/suns.py)
                     storage.write_sun(res.object.data, *(res.placement.to_items(a) for a in res.sun))
                     storage.update_meta(res.object.data, sun=res.meta["sun"])
@@ -230,7 +237,8 @@ class BakeJob:
             objs.append(entry)
         return JobReport(objects=objs, seconds=self.seconds, world=self.world_info,
                          cache_hits=self.cache_hits, order_choice=self.order_choice,
-                         auto_order=self.order_requested == AUTO).as_dict()
+                         auto_order=self.order_requested == AUTO,
+                         nonfinite_vertices=getattr(self.geometry, "left_out", None)).as_dict()
 
     # -- chunks (bake --chunk I/N --chunk-out PART) ------------------------------
     def write_part(self, path):

@@ -32,6 +32,7 @@ from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
 from ..core import corners
+from ..core import nonfinite
 from ..core.culling import BoxCull
 from ..core.errors import PRTError
 from . import storage, targets
@@ -122,7 +123,8 @@ def _smooth_flags(mesh, count, cache):
 
 
 def _to_world(matrix, co):
-    return co @ matrix[:3, :3].T + matrix[:3, 3]
+    with np.errstate(invalid="ignore", over="ignore"):     # inf * 0: core.nonfinite takes it out
+        return co @ matrix[:3, :3].T + matrix[:3, 3]
 
 
 def _object_key(obj):
@@ -176,6 +178,7 @@ class SceneGeometry:
         self._records = records
         self._box_source = None     # (lows, highs) per instance, until ``cull`` is first used
         self._cull = None
+        self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
 
     @classmethod
     def from_depsgraph(cls, depsgraph):
@@ -184,6 +187,7 @@ class SceneGeometry:
         t0 = time.perf_counter()
         cache = {}          # evaluated mesh pointer -> arrays: instances share meshes
         records = {}
+        left_out = {}       # object name -> vertices and triangles left out (core.nonfinite)
         verts, tris = [], []
         lows, highs = [], []
         nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
@@ -204,13 +208,19 @@ class SceneGeometry:
             co, tri, used = arrays
             matrix = np.array(inst.matrix_world, dtype=np.float64)
             world = _to_world(matrix, co)
+            bad = nonfinite.leave_out(world, tri)
+            if bad is not None:         # NaN or infinite vertices: as if deleted
+                world, tri, used = bad.points, bad.triangles, bad.used
+                left_out.setdefault(ob.original.name, {"vertices": bad.vertices, "triangles": bad.dropped})
             if not inst.is_instance:
                 original = ob.original
+                normals = mesh_vertex_normals(mesh)
+                if bad is not None and len(bad.around):    # world normals, back to local
+                    normals[bad.around] = nonfinite.vertex_normals(world, tri, bad.around) @ matrix[:3, :3]
                 modified = bool(_enabled_modifiers(original, depsgraph.mode))
                 rec = records[_object_key(original)] = _Record(
-                    original.name, ntri, ntri + len(tri), matrix, world, tri,
-                    mesh_vertex_normals(mesh), _edge_pairs(mesh) if modified else None,
-                    co, targets.read_corners(mesh),
+                    original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
+                    _edge_pairs(mesh) if modified else None, co, targets.read_corners(mesh),
                     storage.topology_signature(mesh) if modified else None)
                 rec.box = len(lows)
             if len(tri):
@@ -221,7 +231,8 @@ class SceneGeometry:
                 tris.append(tri + nvert)
                 surfaces.append(Surface(ob.original.name, ntri, ntri + len(tri), nvert, len(world),
                                         bool(inst.is_instance)))
-                smooth.append(_smooth_flags(mesh, len(tri), cache))
+                flags = _smooth_flags(mesh, len(arrays[1]), cache)
+                smooth.append(flags if bad is None else flags[bad.kept])
                 nvert += len(world)
                 ntri += len(tri)
         if verts:
@@ -245,6 +256,7 @@ class SceneGeometry:
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
         geo.points = all_verts[:-1]
         geo.triangles = all_tris[1:]
+        geo.left_out = left_out
         # Where each instance's triangles and vertices lie in the tree (``Surface``),
         # and per BVH triangle whether it is smooth shaded: the bounce light reads
         # the surfaces that are not baked (blender/bounce_scene.py).
@@ -333,6 +345,10 @@ class SceneGeometry:
         original = getattr(obj, "original", None) or obj
         if original.mode == 'EDIT':
             raise GeometryError(f"'{name}' is in Edit Mode; leave Edit Mode before baking")
+        if rec.stop == rec.start and name in self.left_out:
+            raise GeometryError(f"'{name}': every face has a vertex with a NaN or infinite coordinate "
+                                f"({self.left_out[name]['vertices']} of {rec.vertex_count} vertices): "
+                                f"fix its mesh or its transform before baking")
         if rec.stop == rec.start:
             raise GeometryError(f"'{name}' has no faces: PRT bakes surfaces, so add faces "
                                 f"or pick another mesh")

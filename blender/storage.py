@@ -3,8 +3,14 @@
 * Transfer: FLOAT_COLOR, POINT-domain attributes ``.prt_transfer_00``,
   ``.prt_transfer_04``, ... holding four coefficients each (RGBA = c, c+1, c+2,
   c+3; the name gives the first index). The leading "." marks them internal.
-* Relit colours: the FLOAT_COLOR POINT attribute ``prt_relit``, created before
-  the transfer attributes so it sits right after the user's own colours.
+* Relit colours: the FLOAT_COLOR attribute ``prt_relit``, created before
+  the transfer attributes so it sits right after the user's own colours; POINT,
+  or CORNER where the albedo differs between the corners of a vertex (texture
+  seams, material borders: blender/materials.py).
+* Irradiance: ``prt_irradiance`` (FLOAT_COLOR, the domain of ``prt_relit``), the
+  relit colour before the albedo, (T . L + suns) / pi, so that a material can
+  multiply its own Base Color by it (operators/use_in_material.py).  Written
+  with ``prt_relit``, in the same transaction, whenever a bake or relight writes it.
 * Suns (sun-aware bakes, core.sun): ``.prt_sun`` (FLOAT_COLOR, POINT) holds
   the visible fraction of up to four suns (RGBA = sun 0..3, in [0, 1]; 0 where
   the sun is below the vertex's horizon), and ``.prt_sun_normal`` the world
@@ -40,6 +46,8 @@ from ..core.errors import PRTError
 
 TRANSFER_PREFIX = ".prt_transfer_"
 RELIT = "prt_relit"
+IRRADIANCE = "prt_irradiance"
+DOMAINS = ('POINT', 'CORNER')
 SUN = ".prt_sun"
 SUN_NORMAL = ".prt_sun_normal"
 MAX_SUNS = 4
@@ -51,7 +59,7 @@ EVALUATED = "evaluated"     # metadata "store" of an evaluated bake
 STORE_KEY = "_prt_store"    # ID property of the mesh: the store mesh of an evaluated bake
 BASE_ITEM = ".prt_base_item"
 #: Attributes the evaluated mesh gets from the store (blender/evaluated.py).
-RENDERED = (RELIT,)
+RENDERED = (RELIT, IRRADIANCE)
 
 
 class StorageError(PRTError):
@@ -108,6 +116,8 @@ class Placement:
 
 def domain_count(mesh, domain):
     """Values per attribute of ``mesh`` in ``domain`` (vertices or corners)."""
+    if domain not in DOMAINS:
+        raise StorageError(f"Mesh '{mesh.name}': unknown colour domain {domain!r}")
     return len(mesh.loops) if domain == 'CORNER' else len(mesh.vertices)
 
 
@@ -208,10 +218,38 @@ def _float_color(mesh, name, domain='POINT'):
     return attr
 
 
-def _rgba(values):
-    """(V, k<=4) float -> flat (V*4,) float32 RGBA, padding with 0 (alpha 1 for colours)."""
+def check_colors(mesh, relit, irradiance=None, domain='POINT', count=None):
+    """Raise StorageError unless relit (and irradiance) are (count, 3) arrays of
+    finite values for ``domain`` ('POINT': one per vertex, 'CORNER': per face corner;
+    an evaluated bake: one per stored item)."""
+    meta = read_meta(mesh) if count is None and is_baked(mesh) else None
+    if count is not None:
+        n = int(count)
+    elif meta is not None and meta.get("store") == EVALUATED:
+        n = stored_items(mesh, meta)
+    else:
+        n = domain_count(mesh, domain)
+    for what, values in (("relit colours", relit), ("irradiance", irradiance)):
+        if values is None:
+            continue
+        if np.shape(values) != (n, 3):
+            raise StorageError(f"Mesh '{mesh.name}': {what} have shape {np.shape(values)}, expected "
+                               f"({n}, 3) for the {domain} domain")
+        big = np.finfo(np.float32).max
+        if not np.isnan(values).any() and np.abs(values).max(initial=0.0) > big:
+            raise StorageError(f"Mesh '{mesh.name}': the {what} exceed the float32 range ({big:.3g}) "
+                               f"of colour attributes: the world is too bright, lower its Strength; "
+                               f"nothing was written")
+        if not np.all(np.isfinite(values)):
+            raise StorageError(f"Mesh '{mesh.name}': {what} are invalid; nothing was written")
+
+
+def _rgba(values, alpha=0.0):
+    """(V, k<=4) float -> flat (V*4,) float32 RGBA, padding with 0 (``alpha``: 1 for colours)."""
     v = values.shape[0]
     out = np.zeros((v, 4), dtype=np.float32)
+    if values.shape[1] < 4:
+        out[:, 3] = alpha
     out[:, :values.shape[1]] = values
     return out.ravel()
 
@@ -232,10 +270,12 @@ def check_sun(mesh, sun, rows=None):
         raise StorageError(f"Mesh '{mesh.name}': sun visibility outside [0, 1]; nothing was written")
 
 
-def check_writable(mesh, transfer, relit, sun=None, placement=None):
-    """Raise StorageError unless transfer/relit (and the optional sun data, see
-    write_bake) can be stored on this mesh as they are: one row per element of
-    ``placement`` (default: per vertex)."""
+def check_writable(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT', placement=None):
+    """Raise StorageError unless transfer/relit (and the optional sun data and
+    irradiance, see write_bake) can be stored on this mesh as they are: the
+    transfer and the sun data one row per element of ``placement`` (default: per
+    vertex), relit and irradiance one per item of ``domain`` (of the store's items
+    for an evaluated bake)."""
     placement = _placement_of(mesh, placement)
     nv = placement.elements
     if placement.evaluated is None and domain_count(mesh, placement.domain) != placement.items:
@@ -245,8 +285,9 @@ def check_writable(mesh, transfer, relit, sun=None, placement=None):
         check_sun(mesh, sun, nv)
     if transfer.ndim != 2 or transfer.shape[0] != nv:
         raise StorageError(f"Mesh '{mesh.name}': transfer has shape {transfer.shape}, the mesh has {nv} vertices")
-    if relit.shape != (nv, 3):
-        raise StorageError(f"Mesh '{mesh.name}': relit colours have shape {relit.shape}, expected ({nv}, 3)")
+    n = placement.items if placement.evaluated is not None else domain_count(mesh, domain)
+    if relit.shape != (n, 3):
+        raise StorageError(f"Mesh '{mesh.name}': relit colours have shape {relit.shape}, expected ({n}, 3)")
     big = np.finfo(np.float32).max
     if not np.all(np.isfinite(transfer)) or not np.all(np.isfinite(relit)):
         if np.all(np.isfinite(transfer)) and not np.isnan(relit).any():
@@ -258,18 +299,21 @@ def check_writable(mesh, transfer, relit, sun=None, placement=None):
     if np.abs(transfer).max(initial=0.0) > big or np.abs(relit).max(initial=0.0) > big:
         raise StorageError(f"Mesh '{mesh.name}': values exceed float32 range ({big:.3g}); "
                            f"the world is too bright, lower its Strength; nothing was written")
+    if irradiance is not None:
+        check_colors(mesh, relit, irradiance, domain, n)
 
 
-def write_bake(mesh, transfer, relit, meta, sun=None, placement=None):
-    """Store transfer (V, n), relit colours (V, 3) and metadata in one go.
+def write_bake(mesh, transfer, relit, meta, sun=None, irradiance=None, domain='POINT', placement=None):
+    """Store transfer (V, n), relit colours (V or L, 3) and metadata in one go.
 
     sun: None (a bake without suns: any old sun attributes are removed) or
     (visibility (V, S<=4), world normals (V, 3)) for ``.prt_sun`` and
-    ``.prt_sun_normal``.
-    The same as ``finish_bake(mesh, stage_bake(mesh, transfer, relit, sun), meta)``:
-    a failure while the data is written leaves the mesh as it was.
+    ``.prt_sun_normal``.  irradiance: the relit colours before the albedo, in
+    the same ``domain`` as relit ('POINT' or 'CORNER'), or None.
+    The same as ``finish_bake(mesh, stage_bake(...), meta)``: a failure while
+    the data is written leaves the mesh as it was.
     """
-    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun, placement), meta)
+    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun, irradiance, domain, placement), meta)
 
 
 # --- transactional writes: stage every new attribute, then swap them in --------------
@@ -311,38 +355,42 @@ def _remove_staged_stores(mesh_name):
 
 
 def _relit_rgba(relit):
-    rgba = np.ones((relit.shape[0], 4), dtype=np.float32)
-    rgba[:, :3] = relit
-    return rgba.ravel()
+    return _rgba(np.asarray(relit, dtype=np.float32), alpha=1.0)
 
 
-def _bake_values(transfer, relit, sun, spread):
-    """[(final name, thunk giving the flat RGBA float32 values per item)]."""
-    values = [(RELIT, lambda: _relit_rgba(spread(relit)))]
+def _bake_values(transfer, relit, sun, irradiance, spread):
+    """[(final name, thunk giving the flat RGBA float32 values, is a colour)]: the
+    transfer and sun per element spread to the items (``spread``), the colours as
+    given (already per colour item)."""
+    values = [(RELIT, lambda: _relit_rgba(relit), True)]
+    if irradiance is not None:
+        values.append((IRRADIANCE, lambda: _relit_rgba(irradiance), True))
     for k, name in enumerate(transfer_names(transfer.shape[1])):
         values.append((name, lambda k=k: _rgba(spread(np.asarray(transfer[:, 4 * k:4 * k + 4],
-                                                                 dtype=np.float32)))))
+                                                                 dtype=np.float32))), False))
     if sun is not None:
         vis, normals = sun
-        values.append((SUN, lambda: _rgba(spread(np.asarray(vis, dtype=np.float32)))))
+        values.append((SUN, lambda: _rgba(spread(np.asarray(vis, dtype=np.float32))), False))
         if normals is not None:
-            values.append((SUN_NORMAL, lambda: _rgba(spread(np.asarray(normals, dtype=np.float32)))))
+            values.append((SUN_NORMAL, lambda: _rgba(spread(np.asarray(normals, dtype=np.float32))), False))
     return values
 
 
-def stage_bake(mesh, transfer, relit, sun=None, placement=None):
+def stage_bake(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT', placement=None):
     """Write a bake's attributes under staging names (an evaluated bake: on a new
     store mesh, plus the base-level colours on the mesh); nothing the user, a
-    relight or a render reads changes.  ``transfer``, ``relit`` and ``sun`` have one
-    row per element of ``placement`` (default: per vertex).  Any failure on the way
-    (memory, Ctrl-C) removes what was staged and re-raises, so the mesh is as it
-    was.  Returns a Staged."""
+    relight or a render reads changes.  ``transfer`` and ``sun`` have one row per
+    element of ``placement`` (default: per vertex), ``relit`` and ``irradiance``
+    one per item of ``domain`` (check_writable).  Any failure on the way (memory,
+    Ctrl-C) removes what was staged and re-raises, so the mesh is as it was.
+    Returns a Staged."""
     placement = _placement_of(mesh, placement)
-    check_writable(mesh, transfer, relit, sun, placement)
+    check_writable(mesh, transfer, relit, sun, irradiance, domain, placement)
     state = _color_state(mesh)
     _remove_staging(mesh)                   # leftovers of a crash, if any
     _remove_staged_stores(mesh.name)
-    values = _bake_values(transfer, relit, sun, placement.to_items)
+    values = _bake_values(transfer, relit, sun, irradiance, placement.to_items)
+    colour_domain = domain
     pairs = []
     store = None
     try:
@@ -351,11 +399,11 @@ def stage_bake(mesh, transfer, relit, sun=None, placement=None):
         else:
             from . import evaluated
             target, domain = evaluated.new_store_mesh(mesh.name, placement.items), 'POINT'
+            colour_domain = 'POINT'
             store = target
             store[_STAGED_FOR] = mesh.name
             base = np.asarray(placement.evaluated["base_map"], dtype=np.int64)
-            items_relit = placement.to_items(relit)
-            values_here = [(RELIT, lambda: _relit_rgba(items_relit[base])),
+            values_here = [(RELIT, lambda: _relit_rgba(np.asarray(relit)[base])),
                            (BASE_ITEM, lambda: base.astype(np.int32))]
             for final, data in values_here:
                 tmp = _staging_name(final)
@@ -363,9 +411,9 @@ def stage_bake(mesh, transfer, relit, sun=None, placement=None):
                 attr = mesh.attributes.new(tmp, kind, 'POINT')
                 pairs.append((tmp, final))
                 attr.data.foreach_set("value" if kind == 'INT' else "color", data())
-        for final, data in values:
+        for final, data, colour in values:
             tmp = final if store is not None else _staging_name(final)
-            attr = target.color_attributes.new(tmp, 'FLOAT_COLOR', domain)
+            attr = target.color_attributes.new(tmp, 'FLOAT_COLOR', colour_domain if colour else domain)
             if store is None:
                 pairs.append((tmp, final))
             attr.data.foreach_set("color", data())
@@ -390,7 +438,7 @@ def discard_staged(mesh, staged=None):
 
 def _remove_prt_attributes(mesh):
     for name in [a.name for a in mesh.attributes]:
-        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, SUN, SUN_NORMAL, BASE_ITEM):
+        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, IRRADIANCE, SUN, SUN_NORMAL, BASE_ITEM):
             mesh.attributes.remove(mesh.attributes[name])
 
 
@@ -446,19 +494,29 @@ def finish_bake(mesh, staged, meta):
     mesh.update()
 
 
-def _write_relit_attr(mesh, relit, meta=None):
-    """prt_relit of a baked mesh, per stored item (an evaluated bake: on its store,
-    and the base-level colours on the mesh)."""
-    where, domain = _where(mesh, meta)
+def _write_relit_attr(mesh, relit, irradiance=None, domain='POINT', meta=None):
+    """Write prt_relit (and prt_irradiance) in ``domain``: both buffers are made
+    before either attribute is touched; an irradiance left from an earlier
+    write that is not renewed is removed, so the two never disagree.  An evaluated
+    bake's go to its store (POINT there), and the base-level colours to the mesh."""
+    where, _ = _where(mesh, meta)
+    if where is not mesh:
+        domain = 'POINT'
     state = _color_state(mesh)
-    _float_color(where, RELIT, domain).data.foreach_set("color", _relit_rgba(relit))
+    buffers = [(RELIT, _relit_rgba(relit))]
+    if irradiance is not None:
+        buffers.append((IRRADIANCE, _relit_rgba(irradiance)))
+    for name, rgba in buffers:
+        _float_color(where, name, domain).data.foreach_set("color", rgba)
+    if irradiance is None and IRRADIANCE in where.color_attributes:
+        where.color_attributes.remove(where.color_attributes[IRRADIANCE])
     if where is not mesh:
         base = mesh.attributes.get(BASE_ITEM)
         if base is not None and len(base.data) == len(mesh.vertices):
             idx = np.empty(len(base.data), dtype=np.int32)
             base.data.foreach_get("value", idx)
             if len(idx) and 0 <= idx.min() and idx.max() < len(relit):
-                _float_color(mesh, RELIT).data.foreach_set("color", _relit_rgba(relit[idx]))
+                _float_color(mesh, RELIT).data.foreach_set("color", _relit_rgba(np.asarray(relit)[idx]))
         where.update()
     _set_color_state(mesh, *state)   # creating an attribute can steal the active colour
 
@@ -522,18 +580,16 @@ def write_sun(mesh, visibility, normals=None):
     mesh.update()
 
 
-def write_relit(mesh, relit, placement=None):
-    """Write relit colours into prt_relit; the mesh must already be baked.  One row
-    per stored item, or per element of ``placement`` (spread to its items)."""
-    if placement is not None:
-        relit = placement.to_items(relit)
-    relit = np.asarray(relit)
+def write_relit(mesh, relit, irradiance=None, domain='POINT', placement=None):
+    """Write relit colours (one per item of ``domain``) into prt_relit and the
+    irradiance (the same shape) into prt_irradiance; the mesh must already be
+    baked.  With the ``placement`` of an evaluated bake (a skipped re-bake), a
+    deleted "PRT Lighting" modifier is put back."""
     meta = read_meta(mesh)
-    if relit.shape != (stored_items(mesh, meta), 3) or not np.all(np.isfinite(relit)):
-        raise StorageError(f"Mesh '{mesh.name}': relit colours are invalid; nothing was written")
-    _write_relit_attr(mesh, relit, meta)
+    check_colors(mesh, relit, irradiance, domain)
+    _write_relit_attr(mesh, relit, irradiance, domain, meta)
     if placement is not None and placement.evaluated is not None and placement.obj is not None:
-        from . import evaluated        # a skipped re-bake: put a deleted "PRT Lighting" back
+        from . import evaluated
         evaluated.link(placement.obj, _where(mesh, meta)[0], placement.domain, RENDERED)
     mesh.update()
 

@@ -16,9 +16,10 @@ Three cases (docs/meshes.md):
 
 ``read_corners(mesh)`` reads what the CORNER decision needs; ``placement_for``
 turns a layout into the ``storage.Placement`` the writes use; ``element_albedo``
-and ``item_albedo`` give the albedo per element (bake) and per stored item
-(relight); ``check_evaluated`` refuses an evaluated bake whose modifier stack
-now gives another topology.
+gives the albedo per bake element, ``stored_colors`` and ``item_colors`` the
+colours a bake and a relight store (``prt_relit`` and ``prt_irradiance``, with
+blender/materials.Albedo); ``check_evaluated`` refuses an evaluated bake whose
+modifier stack now gives another topology.
 """
 import numpy as np
 
@@ -153,21 +154,42 @@ def element_albedo(obj, target):
     return layout.mean_over_items(np.broadcast_to(values, (layout.items, 3))), notes
 
 
-def item_albedo(obj, meta=None, depsgraph=None):
-    """Albedo (D, 3) per stored item of a baked object (a relight): of the mesh, or of
-    its evaluated mesh for an evaluated bake."""
+def albedo_mesh(obj, meta=None, depsgraph=None):
+    """The mesh whose items a baked object stores: its own, or its evaluated mesh
+    (an evaluated bake)."""
     meta = storage.read_meta(obj.data) if meta is None else meta
-    domain = meta.get("domain", 'POINT')
-    if meta.get("store") != storage.EVALUATED:
-        return _items_albedo(obj, obj.data, domain)[0]
-    mesh = _evaluated_mesh(obj, depsgraph)
-    return _items_albedo(obj, mesh, domain)[0]
+    if (meta or {}).get("store") == storage.EVALUATED:
+        return _evaluated_mesh(obj, depsgraph)
+    return obj.data
 
 
-def item_count(obj, meta=None):
-    """How many items a baked object stores (vertices, corners or evaluated items)."""
-    meta = storage.read_meta(obj.data) if meta is None else meta
-    return storage.stored_items(obj.data, meta)
+def colors(albedo, irradiance, domain, evaluated):
+    """(relit, irradiance, domain) to store, from the irradiance per stored item of
+    ``domain`` and the materials.Albedo of the mesh: Albedo.apply on the mesh (per
+    corner where the albedo differs within a vertex); on an evaluated bake's store
+    the items as baked (each evaluated vertex its corners' mean)."""
+    if not evaluated:
+        return albedo.apply(irradiance, domain)
+    irr = np.asarray(irradiance)
+    values = albedo.corner if domain == 'CORNER' else albedo.point
+    return irr * values.astype(irr.dtype, copy=False), irr, domain
+
+
+def stored_colors(obj, placement, irradiance):
+    """((relit, irradiance, domain), albedo warnings) of a bake: ``irradiance`` per
+    bake element, spread to the placement's items."""
+    mesh = obj.data if placement.evaluated is None else _evaluated_mesh(obj)
+    albedo = materials.mesh_albedo(obj, mesh)
+    return colors(albedo, placement.to_items(irradiance), placement.domain,
+                  placement.evaluated is not None), albedo.warnings
+
+
+def item_colors(obj, meta, irradiance, albedo=None):
+    """((relit, irradiance, domain), albedo warnings) of a relight: ``irradiance`` per
+    stored item; ``albedo`` the materials.Albedo of albedo_mesh (read when None)."""
+    albedo = materials.mesh_albedo(obj, albedo_mesh(obj, meta)) if albedo is None else albedo
+    return colors(albedo, irradiance, meta.get("domain", 'POINT'),
+                  meta.get("store") == storage.EVALUATED), albedo.warnings
 
 
 def describe_store(obj, meta):
