@@ -23,7 +23,7 @@ from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sampling, transfer
 from ..core.sh import MAX_ORDER, check_order
-from ..blender import geometry, materials, storage, world
+from ..blender import geometry, materials, rays, storage, world
 from . import suns as sun_shadows
 from ..core import sun as core_sun
 
@@ -67,6 +67,7 @@ class BakeSettings:
     leave_out: bool = True      # exact open-hemisphere test: analytic transfer, no rays
     skip_unchanged: bool = True  # skip a bake whose inputs all match the stored fingerprint
     ray_batch: int = 256        # rays per occlusion call (results depend on it: fixed)
+    ray_engine: str = 'AUTO'    # 'AUTO' (Embree where embreex imports), 'BVHTREE' or 'EMBREE'
 
     @property
     def auto_order(self):
@@ -78,6 +79,10 @@ class BakeSettings:
         the message in total, not only per vertex."""
         if self.mode not in MODES:
             raise BakeInputError(f"Unknown bake mode '{self.mode}'; use one of {', '.join(MODES)}")
+        try:
+            rays.resolve(self.ray_engine)
+        except rays.RayEngineError as exc:
+            raise BakeInputError(str(exc)) from exc
         if self.auto_order:
             if not 0.0 < float(self.tolerance) < 1.0:
                 raise BakeInputError(f"The Auto order's tolerance must be between 0 and 1 "
@@ -214,12 +219,12 @@ class BakeJob:
         t0 = time.perf_counter()
         depsgraph = self.context.evaluated_depsgraph_get()
         try:
-            geo = geometry.SceneGeometry.from_depsgraph(depsgraph)
+            geo = geometry.SceneGeometry.from_depsgraph(depsgraph, s.ray_engine)
             targets = [geo.target(obj) for obj in self.objects]
         except geometry.GeometryError as exc:
             raise BakeInputError(str(exc)) from exc
         if s.mode in RAY_MODES:
-            geo.bvh             # built here, so "bvh_build" times it (UNSHADOWED needs none)
+            geo.rays            # built here, so "bvh_build" times it (UNSHADOWED needs none)
         self.geometry = geo
         self._time("bvh_build", t0)
         if s.auto_order:
@@ -381,7 +386,8 @@ class BakeJob:
         if not s.auto_order:
             self._read_world(s.order)
         try:
-            geo = geometry.SceneGeometry.from_depsgraph(self.context.evaluated_depsgraph_get())
+            geo = geometry.SceneGeometry.from_depsgraph(self.context.evaluated_depsgraph_get(),
+                                                        s.ray_engine)
             targets = [geo.target(obj) for obj in self.objects]
         except geometry.GeometryError as exc:
             raise BakeInputError(str(exc)) from exc
