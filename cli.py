@@ -78,6 +78,9 @@ def build_parser():
                         help="rays of the first adaptive round, default 32")
         sp.add_argument("--no-leave-out", action="store_true",
                         help="cast rays even where nothing can occlude (no bound test)")
+        sp.add_argument("--ray-engine", choices=("AUTO", "BVHTREE", "EMBREE"), default="AUTO",
+                        type=str.upper, help="AUTO (Embree where its wheel is installed, else "
+                                             "Blender's BVHTree), BVHTREE or EMBREE; default AUTO")
         sp.add_argument("--force", action="store_true",
                         help="bake even when nothing changed since the stored bake")
 
@@ -217,7 +220,7 @@ def _settings(args):
                                  tolerance=args.tolerance, noise_target=args.noise_target,
                                  first_rays=args.first_rays, leave_out=not args.no_leave_out,
                                  skip_unchanged=not args.force,
-                                 suns=args.suns, sun_rays=args.sun_rays)
+                                 suns=args.suns, sun_rays=args.sun_rays, ray_engine=args.ray_engine)
 
 
 def _bake(context, objects, args):
@@ -229,9 +232,15 @@ def _bake(context, objects, args):
         raise CliError(str(exc)) from exc
 
 
+_ENGINE_NAMES = {"EMBREE": "Embree", "BVHTREE": "BVHTree"}
+
+
 def _summary(report):
     shared = report.get("seconds", {})
-    print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s")
+    engine = report.get("ray_engine") or {}
+    cast_by = f", rays cast by {_ENGINE_NAMES.get(engine.get('engine'), engine.get('engine'))}" \
+        f" ({engine.get('threads')} thread(s))" if engine.get("threads") else ""
+    print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s{cast_by}")
     for o in report["objects"]:
         est = o["error_estimate"]["total"]
         est = "unknown" if est is None else f"{est:.1%}"

@@ -4,6 +4,7 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from .blender import rays
 from .core.sh import MAX_ORDER
 
 MODE_ITEMS = (
@@ -52,6 +53,9 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
                        description="Sun-aware PRT: suns as directional lights with their own shadow rays")
     sun_rays: IntProperty(name="Sun Rays", description="Shadow rays per vertex and sun, over its disc",
                           default=8, min=1, max=1024, soft_max=64)
+    ray_engine: EnumProperty(name="Ray Engine", items=rays.ENGINE_ITEMS, default='AUTO',
+                             description="What casts the rays: Embree (fast, on every core) where "
+                                         "its wheel is installed, or Blender's BVHTree")
     live: BoolProperty(name="Live", description="Relight the baked objects whenever the world's "
                        "rotation, strength or image changes, and on every frame", default=False,
                        update=lambda self, context: _live_toggled(self, context))

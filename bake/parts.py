@@ -136,6 +136,10 @@ def check_parts(parts):
                                  f"{header['path']} of {n}")
         if header["settings"] != first["settings"] or header["order"] != first["order"]:
             raise BakeInputError(f"{header['path']} was baked with other settings than {first['path']}")
+        if header.get("ray_engine") != first.get("ray_engine"):
+            raise BakeInputError(f"{header['path']} was cast by the {header.get('ray_engine')} ray engine, "
+                                 f"{first['path']} by {first.get('ray_engine')}: bake every share with "
+                                 f"the same --ray-engine")
         names = [o["name"] for o in header["objects"]]
         prints = [o["fingerprint"] for o in header["objects"]]
         if names != [o["name"] for o in first["objects"]] or \

@@ -188,6 +188,9 @@ class BakeJob:
             raise BakeInputError("A job either bakes a share or merges parts, not both")
         if (self.share is not None or self.parts is not None) and settings.mode == 'INTERREFLECTED':
             raise BakeInputError(NO_SHARES_MESSAGE)
+        # The engine that casts (blender/rays.py); a merge takes the parts' own.
+        self.ray_engine = (parts[0][0].get("ray_engine") or rays.resolve(settings.ray_engine)
+                           if parts else rays.resolve(settings.ray_engine))
         self.objects = mesh_objects(objects)
         check_shared_meshes(self.scene, self.objects)
         for obj in self.objects:
@@ -219,7 +222,7 @@ class BakeJob:
         t0 = time.perf_counter()
         depsgraph = self.context.evaluated_depsgraph_get()
         try:
-            geo = geometry.SceneGeometry.from_depsgraph(depsgraph, s.ray_engine)
+            geo = geometry.SceneGeometry.from_depsgraph(depsgraph, self.ray_engine)
             targets = [geo.target(obj) for obj in self.objects]
         except geometry.GeometryError as exc:
             raise BakeInputError(str(exc)) from exc
@@ -325,7 +328,8 @@ class BakeJob:
         lighting_matters = self.order_requested == AUTO
         if s.mode in RAY_MODES:
             keys.update(noise_target=float(s.noise_target), first_rays=int(s.first_rays),
-                        leave_out=bool(s.leave_out), ray_batch=int(s.ray_batch))
+                        leave_out=bool(s.leave_out), ray_batch=int(s.ray_batch),
+                        ray_engine=self.ray_engine)
             lighting_matters |= s.noise_target > 0
         if self.order_requested == AUTO:
             keys["tolerance"] = float(s.tolerance)
@@ -387,7 +391,7 @@ class BakeJob:
             self._read_world(s.order)
         try:
             geo = geometry.SceneGeometry.from_depsgraph(self.context.evaluated_depsgraph_get(),
-                                                        s.ray_engine)
+                                                        self.ray_engine)
             targets = [geo.target(obj) for obj in self.objects]
         except geometry.GeometryError as exc:
             raise BakeInputError(str(exc)) from exc
@@ -527,6 +531,7 @@ class BakeJob:
         report = {
             "name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
             "rays": s.rays if s.mode in RAY_MODES else 0,
+            "ray_engine": self.ray_engine if s.mode in RAY_MODES else None,
             "clamped_values": int(clamped), "albedo": albedo_notes,
             "error_estimate": estimate, "error_estimate_detail": estimate_detail, **stats,
         }
@@ -757,6 +762,12 @@ class BakeJob:
         self.committed = True
         return self.report()
 
+    def engine_info(self):
+        """The report's "ray_engine": the setting, the engine that ran and its threads."""
+        engine = getattr(self.geometry, "_rays", None)
+        return {"setting": str(self.settings.ray_engine).upper(), "engine": self.ray_engine,
+                "threads": int(getattr(engine, "threads", 1)) if engine is not None else None}
+
     def report(self):
         """Per object: its own stages; the job-wide stages (world, BVH build) are
         in the top-level "seconds", counted once."""
@@ -767,6 +778,7 @@ class BakeJob:
             entry["seconds"] = {k: round(v, 6) for k, v in own.items()}
             objs.append(entry)
         rep = {"objects": objs, "seconds": {k: round(v, 6) for k, v in self.seconds.items()},
+               "ray_engine": self.engine_info(),
                "world": _jsonable(self.world_info), "cache_hits": dict(self.cache_hits)}
         if self.order_requested == AUTO:
             rep["order_choice"] = self.order_choice
@@ -784,7 +796,7 @@ class BakeJob:
                   "chunk": parts.format_chunk(*self.share), "shares": list(self.share[0]),
                   "count": self.share[1],
                   "blend": parts._blend_path(), "objects": [], "settings": parts._settings_dict(s, self.order_requested),
-                  "order": s.order, "order_choice": self.order_choice,
+                  "order": s.order, "order_choice": self.order_choice, "ray_engine": self.ray_engine,
                   "seconds": {k: round(v, 6) for k, v in self.seconds.items()}}
         arrays = {}
         for k, res in enumerate(self.results.values()):

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..core import interreflection
 from ..core import relight as core_relight
-from ..blender import geometry, materials, storage
+from ..blender import geometry, materials, rays, storage
 from . import suns as sun_shadows
 from .pipeline import BakeInputError, _jsonable, report_warnings, world_lighting
 
@@ -145,11 +145,14 @@ class SunRelight:
             self._lighting[mode] = world_lighting(self.scene, self.order, self.dering, mode)
         return self._lighting[mode]
 
-    def _target(self, obj):
+    def _target(self, obj, meta):
         import bpy
         try:
             if self._geometry is None:
-                self._geometry = geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+                # The engine the bake cast with (bit-identical sun rays), where it runs here.
+                engine = rays.resolve_or_auto((meta.get("last_bake") or {}).get("ray_engine") or 'AUTO')
+                self._geometry = geometry.SceneGeometry.from_depsgraph(
+                    bpy.context.evaluated_depsgraph_get(), engine)
             return self._geometry.target(obj)
         except geometry.GeometryError as exc:
             raise BakeInputError(f"The suns moved since '{obj.name}' was baked, so its sun shadows must "
@@ -176,7 +179,7 @@ class SunRelight:
                 vis = None
         if vis is None:
             t0 = time.perf_counter()
-            target = self._target(obj)
+            target = self._target(obj, meta)
             normals = target.normals
             cast = 0
             if meta.get("mode") == 'UNSHADOWED':

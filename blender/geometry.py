@@ -221,6 +221,12 @@ class SceneGeometry:
         return geo
 
     @property
+    def engine_arrays(self):
+        """(corners (P, 3) float64, triangles (T, 3)) as the engine holds them, the
+        never-hit sentinel triangle 0 included."""
+        return self._bvh_source
+
+    @property
     def rays(self):
         """The scene's ray engine (built from the gathered triangles on first access)."""
         if self._rays is None and self._bvh_source is not None:

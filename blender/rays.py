@@ -102,6 +102,15 @@ def resolve(engine):
     return 'BVHTREE'
 
 
+def resolve_or_auto(engine):
+    """``resolve(engine)``, or Auto's engine where that one cannot run here (a
+    relight re-casting the sun rays of a bake made on another machine)."""
+    try:
+        return resolve(engine)
+    except RayEngineError:
+        return resolve('AUTO')
+
+
 def make_engine(points, triangles, engine='AUTO', threads=None):
     """An engine over world corners ``points`` (P, 3) and ``triangles`` (T, 3)."""
     name = resolve(engine)

@@ -12,7 +12,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty
 
 from ..bake import pipeline
-from ..blender import display
+from ..blender import display, rays
 from ..blender.progress import Progress
 from ..properties import DERING_ITEMS, MODE_ITEMS, SUN_ITEMS, remember_world
 
@@ -40,11 +40,13 @@ class PRT_OT_bake(bpy.types.Operator):
                          default=2, min=0, max=10 ** 6, soft_max=8)
     suns: EnumProperty(name="Suns", items=SUN_ITEMS, default='AUTO')
     sun_rays: IntProperty(name="Sun Rays", default=8, min=0, max=10 ** 9, soft_min=1, soft_max=64)
+    ray_engine: EnumProperty(name="Ray Engine", items=rays.ENGINE_ITEMS, default='AUTO')
 
     def _make_job(self, context):
         settings = pipeline.BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
                                          dering=self.dering, seed=self.seed, bounces=self.bounces,
-                                         suns=self.suns, sun_rays=self.sun_rays)
+                                         suns=self.suns, sun_rays=self.sun_rays,
+                                         ray_engine=self.ray_engine)
         if self.auto_order:
             settings.order = pipeline.AUTO
         settings.tolerance, settings.noise_target = self.tolerance, self.noise_target

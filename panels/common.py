@@ -1,7 +1,9 @@
 """Drawing shared by the panels."""
 import json
 
-from ..blender import storage
+from ..blender import rays, storage
+
+ENGINE_NAMES = {key: name for key, name, _ in rays.ENGINE_ITEMS}
 
 
 def draw_progress(layout, context):
@@ -38,6 +40,9 @@ def draw_settings(layout, settings):
     sub = row.row()
     sub.enabled = settings.suns != 'OFF' and settings.mode != 'UNSHADOWED'
     sub.prop(settings, "sun_rays", text="Rays")
+    row = col.row()
+    row.enabled = settings.mode != 'UNSHADOWED'
+    row.prop(settings, "ray_engine")
 
 
 def draw_actions(layout, context):
@@ -51,6 +56,7 @@ def draw_actions(layout, context):
     op.auto_order, op.tolerance = settings.auto_order, settings.tolerance
     op.noise_target = settings.noise_target
     op.suns, op.sun_rays = settings.suns, settings.sun_rays
+    op.ray_engine = settings.ray_engine
     row = layout.row(align=True)
     row.operator("prt.relight", icon='LIGHT_SUN')
     row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')
@@ -71,6 +77,8 @@ def draw_last_bake(layout, obj):
     col.label(text=f"{meta.get('mode', '?').title()}, order {meta.get('order')}, "
                    f"{last.get('vertices', '?')} vertices")
     col.label(text=f"Rays cast {last.get('rays_cast', 0):,} (skipped {last.get('rays_skipped', 0):,})")
+    if last.get("ray_engine"):
+        col.label(text=f"Cast by {ENGINE_NAMES.get(last['ray_engine'], last['ray_engine'])}")
     left = last.get("leave_out") or {}
     if left.get("vertices_analytic"):
         col.label(text=f"Analytic (nothing above) {left['vertices_analytic']:,} vertices")

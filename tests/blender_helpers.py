@@ -143,7 +143,7 @@ def fast_uv_sphere(name, segments, rings):
 #: Where each module of the extension lives (see docs/design.md), by its short name.
 MODULES = {
     **{n: "blender." + n for n in ("world", "geometry", "materials", "storage", "compat",
-                                   "progress", "display")},
+                                   "progress", "display", "rays")},
     **{n: "bake." + n for n in ("pipeline", "relight_job", "estimate", "parts", "suns")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene")},
     "live": "live", "properties": "properties", "cli": "cli",
