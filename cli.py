@@ -124,6 +124,8 @@ def build_parser():
     sp.add_argument("--out", default="dist", help="output folder for the zips (default: ./dist)")
     sp.add_argument("--wheel-cache", help="where downloaded wheels are kept (default: build/wheels)")
     sp.add_argument("--openexr", default=None, help="pip requirement of the bundled OpenEXR")
+    sp.add_argument("--embreex", default=None,
+                    help="pip requirement of the bundled embreex (the Embree ray engine)")
     sp.add_argument("--refresh-wheels", action="store_true",
                     help="ask the package index again even for wheels already in the cache")
     sp.set_defaults(func=cmd_build)
@@ -575,7 +577,8 @@ def cmd_build(args):
                        "not from the installed extension") from None
     try:
         extension_build.build(args.out, cache_dir=args.wheel_cache, refresh=args.refresh_wheels,
-                              spec=args.openexr or extension_build.OPENEXR_SPEC)
+                              spec=args.openexr or extension_build.OPENEXR_SPEC,
+                              embreex_spec=args.embreex or extension_build.EMBREEX_SPEC)
     except extension_build.BuildError as exc:
         raise CliError(str(exc)) from exc
     return 0

@@ -282,8 +282,9 @@ def finish_bake(mesh, staged, meta):
 
 def _write_relit_attr(mesh, relit):
     state = _color_state(mesh)
-    rgba = np.ones((relit.shape[0], 4), dtype=np.float32)
+    rgba = np.empty((relit.shape[0], 4), dtype=np.float32)
     rgba[:, :3] = relit
+    rgba[:, 3] = 1.0
     _float_color_point(mesh, RELIT).data.foreach_set("color", rgba.ravel())
     _set_color_state(mesh, *state)   # creating an attribute can steal the active colour
 
