@@ -78,6 +78,10 @@ def build_parser():
                         help="rays of the first adaptive round, default 32")
         sp.add_argument("--no-leave-out", action="store_true",
                         help="cast rays even where nothing can occlude (no bound test)")
+        sp.add_argument("--all-rays", action="store_true",
+                        help="cast --rays at every vertex the bound test leaves (no early stop: "
+                             "by default a vertex stops once more rays would not change its error "
+                             "under any test world)")
         sp.add_argument("--ray-engine", choices=("AUTO", "BVHTREE", "EMBREE"), default="AUTO",
                         type=str.upper, help="AUTO (Embree where its wheel is installed, else "
                                              "Blender's BVHTree), BVHTREE or EMBREE; default AUTO")
@@ -222,7 +226,8 @@ def _settings(args):
                                  tolerance=args.tolerance, noise_target=args.noise_target,
                                  first_rays=args.first_rays, leave_out=not args.no_leave_out,
                                  skip_unchanged=not args.force,
-                                 suns=args.suns, sun_rays=args.sun_rays, ray_engine=args.ray_engine)
+                                 suns=args.suns, sun_rays=args.sun_rays, ray_engine=args.ray_engine,
+                                 early_stop=not args.all_rays)
 
 
 def _bake(context, objects, args):

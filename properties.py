@@ -53,6 +53,9 @@ class PRT_SceneSettings(bpy.types.PropertyGroup):
                        description="Sun-aware PRT: suns as directional lights with their own shadow rays")
     sun_rays: IntProperty(name="Sun Rays", description="Shadow rays per vertex and sun, over its disc",
                           default=8, min=1, max=1024, soft_max=64)
+    early_stop: BoolProperty(name="Early Stop", default=True,
+                             description="A vertex stops casting once more rays would not change its "
+                                         "error under any of the test worlds (Rays stays the cap)")
     ray_engine: EnumProperty(name="Ray Engine", items=rays.ENGINE_ITEMS, default='AUTO',
                              description="What casts the rays: Embree (fast, on every core) where "
                                          "its wheel is installed, or Blender's BVHTree")

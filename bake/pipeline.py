@@ -21,7 +21,7 @@ import numpy as np
 from ..core import adaptive
 from ..core import interreflection
 from ..core import relight as core_relight
-from ..core import sampling, transfer
+from ..core import parallel, sampling, stopping, transfer
 from ..core.sh import MAX_ORDER, check_order
 from ..blender import geometry, materials, rays, storage, world
 from . import suns as sun_shadows
@@ -68,6 +68,8 @@ class BakeSettings:
     skip_unchanged: bool = True  # skip a bake whose inputs all match the stored fingerprint
     ray_batch: int = 256        # rays per occlusion call (results depend on it: fixed)
     ray_engine: str = 'AUTO'    # 'AUTO' (Embree where embreex imports), 'BVHTREE' or 'EMBREE'
+    early_stop: bool = True     # a vertex stops casting once more rays would not change its
+    #                             error under any test world (core.stopping; --rays stays the cap)
 
     @property
     def auto_order(self):
@@ -205,6 +207,7 @@ class BakeJob:
         self.seconds = {}           # job-wide stages, counted once (world_*, bvh_build)
         self.object_seconds = {}    # per-object stages (rays, relight, attribute_writes)
         self.culled = {}            # per-object rays the box test answered (core.culling), not cast
+        self._stops = {}            # per-object early-stop threshold and its detail (early_stop.py)
         self.committed = False
 
     # -- steps -------------------------------------------------------------
@@ -329,7 +332,7 @@ class BakeJob:
         if s.mode in RAY_MODES:
             keys.update(noise_target=float(s.noise_target), first_rays=int(s.first_rays),
                         leave_out=bool(s.leave_out), ray_batch=int(s.ray_batch),
-                        ray_engine=self.ray_engine)
+                        ray_engine=self.ray_engine, early_stop=bool(s.early_stop))
             lighting_matters |= s.noise_target > 0
         if self.order_requested == AUTO:
             keys["tolerance"] = float(s.tolerance)
@@ -434,12 +437,43 @@ class BakeJob:
                 bound[rest] = cells.occluded_fraction_bound(pos[rest], nrm[rest], lift[rest],
                                                             cap=1.0 / max(int(s.first_rays), 1))
             t_bound = time.perf_counter() - tb
+        occluded_for = lambda rows: target.occlusion(ids[rows], cull=s.leave_out)     # noqa: E731
+        tau = self._stop_threshold(target)
+        if tau is not None:         # only the rays the error needs (core.stopping)
+            res = stopping.nested_transfer(target.normals[ids], order, s.rays, occluded_for, ids, seed, tau,
+                                           self.lighting, first=stopping.first_round(s.rays, s.first_rays),
+                                           open_mask=mask, ray_batch=s.ray_batch)
+            return res, t_bound
         res = adaptive.adaptive_transfer(
-            target.normals[ids], order, s.rays, lambda rows: target.occlusion(ids[rows], cull=s.leave_out),
-            ids, seed,
+            target.normals[ids], order, s.rays, occluded_for, ids, seed,
             self.lighting, tol, first=s.first_rays, open_mask=mask, occluded_bound=bound,
             ray_batch=s.ray_batch)
         return res, t_bound
+
+    def _prepare_threads(self, target):
+        """How many threads bake ``target``'s chunks: the engine's (1 for the
+        BVHTree, which holds the GIL). What the chunks share and build on first
+        use is built here first."""
+        threads = int(getattr(self.geometry.rays, "threads", 1))
+        if threads > 1:
+            self.geometry.cull
+            target.may_hit_own_faces()
+            if self.settings.leave_out:
+                self._occluder_cells()
+        self._stop_threshold(target)
+        return threads
+
+    def _stop_threshold(self, target):
+        """The early-stop threshold of ``target`` (bake/early_stop.py), once per
+        object, or None when this bake casts every ray."""
+        from . import early_stop
+        if not early_stop.applies(self.settings):
+            return None
+        found = self._stops.get(target.object_name)
+        if found is None:
+            cells = self._occluder_cells() if self.settings.leave_out else None
+            found = self._stops[target.object_name] = early_stop.threshold(target, self.settings, cells)
+        return found[0]
 
     def _bake_target(self, obj, target, done, total):
         from . import estimate as error_estimate, parts
@@ -475,9 +509,15 @@ class BakeJob:
             # At most about STEP_RAYS rays between two yields, so the modal bake keeps
             # the UI responsive at any ray count (results do not depend on the step).
             step = max(1, min(int(s.chunk), STEP_RAYS // max(1, int(s.rays))))
-            for start in range(0, len(ids_all), step):
+            starts = range(0, len(ids_all), step)
+            # Chunks in threads where the engine lets go of the GIL (Embree); the
+            # results are a thread's, in order (core.parallel).
+            workers = self._prepare_threads(target)
+            chunks = parallel.ordered_map(
+                lambda a: self._adaptive_chunk(target, ids_all[a:a + step], s.order, s.seed, tol),
+                starts, workers)
+            for start, (res, tb) in zip(starts, chunks):
                 ids = ids_all[start:start + step]
-                res, tb = self._adaptive_chunk(target, ids, s.order, s.seed, tol)
                 t_bound += tb
                 coeffs[ids], noise[ids], per_vertex[ids] = res.transfer, res.noise, res.rays
                 miss[ids], open_[ids], valid[ids] = res.miss, res.open, res.valid
@@ -491,6 +531,8 @@ class BakeJob:
             self.culled[obj.name] = sum(int(o.get("rays_culled", 0)) for h, _ in self.parts
                                         for o in h["objects"] if o["name"] == obj.name)
         stats["leave_out"]["rays_culled"] = int(self.culled.get(obj.name, 0))
+        if obj.name in self._stops:
+            stats["early_stop"] = self._stops[obj.name][1]
         # The estimate's Monte Carlo part: the noise and what agreeing rays may have
         # missed (core.adaptive.adaptive_transfer), per vertex.
         noise_std = np.sqrt(noise * noise + miss * miss) * albedo if s.mode in RAY_MODES else None

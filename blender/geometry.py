@@ -22,6 +22,7 @@ triangles around the vertex are ignored (the ray is cast again from just past th
 hit). Both rules live here, in BakeTarget, and hold for either engine alike.
 """
 import math
+import threading
 import time
 
 import numpy as np
@@ -400,6 +401,7 @@ class BakeTarget:
         self.triangle_range = (rec.start, rec.stop)
         self.cast_count = 0
         self.culled_count = 0
+        self._lock = threading.Lock()        # the counts, from the bake's threads
         # Triangles around each vertex (global indices), as CSR.
         tri = self._triangles = rec.triangles
         self._tri_normals = None
@@ -411,6 +413,11 @@ class BakeTarget:
         self._adj_ptr = np.concatenate([[0], np.cumsum(counts)])
         self.normals = _world_normals(rec.matrix, rec.normals_local, counts > 0, rec.name)
         self.offsets = scene.ray_offset(self.positions, self.normals)
+
+    def _count(self, cast=0, culled=0):
+        with self._lock:
+            self.cast_count += int(cast)
+            self.culled_count += int(culled)
 
     def adjacent_triangles(self, vertex):
         """Global triangle indices of the triangles around ``vertex``."""
@@ -524,12 +531,12 @@ class BakeTarget:
         nrays = dirs.shape[1]
         if need is None or need.all():
             out[...] = fn(origins, dirs.reshape(-1, 3), nrays).reshape(out.shape)
-            self.cast_count += out.size
+            self._count(cast=out.size)
             return
         k, r = np.nonzero(need)
         if len(k):
             out[k, r] = fn(origins, dirs[k, r], k)
-        self.cast_count += len(k)
+        self._count(cast=len(k))
 
     def _own_hits(self, hits, ids):
         """(k, r) of the hits (K, R) global triangle indices on a triangle of the
@@ -562,7 +569,7 @@ class BakeTarget:
         """mask[rows] &= may, counting the rays it leaves out in ``culled_count``."""
         before = int(np.count_nonzero(mask))
         mask[rows] &= may
-        self.culled_count += before - int(np.count_nonzero(mask))
+        self._count(culled=before - int(np.count_nonzero(mask)))
 
     def _triangle_normals(self):
         """Unnormalised world normals (T, 3) of this object's triangles (lazily)."""
@@ -610,7 +617,7 @@ class BakeTarget:
             if not live.size:
                 break
             hit, dist = engine.intersect(o[live] + d[live] * t[live, None], d[live])
-            self.cast_count += len(live)
+            self._count(cast=len(live))
             out_tri[live] = hit
             out_t[live] = t[live] + np.where(hit != SENTINEL, dist, 0.0)
             mine = (hit >= start) & (hit < stop)
@@ -660,7 +667,7 @@ class BakeTarget:
             if len(k):
                 tri[k, r], t = engine.intersect(origin_arr, unit[k, r], k)
                 dist[k, r] = np.where(tri[k, r] != SENTINEL, t, 0.0)
-            self.cast_count += len(k)
+            self._count(cast=len(k))
             k, r = self._own_hits(tri, ids)
             if len(k):
                 tri[k, r], dist[k, r] = self._past_own_faces(k, unit[k, r], tri[k, r], origin_arr,

@@ -41,12 +41,13 @@ class PRT_OT_bake(bpy.types.Operator):
     suns: EnumProperty(name="Suns", items=SUN_ITEMS, default='AUTO')
     sun_rays: IntProperty(name="Sun Rays", default=8, min=0, max=10 ** 9, soft_min=1, soft_max=64)
     ray_engine: EnumProperty(name="Ray Engine", items=rays.ENGINE_ITEMS, default='AUTO')
+    early_stop: BoolProperty(name="Early Stop", default=True)
 
     def _make_job(self, context):
         settings = pipeline.BakeSettings(mode=self.mode, order=self.order, rays=self.rays,
                                          dering=self.dering, seed=self.seed, bounces=self.bounces,
                                          suns=self.suns, sun_rays=self.sun_rays,
-                                         ray_engine=self.ray_engine)
+                                         ray_engine=self.ray_engine, early_stop=self.early_stop)
         if self.auto_order:
             settings.order = pipeline.AUTO
         settings.tolerance, settings.noise_target = self.tolerance, self.noise_target

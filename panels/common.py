@@ -43,6 +43,7 @@ def draw_settings(layout, settings):
     row = col.row()
     row.enabled = settings.mode != 'UNSHADOWED'
     row.prop(settings, "ray_engine")
+    row.prop(settings, "early_stop", text="Early Stop")
 
 
 def draw_actions(layout, context):
@@ -56,7 +57,7 @@ def draw_actions(layout, context):
     op.auto_order, op.tolerance = settings.auto_order, settings.tolerance
     op.noise_target = settings.noise_target
     op.suns, op.sun_rays = settings.suns, settings.sun_rays
-    op.ray_engine = settings.ray_engine
+    op.ray_engine, op.early_stop = settings.ray_engine, settings.early_stop
     row = layout.row(align=True)
     row.operator("prt.relight", icon='LIGHT_SUN')
     row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')

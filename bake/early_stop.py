@@ -1,0 +1,73 @@
+"""The early-stop threshold of one object (core.stopping): the object's band
+energy beyond the order from a pilot of its own rays on fixed vertices, against
+the test worlds (core/reference_spectra.py).
+
+The pilot: ``PILOT_VERTICES`` vertices evenly spaced by index over the object's
+vertices with a normal (so every share of a chunked bake picks the same ones and
+finds the same threshold), each estimated twice at the truncation reference
+order H with the budget's rays and two independent randomisations; the mean of
+the products of the two is an unbiased estimate of the band energy. Vertices the
+exact bound test finds open have the analytic energy and cast nothing. The
+pilot's rays are reported apart (``early_stop.pilot_rays``)."""
+import time
+
+import numpy as np
+
+from ..core import sampling, stopping, transfer
+from ..core.reference_spectra import SPECTRA
+from .pipeline import truncation_order
+
+PILOT_VERTICES = 32
+#: Seeds of the pilot's two randomisations, apart from the bake's and the estimate's.
+PILOT_SALT = 0x57_0B_5EED
+#: Orders the test spectra reach: H = truncation_order(order) must be at most their bands.
+MAX_ORDER = 16
+
+
+def applies(settings):
+    """Whether a bake with these settings stops early: shadowed rays, no noise target
+    of the user's (that is the adaptive rounds' rule), the early stop on, a budget
+    of at least two rounds and an order the test spectra cover."""
+    return (bool(settings.early_stop) and settings.mode in ('SHADOWED', 'INTERREFLECTED')
+            and float(settings.noise_target) == 0.0 and not isinstance(settings.order, str)
+            and int(settings.order) <= MAX_ORDER
+            and len(stopping.rounds(settings.rays,
+                                    stopping.first_round(settings.rays, settings.first_rays))) > 1)
+
+
+def threshold(target, settings, cells=None):
+    """(tau, detail) of ``target`` (a geometry.BakeTarget) for these settings;
+    cells: the job's OccluderCells (the exact open test), or None."""
+    t0 = time.perf_counter()
+    order = int(settings.order)
+    high = truncation_order(order)
+    unit, valid = sampling.normalize_normals(target.normals)
+    cand = np.flatnonzero(valid)
+    detail = {"kappa": stopping.KAPPA, "pilot_vertices": 0, "pilot_rays": 0}
+    if not cand.size:
+        return 0.0, dict(detail, tau=0.0)
+    pick = np.unique(cand[np.linspace(0, cand.size - 1, min(PILOT_VERTICES, cand.size)).round()
+                          .astype(np.int64)])
+    open_ = np.zeros(pick.size, dtype=bool)
+    if cells is not None:
+        open_ = cells.open_hemisphere(target.positions[pick], target.normals[pick], target.offsets[pick])
+    energy = np.zeros((pick.size, high))
+    energy[open_] = stopping.unshadowed_band_energy(high)
+    traced = pick[~open_]
+    cast = 0
+    if traced.size:
+        reps = []
+        for r in range(2):
+            seeds = sampling.vertex_seeds((int(settings.seed) ^ PILOT_SALT) + r, traced)
+            res = transfer.shadowed_transfer(target.normals[traced], high, int(settings.rays),
+                                             target.occlusion(traced, cull=settings.leave_out), seeds,
+                                             ray_batch=int(settings.ray_batch))
+            reps.append(res.transfer)
+            cast += res.rays_cast
+        prod = reps[0] * reps[1]
+        energy[~open_] = np.stack([prod[:, l * l:(l + 1) ** 2].sum(axis=1) for l in range(high)], axis=1)
+    tau, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
+    detail.update({k: v for k, v in found.items() if k != "worlds"}, pilot_vertices=int(pick.size),
+                  pilot_rays=int(cast),
+                  seconds=round(time.perf_counter() - t0, 6))
+    return tau, detail
