@@ -41,15 +41,16 @@ import bpy
 import numpy as np
 
 from .core import relight as core_relight
+from .core.errors import PRTError
 from .bake import relight_job
-from .blender import materials, storage, world
+from .blender import cache, materials, storage, world, world_nodes
 
 _log = logging.getLogger(__name__)
 
 #: object session_uid -> albedo, (3,) when uniform else (V, 3)
-_ALBEDO = {}
+_ALBEDO = cache.Cache("live albedos")
 #: scene session_uid -> signature of the lighting last applied
-_APPLIED = {}
+_APPLIED = cache.Cache("live lighting applied")
 _STATE = {"busy": False, "last": None, "relights": 0}
 
 _WATCHED = ('WORLD', 'NODETREE', 'IMAGE', 'SCENE')
@@ -70,13 +71,6 @@ def _uid(idblock):
     return uid if uid is not None else idblock.as_pointer()
 
 
-def clear_caches():
-    """Forget the albedos and what was applied (the transfers are
-    relight_job.cached_transfer's, checked by bake id on every use)."""
-    _ALBEDO.clear()
-    _APPLIED.clear()
-
-
 def baked(obj):
     """The object's stored transfer (relight_job.cached_transfer: in memory while the
     bake id and the mesh's counts are unchanged); StorageError if stale."""
@@ -92,7 +86,7 @@ def albedo(obj):
     alb, _ = materials.vertex_albedo(obj, obj.data)
     if len(alb) and np.all(alb == alb[:1]):
         alb = np.array(alb[0])
-    _ALBEDO[key] = alb
+    _ALBEDO.put(key, alb)
     return alb
 
 
@@ -160,7 +154,7 @@ def relight_scene(scene, force=False, source=None, reason="manual"):
         suns.write(obj)
         t_write += time.perf_counter() - t2
         t_relight += t2 - t1
-    _APPLIED[key] = sig
+    _APPLIED.put(key, sig)
     _STATE["relights"] += 1
     return _event(reason, objects=[o.name for o, _ in entries], skipped=skipped, clamped=clamped,
                   cache_hit=bool(info.get("cache_hit")), kind=info.get("kind"),
@@ -196,7 +190,7 @@ def _guarded(scene, **kwargs):
     _STATE["busy"] = True
     try:
         return relight_scene(scene, **kwargs)
-    except world.WorldError as exc:
+    except PRTError as exc:                       # a world PRT cannot read, a stale bake
         return _event(kwargs.get("reason", ""), error=str(exc))
     except Exception as exc:                      # a handler must never raise
         _log.exception("PRT live relight failed")
@@ -233,7 +227,7 @@ def on_frame_change(scene, depsgraph=None):
 
 @bpy.app.handlers.persistent
 def on_load(*_args):
-    clear_caches()
+    cache.clear_all()       # a new file: every cache of the extension (blender/cache.py)
 
 
 _HANDLERS = (("depsgraph_update_post", on_depsgraph_update),
@@ -262,7 +256,6 @@ def unregister():
         handlers = getattr(bpy.app.handlers, lst)
         for f in [f for f in handlers if _ours(f, fn.__name__)]:
             handlers.remove(f)
-    clear_caches()
     _STATE.update(busy=False, last=None)
 
 
@@ -282,12 +275,12 @@ def environment_texture(world_):
     if world_ is None or world_.node_tree is None:
         return None
     try:
-        out = world._find_output(world_.node_tree, world_)
-        src = world._linked_from(out.inputs["Surface"], out)
+        out = world_nodes.find_output(world_.node_tree, world_)
+        src = world_nodes.linked_from(out.inputs["Surface"], out)
         if src is None or src[0].bl_idname != "ShaderNodeBackground":
             return None
-        src = world._linked_from(src[0].inputs["Color"], src[0])
-    except world.WorldError:
+        src = world_nodes.linked_from(src[0].inputs["Color"], src[0])
+    except world_nodes.WorldError:
         return None
     if src is not None and src[0].bl_idname == "ShaderNodeTexEnvironment":
         return src[0]
@@ -301,8 +294,8 @@ def rotation_mapping(world_):
     if tex is None:
         return None
     try:
-        src = world._linked_from(world._input(tex, "Vector"), tex)
-    except world.WorldError:
+        src = world_nodes.linked_from(world_nodes.input_socket(tex, "Vector"), tex)
+    except world_nodes.WorldError:
         return None
     if src is not None and src[0].bl_idname == "ShaderNodeMapping":
         return src[0]
@@ -318,9 +311,9 @@ def add_rotation_mapping(world_):
         return found
     tex = environment_texture(world_)
     if tex is None:
-        raise world.WorldError("The world has no Environment Texture feeding its Background to rotate")
+        raise world_nodes.WorldError("The world has no Environment Texture feeding its Background to rotate")
     tree = world_.node_tree
-    vec = world._input(tex, "Vector")
+    vec = world_nodes.input_socket(tex, "Vector")
     mapping = tree.nodes.new("ShaderNodeMapping")
     mapping.name = mapping.label = "PRT Rotation"
     mapping.location = (tex.location.x - 200.0, tex.location.y)

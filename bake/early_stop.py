@@ -14,8 +14,9 @@ import time
 import numpy as np
 
 from ..core import sampling, stopping, transfer
+from ..core.error import truncation_order
 from ..core.reference_spectra import SPECTRA
-from .pipeline import truncation_order
+from .settings import RAY_MODES
 
 PILOT_VERTICES = 32
 #: Seeds of the pilot's two randomisations, apart from the bake's and the estimate's.
@@ -28,7 +29,7 @@ def applies(settings):
     """Whether a bake with these settings stops early: shadowed rays, no noise target
     of the user's (that is the adaptive rounds' rule), the early stop on, a budget
     of at least two rounds and an order the test spectra cover."""
-    return (bool(settings.early_stop) and settings.mode in ('SHADOWED', 'INTERREFLECTED')
+    return (bool(settings.early_stop) and settings.mode in RAY_MODES
             and float(settings.noise_target) == 0.0 and not isinstance(settings.order, str)
             and int(settings.order) <= MAX_ORDER
             and len(stopping.rounds(settings.rays,

@@ -10,17 +10,18 @@ import numpy as np
 from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sun as core_sun
-from ..blender import cache, geometry, materials, rays, storage
+from ..blender import cache, geometry, materials, rays, storage, world
 from . import suns as sun_shadows
-from .pipeline import BakeInputError, _jsonable, report_warnings, world_lighting
+from .errors import BakeInputError
+from .results import jsonable, report_warnings
 
 
 # --- the transfer kept in memory between relights --------------------------------
 
-#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
-_TRANSFER_CACHE = {}
 #: Bytes of transfer kept at most (oldest entries dropped first).
 TRANSFER_CACHE_BYTES = 1 << 30
+#: mesh pointer -> (bake_id, counts, float32 transfer as stored); see cached_transfer.
+_TRANSFER_CACHE = cache.Cache("relight transfers", max_bytes=TRANSFER_CACHE_BYTES)
 
 
 def _mesh_counts(mesh):
@@ -30,19 +31,10 @@ def _mesh_counts(mesh):
     return storage.topology_signature(mesh)
 
 
-def _remember_transfer(mesh, bake_id, transfer_values):
+def remember_transfer(mesh, bake_id, transfer_values):
     t32 = np.array(transfer_values, dtype=np.float32)
     t32.setflags(write=False)
-    key = mesh.as_pointer()
-    _TRANSFER_CACHE.pop(key, None)
-    _TRANSFER_CACHE[key] = (bake_id, _mesh_counts(mesh), t32)
-    while sum(e[2].nbytes for e in _TRANSFER_CACHE.values()) > TRANSFER_CACHE_BYTES and len(_TRANSFER_CACHE) > 1:
-        _TRANSFER_CACHE.pop(next(iter(_TRANSFER_CACHE)))
-
-
-def clear_transfer_cache():
-    _TRANSFER_CACHE.clear()
-    _SUN_WEIGHTS.clear()
+    _TRANSFER_CACHE.put(mesh.as_pointer(), (bake_id, _mesh_counts(mesh), t32), size=t32.nbytes)
 
 
 def cached_transfer(mesh):
@@ -63,7 +55,7 @@ def cached_transfer(mesh):
         return entry[2], meta, True
     t, meta = storage.read_transfer(mesh)
     if meta.get("bake_id") is not None:
-        _remember_transfer(mesh, meta["bake_id"], t)
+        remember_transfer(mesh, meta["bake_id"], t)
     return t, meta, False
 
 
@@ -89,10 +81,7 @@ def relight_objects(scene, objects, dering='AUTO'):
     for obj in objects:
         if obj.type != 'MESH' or not storage.is_baked(obj.data):
             continue
-        try:
-            t, meta, hit = cached_transfer(obj.data)
-        except storage.StorageError as exc:
-            raise BakeInputError(str(exc)) from exc
+        t, meta, hit = cached_transfer(obj.data)
         hits += hit
         baked.append((obj, t, meta))
     if not baked:
@@ -123,7 +112,7 @@ def relight_objects(scene, objects, dering='AUTO'):
         storage.write_relit(obj.data, relit)
         sun_relight.write(obj)
         entry["seconds"]["attribute_writes"] = time.perf_counter() - t0
-    rep = {"objects": out, "world": _jsonable(info),
+    rep = {"objects": out, "world": jsonable(info),
            "cache_hits": {"transfer": hits, "world_projection": int(bool(info.get("cache_hit")))}}
     rep["warnings"] = report_warnings(rep)
     return rep
@@ -147,7 +136,7 @@ class SunRelight:
     def world(self, mode):
         """(lighting, info) of the world with the suns of ``mode`` taken out, read once."""
         if mode not in self._lighting:
-            self._lighting[mode] = world_lighting(self.scene, self.order, self.dering, mode)
+            self._lighting[mode] = world.world_lighting(self.scene, self.order, dering=self.dering, suns=mode)
         return self._lighting[mode]
 
     @staticmethod
@@ -203,10 +192,7 @@ class SunRelight:
             else:
                 vis, cast = _generator_value(sun_shadows.cast_visibility(
                     target, current, rays, int(meta.get("seed", 0))))
-            try:
-                storage.check_sun(obj.data, (vis, normals))
-            except storage.StorageError as exc:
-                raise BakeInputError(str(exc)) from exc
+            storage.check_sun(obj.data, (vis, normals))
             self.pending[obj.name] = (vis, normals, sun_shadows.meta_entry(mode, rays, current, meta.get("mode")))
             entry.update(visibility="re-cast", sun_rays_cast=int(cast),
                          seconds=round(time.perf_counter() - t0, 6))

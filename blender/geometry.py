@@ -26,11 +26,13 @@ import threading
 import time
 
 import numpy as np
+
 from ..core.culling import BoxCull
+from ..core.errors import PRTError
 from . import rays as ray_engines
 
 
-class GeometryError(Exception):
+class GeometryError(PRTError):
     """A scene or object that cannot be baked; the message is meant for the user."""
 
 

@@ -49,12 +49,6 @@ import numpy as np
 from ..core.errors import PRTError
 
 ENGINES = ('AUTO', 'BVHTREE', 'EMBREE')
-ENGINE_ITEMS = (
-    ('AUTO', "Auto", "Embree where its wheel is installed (Linux x64, Windows x64, macOS), "
-                     "else Blender's BVHTree"),
-    ('BVHTREE', "BVHTree", "Blender's mathutils BVHTree: one Python call per ray"),
-    ('EMBREE', "Embree", "Intel Embree (embreex): whole batches of rays in C, on every core"),
-)
 SENTINEL = 0
 #: Rays per piece of a threaded Embree call (below twice this a batch is one call).
 PIECE_RAYS = 8192

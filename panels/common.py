@@ -1,9 +1,10 @@
 """Drawing shared by the panels."""
 import json
 
-from ..blender import rays, storage
+from ..bake.settings import RAY_ENGINE_ITEMS, UI_NAMES
+from ..blender import storage
 
-ENGINE_NAMES = {key: name for key, name, _ in rays.ENGINE_ITEMS}
+ENGINE_NAMES = {key: name for key, name, _ in RAY_ENGINE_ITEMS}
 
 
 def draw_progress(layout, context):
@@ -51,13 +52,8 @@ def draw_actions(layout, context):
     if draw_progress(layout, context):
         return
     op = layout.operator("prt.bake", icon='RENDER_STILL')
-    op.mode, op.order, op.rays = settings.mode, settings.order, settings.rays
-    op.dering, op.seed = settings.dering, settings.seed
-    op.bounces = settings.bounces
-    op.auto_order, op.tolerance = settings.auto_order, settings.tolerance
-    op.noise_target = settings.noise_target
-    op.suns, op.sun_rays = settings.suns, settings.sun_rays
-    op.ray_engine, op.early_stop = settings.ray_engine, settings.early_stop
+    for name in UI_NAMES:           # every bake setting of the panel (bake/settings.py)
+        setattr(op, name, getattr(settings, name))
     row = layout.row(align=True)
     row.operator("prt.relight", icon='LIGHT_SUN')
     row.operator("prt.toggle", text="Toggle", icon='ARROW_LEFTRIGHT')

@@ -114,19 +114,19 @@ def sphere_over_ground():
 
 
 def test_bakes_on_both_engines_agree_within_their_noise(ext, R):
-    P = module(ext, "pipeline")
+    J, S = module(ext, "job"), module(ext, "settings")
     E = module(ext, "core.error")
     objs = sphere_over_ground()
     out = {}
     for name in ENGINES:
-        job = P.BakeJob(bpy.context, objs, P.BakeSettings(order=3, rays=64, ray_engine=name,
+        job = J.BakeJob(bpy.context, objs, S.BakeSettings(order=3, rays=64, ray_engine=name,
                                                           skip_unchanged=False))
         rep = job.run()
         assert rep["ray_engine"]["engine"] == name and rep["ray_engine"]["setting"] == name
         assert all(o["ray_engine"] == name for o in rep["objects"])
         meta = module(ext, "storage").read_meta(objs[1].data)
         assert meta["last_bake"]["ray_engine"] == name
-        out[name] = (np.concatenate([job.results[o.name]["relit"] for o in objs]),
+        out[name] = (np.concatenate([job.results[o.name].relit for o in objs]),
                      max(o["error_estimate"]["noise"] for o in rep["objects"]))
     (a, noise_a), (b, noise_b) = out["BVHTREE"], out["EMBREE"]
     assert noise_a > 0
@@ -136,18 +136,20 @@ def test_bakes_on_both_engines_agree_within_their_noise(ext, R):
 
 def test_embree_asked_for_and_missing_is_one_clear_error(ext, monkeypatch):
     rays = module(ext, "rays")
-    P = module(ext, "pipeline")
+    J, S = module(ext, "job"), module(ext, "settings")
+    PRTError = module(ext, "core.errors").PRTError
     objs = sphere_over_ground()
     monkeypatch.setattr(rays, "embree_status", lambda: (False, "ModuleNotFoundError: embreex"))
+    monkeypatch.delenv(rays.ENV_OVERRIDE, raising=False)
     before = module(ext, "storage").is_baked(objs[0].data)
-    with pytest.raises(P.BakeInputError, match="Embree ray engine is not available here.*BVHTree"):
-        P.BakeJob(bpy.context, objs, P.BakeSettings(order=2, rays=8, ray_engine='EMBREE'))
+    with pytest.raises(PRTError, match="Embree ray engine is not available here.*BVHTree"):
+        J.BakeJob(bpy.context, objs, S.BakeSettings(order=2, rays=8, ray_engine='EMBREE'))
     assert module(ext, "storage").is_baked(objs[0].data) == before
     # Auto falls back to the BVHTree, and says so.
-    rep = P.BakeJob(bpy.context, objs, P.BakeSettings(order=2, rays=8)).run()
+    rep = J.BakeJob(bpy.context, objs, S.BakeSettings(order=2, rays=8)).run()
     assert rep["ray_engine"] == {"setting": "AUTO", "engine": "BVHTREE", "threads": 1}
-    with pytest.raises(P.BakeInputError, match="Unknown ray engine"):
-        P.BakeSettings(ray_engine='OPTIX').validate()
+    with pytest.raises(PRTError, match="Unknown ray engine"):
+        S.BakeSettings(ray_engine='OPTIX').validate()
 
 
 def test_panel_says_which_engine_cast(ext, R):
