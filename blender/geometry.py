@@ -41,8 +41,8 @@ class GeometryError(PRTError):
 # see SceneGeometry.ray_offset for why.
 OFFSET_RELATIVE = 1e-5
 OFFSET_ULPS = 2.0
-# BVH index of the never-hit degenerate triangle: "ray_cast(...)[2] or 0" is 0 on a miss.
-SENTINEL = 0
+# Index of the never-hit degenerate triangle: the engines answer 0 for a miss.
+SENTINEL = ray_engines.SENTINEL
 # How many adjacent-triangle hits one ray may step past before it counts as blocked.
 MAX_RECASTS = 8
 # Padding of the ray-culling boxes (core.culling): CULL_PAD_RELATIVE * scene diagonal
@@ -148,7 +148,7 @@ class SceneGeometry:
         self._bvh = bvh
         self._rays = None
         self.engine_name = ray_engines.resolve(ray_engine)
-        self._bvh_source = None     # (corners, triangles) until the engine is first needed
+        self._engine_source = None     # (corners, triangles) until the engine is first needed
         self.num_polygons = num_polygons
         self.bbox_min = bbox_min
         self.bbox_max = bbox_max
@@ -215,7 +215,7 @@ class SceneGeometry:
         # never pays for it (1M vertices: about 3 s and 0.5 GB of Python lists).
         geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
                   time.perf_counter() - t0, ray_engine)
-        geo._bvh_source = (all_verts, all_tris)
+        geo._engine_source = (all_verts, all_tris)
         geo._box_source = (np.array(lows).reshape(-1, 3), np.array(highs).reshape(-1, 3))
         # What the tree holds, as arrays (world corners and triangles, sentinel left
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
@@ -227,14 +227,14 @@ class SceneGeometry:
     def engine_arrays(self):
         """(corners (P, 3) float64, triangles (T, 3)) as the engine holds them, the
         never-hit sentinel triangle 0 included."""
-        return self._bvh_source
+        return self._engine_source
 
     @property
     def rays(self):
         """The scene's ray engine (built from the gathered triangles on first access)."""
-        if self._rays is None and self._bvh_source is not None:
+        if self._rays is None and self._engine_source is not None:
             t0 = time.perf_counter()
-            self._rays = ray_engines.make_engine(*self._bvh_source, self.engine_name)
+            self._rays = ray_engines.make_engine(*self._engine_source, self.engine_name)
             self.seconds += time.perf_counter() - t0
         return self._rays
 
@@ -246,8 +246,8 @@ class SceneGeometry:
             engine = self.rays
             if isinstance(engine, ray_engines.BVHTreeEngine):
                 self._bvh = engine.bvh
-            elif self._bvh_source is not None:
-                self._bvh = ray_engines.BVHTreeEngine(*self._bvh_source).bvh
+            elif self._engine_source is not None:
+                self._bvh = ray_engines.BVHTreeEngine(*self._engine_source).bvh
         return self._bvh
 
     @property
@@ -293,7 +293,7 @@ class SceneGeometry:
         return np.maximum(OFFSET_RELATIVE * self.diagonal, OFFSET_ULPS * spread)
 
     def polygon_range(self, obj):
-        """[start, stop) of ``obj``'s triangles in ``bvh``, or None if it is not there."""
+        """[start, stop) of ``obj``'s triangles in ``rays``, or None if it is not there."""
         rec = self._records.get(_object_key(obj))
         return None if rec is None else (rec.start, rec.stop)
 
@@ -681,7 +681,7 @@ class BakeTarget:
         return cast_hits
 
     def surface_points(self, triangles, locations):
-        """Where hits land on this object: for global BVH triangle indices in
+        """Where hits land on this object: for global triangle indices in
         ``triangle_range`` and world hit points, (corner vertex ids (M, 3) of this
         object, barycentrics (M, 3), interpolated unit vertex normal (M, 3))."""
         from ..core.interreflection import barycentric

@@ -91,7 +91,7 @@ def resolve(engine):
         return 'EMBREE'
     if name == 'EMBREE':
         raise RayEngineError(f"The Embree ray engine is not available here ({why}): the embreex "
-                             f"wheel is bundled for Linux x64, Windows x64 and macOS only. "
+                             f"wheel is bundled for Linux x64, Windows x64 and macOS 13+ only. "
                              f"Use the Auto or BVHTree ray engine")
     return 'BVHTREE'
 
