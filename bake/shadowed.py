@@ -44,10 +44,12 @@ def adaptive_chunk(job, target, ids, order, seed, tol):
         t_bound = time.perf_counter() - tb
     occluded_for = lambda rows: target.occlusion(ids[rows], cull=s.leave_out)     # noqa: E731
     tau = stop_threshold(job, target)
-    if tau is not None:             # only the rays the error needs (core.stopping)
+    first = stopping.first_round(s.rays, s.first_rays)
+    if tau is not None and len(stopping.useful_rounds(s.rays, first, tau)) > 1:
+        # Only the rays the error needs (core.stopping); with one useful round, the
+        # plain loop below casts the very same rays.
         res = stopping.nested_transfer(target.normals[ids], order, s.rays, occluded_for, ids, seed, tau,
-                                       job.lighting, first=stopping.first_round(s.rays, s.first_rays),
-                                       open_mask=mask, ray_batch=s.ray_batch)
+                                       job.lighting, first=first, open_mask=mask, ray_batch=s.ray_batch)
         return res, t_bound
     res = adaptive.adaptive_transfer(
         target.normals[ids], order, s.rays, occluded_for, ids, seed,

@@ -68,7 +68,7 @@ from .adaptive import AdaptiveResult, calibrated_std
 from .sampling import directions_at, normalize_normals, vertex_seeds
 from .transfer import clamped_cosine_zonal, shadowed_transfer, unshadowed_transfer
 
-__all__ = ["KAPPA", "PREFIX_QUALITY", "rounds", "first_round", "band_energy",
+__all__ = ["KAPPA", "PREFIX_QUALITY", "rounds", "useful_rounds", "first_round", "band_energy",
            "unshadowed_band_energy", "threshold", "nested_transfer"]
 
 #: Noise at most this fraction of the truncation, in every test world.
@@ -97,6 +97,23 @@ def rounds(rays, first=32):
         out.append((s, idx[~seen[idx]]))
         seen[idx] = True
         s //= 2
+    return out
+
+
+def useful_rounds(rays, first, tau, sampler="low_discrepancy"):
+    """``rounds`` without the rounds after which no vertex could stop under ``tau``
+    (their rays go into the next round): after R rays the smallest estimate is
+    c(R)^2 / R^2 (one ray of R disagreeing) or (1/R)^2 (all agreeing). One round
+    means the plain fixed bake."""
+    plan = rounds(rays, first)
+    out, carry = [], []
+    for j, (s, new) in enumerate(plan):
+        r = len(np.arange(0, int(rays), s))
+        c = float(calibrated_std(1.0, r, sampler)) * _quality(s)
+        carry.append(new)
+        if j + 1 == len(plan) or min(c * c, 1.0) / (r * r) <= tau:
+            out.append((s, np.concatenate(carry)))
+            carry = []
     return out
 
 
@@ -181,7 +198,7 @@ def nested_transfer(normals, order, rays, occluded_for, vertex_ids, seed, tau, l
     if not active.size:
         return AdaptiveResult(transfer=transfer, noise=noise, rays=per_vertex, open=open_,
                               valid=valid, rays_cast=0, miss=miss)
-    plan = rounds(rays, first)
+    plan = useful_rounds(rays, first, tau, sampler)
     # Columns in the order the rounds cast them: round j fills [ends[j-1], ends[j]).
     order_cast = np.concatenate([new for _, new in plan])
     ends = np.cumsum([len(new) for _, new in plan])
