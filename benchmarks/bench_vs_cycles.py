@@ -32,6 +32,7 @@ Run: .venv/bin/python benchmarks/bench_vs_cycles.py [--sections cycles,bunny,pap
 import argparse
 import os
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -48,28 +49,40 @@ def load_average():
 def irradiance(M, job, objs):
     """PRT's relit colours without the albedo (what a Cycles DIRECT bake gives)."""
     from importlib import import_module
-    materials = import_module(M["pipeline"].__name__.rsplit(".", 2)[0] + ".blender.materials")
+    materials = import_module(M["job"].__name__.rsplit(".", 2)[0] + ".blender.materials")
     out = []
     for o in objs:
         albedo = np.broadcast_to(materials.vertex_albedo(o, o.data)[0], (len(o.data.vertices), 3))
-        out.append(job.results[o.name]["relit"] / np.where(albedo > 0, albedo, 1.0))
+        out.append(job.results[o.name].relit / np.where(albedo > 0, albedo, 1.0))
     return np.concatenate(out)
 
 
 def prt_bake(M, objs, **kw):
     """(seconds, irradiance, report) of a bake with the defaults and ``kw``."""
     import bpy
-    P = M["pipeline"]
     t0 = time.perf_counter()
-    job = P.BakeJob(bpy.context, objs, P.BakeSettings(skip_unchanged=False, **kw))
+    job = M["job"].BakeJob(bpy.context, objs, M["settings"].BakeSettings(skip_unchanged=False, **kw))
     rep = job.run()
     return time.perf_counter() - t0, irradiance(M, job, objs), rep
 
 
-def cycles(M, scene, objs, samples, seed=7):
+def cycles(M, scene, objs, samples, seed=7, keep=None):
+    """(seconds, Cycles DIRECT bake of every vertex); ``keep``: a file where the
+    bake is kept between runs (the references: the same scene, samples and seed)."""
+    if keep and os.path.isfile(keep):
+        z = np.load(keep)
+        return float(z["seconds"]), z["values"]
     t0 = time.perf_counter()
     c = M["references"].cycles_bake(scene, objs, samples=samples, seed=seed)
-    return time.perf_counter() - t0, np.concatenate([c[o.name] for o in objs])
+    out = time.perf_counter() - t0, np.concatenate([c[o.name] for o in objs])
+    if keep:
+        np.savez(keep, seconds=out[0], values=out[1])
+    return out
+
+
+def reference_file(name, samples):
+    import bpy
+    return os.path.join(tempfile.gettempdir(), f"prt_bench_vs_cycles_{name}_{samples}_{bpy.app.version_string}.npz")
 
 
 def time_at_error(curve, err):
@@ -162,8 +175,9 @@ def section_cycles(M, args):
     E = M["error"]
     print(f"\n== cycles: Suzanne subdivided twice over a 60x60 ground ({nv:,} vertices), courtyard; "
           f"reference Cycles {args.reference_samples} spp ==")
-    t_ref, ref = cycles(M, scene, objs, args.reference_samples, seed=0)
-    print(f"  reference: {t_ref:.1f} s")
+    t_ref, ref = cycles(M, scene, objs, args.reference_samples, seed=0,
+                        keep=reference_file("courtyard", args.reference_samples))
+    print(f"  reference: {t_ref:.1f} s (kept in the temp folder for later runs)")
     ratios = []
     for rep in range(args.repeat):
         la = load_average()
@@ -192,7 +206,7 @@ def section_cycles(M, args):
 def _against_loop(M, args, scene, objs, label, reference_samples):
     E = M["error"]
     nv = sum(len(o.data.vertices) for o in objs)
-    t_ref, ref = cycles(M, scene, objs, reference_samples, seed=0)
+    t_ref, ref = cycles(M, scene, objs, reference_samples, seed=0, keep=reference_file(label, reference_samples))
     print(f"  {label}: {nv:,} vertices; Cycles {reference_samples} spp reference {t_ref:.1f} s")
     ratios = []
     for rep in range(args.repeat):
