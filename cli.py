@@ -52,9 +52,16 @@ def _raise(exc):
     raise exc
 
 
+class _Parser(argparse.ArgumentParser):
+    """A usage error is one line (with where to find the options), not the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (`{self.prog} --help` lists the options)\n")
+
+
 def build_parser():
     """The one parser for `blender -c prt ...` and `python cli.py ...`."""
-    p = argparse.ArgumentParser(prog="prt", description="PRT Lighting: bake and relight SH transfer")
+    p = _Parser(prog="prt", description="PRT Lighting: bake and relight SH transfer")
     sub = p.add_subparsers(dest="command", required=True)
 
     def bake_options(sp):       # every bake setting on the command line (bake/settings.py)
@@ -71,7 +78,7 @@ def build_parser():
                     help="bake only share I of N (0 <= I < N) and write it to --chunk-out; "
                          "the file is not saved (join the shares with `merge`)")
     sp.add_argument("--chunk-out", metavar="PART", help="where --chunk writes its share (.npz)")
-    sp.add_argument("--workers", type=int, default=1,
+    sp.add_argument("--workers", type=_bake_settings().cli_number(int, 1), default=1,
                     help="bake in this many processes (shares of the vertices, merged); "
                          "the same result as one process")
     sp.set_defaults(func=cmd_bake)
@@ -83,6 +90,22 @@ def build_parser():
     sp.add_argument("--output", help="where to save (default: save the .blend in place)")
     sp.add_argument("--report", help="write the bake report JSON here")
     sp.set_defaults(func=cmd_merge)
+
+    sp = sub.add_parser("farm-submit", help="bake on a Flamenco render farm: submit a prt-bake job "
+                                            "(farm/flamenco/prt_bake.js, docs/farm.md)")
+    sp.add_argument("file", nargs="?", help=".blend to bake, on storage the Workers share "
+                                            "(default: the file Blender has open)")
+    sp.add_argument("--manager", default="http://localhost:8080/", help="the Manager's URL "
+                                                                         "(default: http://localhost:8080/)")
+    sp.add_argument("--objects", help="comma-separated mesh names (default: the file's selected meshes)")
+    sp.add_argument("--shares", type=int, help="bake tasks (default: the job type's, 8)")
+    sp.add_argument("--bake-args", help='further bake options, shell syntax: --bake-args="--order 5 --rays 256"')
+    sp.add_argument("--output", help="where the merged .blend is saved (default: FILE_prt.blend beside FILE)")
+    sp.add_argument("--name", help="job name (default: PRT bake FILE)")
+    sp.add_argument("--priority", type=int, default=50)
+    sp.add_argument("--wait", action="store_true", help="wait for the job's end and say how it ended")
+    sp.add_argument("--timeout", type=float, help="--wait at most this many seconds")
+    sp.set_defaults(func=cmd_farm_submit)
 
     sp = sub.add_parser("relight", help="relight baked meshes under the file's current world")
     sp.add_argument("file", nargs="?")
@@ -126,7 +149,7 @@ def build_parser():
     sp.add_argument("--bake-option", action="append", default=[], metavar="KEY=VALUE",
                     help="any other BakeSettings field for every PRT bake (e.g. noise_target=0)")
     sp.add_argument("--hdri", default="forest", help="bundled HDRI of the demo scene (default: forest)")
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--seed", type=_bake_settings().cli_number(int, 0), default=0)
     sp.add_argument("--no-reference-noise", action="store_true",
                     help="skip measuring the reference's own error")
     sp.add_argument("--out", default="benchmark", help="output folder (default: ./benchmark)")
@@ -168,21 +191,56 @@ def _bake_settings():
 
 
 def _open(path):
+    """Open the .blend (or keep the one Blender has open), after checking it is one
+    this Blender can read and save without loss (blender/files.py)."""
     import bpy
+    from .blender import files
     if path:
-        if not os.path.isfile(path):
-            raise CliError(f"no such file: {path}")
-        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path))
+        files.check_blend(path, bpy.app.version_file)
+        try:
+            bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path))
+        except RuntimeError as exc:
+            raise CliError(f"Blender could not open '{path}' (damaged or cut short?): "
+                           f"{_blender_message(exc)}") from None
+    files.check_opened(bpy.data.filepath or path, bpy.data.version, bpy.app.version_file)
     return bpy.context.scene
+
+
+def _blender_message(exc):
+    """The reason in a bpy.ops RuntimeError ("Error: Loading ... failed: reason")."""
+    text = str(exc).strip().removeprefix("Error:").strip()
+    return text.rsplit("': ", 1)[-1] if "': " in text else text
+
+
+def _check_outputs(args):
+    """Before any work: every output this command writes can be written (--output
+    a .blend, --report, --chunk-out)."""
+    from .blender import files
+    files.check_output_file(getattr(args, "output", None), "--output", suffix=".blend")
+    files.check_output_file(getattr(args, "report", None), "--report")
+    files.check_output_file(getattr(args, "chunk_out", None), "--chunk-out")
+
+
+def _save_target(output):
+    """Where the .blend will be saved (--output, else the open file, in place),
+    checked before any work."""
+    import bpy
+    from .blender import files
+    if not (output or bpy.data.filepath):
+        raise CliError("nothing to save to: give --output")
+    if not output:
+        files.check_output_file(bpy.data.filepath, "the .blend (saved in place)")
+    return output or bpy.data.filepath
 
 
 def _save(path):
     import bpy
-    target = path or bpy.data.filepath
-    if not target:
-        raise CliError("nothing to save to: give --output")
+    target = _save_target(path)
     os.makedirs(os.path.dirname(os.path.abspath(target)), exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(target), check_existing=False)
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(target), check_existing=False)
+    except RuntimeError as exc:
+        raise CliError(f"Blender could not save '{target}': {_blender_message(exc)}") from None
     return target
 
 
@@ -193,8 +251,9 @@ def _write_report(path, report):
         return
     report = dict(report, blender=bpy.app.version_string)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(report, f, indent=2)
+    text = json.dumps(report, indent=2)     # all of it, before the file is touched
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
 
 
 def _settings(args):
@@ -216,6 +275,10 @@ def _summary(report):
     cast_by = (f", rays cast by {_ENGINE_NAMES.get(engine.get('engine'), engine.get('engine'))} "
                f"({engine.get('threads')} thread(s))" if engine.get("threads") else "")
     print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s{cast_by}")
+    render = (report.get("world") or {}).get("render")
+    if render:              # a world rendered by Cycles (blender/world_render.py)
+        took = "cached" if render.get("cache_hit") else f"{render.get('seconds', 0.0):.2f} s"
+        print(f"  world rendered by Cycles at {'x'.join(map(str, render.get('resolution') or []))}, {took}")
     for o in report["objects"]:
         est = o["error_estimate"]["total"]
         est = "unknown" if est is None else f"{est:.1%}"
@@ -232,8 +295,21 @@ def _print_warnings(report):
 def _named_objects(scene, names):
     missing = [n for n in names if n not in scene.objects]
     if missing:
-        raise CliError(f"no object named {', '.join(missing)} in the scene")
+        meshes = sorted(o.name for o in scene.objects if o.type == 'MESH')
+        have = ", ".join(meshes[:12]) + (", ..." if len(meshes) > 12 else "") if meshes else "none"
+        raise CliError(f"no object named {', '.join(repr(n) for n in missing)} in the scene "
+                       f"(its meshes: {have})")
     return [scene.objects[n] for n in names]
+
+
+def _object_names(text):
+    """--objects A,B as a list of names; an --objects that names none is an error,
+    not a silent fall-back to the selection."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise CliError(f"--objects {text!r} names no object: give comma-separated names, "
+                       f"or leave --objects out to bake the selected meshes")
+    return names
 
 
 def cmd_bake(args):
@@ -242,11 +318,12 @@ def cmd_bake(args):
         raise CliError("--chunk bakes one share in this process; it cannot be combined with --workers")
     if bool(args.chunk) != bool(args.chunk_out):
         raise CliError("--chunk I/N and --chunk-out PART go together")
-    if args.workers < 1:
-        raise CliError(f"--workers must be at least 1, got {args.workers}")
+    _check_outputs(args)
     scene = _open(args.file)
-    if args.objects:
-        objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+    if not args.chunk:
+        _save_target(args.output)
+    if args.objects is not None:
+        objects = _named_objects(scene, _object_names(args.objects))
     else:
         objects = [o for o in scene.objects if o.select_get()]
     if args.chunk:
@@ -269,9 +346,7 @@ def _bake_chunk(context, objects, args):
     share = bake_parts.parse_chunk(args.chunk)
     spec = bake_parts.format_chunk(*share)
     job = BakeJob(context, objects, _settings(args), share=share)
-    progress = Progress(context, f"PRT bake share {spec}")
-    for fraction, text in job.steps():
-        progress.update(fraction, text)
+    Progress(context, f"PRT bake share {spec}").follow(job.steps())
     header = job.write_part(args.chunk_out)
     rays = sum(o["rays_cast"] for o in header["objects"])
     print(f"share {spec}: {rays} rays; wrote {args.chunk_out}")
@@ -295,7 +370,7 @@ def _worker_command(blend, args, indices, count, part, binary=None):
         file_args = [blend]
     objects = getattr(args, "worker_objects", None)   # as this process resolved them, or
     if objects is None and args.objects:               # as given (the selection is the file's)
-        objects = [n.strip() for n in args.objects.split(",") if n.strip()]
+        objects = _object_names(args.objects)
     return head + ["bake"] + file_args + _bake_settings().cli_arguments(args) + (
         ["--objects", ",".join(objects)] if objects else []) + [
         "--chunk", f"{','.join(str(int(i)) for i in indices)}/{count}", "--chunk-out", part]
@@ -355,10 +430,13 @@ def start_workers_early(argv):
     here) runs alongside this process's own, and split the shares evenly. Returns
     the Workers, or None where this does not apply (the bake then starts them itself,
     from a saved copy of the file)."""
+    import contextlib
+    import io
     if "bpy" in sys.modules:    # inside Blender (`blender --python cli.py`): the bake starts them
         return None
-    try:
-        args = build_parser().parse_args(list(argv))
+    try:    # silently: main() parses again and prints the help or the usage error, once
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            args = build_parser().parse_args(list(argv))
     except SystemExit:
         return None
     if (args.command != "bake" or args.workers <= 1 or args.chunk or args.chunk_out
@@ -431,9 +509,7 @@ def _bake_parallel(context, objects, args, workers=None):
                                                 settings.rays if settings.mode != 'UNSHADOWED' else 1)
             workers = Workers(blend, args, count, own, theirs, nshares, scene_copy=True)
         job = BakeJob(context, probe.objects, settings, share=(workers.own, workers.count))
-        progress = Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}")
-        for fraction, text in job.steps():
-            progress.update(fraction, text)
+        Progress(context, f"PRT bake share {_format_chunk(workers.own, workers.count)}").follow(job.steps())
         job.write_part(workers.parts[0])
         t_own = time.perf_counter() - t_start
         failed = workers.wait()
@@ -462,12 +538,14 @@ def cmd_merge(args):
     from .bake import parts as bake_parts
     from .bake.job import BakeJob
     from .blender.progress import Progress
+    _check_outputs(args)
     loaded = [bake_parts.read_part(p) for p in args.parts]
     settings, names = bake_parts.check_parts(loaded)
     blend = args.blend or loaded[0][0].get("blend")
     if not blend:
         raise CliError("the parts do not say which .blend they were baked from: give --blend")
     scene = _open(blend)
+    _save_target(args.output)
     objects = _named_objects(scene, names)
     report = BakeJob(bpy.context, objects, settings, parts=loaded).run(Progress(bpy.context, "PRT merge"))
     _summary(report)
@@ -476,9 +554,20 @@ def cmd_merge(args):
     return 0
 
 
+def cmd_farm_submit(args):
+    """farm-submit: post a prt-bake job to a Flamenco Manager (farm/command.py)."""
+    from .farm import command, submit
+    try:
+        return command.farm_submit(args)
+    except submit.FarmError as exc:
+        raise CliError(str(exc)) from exc
+
+
 def cmd_relight(args):
     from .bake import relight_job
+    _check_outputs(args)
     scene = _open(args.file)
+    _save_target(args.output)
     report = relight_job.relight_objects(scene, scene.objects, dering=scene.prt_lighting.dering)
     _print_warnings(report)
     print(f"relit {len(report['objects'])} object(s); saved {_save(args.output)}")
@@ -488,7 +577,10 @@ def cmd_relight(args):
 
 def cmd_demo(args):
     import bpy
+    from .blender import files
     from .evaluation import demo_scene
+    _check_hdri(args.hdri)
+    files.check_output_folder(args.out, "--out")
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
     scene, objects = demo_scene.build(hdri=args.hdri)
@@ -502,7 +594,16 @@ def cmd_demo(args):
     return 0
 
 
+def _check_hdri(name):
+    from .evaluation import demo_scene
+    if name not in demo_scene.HDRIS:
+        raise CliError(f"--hdri {name!r} is not one of Blender's bundled HDRIs: "
+                       f"{', '.join(demo_scene.HDRIS)}")
+
+
 def cmd_build(args):
+    from .blender import files
+    files.check_output_folder(args.out, "--out")
     try:
         from .tools import extension_build
     except ModuleNotFoundError as exc:
@@ -548,17 +649,20 @@ def cmd_benchmark(args):
         if not sep or not key.strip():
             raise CliError(f"--bake-option needs KEY=VALUE, got '{item}'")
         options[key.strip()] = _option_value(value)
+    from .blender import files
+    files.check_output_folder(args.out, "--out")
     if args.file or bpy.data.filepath:      # a file given, or the one Blender has open
         scene = _open(args.file)
-        if args.objects:
-            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+        if args.objects is not None:
+            objects = _named_objects(scene, _object_names(args.objects))
         else:
             objects = [o for o in scene.objects if o.select_get() and o.type == 'MESH']
     else:
         from .evaluation import demo_scene
+        _check_hdri(args.hdri)
         scene, objects = demo_scene.build(hdri=args.hdri)
-        if args.objects:
-            objects = _named_objects(scene, [n.strip() for n in args.objects.split(",") if n.strip()])
+        if args.objects is not None:
+            objects = _named_objects(scene, _object_names(args.objects))
     doc = benchmark.run(bpy.context, objects, os.path.abspath(args.out), orders=orders, rays=rays,
                         reference=reference, resolution=resolution, cycles_samples=cycles,
                         modes=modes, suns=suns, seed=args.seed, bake_options=options,
@@ -572,6 +676,10 @@ if __name__ == "__main__":
     args = sys.argv[1:]
     if "--" in args:
         args = args[args.index("--") + 1:]
+    try:            # --help and usage errors: answered before bpy loads (it takes seconds)
+        build_parser().parse_args(args)
+    except SystemExit as exc:
+        sys.exit(exc.code)
     os.environ.setdefault("BLENDER_USER_RESOURCES",
                           __import__("tempfile").mkdtemp(prefix="prt_user_"))
     early = start_workers_early(args)

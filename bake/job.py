@@ -18,7 +18,7 @@ import time
 import uuid
 
 from ..core import adaptive
-from ..blender import geometry, rays, storage
+from ..blender import geometry, linked, progress, rays, storage
 from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
@@ -27,9 +27,11 @@ from .results import JobReport, jsonable
 from .settings import AUTO, NO_SHARES_MESSAGE, RAY_MODES
 
 #: The passes run on each object in turn: (job, obj, target, result so far or None,
-#: vertices done, vertices in all) -> generator returning the object's ObjectResult.
+#: the object's progress.Range of the job) -> generator of (fraction, text) returning
+#: the object's ObjectResult.
 OBJECT_PASSES = (shadowed.transfer_pass, sun_shadows.sun_pass)
-#: The passes run over all objects together, after the object passes: (job, targets).
+#: The passes run over all objects together, after the object passes: (job, targets)
+#: -> generator of (fraction of the whole job, text).
 SCENE_PASSES = (bounces.bounce_pass,)
 
 
@@ -83,6 +85,8 @@ class BakeJob:
         for obj in self.objects:
             if len(obj.data.polygons) == 0:
                 raise BakeInputError(f"Mesh '{obj.name}' has no faces, so it has no normals to bake")
+            if linked.mesh_message(obj):
+                raise BakeInputError(linked.mesh_message(obj))
         self.results = {}           # object name -> results.ObjectResult
         self.world_info = None
         self.geometry = None
@@ -131,13 +135,15 @@ class BakeJob:
         if s.auto_order:
             yield 0.0, "choosing the order"
             lighting.choose_order(self, targets)
+        whole = progress.Range()
         total = sum(t.vertex_count for t in targets) or 1
         done = 0
-        for obj, target in zip(self.objects, targets):
-            yield done / total, f"baking '{obj.name}'"
-            res = None
-            for run_pass in OBJECT_PASSES:
-                res = yield from run_pass(self, obj, target, res, done, total)
+        for obj, target in zip(self.objects, targets):      # each object its share of the job
+            with whole.range(done / total, (done + target.vertex_count) / total) as span:
+                yield span.at(0.0), f"baking '{obj.name}'"
+                res = None
+                for run_pass in OBJECT_PASSES:
+                    res = yield from run_pass(self, obj, target, res, span)
             self.results[obj.name] = res
             done += target.vertex_count
         for run_pass in SCENE_PASSES:
@@ -161,11 +167,10 @@ class BakeJob:
         return all(bake_fingerprint.matches(obj, bake_fingerprint.bake_fingerprint(self, target))
                    for obj, target in zip(self.objects, targets))
 
-    def run(self, progress=None):
-        """Synchronous path (background mode, CLI, scripts)."""
-        for fraction, text in self.steps():
-            if progress is not None:
-                progress.update(fraction, text)
+    def run(self, shown=None):
+        """Synchronous path (background mode, CLI, scripts); ``shown``: a
+        progress.Progress (or Range) to show the steps in."""
+        (shown or progress.Range()).follow(self.steps())
         return self.commit()
 
     # -- commit ------------------------------------------------------------------
@@ -226,7 +231,9 @@ class BakeJob:
             objs.append(entry)
         return JobReport(objects=objs, seconds=self.seconds, world=self.world_info,
                          cache_hits=self.cache_hits, order_choice=self.order_choice,
-                         auto_order=self.order_requested == AUTO, ray_engine=self.engine_info()).as_dict()
+                         auto_order=self.order_requested == AUTO,
+                         nonfinite_vertices=getattr(self.geometry, "left_out", None),
+                         ray_engine=self.engine_info()).as_dict()
 
     def engine_info(self):
         """The report's "ray_engine": the setting, the engine that ran and its threads."""

@@ -115,7 +115,8 @@ SETTINGS = (
             "Bake the smallest order whose estimated error meets the tolerance (a constant world "
             "needs band 0 only)", field=False),
     Setting("rays", 256, int, "Rays", "Visibility rays per vertex", min=1, max=MAX_RAYS, soft_min=1,
-            soft_max=4096, accept=(0, 10 ** 9), cli="--rays", cli_help="visibility rays per vertex, default 256"),
+            soft_max=4096, accept=(0, 10 ** 9), cli="--rays",
+            cli_help="visibility rays per vertex, default 256"),
     Setting("dering", 'AUTO', str, "Deringing", items=DERING_ITEMS, cli="--dering"),
     Setting("seed", 0, int, "Seed", "Seed of the per-vertex sample sets", min=0, cli="--seed"),
     Setting("chunk", 256, ui=False),        # vertices per step of the ray loop, at most
@@ -142,7 +143,8 @@ SETTINGS = (
             cli_help="adaptive rays: a vertex stops casting once its estimated relit error "
                      "is below this fraction of the object's RMS level, e.g. 0.005 "
                      "(default 0: --rays at every vertex the bound test leaves)"),
-    Setting("first_rays", 32, ui=False, cli="--first-rays", cli_help="rays of the first adaptive round, default 32"),
+    Setting("first_rays", 32, ui=False, cli="--first-rays",
+            cli_help="rays of the first adaptive round, default 32"),
     Setting("leave_out", True, bool, ui=False, cli="--no-leave-out", cli_negate=True,
             cli_help="cast rays even where nothing can occlude (no bound test)"),
     Setting("skip_unchanged", True, bool, ui=False, cli="--force", cli_negate=True,
@@ -266,13 +268,32 @@ def argparse_options():
         elif s.items and s.cli_type is None:
             kw = {"choices": tuple(i[0] for i in s.items), "default": s.default}
         else:
-            kw = {"type": s.cli_type or s.type, "default": s.default}
+            kw = {"type": s.cli_type or cli_number(s.type, s.min), "default": s.default}
         if s.cli_metavar:
             kw["metavar"] = s.cli_metavar
         if s.cli_help:
             kw["help"] = s.cli_help
         out.append((s.cli, kw))
     return out
+
+
+def cli_number(kind, low=None):
+    """An argparse type: a finite number of ``kind`` (int or float), at least ``low``;
+    a bad value is a usage error naming the flag. (For the settings, the upper
+    limits and the mode-dependent rules are BakeSettings.validate's.)"""
+    def number(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            what = "a whole number" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"must be {what}, got '{text}'") from None
+        if value != value or value in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got '{text}'")
+        if low is not None and value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {text}")
+        return value
+    number.__name__ = kind.__name__             # argparse's fallback message names the type
+    return number
 
 
 def cli_arguments(args):

@@ -24,9 +24,11 @@ hit). Both rules live here, in BakeTarget, and hold for either engine alike.
 import math
 import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 
+from ..core import nonfinite
 from ..core.culling import BoxCull
 from ..core.errors import PRTError
 from . import rays as ray_engines
@@ -104,8 +106,32 @@ def _mesh_arrays(mesh):
     return co.reshape(nv, 3).astype(np.float64), tri, None if used.all() else used
 
 
+class Surface(NamedTuple):
+    """One instance's part of the tree: its original object's name, BVH triangles
+    [tri_start, tri_stop), tree vertices [vert_start, vert_start + vert_count)
+    (rows of ``SceneGeometry.points``), and whether it is an instance."""
+    name: str
+    tri_start: int
+    tri_stop: int
+    vert_start: int
+    vert_count: int
+    instanced: bool
+
+
+def _smooth_flags(mesh, count, cache):
+    """Per loop triangle of ``mesh``: smooth shaded (cached per mesh in ``cache``)."""
+    key = ("smooth", mesh.as_pointer(), count)
+    if key not in cache:
+        flags = np.zeros(count, dtype=bool)
+        if count:
+            mesh.loop_triangles.foreach_get("use_smooth", flags)
+        cache[key] = flags
+    return cache[key]
+
+
 def _to_world(matrix, co):
-    return co @ matrix[:3, :3].T + matrix[:3, 3]
+    with np.errstate(invalid="ignore", over="ignore"):     # inf * 0: core.nonfinite takes it out
+        return co @ matrix[:3, :3].T + matrix[:3, 3]
 
 
 def _object_key(obj):
@@ -158,6 +184,7 @@ class SceneGeometry:
         self._records = records
         self._box_source = None     # (lows, highs) per instance, until ``cull`` is first used
         self._cull = None
+        self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
 
     @classmethod
     def from_depsgraph(cls, depsgraph, ray_engine='AUTO'):
@@ -168,9 +195,11 @@ class SceneGeometry:
         t0 = time.perf_counter()
         cache = {}          # evaluated mesh pointer -> arrays: instances share meshes
         records = {}
+        left_out = {}       # object name -> vertices and triangles left out (core.nonfinite)
         verts, tris = [], []
         lows, highs = [], []
         nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
+        surfaces, smooth = [], [np.zeros(1, dtype=bool)]      # see ``surfaces`` below
         for inst in depsgraph.object_instances:
             if not inst.show_self:
                 continue
@@ -187,11 +216,17 @@ class SceneGeometry:
             co, tri, used = arrays
             matrix = np.array(inst.matrix_world, dtype=np.float64)
             world = _to_world(matrix, co)
+            bad = nonfinite.leave_out(world, tri)
+            if bad is not None:         # NaN or infinite vertices: as if deleted
+                world, tri, used = bad.points, bad.triangles, bad.used
+                left_out.setdefault(ob.original.name, {"vertices": bad.vertices, "triangles": bad.dropped})
             if not inst.is_instance:
                 original = ob.original
+                normals = mesh_vertex_normals(mesh)
+                if bad is not None and len(bad.around):    # world normals, back to local
+                    normals[bad.around] = nonfinite.vertex_normals(world, tri, bad.around) @ matrix[:3, :3]
                 records[_object_key(original)] = _Record(
-                    original.name, ntri, ntri + len(tri), matrix, world, tri,
-                    mesh_vertex_normals(mesh),
+                    original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
                     _edge_pairs(mesh) if _enabled_modifiers(original, depsgraph.mode) else None)
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
@@ -199,6 +234,10 @@ class SceneGeometry:
                 highs.append(faced.max(axis=0))
                 verts.append(world)
                 tris.append(tri + nvert)
+                surfaces.append(Surface(ob.original.name, ntri, ntri + len(tri), nvert, len(world),
+                                        bool(inst.is_instance)))
+                flags = _smooth_flags(mesh, len(arrays[1]), cache)
+                smooth.append(flags if bad is None else flags[bad.kept])
                 nvert += len(world)
                 ntri += len(tri)
         if verts:
@@ -221,6 +260,12 @@ class SceneGeometry:
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
         geo.points = all_verts[:-1]
         geo.triangles = all_tris[1:]
+        geo.left_out = left_out
+        # Where each instance's triangles and vertices lie in the tree (``Surface``),
+        # and per BVH triangle whether it is smooth shaded: the bounce light reads
+        # the surfaces that are not baked (blender/bounce_scene.py).
+        geo.surfaces = surfaces
+        geo.smooth = np.concatenate(smooth)
         return geo
 
     @property
@@ -319,6 +364,10 @@ class SceneGeometry:
             raise GeometryError(_topology_message(original, rec.vertex_count, want, self.mode))
         if rec.edges is not None and not _same_vertices(original.data, rec.edges):
             raise GeometryError(_reorder_message(original, self.mode))
+        if rec.stop == rec.start and name in self.left_out:
+            raise GeometryError(f"'{name}': every face has a vertex with a NaN or infinite coordinate "
+                                f"({self.left_out[name]['vertices']} of {rec.vertex_count} vertices): "
+                                f"fix its mesh or its transform before baking")
         if rec.stop == rec.start:
             raise GeometryError(f"'{name}' has no faces: PRT bakes surfaces, so add faces "
                                 f"or pick another mesh")
@@ -476,10 +525,8 @@ class BakeTarget:
         batches go to the engine (blender/rays.py), so the same rules hold for
         Embree and the BVHTree.
         """
-        ids, origin_arr, steps_arr = self._ray_setup(vertex_ids)
-        count = len(ids)
-        engine = self.scene.rays
-        may_hit = self._box_test(ids, origin_arr) if cull else None
+        ids, origin_arr, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
+        count, engine = len(ids), self.scene.rays
         own_rows = self.may_hit_own_faces()[ids]
         if not own_rows.any():
             own_rows = None
@@ -631,10 +678,12 @@ class BakeTarget:
         return out_tri, out_t
 
     # -- hit recording (interreflection) --------------------------------------------
-    def _ray_setup(self, vertex_ids):
-        """(ids, origins array, re-cast steps)."""
+    def _ray_setup(self, vertex_ids, cull):
+        """(ids, origins array, re-cast steps, the box test with ``cull`` else None)."""
         ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
-        return ids, self.ray_origins(ids), self.offsets[ids]
+        origin_arr = self.ray_origins(ids)
+        may_hit = self._box_test(ids, origin_arr) if cull else None
+        return ids, origin_arr, self.offsets[ids], may_hit
 
     def hits(self, vertex_ids, cull=True):
         """Like ``occlusion``, but says what each ray hits (for the bounce gather).
@@ -649,10 +698,8 @@ class BakeTarget:
         not cast (misses), as in ``occlusion``. A separate function, so the boolean
         callback of the shadowed bake keeps its speed.
         """
-        ids, origin_arr, steps_arr = self._ray_setup(vertex_ids)
-        count = len(ids)
-        engine = self.scene.rays
-        may_hit = self._box_test(ids, origin_arr) if cull else None
+        ids, origin_arr, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
+        count, engine = len(ids), self.scene.rays
 
         def cast_hits(dirs):
             dirs = _ray_batch(dirs, count)

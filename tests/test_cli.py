@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from blender_helpers import relit_colors, select_only, uv_sphere
+from blender_helpers import module, relit_colors, select_only, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
@@ -38,8 +38,7 @@ def check_ok(proc):
 
 @pytest.fixture
 def demo_mod(ext):
-    import importlib
-    return importlib.import_module(ext.__name__ + ".evaluation.demo_scene")
+    return module(ext, "demo_scene")
 
 
 @pytest.fixture
@@ -176,7 +175,7 @@ def test_bake_without_objects_bakes_the_selection_in_place(small_file, tmp_path)
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--objects", "A,Nope"], "no object named Nope"),
+    (["--objects", "A,Nope"], "no object named 'Nope'"),
     (["--order", "0"], "at least 1"),
 ])
 def test_bake_bad_input_fails_clearly(small_file, tmp_path, args, message):
@@ -192,7 +191,7 @@ def test_bake_missing_file_fails_clearly(tmp_path):
     proc = run_cli(["bake", str(tmp_path / "nowhere.blend"), "--output", str(tmp_path / "x.blend")],
                    tmp_path)
     assert proc.returncode != 0
-    assert "no such file" in proc.stderr and "nowhere.blend" in proc.stderr, proc.stderr
+    assert "no such file" in proc.stderr.lower() and "nowhere.blend" in proc.stderr, proc.stderr
 
 
 @pytest.mark.slow
