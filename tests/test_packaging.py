@@ -234,7 +234,7 @@ def installed(built, tmp_path_factory):
     user.mkdir()
     script = work / "probe.py"
     script.write_text(_PROBE)
-    env = {k: v for k, v in os.environ.items() if k not in ("BLENDER_USER_RESOURCES", "PYTHONPATH")}
+    env = {k: v for k, v in os.environ.items() if k not in ("BLENDER_USER_RESOURCES", "PYTHONPATH", "PRT_RAY_ENGINE")}
     res = subprocess.run([sys.executable, str(script), zips[platform]["path"], str(user), str(work)],
                          cwd=str(work), env=env, capture_output=True, text=True, timeout=600)
     line = next((ln for ln in res.stdout.splitlines() if ln.startswith("PROBE ")), None)
