@@ -16,7 +16,6 @@ import numpy as np
 from ..core import sampling, stopping, transfer
 from ..core.error import truncation_order
 from ..core.reference_spectra import SPECTRA
-from .settings import RAY_MODES
 
 PILOT_VERTICES = 32
 #: Seeds of the pilot's two randomisations, apart from the bake's and the estimate's.
@@ -26,10 +25,12 @@ MAX_ORDER = 16
 
 
 def applies(settings):
-    """Whether a bake with these settings stops early: shadowed rays, no noise target
-    of the user's (that is the adaptive rounds' rule), the early stop on, a budget
-    of at least two rounds and an order the test spectra cover."""
-    return (bool(settings.early_stop) and settings.mode in RAY_MODES
+    """Whether a bake with these settings stops early: SHADOWED (not INTERREFLECTED,
+    whose bounces carry a vertex's direct noise to the vertices that see it, which
+    the rule does not bound), no noise target of the user's (that is the adaptive
+    rounds' rule), the early stop on, a budget of at least two rounds and an order
+    the test spectra cover."""
+    return (bool(settings.early_stop) and settings.mode == 'SHADOWED'
             and float(settings.noise_target) == 0.0 and not isinstance(settings.order, str)
             and int(settings.order) <= MAX_ORDER
             and len(stopping.rounds(settings.rays,
