@@ -66,6 +66,12 @@ def prt_bake(M, objs, **kw):
     return time.perf_counter() - t0, irradiance(M, job, objs), rep
 
 
+def warm_up(M, objs):
+    """One small bake first, untimed: the world's projection and sun detection are
+    then cached for every timed bake alike (the first bake of a process pays them)."""
+    prt_bake(M, objs, rays=16)
+
+
 def cycles(M, scene, objs, samples, seed=7, keep=None):
     """(seconds, Cycles DIRECT bake of every vertex); ``keep``: a file where the
     bake is kept between runs (the references: the same scene, samples and seed)."""
@@ -178,6 +184,7 @@ def section_cycles(M, args):
     t_ref, ref = cycles(M, scene, objs, args.reference_samples, seed=0,
                         keep=reference_file("courtyard", args.reference_samples))
     print(f"  reference: {t_ref:.1f} s (kept in the temp folder for later runs)")
+    warm_up(M, objs)
     ratios = []
     for rep in range(args.repeat):
         la = load_average()
@@ -208,6 +215,7 @@ def _against_loop(M, args, scene, objs, label, reference_samples):
     nv = sum(len(o.data.vertices) for o in objs)
     t_ref, ref = cycles(M, scene, objs, reference_samples, seed=0, keep=reference_file(label, reference_samples))
     print(f"  {label}: {nv:,} vertices; Cycles {reference_samples} spp reference {t_ref:.1f} s")
+    warm_up(M, objs)
     ratios = []
     for rep in range(args.repeat):
         la = load_average()
