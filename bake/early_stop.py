@@ -18,6 +18,10 @@ from ..core.error import truncation_order
 from ..core.reference_spectra import SPECTRA
 
 PILOT_VERTICES = 32
+#: The early stop runs only where the pilot predicts it saves at least this share of
+#: the traced rays: its rounds cost more casts, copies and sums (measured on Suzanne
+#: subdivided twice, 1.3x the CPU time of the plain loop for 2% fewer rays).
+MIN_SAVING = 0.25
 #: Seeds of the pilot's two randomisations, apart from the bake's and the estimate's.
 PILOT_SALT = 0x57_0B_5EED
 #: Orders the test spectra reach: H = truncation_order(order) must be at most their bands.
@@ -57,6 +61,7 @@ def threshold(target, settings, cells=None):
     energy[open_] = stopping.unshadowed_band_energy(high)
     traced = pick[~open_]
     cast = 0
+    visible = np.ones(0)
     if traced.size:
         reps = []
         for r in range(2):
@@ -66,10 +71,22 @@ def threshold(target, settings, cells=None):
                                              ray_batch=int(settings.ray_batch))
             reps.append(res.transfer)
             cast += res.rays_cast
+            if r == 0:
+                visible = 1.0 - res.occluded_fraction
         prod = reps[0] * reps[1]
         energy[~open_] = np.stack([prod[:, l * l:(l + 1) ** 2].sum(axis=1) for l in range(high)], axis=1)
     tau, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
+    first = stopping.first_round(settings.rays, settings.first_rays)
+    saving = 0.0
+    if visible.size:
+        saving = 1.0 - float(stopping.predicted_rays(visible, settings.rays, first, tau).mean()) / settings.rays
     detail.update({k: v for k, v in found.items() if k != "worlds"}, pilot_vertices=int(pick.size),
-                  pilot_rays=int(cast),
+                  pilot_rays=int(cast), predicted_saving=round(saving, 4),
                   seconds=round(time.perf_counter() - t0, 6))
+    if saving < MIN_SAVING:
+        detail["used"] = False
+        detail["reason"] = (f"the pilot predicts {saving:.0%} fewer rays, below {MIN_SAVING:.0%}: "
+                            f"every ray is cast (the rounds would cost more)")
+        return 0.0, detail
+    detail["used"] = True
     return tau, detail

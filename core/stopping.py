@@ -68,7 +68,8 @@ from .adaptive import AdaptiveResult, calibrated_std
 from .sampling import directions_at, normalize_normals, vertex_seeds
 from .transfer import clamped_cosine_zonal, shadowed_transfer, unshadowed_transfer
 
-__all__ = ["KAPPA", "PREFIX_QUALITY", "rounds", "useful_rounds", "first_round", "band_energy",
+__all__ = ["KAPPA", "PREFIX_QUALITY", "rounds", "useful_rounds", "predicted_rays", "first_round",
+           "band_energy",
            "unshadowed_band_energy", "threshold", "nested_transfer"]
 
 #: Noise at most this fraction of the truncation, in every test world.
@@ -114,6 +115,21 @@ def useful_rounds(rays, first, tau, sampler="low_discrepancy"):
         if j + 1 == len(plan) or min(c * c, 1.0) / (r * r) <= tau:
             out.append((s, np.concatenate(carry)))
             carry = []
+    return out
+
+
+def predicted_rays(visible, rays, first, tau, sampler="low_discrepancy"):
+    """The rays each vertex of visible fractions ``visible`` (K,) would cast under
+    ``tau``, its v taken as what every round sees: the first round whose rule it
+    meets (``nested_transfer``), else the budget."""
+    v = np.asarray(visible, dtype=np.float64)
+    out = np.full(v.shape, float(rays))
+    for s, _ in reversed(useful_rounds(rays, first, tau, sampler)[:-1]):
+        r = len(np.arange(0, int(rays), s))
+        c = float(calibrated_std(1.0, r, sampler)) * _quality(s)
+        agree = (v <= 0.0) | (v >= 1.0)
+        est = np.where(agree, (1.0 / r) ** 2, c * c * v * (1.0 - v) / (r - 1))
+        out[est <= tau] = r
     return out
 
 

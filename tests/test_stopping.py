@@ -113,7 +113,27 @@ def scene(ext):
     return bpy.context, [suzanne, ground]
 
 
-def test_shares_give_the_one_process_bake(ext, scene):
+@pytest.fixture
+def always(ext, monkeypatch):
+    """The early stop whatever saving the pilot predicts (its rule, not its gate)."""
+    monkeypatch.setattr(module(ext, "early_stop"), "MIN_SAVING", 0.0)
+
+
+def test_the_gate_casts_every_ray_where_the_saving_is_small(ext, scene):
+    J, S = module(ext, "job"), module(ext, "settings")
+    context, objs = scene
+    out = {}
+    for early in (True, False):
+        job = J.BakeJob(context, objs, S.BakeSettings(order=5, suns='OFF', skip_unchanged=False,
+                                                      early_stop=early))
+        rep = job.run()
+        out[early] = (np.concatenate([job.results[o.name].transfer for o in objs]), rep)
+    stops = [o["early_stop"] for o in out[True][1]["objects"]]
+    assert all(not s["used"] and s["predicted_saving"] < 0.25 and "every ray" in s["reason"] for s in stops)
+    assert np.array_equal(out[True][0], out[False][0])       # the fixed bake, bit for bit
+
+
+def test_shares_give_the_one_process_bake(ext, scene, always):
     J, S = module(ext, "job"), module(ext, "settings")
     context, objs = scene
     settings = S.BakeSettings(order=3, rays=128, suns='OFF', skip_unchanged=False)
@@ -133,7 +153,7 @@ def test_shares_give_the_one_process_bake(ext, scene):
                             if k != "seconds"}
 
 
-def test_early_stop_keeps_the_error_under_other_worlds(ext, scene):
+def test_early_stop_keeps_the_error_under_other_worlds(ext, scene, always):
     """Against a dense reference, under worlds other than the bake's: the early stop
     casts fewer rays and its error is within what the rule allows of the fixed bake's."""
     import bpy
