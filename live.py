@@ -58,7 +58,7 @@ import numpy as np
 from .core import relight as core_relight
 from .core.errors import PRTError
 from .bake import relight_job
-from .blender import cache, materials, storage, world, world_nodes, world_render, world_tree
+from .blender import cache, materials, storage, targets, world, world_nodes, world_render, world_tree
 
 _log = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ def _uid(idblock):
 def baked(obj):
     """The object's stored transfer (relight_job.cached_transfer: in memory while the
     bake id and the mesh's counts are unchanged); StorageError if stale."""
-    t, meta, _ = relight_job.cached_transfer(obj.data)
+    t, meta, _ = relight_job.cached_transfer(obj.data, obj)
     return _Baked(t, meta)
 
 
@@ -97,10 +97,11 @@ def albedo(obj):
     """The object's materials.Albedo, kept until a material changes."""
     key = _uid(obj)
     found = _ALBEDO.get(key)
-    if found is not None and found.point.shape[0] == len(obj.data.vertices) and \
-            found.corner.shape[0] == len(obj.data.loops):
+    mesh = targets.albedo_mesh(obj)
+    if found is not None and found.point.shape[0] == len(mesh.vertices) and \
+            found.corner.shape[0] == len(mesh.loops):
         return found
-    return _ALBEDO.put(key, materials.mesh_albedo(obj, obj.data))
+    return _ALBEDO.put(key, materials.mesh_albedo(obj, mesh))
 
 
 def baked_objects(scene):
@@ -204,7 +205,7 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
         irradiance = relight_job.relight_stored(entry.transfer, entry.meta, lig, 1.0) + sun_part
         irradiance, c = core_relight.clamp_negative(irradiance)
         clamped += c
-        colors = albedo(obj).apply(irradiance)
+        colors = targets.item_colors(obj, entry.meta, irradiance, albedo(obj))[0]
         t2 = time.perf_counter()
         storage.write_relit(obj.data, *colors)
         suns.write(obj)

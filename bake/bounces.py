@@ -27,7 +27,8 @@ import numpy as np
 from ..core import bounce_sources as nodes_mod
 from ..core import interreflection, sampling, transfer
 from ..core import relight as core_relight
-from ..blender import bounce_scene, geometry, materials
+from ..blender import bounce_scene, geometry
+from ..blender import targets as mesh_targets
 
 #: Rays per vertex source and per point source (each at most the bake's rays):
 #: their transfer is read only through the bounces, averaged over many hits.
@@ -51,10 +52,10 @@ def bounce_pass(job, targets):
     objs = list(zip(job.objects, targets))
     offsets = np.cumsum([0] + [t.vertex_count for _, t in objs])
     nv = int(offsets[-1])
-    albedos = [materials.vertex_albedo(obj, obj.data)[0] for obj, _ in objs]
+    albedos = [mesh_targets.element_albedo(obj, target)[0] for obj, target in objs]
     t_start = time.perf_counter()
     surfaces, starts = bounce_scene.surfaces(job.geometry, [(o, t, a) for (o, t), a in zip(objs, albedos)])
-    tree_ids = np.concatenate([start + np.arange(t.vertex_count) for start, (_, t) in zip(starts, objs)])
+    tree_ids = np.concatenate([start + t.layout.vertex for start, (_, t) in zip(starts, objs)])   # per element
     nodes = nodes_mod.Nodes(surfaces, tree_ids)
     gather = yield from _receivers_rays(s, objs, offsets, tree_ids, nodes)
     t_sources = time.perf_counter()

@@ -86,6 +86,9 @@ def unchanged(job, obj, target, fingerprint, albedo, albedo_notes):
         stored, meta = storage.read_transfer(obj.data)
     except storage.StorageError:
         return None
+    if stored.shape[0] != target.layout.items:
+        return None
+    stored = target.layout.to_elements(stored)      # per stored item -> per bake element
     t0 = time.perf_counter()
     irradiance, clamped = core_relight.clamp_negative(
         relight_job.relight_stored(stored, meta, job.lighting, 1.0).astype(np.float64))

@@ -18,7 +18,8 @@ import time
 import uuid
 
 from ..core import adaptive
-from ..blender import geometry, linked, materials, progress, storage
+from ..blender import geometry, linked, progress, storage
+from ..blender import targets as mesh_targets
 from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
@@ -140,6 +141,8 @@ class BakeJob:
                 res = None
                 for run_pass in OBJECT_PASSES:
                     res = yield from run_pass(self, obj, target, res, span)
+                res.placement = target.placement        # per vertex, per corner or evaluated items
+                res.report.update(mesh_targets.report_entry(obj, target))
             self.results[obj.name] = res
             done += target.vertex_count
         for run_pass in SCENE_PASSES:
@@ -176,11 +179,10 @@ class BakeJob:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
         colors = {}         # what prt_relit / prt_irradiance get: (relit, irradiance, domain)
         for res in self.results.values():
-            albedo = materials.mesh_albedo(res.object, res.object.data)
-            colors[res.name] = albedo.apply(res.irradiance)
-            res.report["albedo_warnings"] = albedo.warnings
+            colors[res.name], res.report["albedo_warnings"] = mesh_targets.stored_colors(
+                res.object, res.placement, res.irradiance)
             storage.check_writable(res.object.data, res.transfer, colors[res.name][0], res.sun,
-                                   *colors[res.name][1:])
+                                   *colors[res.name][1:], placement=res.placement)
         # Every object's new attributes first, under staging names: a failure
         # there (memory, Ctrl-C) removes them all again, so no mesh changes.
         staged = {}
@@ -189,7 +191,8 @@ class BakeJob:
                 if not res.skipped:
                     t0 = time.perf_counter()
                     staged[res.name] = storage.stage_bake(res.object.data, res.transfer, colors[res.name][0],
-                                                          res.sun, *colors[res.name][1:])
+                                                          res.sun, *colors[res.name][1:],
+                                                          placement=res.placement)
                     self.add_seconds("attribute_writes", t0, res.object)
         except BaseException:
             for res in self.results.values():
@@ -200,14 +203,15 @@ class BakeJob:
             t0 = time.perf_counter()
             if res.skipped:
                 # Unchanged since the stored bake: only the relit colours are new.
-                storage.write_relit(res.object.data, *colors[res.name])
+                storage.write_relit(res.object.data, *colors[res.name], placement=res.placement)
                 if res.sun_changed:          # the suns moved since (bake/suns.py)
-                    storage.write_sun(res.object.data, *res.sun)
+                    storage.write_sun(res.object.data, *(res.placement.to_items(a) for a in res.sun))
                     storage.update_meta(res.object.data, sun=res.meta["sun"])
             else:
                 meta = self._meta(res)
                 storage.finish_bake(res.object.data, staged[res.name], meta)
-                relight_job.remember_transfer(res.object.data, meta["bake_id"], res.transfer)
+                relight_job.remember_transfer(res.object.data, meta["bake_id"],
+                                              res.placement.to_items(res.transfer))
             storage.show(res.object.data, 'RELIT')
             self.add_seconds("attribute_writes", t0, res.object)
         self.committed = True

@@ -12,7 +12,8 @@ from ..core import dering as core_dering
 from ..core import adaptive
 from ..core import sun as core_sun
 from ..core.error import truncation_order
-from ..blender import materials, world
+from ..blender import targets as mesh_targets
+from ..blender import world
 from . import suns as sun_shadows
 from .results import jsonable
 from .settings import AUTO_ORDERS, RAY_MODES
@@ -60,7 +61,7 @@ def choose_order(job, targets):
         return cache[order]
 
     normals = np.concatenate([t.normals for t in targets])
-    albedo = np.concatenate([np.broadcast_to(materials.vertex_albedo(o, o.data)[0],
+    albedo = np.concatenate([np.broadcast_to(mesh_targets.element_albedo(o, t)[0],
                                              (t.vertex_count, 3)) for o, t in zip(job.objects, targets)])
     noise = s.noise_target if s.mode in RAY_MODES else 0.0
     order, choice = adaptive.choose_order(normals, lighting_for, float(s.tolerance), noise=noise,

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..core import interreflection
 from ..core import relight as core_relight
-from ..blender import cache, geometry, materials, storage, world
+from ..blender import cache, geometry, storage, targets, world
 from . import suns as sun_shadows
 from .errors import BakeInputError
 from .results import jsonable, report_warnings
@@ -36,7 +36,7 @@ def remember_transfer(mesh, bake_id, transfer_values):
     _TRANSFER_CACHE.put(mesh.as_pointer(), (bake_id, _mesh_counts(mesh), t32), size=t32.nbytes)
 
 
-def cached_transfer(mesh):
+def cached_transfer(mesh, obj=None):
     """(transfer (V, n) float32 read-only, meta, cache hit) of a baked mesh.
 
     A relight reads the transfer from the mesh once (storage.read_transfer, which
@@ -44,13 +44,17 @@ def cached_transfer(mesh):
     mesh's pointer; an entry is used only while the mesh's metadata carries the
     same ``bake_id`` (every bake writes a new one, undo restores the old one) and
     its topology signature (counts, corner vertices, edges) is unchanged, so any
-    topology edit makes the next relight do the full check and refuse.
+    topology edit makes the next relight do the full check and refuse.  With
+    ``obj``, an evaluated bake (modifiers that change the topology) is also checked
+    against what the modifiers give now (targets.check_evaluated).
     """
+    if obj is not None:
+        targets.check_evaluated(obj, storage.read_meta(mesh))
     meta = storage.read_meta(mesh)
     entry = _TRANSFER_CACHE.get(mesh.as_pointer())
     if (meta is not None and entry is not None and meta.get("bake_id") is not None
             and entry[0] == meta.get("bake_id") and entry[1] == _mesh_counts(mesh)
-            and meta.get("format_version") == storage.FORMAT_VERSION):
+            and meta.get("format_version") in storage.READABLE_VERSIONS):
         return entry[2], meta, True
     t, meta = storage.read_transfer(mesh)
     if meta.get("bake_id") is not None:
@@ -80,7 +84,7 @@ def relight_objects(scene, objects, dering='AUTO'):
     for obj in objects:
         if obj.type != 'MESH' or not storage.is_baked(obj.data):
             continue
-        t, meta, hit = cached_transfer(obj.data)
+        t, meta, hit = cached_transfer(obj.data, obj)
         hits += hit
         baked.append((obj, t, meta))
     if not baked:
@@ -95,14 +99,14 @@ def relight_objects(scene, objects, dering='AUTO'):
     sun_relight = SunRelight(scene, order, dering)
     for obj, t, meta in baked:
         t0 = time.perf_counter()
-        albedo = materials.mesh_albedo(obj, obj.data)
         lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, 1.0)
         irradiance, clamped = core_relight.clamp_negative(relight_stored(t, meta, lig, 1.0) + sun_add)
-        colors = albedo.apply(irradiance)
+        colors, warnings = targets.item_colors(obj, meta, irradiance)
         storage.check_colors(obj.data, *colors)        # every object valid before any write
         writes.append((obj, colors))
-        out.append({"name": obj.name, "vertices": len(obj.data.vertices), "order": meta["order"],
-                    "mode": meta["mode"], "clamped_values": int(clamped), "albedo_warnings": albedo.warnings,
+        out.append({"name": obj.name, "vertices": len(obj.data.vertices), "items": len(irradiance),
+                    "domain": meta.get("domain", 'POINT'), "order": meta["order"],
+                    "mode": meta["mode"], "clamped_values": int(clamped), "albedo_warnings": warnings,
                     "seconds": {"world": t_world, "relight": time.perf_counter() - t0}})
         if sun_entry is not None:
             out[-1]["suns"] = sun_entry
@@ -169,13 +173,15 @@ class SunRelight:
         if vis is None:
             t0 = time.perf_counter()
             target = self._target(obj)
-            normals = target.normals
+            spread = target.placement.to_items          # per element -> per stored item
+            normals = spread(target.normals)
             cast = 0
             if meta.get("mode") == 'UNSHADOWED':
-                vis = sun_shadows.unshadowed_visibility(target, current)
+                vis = spread(sun_shadows.unshadowed_visibility(target, current))
             else:
                 vis, cast = _generator_value(sun_shadows.cast_visibility(
                     target, current, rays, int(meta.get("seed", 0))))
+                vis = spread(vis)
             storage.check_sun(obj.data, (vis, normals))
             self.pending[obj.name] = (vis, normals, sun_shadows.meta_entry(mode, rays, current, meta.get("mode")))
             entry.update(visibility="re-cast", sun_rays_cast=int(cast),

@@ -45,6 +45,7 @@ class ObjectResult:
     meta: dict = field(default_factory=dict)
     sun: tuple = None
     sun_changed: bool = False
+    placement: object = None        # where it is stored (storage.Placement: vertex, corner, evaluated)
 
     @property
     def name(self):
@@ -102,6 +103,7 @@ def report_warnings(report):
         if o.get("clamped_values"):
             out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "
                        f"clamped to 0")
+        out.extend(o.get("mesh_warnings") or ())      # blender/targets.py: modifiers
         out.extend(f"'{o['name']}': {w}" for w in o.get("albedo_warnings") or ())
         invalid = int((o.get("leave_out") or {}).get("vertices_invalid") or 0)
         invalid -= (left_out.get(o["name"]) or {}).get("vertices", 0)   # told above

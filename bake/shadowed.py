@@ -10,7 +10,7 @@ import numpy as np
 
 from ..core import adaptive, sampling, transfer
 from ..core import relight as core_relight
-from ..blender import materials
+from ..blender import targets as mesh_targets
 from . import estimate as error_estimate
 from . import fingerprint as bake_fingerprint
 from . import parts as bake_parts
@@ -104,7 +104,7 @@ def transfer_pass(job, obj, target, res, span):
     s = job.settings
     normals = target.normals
     nv = target.vertex_count
-    albedo, albedo_notes = materials.vertex_albedo(obj, obj.data)
+    albedo, albedo_notes = mesh_targets.element_albedo(obj, target)
     fingerprint = bake_fingerprint.bake_fingerprint(job, target)
     skipped = bake_fingerprint.unchanged(job, obj, target, fingerprint, albedo, albedo_notes)
     if skipped is not None:
@@ -142,6 +142,8 @@ def transfer_pass(job, obj, target, res, span):
             yield span.at((start + len(ids)) / max(len(ids_all), 1)), f"baking '{obj.name}'"
         job.object_seconds.setdefault(obj.name, {})["bound_test"] = t_bound
         job.culled[obj.name] = target.culled_count - culled0
+        touching = ids_all[target.pressed[ids_all]]     # a face lying on another: no light
+        coeffs[touching], noise[touching], miss[touching] = 0.0, 0.0, 0.0
     job.add_seconds("rays", t0, obj)
     stats = leave_out_stats(per_vertex[ids_all], open_[ids_all], valid[ids_all], s, tol)
     if job.parts is not None:

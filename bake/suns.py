@@ -29,7 +29,8 @@ from ..core import relight as core_relight
 from ..core import sampling, transfer
 from ..core import sun as core_sun
 from ..core.error import truncation_order
-from ..blender import materials, storage
+from ..blender import storage
+from ..blender import targets as mesh_targets
 from .settings import SUN_RAYS
 
 #: Salt that separates the sun rays' per-vertex seeds from the transfer's.
@@ -207,8 +208,8 @@ def sun_pass(job, obj, target, res, span):
     cast = 0
     vis = None
     if res.skipped:
-        vis = reuse_visibility(obj.data, storage.read_meta(obj.data), job.suns,
-                               s.sun_rays if shadowed else 0)
+        vis = target.layout.to_elements(reuse_visibility(
+            obj.data, storage.read_meta(obj.data), job.suns, s.sun_rays if shadowed else 0))
     if vis is None:
         if shadowed:
             vis, cast = yield from relabel(
@@ -219,7 +220,7 @@ def sun_pass(job, obj, target, res, span):
         res.sun_changed = True
     job.add_seconds("sun_rays", t0, obj)
     t0 = time.perf_counter()
-    albedo, _ = materials.vertex_albedo(obj, obj.data)
+    albedo, _ = mesh_targets.element_albedo(obj, target)
     sh_part = core_relight.relight(res.transfer, job.lighting, 1.0).astype(np.float64)
     irradiance, clamped = core_relight.clamp_negative(sh_part + sun_part(normals, job.suns, vis))
     relit = irradiance * albedo

@@ -16,7 +16,7 @@ import numpy as np
 from mathutils import Vector
 
 from ..core.bounce_sources import Surfaces, own_triangle, vertex_normals
-from . import materials
+from . import materials, targets
 from .geometry import MAX_RECASTS, SENTINEL
 
 
@@ -50,11 +50,10 @@ def surfaces(geo, baked):
     own = {surf.name: surf for surf in geo.surfaces if not surf.instanced}
     for obj, target, alb in baked:
         surf = own.get(obj.name)
-        if surf is None or surf.vert_count != target.vertex_count:
+        if surf is None or surf.vert_count != target.mesh_vertex_count:
             raise ValueError(f"'{obj.name}' is not in the scene's tree as one surface")
         rows = slice(surf.vert_start, surf.vert_start + surf.vert_count)
-        normals[rows] = target.normals
-        albedo[rows] = alb
+        normals[rows], albedo[rows] = targets.per_vertex(target, target.normals, alb)
         starts.append(surf.vert_start)
     return Surfaces(geo.points, geo.triangles, geo.smooth[1:], normals, albedo), starts
 

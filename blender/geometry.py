@@ -31,9 +31,12 @@ import numpy as np
 from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
+from ..core import corners
 from ..core import nonfinite
 from ..core.culling import BoxCull
 from ..core.errors import PRTError
+from . import storage, targets
+from .contact import contact_state
 
 
 class GeometryError(PRTError):
@@ -56,18 +59,6 @@ CULL_PAD_RELATIVE = 1e-6
 CULL_PAD_ULPS = 8.0
 # Cull a chunk's rays only when at least 1 in CULL_WORTH of them can be left out.
 CULL_WORTH = 16
-
-# Modifier types that move vertices but keep their number and order.
-_VERTEX_PRESERVING_MODIFIERS = frozenset({
-    'ARMATURE', 'CAST', 'CURVE', 'DISPLACE', 'HOOK', 'LAPLACIANDEFORM', 'LATTICE',
-    'MESH_DEFORM', 'SHRINKWRAP', 'SIMPLE_DEFORM', 'SMOOTH', 'CORRECTIVE_SMOOTH',
-    'LAPLACIANSMOOTH', 'SURFACE_DEFORM', 'WARP', 'WAVE', 'VOLUME_DISPLACE',
-    'MESH_CACHE', 'DATA_TRANSFER', 'NORMAL_EDIT', 'WEIGHTED_NORMAL', 'UV_PROJECT',
-    'UV_WARP', 'VERTEX_WEIGHT_EDIT', 'VERTEX_WEIGHT_MIX', 'VERTEX_WEIGHT_PROXIMITY',
-    'TRIANGULATE', 'CLOTH', 'SOFT_BODY', 'COLLISION', 'SURFACE', 'DYNAMIC_PAINT',
-    'PARTICLE_SYSTEM',
-})
-
 
 def float32_ulp(x):
     """The spacing of float32 numbers at |x| (elementwise), as float64."""
@@ -146,9 +137,10 @@ def _object_key(obj):
 class _Record:
     """What the scene build keeps of one original (non-instanced) mesh object."""
     __slots__ = ("name", "start", "stop", "matrix", "positions", "triangles",
-                 "normals_local", "vertex_count", "edges")
+                 "normals_local", "vertex_count", "edges", "local", "corners", "signature", "box")
 
-    def __init__(self, name, start, stop, matrix, positions, triangles, normals_local, edges=None):
+    def __init__(self, name, start, stop, matrix, positions, triangles, normals_local, edges=None,
+                 local=None, corners=None, signature=None):
         self.name = name
         self.edges = edges          # evaluated edges (E, 2), kept only when modifiers are on
         self.start = start
@@ -158,6 +150,10 @@ class _Record:
         self.triangles = triangles
         self.normals_local = normals_local
         self.vertex_count = len(positions)
+        self.local = local          # evaluated local coordinates (V, 3)
+        self.corners = corners      # targets.read_corners of the evaluated mesh (None: smooth)
+        self.signature = signature  # storage.topology_signature of it, when modifiers are on
+        self.box = None             # its index in the scene's boxes (SceneGeometry.boxes)
 
 
 class SceneGeometry:
@@ -221,9 +217,12 @@ class SceneGeometry:
                 normals = mesh_vertex_normals(mesh)
                 if bad is not None and len(bad.around):    # world normals, back to local
                     normals[bad.around] = nonfinite.vertex_normals(world, tri, bad.around) @ matrix[:3, :3]
-                records[_object_key(original)] = _Record(
+                modified = bool(_enabled_modifiers(original, depsgraph.mode))
+                rec = records[_object_key(original)] = _Record(
                     original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
-                    _edge_pairs(mesh) if _enabled_modifiers(original, depsgraph.mode) else None)
+                    _edge_pairs(mesh) if modified else None, co, targets.read_corners(mesh),
+                    storage.topology_signature(mesh) if modified else None)
+                rec.box = len(lows)
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
                 lows.append(faced.min(axis=0))
@@ -250,6 +249,7 @@ class SceneGeometry:
         # never pays for it (1M vertices: about 3 s and 0.5 GB of Python lists).
         geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
                   time.perf_counter() - t0)
+        geo.depsgraph = depsgraph   # evaluated meshes of evaluated bakes are read through it
         geo._bvh_source = (all_verts, all_tris)
         geo._box_source = (np.array(lows).reshape(-1, 3), np.array(highs).reshape(-1, 3))
         # What the tree holds, as arrays (world corners and triangles, sentinel left
@@ -274,6 +274,12 @@ class SceneGeometry:
             self._bvh_source = None
             self.seconds += time.perf_counter() - t0
         return self._bvh
+
+    def boxes(self):
+        """(lows (B, 3), highs (B, 3)): the world box of every instance with faces."""
+        if self._box_source is None:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return self._box_source
 
     @property
     def cull(self):
@@ -339,11 +345,6 @@ class SceneGeometry:
         original = getattr(obj, "original", None) or obj
         if original.mode == 'EDIT':
             raise GeometryError(f"'{name}' is in Edit Mode; leave Edit Mode before baking")
-        want = len(original.data.vertices)
-        if rec.vertex_count != want:
-            raise GeometryError(_topology_message(original, rec.vertex_count, want, self.mode))
-        if rec.edges is not None and not _same_vertices(original.data, rec.edges):
-            raise GeometryError(_reorder_message(original, self.mode))
         if rec.stop == rec.start and name in self.left_out:
             raise GeometryError(f"'{name}': every face has a vertex with a NaN or infinite coordinate "
                                 f"({self.left_out[name]['vertices']} of {rec.vertex_count} vertices): "
@@ -351,7 +352,38 @@ class SceneGeometry:
         if rec.stop == rec.start:
             raise GeometryError(f"'{name}' has no faces: PRT bakes surfaces, so add faces "
                                 f"or pick another mesh")
-        return BakeTarget(self, rec)
+        layout = targets.mesh_layout(rec.normals_local, rec.triangles, rec.corners)
+        if _stored_on_mesh(original.data, rec, layout):
+            return BakeTarget(self, rec, layout, targets.placement_for(layout))
+        # The modifiers change the topology: bake the evaluated mesh and store it per
+        # evaluated item (targets.py, evaluated.py), with a base map for the mesh itself.
+        items_of_vertex = np.zeros(rec.vertex_count, dtype=np.int64)
+        items_of_vertex[layout.vertex[::-1]] = layout.first_item[::-1]
+        base = targets.base_map(_local_positions(original.data), rec.local, items_of_vertex)
+        evaluated = {"signature": list(rec.signature), "base_map": base}
+        target = BakeTarget(self, rec, layout, targets.placement_for(layout, original, evaluated))
+        target.evaluated_mesh = lambda: original.evaluated_get(self.depsgraph).data
+        return target
+
+
+def _local_positions(mesh):
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def _stored_on_mesh(mesh, rec, layout):
+    """Whether the evaluated elements are the mesh's own vertices (POINT) or corners
+    (CORNER), one to one, so results are stored on the mesh: no modifier, or only
+    ones that keep the vertices (deform, Triangulate for POINT) or the corners."""
+    if rec.vertex_count != len(mesh.vertices):
+        return False
+    if rec.edges is not None and not _same_vertices(mesh, rec.edges):
+        return False
+    if layout.per_vertex or rec.signature is None:
+        return True
+    return (layout.items == len(mesh.loops)
+            and np.array_equal(storage.corner_vertices(mesh), rec.corners[0]))
 
 
 def _enabled_modifiers(obj, mode):
@@ -383,57 +415,38 @@ def _same_vertices(mesh, evaluated_edges):
     return bool(np.isin(keys(mine), keys(evaluated_edges)).all())
 
 
-def _suspect_names(obj, mode):
-    enabled = _enabled_modifiers(obj, mode)
-    suspects = [m for m in enabled if m.type not in _VERTEX_PRESERVING_MODIFIERS] or enabled
-    return suspects, ", ".join(f"'{m.name}' ({m.type.title().replace('_', ' ')})" for m in suspects)
-
-
-def _reorder_message(obj, mode):
-    suspects, names = _suspect_names(obj, mode)
-    one = len(suspects) == 1
-    return (f"'{obj.name}': the {'modifier' if one else 'modifiers'} {names} "
-            f"{'keeps' if one else 'keep'} the vertex count but not the vertices themselves "
-            f"(their order or connectivity changes), so the results cannot be stored per vertex "
-            f"of the mesh. Apply the {'modifier' if one else 'modifiers'} (Object > Apply), or "
-            f"disable {'it' if one else 'them'}, before baking")
-
-
-def _topology_message(obj, got, want, mode):
-    flag = "show_render" if mode == 'RENDER' else "show_viewport"
-    enabled = [m for m in obj.modifiers if getattr(m, flag, True)]
-    suspects = [m for m in enabled if m.type not in _VERTEX_PRESERVING_MODIFIERS] or enabled
-    if suspects:
-        names = ", ".join(f"'{m.name}' ({m.type.title().replace('_', ' ')})" for m in suspects)
-        which = "modifier" if len(suspects) == 1 else "modifiers"
-        verb = "changes" if len(suspects) == 1 else "change"
-        return (f"'{obj.name}': the {which} {names} {verb} the vertex count "
-                f"({want} in the mesh, {got} evaluated), but results are stored per vertex "
-                f"of the mesh. Apply the {which} (Object > Apply), or disable "
-                f"{'it' if len(suspects) == 1 else 'them'}, before baking")
-    return (f"'{obj.name}': its evaluated mesh has {got} vertices but the mesh has {want}; "
-            f"results are stored per vertex of the mesh, so make them match before baking")
-
-
 class BakeTarget:
-    """Per-vertex world positions, normals and occlusion queries of one mesh object.
+    """Per-element world positions, normals and occlusion queries of one mesh object.
 
-    ``positions`` (V, 3) float64 world, ``normals`` (V, 3) float64 unit world vertex
-    normals (zero for vertices without faces), ``offsets`` (V,) the ray-origin lift,
-    ``cast_count`` the rays cast so far (re-casts past adjacent triangles included),
-    ``culled_count`` the rays left uncast because they meet no object's box.
+    An element is what one value is baked for (core.corners): a vertex (the POINT
+    layout of a smooth mesh) or a distinct (vertex, corner normal) pair (CORNER).
+    ``vertex_count`` is the number of elements, ``positions`` (E, 3) float64 world,
+    ``normals`` (E, 3) float64 unit world normals (zero for elements without
+    faces), ``offsets`` (E,) the ray-origin lift, ``layout`` the core.corners.Layout,
+    ``placement`` where the results are stored (storage.Placement),
+    ``cast_count`` the rays cast so far (re-casts past own triangles and contact
+    probes included), ``culled_count`` the rays left uncast because they meet no
+    object's box.  ``evaluated_mesh()`` gives the evaluated mesh of an evaluated
+    bake (None otherwise).
     """
 
-    def __init__(self, scene, rec):
+    def __init__(self, scene, rec, layout=None, placement=None):
         self.scene = scene
         self.object_name = rec.name
-        self.vertex_count = rec.vertex_count
-        self.positions = rec.positions
+        if layout is None:
+            layout = targets.mesh_layout(rec.normals_local, rec.triangles, None)
+        self.layout = layout
+        self.placement = placement if placement is not None else targets.placement_for(layout)
+        self.evaluated_mesh = lambda: None
+        self.vertex_count = layout.elements
+        self.mesh_vertex_count = rec.vertex_count
+        self.positions = rec.positions if layout.per_vertex else rec.positions[layout.vertex]
         self.triangle_range = (rec.start, rec.stop)
         self.cast_count = 0
         self.culled_count = 0
-        # Triangles around each vertex (global indices), as CSR.
-        tri = self._triangles = rec.triangles
+        # Each element's own triangles (global indices), as CSR: the faces of its
+        # corners, which the self-hit rule steps past (contact rules below).
+        tri = self._triangles = layout.triangles
         self._adj_sets = {}
         self._tri_normals = None
         flat = tri.ravel()
@@ -441,8 +454,12 @@ class BakeTarget:
         self._adj_tris = (order // 3 + rec.start).astype(np.int64)
         counts = np.bincount(flat, minlength=self.vertex_count)
         self._adj_ptr = np.concatenate([[0], np.cumsum(counts)])
-        self.normals = _world_normals(rec.matrix, rec.normals_local, counts > 0, rec.name)
+        self.normals = _world_normals(rec.matrix, layout.normals, counts > 0, rec.name)
         self.offsets = scene.ray_offset(self.positions, self.normals)
+        self._nudges = None if layout.per_vertex else corners.contact_nudges(
+            self.positions, self.normals, tri, self.offsets)
+        self._box = rec.box
+        self._pressed = self._pressed_tri = self._shifts = None
 
     @property
     def _bvh(self):
@@ -458,9 +475,70 @@ class BakeTarget:
             found = self._adj_sets[vertex] = frozenset(self.adjacent_triangles(vertex).tolist())
         return found
 
-    def ray_origins(self, vertex_ids):
+    # -- self-hit and contact rules (every ray caster of an element uses these) ----------
+    # Cycles bakes a vertex from a point nudged into each of its triangles, offsets
+    # along the geometric normal only where rounding needs it, and skips hits on the
+    # shading triangle alone (kernel/integrator/init_from_bake.h, shade_surface.h).
+    # Here, per element:
+    # 1. Origin: the element's point lifted along its normal by ``offsets``
+    #    (ray_offset).  A CORNER element (a face's own normal: the geometric one on
+    #    flat faces) is also moved into its own faces by up to the same distance
+    #    (core.corners.contact_nudges), so where a face meets another surface along an edge
+    #    (a cube's side on the ground) its rays start above that surface, not on it.
+    # 2. Skip: a hit on one of the element's own triangles (the faces of its corners)
+    #    is stepped past; every other triangle blocks, the neighbours across a sharp
+    #    edge included (a concave corner shadows itself, as in Cycles).  In the POINT
+    #    layout the own triangles are all those around the vertex, as before.
+    # 3. Pressed: an element whose own faces lie on another surface that faces them
+    #    (a face lying on another: a cube's bottom on the ground) is blocked in every
+    #    direction: zero transfer, no sun (``pressed``; blender/contact.py).
+    # 4. Behind: an element touching a surface it partly faces (the rim of a smooth
+    #    box on the ground) gets its origin moved back in front of that surface, one
+    #    offset above it (blender/contact.py), so the rays that go under it are
+    #    blocked by it and the others leave.
+    # POINT elements (smooth meshes) keep rules 1-2 exactly as before; rules 3-4 touch
+    # only the ones inside another object's box that do touch it.
+
+    @property
+    def nudges(self):
+        """Rule 1's moves into the own faces (E, 3), or None (the POINT layout)."""
+        return self._nudges
+
+    def own_triangles(self):
+        """This object's loop triangles as element ids (T, 3); global index = local + start."""
+        return self._triangles
+
+    def ray_origins(self, vertex_ids, shifted=True):
         ids = np.asarray(vertex_ids, dtype=np.int64)
-        return self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
+        origins = self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
+        if self._nudges is not None:
+            origins += self._nudges[ids]
+        if shifted:
+            self._contact()
+            if self._shifts is not None:
+                origins += self._shifts[ids]
+        return origins
+
+    def _contact(self):
+        """Rules 3-4, found once (blender/contact.py; needs the scene's BVH)."""
+        if self._pressed is None:
+            self._pressed, self._pressed_tri, self._shifts = contact_state(self, self.scene, self._box)
+
+    @property
+    def pressed(self):
+        """Rule 3 (E,) bool: the element lies on another surface facing it."""
+        self._contact()
+        return self._pressed
+
+    @property
+    def contact_count(self):
+        """Elements found pressed against another surface (rule 3) so far: 0 until tested."""
+        return 0 if self._pressed is None else int(self._pressed.sum())
+
+    def _pressed_rows(self, ids):
+        """Which of these elements are pressed (rule 3), or None when none is."""
+        rows = self.pressed[ids]
+        return rows if rows.any() else None
 
     def occlusion(self, vertex_ids, cull=True):
         """A callback ``occluded(dirs (K, R, 3)) -> (K, R) bool`` for these K vertices.
@@ -484,6 +562,7 @@ class BakeTarget:
         """
         ids, origin_arr, origins, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
         count, (start, stop), triangles, cast = len(ids), self.triangle_range, self._triangles, self._bvh.ray_cast
+        press = self._pressed_rows(ids)
 
         def occluded(dirs):
             dirs = _ray_batch(dirs, count)
@@ -500,6 +579,10 @@ class BakeTarget:
                     if need is None:
                         need = np.ones((count, nrays), dtype=bool)
                     self._leave_out(need, rows, may)
+            if press is not None:       # contact rule 3: blocked, nothing to cast
+                if need is None:
+                    need = np.ones((count, nrays), dtype=bool)
+                need[press] = False
             # The hot loop allocates a list per ray; the cyclic GC has nothing to
             # find in them but would scan them (and every live object) repeatedly.
             paused = gc.isenabled()
@@ -530,6 +613,8 @@ class BakeTarget:
                     k, r = k[own], r[own]
                     blocked[k, r] = self._recast_many(k, r, hits[k, r], dirs, origin_arr,
                                                       ids, steps_arr)
+            if press is not None:
+                blocked[press] = np.isfinite(dirs[press]).all(axis=2)
             return blocked
 
         return occluded
@@ -636,6 +721,7 @@ class BakeTarget:
         """
         ids, origin_arr, origins, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
         count, (start, stop), triangles, cast = len(ids), self.triangle_range, self._triangles, self._bvh.ray_cast
+        press = self._pressed_rows(ids)
 
         def cast_hits(dirs):
             dirs = _ray_batch(dirs, count)
@@ -645,6 +731,8 @@ class BakeTarget:
             ok = finite & (length > 0)
             if may_hit is not None:
                 self._leave_out(ok, *may_hit(dirs))
+            if press is not None:
+                ok[press] = False
             unit = np.where(ok[..., None], dirs / np.where(ok, length, 1.0)[..., None], 0.0)
             tri = np.zeros((count, nrays), dtype=np.int64)
             dist = np.zeros((count, nrays))
@@ -669,6 +757,10 @@ class BakeTarget:
                     t2, l2 = self._recast_hits(k, r, tri[k, r], unit, origin_arr, ids, steps_arr)
                     tri[k, r] = t2
                     loc[k, r] = l2
+            if press is not None:       # contact rule 3: the surface it lies on, at its point
+                blocked = finite[press] & (length[press] > 0)
+                tri[press] = np.where(blocked, self._pressed_tri[ids[press], None], SENTINEL)
+                loc[press] = origin_arr[press, None, :]
             loc[tri == SENTINEL] = 0.0
             return tri, loc
 

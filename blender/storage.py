@@ -16,6 +16,16 @@
   the sun is below the vertex's horizon), and ``.prt_sun_normal`` the world
   vertex normal the bake used (RGB; A = 0), so a relight can shade the suns
   without the depsgraph.  The suns themselves are in the metadata ("sun").
+* Domain (docs/meshes.md): a smooth mesh stores all of it per vertex (POINT); a
+  mesh whose corner normals differ from its vertex normals (flat faces, sharp
+  edges, custom normals) per face corner (CORNER: the same names, in the CORNER
+  domain; metadata "domain"); a mesh baked through modifiers that change its
+  topology on a hidden store mesh, one loose vertex per evaluated item (POINT
+  attributes; metadata "store": "evaluated"; the mesh's ID property
+  ``_prt_store`` points at it, blender/evaluated.py copies ``prt_relit`` from it
+  onto the evaluated mesh), while the mesh itself keeps ``prt_relit`` per vertex
+  (the base-level colours: each vertex that of the stored item in
+  ``.prt_base_item``) and the metadata.  ``Placement`` says which, for a write.
 * Metadata: the ID property ``_prt_lighting`` on the mesh (underscore: hidden in
   the Custom Properties panel): format version, order, mode, rays, topology
   fingerprint, the object it was baked for, the colours that were active before,
@@ -42,7 +52,14 @@ SUN = ".prt_sun"
 SUN_NORMAL = ".prt_sun_normal"
 MAX_SUNS = 4
 META_KEY = "_prt_lighting"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1          # per vertex of the mesh: what every earlier version wrote
+FORMAT_CORNERS = 2          # per corner, or on an evaluated bake's store mesh
+READABLE_VERSIONS = (FORMAT_VERSION, FORMAT_CORNERS)
+EVALUATED = "evaluated"     # metadata "store" of an evaluated bake
+STORE_KEY = "_prt_store"    # ID property of the mesh: the store mesh of an evaluated bake
+BASE_ITEM = ".prt_base_item"
+#: Attributes the evaluated mesh gets from the store (blender/evaluated.py).
+RENDERED = (RELIT, IRRADIANCE)
 
 
 class StorageError(PRTError):
@@ -65,6 +82,66 @@ def _int_array(mesh, attribute, count, collection, prop):
     else:
         collection.foreach_get(prop, out)
     return out
+
+
+def corner_vertices(mesh):
+    """The vertex of every face corner (C,) int32."""
+    return _int_array(mesh, ".corner_vert", len(mesh.loops), mesh.loops, "vertex_index")
+
+
+class Placement:
+    """Where a bake's values go: ``domain`` 'POINT' or 'CORNER', ``of_item`` (D,)
+    the bake element of each stored item (None: one per vertex), ``items`` D,
+    and for an evaluated bake ``evaluated`` ({"signature": the evaluated mesh's
+    topology_signature, "base_map": (V,) the item whose colour each vertex of the
+    mesh shows}) and ``obj``, the object whose modifiers make it."""
+
+    def __init__(self, domain='POINT', of_item=None, items=None, evaluated=None, obj=None):
+        self.domain = domain
+        self.of_item = None if of_item is None else np.asarray(of_item, dtype=np.int64)
+        self.items = int(items if items is not None else len(self.of_item))
+        self.elements = self.items if self.of_item is None else (int(self.of_item.max()) + 1
+                                                                  if len(self.of_item) else 0)
+        self.evaluated = evaluated
+        self.obj = obj
+
+    def to_items(self, values):
+        """Per-element values spread to the stored items."""
+        return values if self.of_item is None or values is None else np.asarray(values)[self.of_item]
+
+    @property
+    def format_version(self):
+        return FORMAT_VERSION if self.domain == 'POINT' and self.evaluated is None else FORMAT_CORNERS
+
+
+def domain_count(mesh, domain):
+    """Values per attribute of ``mesh`` in ``domain`` (vertices or corners)."""
+    if domain not in DOMAINS:
+        raise StorageError(f"Mesh '{mesh.name}': unknown colour domain {domain!r}")
+    return len(mesh.loops) if domain == 'CORNER' else len(mesh.vertices)
+
+
+def _where(mesh, meta=None):
+    """(the mesh holding the attributes, their domain) of a baked mesh."""
+    meta = (read_meta(mesh) or {}) if meta is None else meta
+    if meta.get("store") == EVALUATED:
+        store = mesh.get(STORE_KEY)
+        if store is None or not hasattr(store, "color_attributes"):
+            raise StorageError(f"Mesh '{mesh.name}': the store of its evaluated bake is missing; re-bake")
+        return store, 'POINT'
+    return mesh, meta.get("domain", 'POINT')
+
+
+def stored_items(mesh, meta=None):
+    """How many values each PRT attribute of a baked mesh holds."""
+    where, domain = _where(mesh, meta)
+    return domain_count(where, domain)
+
+
+def _placement_of(mesh, placement):
+    if placement is None:
+        return Placement('POINT', None, len(mesh.vertices))
+    return placement
 
 
 def topology_fingerprint(mesh):
@@ -131,7 +208,7 @@ def _set_color_state(mesh, active, render):
                 break
 
 
-def _float_color_point(mesh, name, domain='POINT'):
+def _float_color(mesh, name, domain='POINT'):
     attr = mesh.color_attributes.get(name)
     if attr is not None and (attr.data_type != 'FLOAT_COLOR' or attr.domain != domain):
         mesh.color_attributes.remove(attr)
@@ -141,16 +218,17 @@ def _float_color_point(mesh, name, domain='POINT'):
     return attr
 
 
-def _domain_size(mesh, domain):
-    if domain not in DOMAINS:
-        raise StorageError(f"Mesh '{mesh.name}': unknown colour domain {domain!r}")
-    return len(mesh.vertices) if domain == 'POINT' else len(mesh.loops)
-
-
-def check_colors(mesh, relit, irradiance=None, domain='POINT'):
+def check_colors(mesh, relit, irradiance=None, domain='POINT', count=None):
     """Raise StorageError unless relit (and irradiance) are (count, 3) arrays of
-    finite values for ``domain`` ('POINT': one per vertex, 'CORNER': per face corner)."""
-    n = _domain_size(mesh, domain)
+    finite values for ``domain`` ('POINT': one per vertex, 'CORNER': per face corner;
+    an evaluated bake: one per stored item)."""
+    meta = read_meta(mesh) if count is None and is_baked(mesh) else None
+    if count is not None:
+        n = int(count)
+    elif meta is not None and meta.get("store") == EVALUATED:
+        n = stored_items(mesh, meta)
+    else:
+        n = domain_count(mesh, domain)
     for what, values in (("relit colours", relit), ("irradiance", irradiance)):
         if values is None:
             continue
@@ -176,9 +254,10 @@ def _rgba(values, alpha=0.0):
     return out.ravel()
 
 
-def check_sun(mesh, sun):
-    """sun = (visibility (V, S<=4) in [0, 1], normals (V, 3)), all finite."""
-    nv = len(mesh.vertices)
+def check_sun(mesh, sun, rows=None):
+    """sun = (visibility (V, S<=4) in [0, 1], normals (V, 3)), all finite; V is
+    ``rows`` (default: the values the mesh stores)."""
+    nv = stored_items(mesh) if rows is None else int(rows)
     vis, normals = (np.asarray(a, dtype=np.float64) for a in sun)
     if vis.ndim != 2 or vis.shape[0] != nv or not 1 <= vis.shape[1] <= MAX_SUNS:
         raise StorageError(f"Mesh '{mesh.name}': sun visibility has shape {vis.shape}, expected "
@@ -191,15 +270,22 @@ def check_sun(mesh, sun):
         raise StorageError(f"Mesh '{mesh.name}': sun visibility outside [0, 1]; nothing was written")
 
 
-def check_writable(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT'):
+def check_writable(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT', placement=None):
     """Raise StorageError unless transfer/relit (and the optional sun data and
-    irradiance, see write_bake) can be stored on this mesh as they are."""
+    irradiance, see write_bake) can be stored on this mesh as they are: the
+    transfer and the sun data one row per element of ``placement`` (default: per
+    vertex), relit and irradiance one per item of ``domain`` (of the store's items
+    for an evaluated bake)."""
+    placement = _placement_of(mesh, placement)
+    nv = placement.elements
+    if placement.evaluated is None and domain_count(mesh, placement.domain) != placement.items:
+        raise StorageError(f"Mesh '{mesh.name}': the bake has {placement.items} values per "
+                           f"{placement.domain.lower()}, the mesh {domain_count(mesh, placement.domain)}")
     if sun is not None:
-        check_sun(mesh, sun)
-    nv = len(mesh.vertices)
+        check_sun(mesh, sun, nv)
     if transfer.ndim != 2 or transfer.shape[0] != nv:
         raise StorageError(f"Mesh '{mesh.name}': transfer has shape {transfer.shape}, the mesh has {nv} vertices")
-    n = _domain_size(mesh, domain)
+    n = placement.items if placement.evaluated is not None else domain_count(mesh, domain)
     if relit.shape != (n, 3):
         raise StorageError(f"Mesh '{mesh.name}': relit colours have shape {relit.shape}, expected ({n}, 3)")
     big = np.finfo(np.float32).max
@@ -214,10 +300,10 @@ def check_writable(mesh, transfer, relit, sun=None, irradiance=None, domain='POI
         raise StorageError(f"Mesh '{mesh.name}': values exceed float32 range ({big:.3g}); "
                            f"the world is too bright, lower its Strength; nothing was written")
     if irradiance is not None:
-        check_colors(mesh, relit, irradiance, domain)
+        check_colors(mesh, relit, irradiance, domain, n)
 
 
-def write_bake(mesh, transfer, relit, meta, sun=None, irradiance=None, domain='POINT'):
+def write_bake(mesh, transfer, relit, meta, sun=None, irradiance=None, domain='POINT', placement=None):
     """Store transfer (V, n), relit colours (V or L, 3) and metadata in one go.
 
     sun: None (a bake without suns: any old sun attributes are removed) or
@@ -227,7 +313,7 @@ def write_bake(mesh, transfer, relit, meta, sun=None, irradiance=None, domain='P
     The same as ``finish_bake(mesh, stage_bake(...), meta)``: a failure while
     the data is written leaves the mesh as it was.
     """
-    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun, irradiance, domain), meta)
+    finish_bake(mesh, stage_bake(mesh, transfer, relit, sun, irradiance, domain, placement), meta)
 
 
 # --- transactional writes: stage every new attribute, then swap them in --------------
@@ -240,11 +326,13 @@ class Staged:
     """A bake written under staging names (``stage_bake``), waiting for
     ``finish_bake`` (swap in) or ``discard_staged`` (forget)."""
 
-    def __init__(self, mesh_name, pairs, num_coeffs, state):
+    def __init__(self, mesh_name, pairs, num_coeffs, state, placement=None, store=None):
         self.mesh_name = mesh_name
-        self.pairs = pairs              # [(staging name, final name)]
+        self.pairs = pairs              # [(staging name, final name)] on the mesh
         self.num_coeffs = num_coeffs
         self.state = state              # (active, render colour) before anything was staged
+        self.placement = placement
+        self.store = store              # the new store mesh of an evaluated bake
 
 
 def _staging_name(final):
@@ -252,162 +340,257 @@ def _staging_name(final):
 
 
 def _remove_staging(mesh):
-    for name in [a.name for a in mesh.color_attributes if a.name.startswith(STAGE_PREFIX)]:
-        mesh.color_attributes.remove(mesh.color_attributes[name])
+    for name in [a.name for a in mesh.attributes if a.name.startswith(STAGE_PREFIX)]:
+        mesh.attributes.remove(mesh.attributes[name])
 
 
-def stage_bake(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT'):
-    """Write a bake's attributes under staging names; nothing the user, a relight
-    or a render reads changes.  Any failure on the way (memory, Ctrl-C) removes
-    what was staged and re-raises, so the mesh is as it was.  Returns a Staged."""
-    check_writable(mesh, transfer, relit, sun, irradiance, domain)
-    state = _color_state(mesh)
-    _remove_staging(mesh)                   # leftovers of a crash, if any
+#: ID property of a store mesh being staged: the name of the mesh it is for.
+_STAGED_FOR = "_prt_staged_for"
 
-    def relit_rgba():
-        rgba = np.ones((relit.shape[0], 4), dtype=np.float32)
-        rgba[:, :3] = relit
-        return rgba.ravel()
-    values = [(RELIT, relit_rgba)]
+
+def _remove_staged_stores(mesh_name):
+    import bpy
+    for store in [m for m in bpy.data.meshes if m.get(_STAGED_FOR) == mesh_name and m.users == 0]:
+        bpy.data.meshes.remove(store)
+
+
+def _relit_rgba(relit):
+    return _rgba(np.asarray(relit, dtype=np.float32), alpha=1.0)
+
+
+def _bake_values(transfer, relit, sun, irradiance, spread):
+    """[(final name, thunk giving the flat RGBA float32 values, is a colour)]: the
+    transfer and sun per element spread to the items (``spread``), the colours as
+    given (already per colour item)."""
+    values = [(RELIT, lambda: _relit_rgba(relit), True)]
     if irradiance is not None:
-        values.append((IRRADIANCE, lambda: _rgba(np.asarray(irradiance, dtype=np.float32), alpha=1.0)))
+        values.append((IRRADIANCE, lambda: _relit_rgba(irradiance), True))
     for k, name in enumerate(transfer_names(transfer.shape[1])):
-        values.append((name, lambda k=k: _rgba(np.asarray(transfer[:, 4 * k:4 * k + 4], dtype=np.float32))))
+        values.append((name, lambda k=k: _rgba(spread(np.asarray(transfer[:, 4 * k:4 * k + 4],
+                                                                 dtype=np.float32))), False))
     if sun is not None:
         vis, normals = sun
-        values.append((SUN, lambda: _rgba(np.asarray(vis, dtype=np.float32))))
+        values.append((SUN, lambda: _rgba(spread(np.asarray(vis, dtype=np.float32))), False))
         if normals is not None:
-            values.append((SUN_NORMAL, lambda: _rgba(np.asarray(normals, dtype=np.float32))))
+            values.append((SUN_NORMAL, lambda: _rgba(spread(np.asarray(normals, dtype=np.float32))), False))
+    return values
+
+
+def stage_bake(mesh, transfer, relit, sun=None, irradiance=None, domain='POINT', placement=None):
+    """Write a bake's attributes under staging names (an evaluated bake: on a new
+    store mesh, plus the base-level colours on the mesh); nothing the user, a
+    relight or a render reads changes.  ``transfer`` and ``sun`` have one row per
+    element of ``placement`` (default: per vertex), ``relit`` and ``irradiance``
+    one per item of ``domain`` (check_writable).  Any failure on the way (memory,
+    Ctrl-C) removes what was staged and re-raises, so the mesh is as it was.
+    Returns a Staged."""
+    placement = _placement_of(mesh, placement)
+    check_writable(mesh, transfer, relit, sun, irradiance, domain, placement)
+    state = _color_state(mesh)
+    _remove_staging(mesh)                   # leftovers of a crash, if any
+    _remove_staged_stores(mesh.name)
+    values = _bake_values(transfer, relit, sun, irradiance, placement.to_items)
+    colour_domain = domain
     pairs = []
+    store = None
     try:
-        for final, data in values:
-            tmp = _staging_name(final)
-            attr = mesh.color_attributes.new(tmp, 'FLOAT_COLOR', domain if final in (RELIT, IRRADIANCE)
-                                             else 'POINT')
-            pairs.append((tmp, final))
+        if placement.evaluated is None:
+            target, domain = mesh, placement.domain
+        else:
+            from . import evaluated
+            target, domain = evaluated.new_store_mesh(mesh.name, placement.items), 'POINT'
+            colour_domain = 'POINT'
+            store = target
+            store[_STAGED_FOR] = mesh.name
+            base = np.asarray(placement.evaluated["base_map"], dtype=np.int64)
+            values_here = [(RELIT, lambda: _relit_rgba(np.asarray(relit)[base])),
+                           (BASE_ITEM, lambda: base.astype(np.int32))]
+            for final, data in values_here:
+                tmp = _staging_name(final)
+                kind = 'INT' if final == BASE_ITEM else 'FLOAT_COLOR'
+                attr = mesh.attributes.new(tmp, kind, 'POINT')
+                pairs.append((tmp, final))
+                attr.data.foreach_set("value" if kind == 'INT' else "color", data())
+        for final, data, colour in values:
+            tmp = final if store is not None else _staging_name(final)
+            attr = target.color_attributes.new(tmp, 'FLOAT_COLOR', colour_domain if colour else domain)
+            if store is None:
+                pairs.append((tmp, final))
             attr.data.foreach_set("color", data())
     except BaseException:
         _remove_staging(mesh)
+        if store is not None:
+            import bpy
+            bpy.data.meshes.remove(store)
         _set_color_state(mesh, *state)
         raise
     _set_color_state(mesh, *state)   # creating an attribute can steal the active colour
-    return Staged(mesh.name, pairs, int(transfer.shape[1]), state)
+    return Staged(mesh.name, pairs, int(transfer.shape[1]), state, placement, store)
 
 
 def discard_staged(mesh, staged=None):
     """Remove a staged bake (or any staging leftovers): the mesh is as before."""
     state = _color_state(mesh)
     _remove_staging(mesh)
+    _remove_staged_stores(mesh.name)
     _set_color_state(mesh, *state)
+
+
+def _remove_prt_attributes(mesh):
+    for name in [a.name for a in mesh.attributes]:
+        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, IRRADIANCE, SUN, SUN_NORMAL, BASE_ITEM):
+            mesh.attributes.remove(mesh.attributes[name])
+
+
+def _drop_store(mesh):
+    """Forget the mesh's evaluated-bake store, its object and its modifier."""
+    old = mesh.get(STORE_KEY)
+    if old is None:
+        return
+    from . import evaluated
+    del mesh[STORE_KEY]
+    for obj in evaluated.objects_of(mesh):
+        evaluated.unlink(obj)
+    evaluated.remove_store(old)
 
 
 def finish_bake(mesh, staged, meta):
     """Swap a staged bake in: remove every old PRT attribute, rename the staged
-    ones, write the metadata.  No new data is written here, only removals and
-    renames, so it does not run out of memory half-way."""
+    ones, link an evaluated bake's store, write the metadata.  No new data is
+    written here, only removals, renames and links, so it does not run out of
+    memory half-way."""
     old = read_meta(mesh) if is_baked(mesh) else None
     if old is not None:
         active, render = old.get("original_active", ""), old.get("original_render", "")
     else:
         active, render = staged.state
     state = staged.state
-    for name in [a.name for a in mesh.color_attributes]:
-        if name.startswith(TRANSFER_PREFIX) or name in (RELIT, IRRADIANCE, SUN, SUN_NORMAL):
-            mesh.color_attributes.remove(mesh.color_attributes[name])
+    placement = staged.placement or Placement('POINT', None, len(mesh.vertices))
+    _remove_prt_attributes(mesh)
     for tmp, final in staged.pairs:
-        mesh.color_attributes[tmp].name = final
-    meta = dict(meta, format_version=FORMAT_VERSION, num_coeffs=int(staged.num_coeffs),
+        mesh.attributes[tmp].name = final
+    extra = {"domain": placement.domain}
+    if staged.store is not None:
+        from . import evaluated
+        del staged.store[_STAGED_FOR]
+        old_store = mesh.get(STORE_KEY)
+        mesh[STORE_KEY] = staged.store
+        if placement.obj is not None:
+            evaluated.link(placement.obj, staged.store, placement.domain, RENDERED)
+        if old_store is not None and old_store != staged.store:
+            evaluated.remove_mesh(old_store)        # no user left once the link moved on
+        extra.update(store=EVALUATED, items=placement.items,
+                     evaluated_signature=list(placement.evaluated["signature"]))
+    else:
+        _drop_store(mesh)
+        if placement.domain == 'POINT':
+            extra = {}              # a per-vertex bake's metadata, as every version wrote it
+    meta = {k: v for k, v in meta.items() if k not in ("domain", "store", "items", "evaluated_signature")}
+    meta = dict(meta, format_version=placement.format_version, num_coeffs=int(staged.num_coeffs),
                 fingerprint=topology_fingerprint(mesh), original_active=active,
-                original_render=render)
+                original_render=render, **extra)
     _write_meta(mesh, meta)
     _set_color_state(mesh, *state)
     mesh.update()
 
 
-def _write_relit_attr(mesh, relit, irradiance=None, domain='POINT'):
+def _write_relit_attr(mesh, relit, irradiance=None, domain='POINT', meta=None):
     """Write prt_relit (and prt_irradiance) in ``domain``: both buffers are made
     before either attribute is touched; an irradiance left from an earlier
-    write that is not renewed is removed, so the two never disagree."""
+    write that is not renewed is removed, so the two never disagree.  An evaluated
+    bake's go to its store (POINT there), and the base-level colours to the mesh."""
+    where, _ = _where(mesh, meta)
+    if where is not mesh:
+        domain = 'POINT'
     state = _color_state(mesh)
-    buffers = [(RELIT, _rgba(np.asarray(relit, dtype=np.float32), alpha=1.0))]
+    buffers = [(RELIT, _relit_rgba(relit))]
     if irradiance is not None:
-        buffers.append((IRRADIANCE, _rgba(np.asarray(irradiance, dtype=np.float32), alpha=1.0)))
+        buffers.append((IRRADIANCE, _relit_rgba(irradiance)))
     for name, rgba in buffers:
-        _float_color_point(mesh, name, domain).data.foreach_set("color", rgba)
-    if irradiance is None and IRRADIANCE in mesh.color_attributes:
-        mesh.color_attributes.remove(mesh.color_attributes[IRRADIANCE])
+        _float_color(where, name, domain).data.foreach_set("color", rgba)
+    if irradiance is None and IRRADIANCE in where.color_attributes:
+        where.color_attributes.remove(where.color_attributes[IRRADIANCE])
+    if where is not mesh:
+        base = mesh.attributes.get(BASE_ITEM)
+        if base is not None and len(base.data) == len(mesh.vertices):
+            idx = np.empty(len(base.data), dtype=np.int32)
+            base.data.foreach_get("value", idx)
+            if len(idx) and 0 <= idx.min() and idx.max() < len(relit):
+                _float_color(mesh, RELIT).data.foreach_set("color", _relit_rgba(np.asarray(relit)[idx]))
+        where.update()
     _set_color_state(mesh, *state)   # creating an attribute can steal the active colour
 
 
+def _read_colors(mesh, meta, names, what):
+    """Flat float32 RGBA rows (D, 4) of each colour attribute ``names`` of a baked mesh."""
+    where, domain = _where(mesh, meta)
+    count = domain_count(where, domain)
+    out = []
+    for name in names:
+        attr = where.color_attributes.get(name)
+        if attr is None or attr.domain != domain or attr.data_type != 'FLOAT_COLOR' \
+                or len(attr.data) != count:
+            raise StorageError(f"Mesh '{mesh.name}': {what} attribute '{name}' is missing; re-bake")
+        buf = np.empty(count * 4, dtype=np.float32)
+        attr.data.foreach_get("color", buf)
+        out.append(buf.reshape(count, 4))
+    return out
+
+
 def read_transfer(mesh):
-    """(transfer (V, n) float32, meta). StorageError when missing or stale."""
+    """(transfer (D, n) float32 per stored item, meta). StorageError when missing or stale."""
     meta = read_meta(mesh)
     if meta is None:
         raise StorageError(f"Mesh '{mesh.name}' has no PRT bake; bake it first")
-    if meta.get("format_version") != FORMAT_VERSION:
+    if meta.get("format_version") not in READABLE_VERSIONS:
         raise StorageError(f"Mesh '{mesh.name}': PRT data of format {meta.get('format_version')} "
-                           f"is not readable by this version ({FORMAT_VERSION}); re-bake")
+                           f"is not readable by this version ({FORMAT_CORNERS}); re-bake")
     if meta.get("fingerprint") != topology_fingerprint(mesh):
         raise StorageError(f"Mesh '{mesh.name}' changed topology since it was baked; re-bake it")
     n = int(meta["num_coeffs"])
-    nv = len(mesh.vertices)
-    out = np.empty((nv, 4 * len(transfer_names(n))), dtype=np.float32)
-    buf = np.empty(nv * 4, dtype=np.float32)
-    for k, name in enumerate(transfer_names(n)):
-        attr = mesh.color_attributes.get(name)
-        if attr is None or attr.domain != 'POINT' or attr.data_type != 'FLOAT_COLOR':
-            raise StorageError(f"Mesh '{mesh.name}': transfer attribute '{name}' is missing; re-bake")
-        attr.data.foreach_get("color", buf)
-        out[:, 4 * k:4 * k + 4] = buf.reshape(nv, 4)
-    return out[:, :n], meta
-
-
-def _remove_sun(mesh):
-    for name in (SUN, SUN_NORMAL):
-        attr = mesh.color_attributes.get(name)
-        if attr is not None:
-            mesh.color_attributes.remove(attr)
+    blocks = _read_colors(mesh, meta, transfer_names(n), "transfer")
+    return np.concatenate(blocks, axis=1)[:, :n], meta
 
 
 def _write_sun_attrs(mesh, visibility, normals=None):
+    where, domain = _where(mesh)
     state = _color_state(mesh)
     vis = np.asarray(visibility, dtype=np.float32)
-    _float_color_point(mesh, SUN).data.foreach_set("color", _rgba(vis))
+    _float_color(where, SUN, domain).data.foreach_set("color", _rgba(vis))
     if normals is not None:
-        _float_color_point(mesh, SUN_NORMAL).data.foreach_set(
+        _float_color(where, SUN_NORMAL, domain).data.foreach_set(
             "color", _rgba(np.asarray(normals, dtype=np.float32)))
     _set_color_state(mesh, *state)
 
 
 def read_sun(mesh, count):
-    """(visibility (V, count) float32, world normals (V, 3) float32) of a
-    sun-aware bake; StorageError when the attributes are missing."""
-    nv = len(mesh.vertices)
-    out = []
-    for name in (SUN, SUN_NORMAL):
-        attr = mesh.color_attributes.get(name)
-        if attr is None or attr.domain != 'POINT' or attr.data_type != 'FLOAT_COLOR':
-            raise StorageError(f"Mesh '{mesh.name}': sun attribute '{name}' is missing; re-bake")
-        buf = np.empty(nv * 4, dtype=np.float32)
-        attr.data.foreach_get("color", buf)
-        out.append(buf.reshape(nv, 4))
-    return out[0][:, :int(count)], out[1][:, :3]
+    """(visibility (D, count) float32, world normals (D, 3) float32) of a
+    sun-aware bake, per stored item; StorageError when the attributes are missing."""
+    vis, normals = _read_colors(mesh, None, (SUN, SUN_NORMAL), "sun")
+    return vis[:, :int(count)], normals[:, :3]
 
 
 def write_sun(mesh, visibility, normals=None):
-    """Replace the stored sun visibility (V, S<=4) (a relight that re-cast the
+    """Replace the stored sun visibility (D, S<=4) (a relight that re-cast the
     sun rays); the mesh must already be baked with suns."""
     normals = read_sun(mesh, 0)[1] if normals is None else normals
     check_sun(mesh, (visibility, normals))
     _write_sun_attrs(mesh, visibility, normals)
+    _where(mesh)[0].update()
     mesh.update()
 
 
-def write_relit(mesh, relit, irradiance=None, domain='POINT'):
-    """Write relit colours (V or L, 3) into prt_relit and the irradiance (the same
-    shape) into prt_irradiance, in ``domain``; the mesh must already be baked."""
+def write_relit(mesh, relit, irradiance=None, domain='POINT', placement=None):
+    """Write relit colours (one per item of ``domain``) into prt_relit and the
+    irradiance (the same shape) into prt_irradiance; the mesh must already be
+    baked.  With the ``placement`` of an evaluated bake (a skipped re-bake), a
+    deleted "PRT Lighting" modifier is put back."""
+    meta = read_meta(mesh)
     check_colors(mesh, relit, irradiance, domain)
-    _write_relit_attr(mesh, relit, irradiance, domain)
+    _write_relit_attr(mesh, relit, irradiance, domain, meta)
+    if placement is not None and placement.evaluated is not None and placement.obj is not None:
+        from . import evaluated
+        evaluated.link(placement.obj, _where(mesh, meta)[0], placement.domain, RENDERED)
     mesh.update()
 
 
@@ -435,11 +618,12 @@ def show(mesh, which):
 
 
 def clear(mesh):
-    """Remove exactly what bake and relight added, restoring the active colours."""
+    """Remove exactly what bake and relight added (an evaluated bake's store and
+    modifier too), restoring the active colours."""
     meta = read_meta(mesh) if is_baked(mesh) else None
-    for name in [a.name for a in mesh.color_attributes]:
-        if name.startswith((TRANSFER_PREFIX, STAGE_PREFIX)) or name in (RELIT, IRRADIANCE, SUN, SUN_NORMAL):
-            mesh.color_attributes.remove(mesh.color_attributes[name])
+    _remove_prt_attributes(mesh)
+    _remove_staging(mesh)
+    _drop_store(mesh)
     if meta is not None:
         _set_color_state(mesh, meta.get("original_active", ""), meta.get("original_render", ""))
         del mesh[META_KEY]

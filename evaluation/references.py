@@ -47,7 +47,8 @@ import numpy as np
 from ..core import projection
 from ..core.error import rel_rmse
 from ..core.errors import PRTError
-from ..blender import geometry, materials, world
+from ..blender import geometry, world
+from ..blender import targets as mesh_targets
 from ..blender.compat import ensure_node_tree
 
 __all__ = ["ReferenceInputError", "cycles_bake", "exact_reference", "noise_of_cycles",
@@ -197,7 +198,9 @@ def _read_colors(attr):
 def cycles_bake(scene, objects, samples=64, with_color=False, indirect=False, seed=0, domain='POINT',
                 color_only=False):
     """Cycles DIFFUSE vertex bake of ``objects``: {obj.name: (V, 3) float64}
-    ((L, 3), one per face corner, with ``domain='CORNER'``).
+    ((L, 3), one per face corner, with ``domain='CORNER'``; FIELD_NOTES: Cycles bakes
+    into the active colour attribute's domain, each corner its own face's value, the
+    reference for flat faces and sharp edges).
 
     DIRECT gives (1/pi) integral L V max(N.w, 0) dw; with_color=True adds the
     COLOR pass (the diffuse albedo); indirect=True adds bounced light;
@@ -363,7 +366,9 @@ def _visible_sum(occluded, normals, dirs, weights):
 
 def exact_reference(scene, objects, resolution=DEFAULT_RESOLUTION, with_color=False,
                     shadowed=True, chunk=CHUNK, depsgraph=None):
-    """Brute-force per-vertex integral, no SH: {obj.name: (V, 3) float64}.
+    """Brute-force per-vertex integral, no SH: {obj.name: (V, 3) float64}, per stored
+    item of the bake (a face corner for a CORNER bake, core.corners), with the
+    bake's own ray origins and self-hit rules (geometry.BakeTarget).
 
     value = albedo * sum_texels L_t V_t max(N.w_t, 0) Omega_t / pi over the
     world image area-averaged to ``resolution`` (H, W) (never upsampled), with
@@ -419,9 +424,9 @@ def exact_reference(scene, objects, resolution=DEFAULT_RESOLUTION, with_color=Fa
                 cos = np.clip(normals[ids] @ dirs.T, 0.0, None)
                 values[ids] = cos @ (radiance * omega[:, None]) / math.pi
         if with_color:
-            albedo, _ = materials.vertex_albedo(obj, obj.data)
+            albedo, _ = mesh_targets.element_albedo(obj, target)
             values *= albedo
-        out[obj.name] = values
+        out[obj.name] = target.placement.to_items(values)
     return out
 
 

@@ -2,7 +2,7 @@
 import json
 
 from ..bake.settings import UI_NAMES
-from ..blender import storage
+from ..blender import storage, targets
 
 
 def draw_progress(layout, context):
@@ -67,6 +67,9 @@ def draw_last_bake(layout, obj):
     col = layout.column(align=True)
     col.label(text=f"{meta.get('mode', '?').title()}, order {meta.get('order')}, "
                    f"{last.get('vertices', '?')} vertices")
+    where = targets.describe_store(obj, meta)
+    if where:
+        col.label(text=where[0], icon=where[1])
     col.label(text=f"Rays cast {last.get('rays_cast', 0):,} (skipped {last.get('rays_skipped', 0):,})")
     left = last.get("leave_out") or {}
     if left.get("vertices_analytic"):

@@ -188,7 +188,8 @@ def test_albedo_matches_cycles_diffuse_color(scene, refs, rel_rmse, material):
         principled(obj).inputs["Roughness"].default_value = 1.0
     elif material == "principled no specular":
         principled(obj).inputs["Specular IOR Level"].default_value = 0.0
-    color = refs.cycles_bake(scene, [obj], samples=16, with_color=True)["Sphere"]
+    # flat: PRT stores per face corner (docs/meshes.md), so Cycles bakes per corner too
+    color = refs.cycles_bake(scene, [obj], samples=16, with_color=True, domain='CORNER')["Sphere"]
     relit = prt([obj], 'UNSHADOWED', 3)["Sphere"]
     err = rel_rmse(relit, color)
     print(f"{material}: PRT vs Cycles DIRECT+COLOR {err:.4f}")

@@ -42,9 +42,13 @@ def grid_mesh(name, half, n, z=0.0):
     return me
 
 
-def bm_mesh(name, build):
+def bm_mesh(name, build, smooth=True):
+    """A mesh built by bmesh; smooth (vertex normals, the POINT layout) unless
+    ``smooth`` is False (flat faces: the CORNER layout, core.corners)."""
     bm = bmesh.new()
     build(bm)
+    for f in bm.faces:
+        f.smooth = smooth
     me = bpy.data.meshes.new(name)
     bm.to_mesh(me)
     bm.free()
@@ -230,6 +234,7 @@ def test_recast_past_adjacent_faces(G, clean_scene):
     faces = [(0, 1, 2), (0, 2, 3), (0, 3, 4), (0, 4, 1)]
     me = bpy.data.meshes.new("Groove")
     me.from_pydata(verts, [], faces)
+    me.shade_smooth()           # vertex normals (the POINT layout): the crease's own faces are all 4
     me.update()
     groove = link("Groove", me)
     d = np.array([[[1.0, 0.0, 0.2]]])   # above the vertex normal's plane, under the wall's
@@ -354,17 +359,18 @@ def test_deforming_modifier_is_baked_as_evaluated(G, clean_scene):
 
 # --- errors ----------------------------------------------------------------------------------------
 
-def test_topology_changing_modifier_on_target_raises(G, clean_scene):
+def test_topology_changing_modifier_bakes_the_evaluated_mesh(G, clean_scene):
+    """A topology-changing modifier is no longer refused: the target is the
+    evaluated mesh, stored per evaluated item (blender/evaluated.py)."""
     ob = link("Blocky", cube("Blocky"))
     ob.modifiers.new("Smoothing", 'SUBSURF')
     ob.modifiers.new("Bend", 'SIMPLE_DEFORM')
-    with pytest.raises(G.GeometryError) as err:
-        scene_geometry(G).target(ob)
-    msg = str(err.value)
-    assert "'Blocky'" in msg and "'Smoothing'" in msg and "Apply" in msg
-    assert "'Bend'" not in msg                    # a deform modifier is not blamed
+    tgt = scene_geometry(G).target(ob)
+    assert tgt.placement.evaluated is not None and tgt.vertex_count == 26
+    assert tgt.placement.items == 26 and len(tgt.placement.evaluated["base_map"]) == 8
     ob.modifiers["Smoothing"].show_viewport = False
-    assert scene_geometry(G).target(ob).vertex_count == 8
+    tgt = scene_geometry(G).target(ob)
+    assert tgt.vertex_count == 8 and tgt.placement.evaluated is None
 
 
 def test_faceless_hidden_and_non_mesh_targets_raise(G, clean_scene):

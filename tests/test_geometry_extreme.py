@@ -284,13 +284,23 @@ def test_loose_vertices_and_edges_are_black_and_counted(P):
 
 def test_zero_length_normals_of_a_double_sided_quad(P):
     """Two coincident faces of opposite winding: every vertex normal sums to zero.
-    No crash; zero transfer, black, every vertex counted and warned about."""
+    Smooth: no crash; zero transfer, black, every vertex counted and warned about.
+    Flat (as built): each face corner has its own face's normal (the CORNER layout,
+    core.corners), so each side is lit from the side it faces, as Cycles shades
+    both: 1 under a constant world of 1, shadowed too (the other face shares the
+    vertices, so it neither blocks nor counts as a surface lying on it)."""
     verts = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
     obj = link(P, "TwoSided", pydata_mesh("TwoSided", verts, [], [(0, 1, 2, 3), (3, 2, 1, 0)]))
     n = np.array([v.vector[:] for v in obj.data.vertex_normals]) if hasattr(obj.data, "vertex_normals") \
         else np.array([v.normal[:] for v in obj.data.vertices])
     assert np.abs(n).max() < 1e-6                                   # the case itself
     constant_world(P.scene)
+    for mode in ('UNSHADOWED', 'SHADOWED'):
+        rep = bake(P, [obj], mode=mode, order=3, rays=16)
+        assert entry(rep, "TwoSided")["domain"] == 'CORNER'
+        np.testing.assert_allclose(relit(obj), 1.0, atol=2e-6)
+        assert entry(rep, "TwoSided")["leave_out"]["vertices_invalid"] == 0
+    obj.data.shade_smooth()
     for mode in ('UNSHADOWED', 'SHADOWED'):
         rep = bake(P, [obj], mode=mode, order=3, rays=16)
         np.testing.assert_array_equal(relit(obj), 0.0)
@@ -421,28 +431,7 @@ def sort_elements_group():
     return ng
 
 
-@pytest.mark.parametrize("kind", ["SUBSURF", "ARRAY", "MIRROR", "DECIMATE", "SORT"])
-def test_topology_changing_modifiers_are_refused_by_name(P, kind):
-    constant_world(P.scene)
-    obj = link(P, "Mod", sphere_mesh("Mod"))
-    if kind == "SORT":
-        if not hasattr(bpy.types, "GeometryNodeSortElements"):
-            pytest.skip("no Sort Elements node in this Blender")
-        mod = obj.modifiers.new("Sorted", 'NODES')
-        mod.node_group = sort_elements_group()
-    else:
-        mod = obj.modifiers.new(f"My {kind.title()}", kind)
-        if kind == "DECIMATE":
-            mod.ratio = 0.5
-        if kind == "MIRROR":
-            mod.use_bisect_axis[0] = True
-    select([obj])
-    before = snapshot(obj.data)
-    with pytest.raises(RuntimeError) as info:
-        bpy.ops.prt.bake(mode='UNSHADOWED', order=3)
-    msg = str(info.value)
-    assert f"'{mod.name}'" in msg and "Apply" in msg, msg
-    assert snapshot(obj.data) == before
+# Topology-changing modifiers are baked on the evaluated mesh: tests/test_modifiers.py.
 
 
 def test_vertex_preserving_modifiers_bake_the_evaluated_mesh(P, tmp_path):

@@ -1,0 +1,126 @@
+"""Where a bake element touches another surface (geometry.py's contact rules 3 and 4).
+
+Two cases, both found with the scene's BVH (``find_nearest_range``) around the
+element's point, among the triangles that are not around its own vertex:
+
+* **Pressed** (rule 3): every one of the element's own faces, near its point,
+  lies *on* a surface that faces it (normals at least 120 degrees apart): a
+  face lying on another, like a cube's bottom on the ground, or the sole of a
+  foot on a floor.  Every ray of it would start inside the contact, so none
+  gets through: the element is blocked in every direction (zero transfer, no
+  sun), as Cycles bakes it.
+* **Behind** (rule 4): the element touches a surface it partly faces (the rim
+  of a smooth-shaded box standing on the ground: its averaged normal points
+  out and down), so lifting the ray origin along the normal would put it under
+  that surface, where every upward ray hits the surface from below.  The origin
+  is moved back in front of the surface, one offset above it: the rays that go
+  under the surface are blocked by it, the others leave.  A point already
+  behind the surface (a chin dipping through the ground) is left alone: it
+  sees what is behind, as it does in Cycles.
+
+Elements of the CORNER layout are all tested (self-contact too: two parts of one
+mesh).  POINT elements (smooth meshes) are tested only where they lie inside
+another object's box, so a smooth mesh that touches nothing bakes bit for bit as
+before, and the test costs nothing there.
+"""
+import numpy as np
+from mathutils import Vector
+
+#: A point within this many ray offsets of a surface lies on it.
+ON_SURFACE = 0.25
+#: Normals at least this opposed (cosine) press face to face.
+FACE_TO_FACE = -0.5
+#: How far around the element's point (in ray offsets) contact is looked for.
+REACH = 2.0
+
+
+def contact_state(target, scene, own_box):
+    """(pressed (E,) bool, the facing triangle of each pressed element (E,) int64,
+    origin shifts (E, 3) or None) of a BakeTarget."""
+    count = target.vertex_count
+    pressed = np.zeros(count, dtype=bool)
+    facing_tri = np.zeros(count, dtype=np.int64)
+    ids = _candidates(target, scene, own_box)
+    if not ids.size:
+        return pressed, facing_tri, None
+    shifts = np.zeros((count, 3))
+    per_vertex = target.layout.per_vertex
+    vertex = target.layout.vertex
+    start, stop = target.triangle_range
+    around = vertex[target.own_triangles()]             # (T, 3) vertex ids of this object's triangles
+    near = scene.bvh.find_nearest_range
+    nudges = target.nudges
+    origins = target.ray_origins(ids, shifted=False)
+
+    def facing(point, n, reach, i):
+        """Surfaces near ``point`` that face normal n: [(dot, location, normal, index)]."""
+        out = []
+        for loc, normal, idx, _ in near(point, reach):
+            if start <= idx < stop and (per_vertex or (around[idx - start] == vertex[i]).any()):
+                continue        # this object's own faces (POINT), or those at this vertex (CORNER)
+            if idx == 0:        # geometry.SENTINEL
+                continue
+            d = normal.dot(n)
+            if d < -1e-6:
+                out.append((d, loc, normal, idx))
+        return out
+
+    for row, i in enumerate(ids.tolist()):
+        n = Vector(target.normals[i].tolist())
+        off = float(target.offsets[i])
+        p = target.positions[i] + (nudges[i] if nudges is not None else 0.0)
+        found = facing(p.tolist(), n, REACH * off, i)
+        if not found:
+            continue
+        best = min(found, key=lambda f: f[0])
+        if best[0] < FACE_TO_FACE and all(
+                any(f[0] < FACE_TO_FACE for f in facing(q, n, ON_SURFACE * off, i))
+                for q in _samples(target, i, off)):
+            pressed[i] = True
+            facing_tri[i] = best[3]
+            continue
+        # rule 4: the origin in front of the most opposed surface, one offset above it,
+        # unless the point itself is behind it (geometry passing through a surface:
+        # it sees what is behind, as in Cycles)
+        n_s = np.array(best[2])
+        loc = np.array(best[1])
+        if float((np.asarray(p) - loc) @ n_s) < -ON_SURFACE * off:
+            continue
+        height = float((origins[row] - loc) @ n_s)
+        if height < off:
+            shifts[i] = (off - height) * n_s
+    target.cast_count += len(ids)
+    return pressed, facing_tri, (shifts if shifts.any() else None)
+
+
+def _samples(target, i, off):
+    """Points on the element's own faces near its point: towards each own
+    triangle's centre, ``REACH`` offsets away (half the way, on small faces)."""
+    tris = target.adjacent_triangles(i) - target.triangle_range[0]
+    p = target.positions[i]
+    centres = target.positions[target.own_triangles()[tris]].mean(axis=1)
+    out = []
+    for c in centres:
+        d = c - p
+        length = float(np.sqrt(d @ d))
+        if length > 0:
+            out.append((p + d * (min(REACH * off, 0.5 * length) / length)).tolist())
+    return out or [p.tolist()]
+
+
+def _candidates(target, scene, own_box):
+    """The elements to test: every one with a normal in the CORNER layout; in the
+    POINT layout those inside another object's box grown by the reach."""
+    has_normal = (target.normals * target.normals).sum(axis=1) > 0
+    if not target.layout.per_vertex:
+        return np.flatnonzero(has_normal)
+    lows, highs = scene.boxes()
+    if len(lows) <= 1:
+        return np.zeros(0, dtype=np.int64)
+    grow = (REACH + 1.0) * target.offsets[:, None]
+    p = target.positions
+    inside = np.zeros(len(p), dtype=bool)
+    for b in range(len(lows)):
+        if b != own_box:
+            inside |= ((p >= lows[b] - grow) & (p <= highs[b] + grow)).all(axis=1)
+    return np.flatnonzero(inside & has_normal)
