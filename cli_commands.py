@@ -5,7 +5,7 @@ anything the user can fix; cli.main prints it."""
 import os
 
 from .core.errors import PRTError
-from .bake.settings import from_arguments
+from .bake.settings import RAY_ENGINE_ITEMS, from_arguments
 from .cli_workers import Workers, split_shares
 
 
@@ -89,9 +89,15 @@ def _bake(context, objects, args):
     return BakeJob(context, objects, _settings(args)).run(Progress(context, "PRT bake"))
 
 
+_ENGINE_NAMES = {key: name for key, name, _ in RAY_ENGINE_ITEMS}
+
+
 def _summary(report):
     shared = report.get("seconds", {})
-    print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s")
+    engine = report.get("ray_engine") or {}
+    cast_by = (f", rays cast by {_ENGINE_NAMES.get(engine.get('engine'), engine.get('engine'))} "
+               f"({engine.get('threads')} thread(s))" if engine.get("threads") else "")
+    print(f"  world {shared.get('world', 0.0):.2f} s, BVH {shared.get('bvh_build', 0.0):.2f} s{cast_by}")
     render = (report.get("world") or {}).get("render")
     if render:              # a world rendered by Cycles (blender/world_render.py)
         took = "cached" if render.get("cache_hit") else f"{render.get('seconds', 0.0):.2f} s"

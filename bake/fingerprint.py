@@ -40,7 +40,8 @@ def bake_fingerprint(job, target):
     lighting_matters = job.order_requested == AUTO
     if s.mode in RAY_MODES:
         keys.update(noise_target=float(s.noise_target), first_rays=int(s.first_rays),
-                    leave_out=bool(s.leave_out), ray_batch=int(s.ray_batch))
+                    leave_out=bool(s.leave_out), ray_batch=int(s.ray_batch),
+                    ray_engine=job.ray_engine, early_stop=bool(s.early_stop))
         lighting_matters |= s.noise_target > 0
     if job.order_requested == AUTO:
         keys["tolerance"] = float(s.tolerance)

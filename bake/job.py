@@ -18,7 +18,7 @@ import time
 import uuid
 
 from ..core import adaptive
-from ..blender import geometry, linked, progress, storage
+from ..blender import geometry, linked, progress, rays, storage
 from ..blender import targets as mesh_targets
 from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
@@ -79,6 +79,8 @@ class BakeJob:
             raise BakeInputError("A job either bakes a share or merges parts, not both")
         if (self.share is not None or self.parts is not None) and settings.mode == 'INTERREFLECTED':
             raise BakeInputError(NO_SHARES_MESSAGE)
+        # The engine that casts (blender/rays.py); a merge takes the parts' own.
+        self.ray_engine = (parts[0][0].get("ray_engine") if parts else None) or rays.resolve(settings.ray_engine)
         self.objects = mesh_objects(objects)
         check_shared_meshes(self.scene, self.objects)
         for obj in self.objects:
@@ -97,6 +99,7 @@ class BakeJob:
         self.seconds = {}           # job-wide stages, counted once (world_*, bvh_build)
         self.object_seconds = {}    # per-object stages (rays, relight, attribute_writes)
         self.culled = {}            # per-object rays the box test answered (core.culling), not cast
+        self.stops = {}             # per-object early-stop threshold and its detail (early_stop.py)
         self.committed = False
 
     def add_seconds(self, stage, t0, obj=None):
@@ -114,7 +117,8 @@ class BakeJob:
 
     def _read_scene(self):
         """The scene's geometry and the job's objects' targets in it."""
-        self.geometry = geometry.SceneGeometry.from_depsgraph(self.context.evaluated_depsgraph_get())
+        self.geometry = geometry.SceneGeometry.from_depsgraph(self.context.evaluated_depsgraph_get(),
+                                                              self.ray_engine)
         return [self.geometry.target(obj) for obj in self.objects]
 
     # -- the passes -------------------------------------------------------------
@@ -127,7 +131,7 @@ class BakeJob:
         t0 = time.perf_counter()
         targets = self._read_scene()
         if s.mode in RAY_MODES:
-            self.geometry.bvh   # built here, so "bvh_build" times it (UNSHADOWED needs none)
+            self.geometry.rays  # built here, so "bvh_build" times it (UNSHADOWED needs none)
         self.add_seconds("bvh_build", t0)
         if s.auto_order:
             yield 0.0, "choosing the order"
@@ -238,7 +242,14 @@ class BakeJob:
         return JobReport(objects=objs, seconds=self.seconds, world=self.world_info,
                          cache_hits=self.cache_hits, order_choice=self.order_choice,
                          auto_order=self.order_requested == AUTO,
-                         nonfinite_vertices=getattr(self.geometry, "left_out", None)).as_dict()
+                         nonfinite_vertices=getattr(self.geometry, "left_out", None),
+                         ray_engine=self.engine_info()).as_dict()
+
+    def engine_info(self):
+        """The report's "ray_engine": the setting, the engine that ran and its threads."""
+        engine = getattr(self.geometry, "_rays", None)
+        return {"setting": str(self.settings.ray_engine).upper(), "engine": self.ray_engine,
+                "threads": int(getattr(engine, "threads", 1)) if engine is not None else None}
 
     # -- chunks (bake --chunk I/N --chunk-out PART) ------------------------------
     def write_part(self, path):

@@ -88,7 +88,7 @@ def job_part(job):
               "chunk": format_chunk(*job.share), "shares": list(job.share[0]),
               "count": job.share[1],
               "blend": _blend_path(), "objects": [], "settings": settings_dict(s, job.order_requested),
-              "order": s.order, "order_choice": job.order_choice,
+              "order": s.order, "order_choice": job.order_choice, "ray_engine": job.ray_engine,
               "seconds": {k: round(v, 6) for k, v in job.seconds.items()}}
     arrays = {}
     for k, res in enumerate(job.results.values()):
@@ -212,6 +212,10 @@ def check_parts(parts):
                                  f"{header['path']} of {n}")
         if header["settings"] != first["settings"] or header["order"] != first["order"]:
             raise BakeInputError(f"{header['path']} was baked with other settings than {first['path']}")
+        if header.get("ray_engine") != first.get("ray_engine"):
+            raise BakeInputError(f"{header['path']} was cast by the {header.get('ray_engine')} ray engine, "
+                                 f"{first['path']} by {first.get('ray_engine')}: bake every share with "
+                                 f"the same --ray-engine")
         names = [o["name"] for o in header["objects"]]
         prints = [o["fingerprint"] for o in header["objects"]]
         if names != [o["name"] for o in first["objects"]] or \

@@ -9,7 +9,8 @@ import numpy as np
 
 from ..core import interreflection
 from ..core import relight as core_relight
-from ..blender import cache, geometry, storage, targets, world
+from ..core import sun as core_sun
+from ..blender import cache, geometry, rays, storage, targets, world
 from . import suns as sun_shadows
 from .errors import BakeInputError
 from .results import jsonable, report_warnings
@@ -92,11 +93,13 @@ def relight_objects(scene, objects, dering='AUTO'):
     order = max(int(meta.get("order") or np.sqrt(t.shape[1] // stored_channels(meta)))
                 for _, t, meta in baked)
     t0 = time.perf_counter()
-    lighting, info = world.world_lighting(scene, order, dering=dering)
+    sun_relight = SunRelight(scene, order, dering)
+    # The plain lighting, unless every object is sun-aware (each uses its sun mode's).
+    modes = {SunRelight.lighting_mode(meta) for _, _, meta in baked}
+    lighting, info = sun_relight.world(modes.pop() if len(modes) == 1 else 'OFF')
     t_world = time.perf_counter() - t0
     out = []
     writes = []
-    sun_relight = SunRelight(scene, order, dering)
     for obj, t, meta in baked:
         t0 = time.perf_counter()
         lig, sun_add, sun_entry = sun_relight.prepare(obj, meta, lighting, 1.0)
@@ -136,16 +139,26 @@ class SunRelight:
         self._geometry = None
         self.pending = {}
 
-    def _world(self, mode):
+    def world(self, mode):
+        """(lighting, info) of the world with the suns of ``mode`` taken out, read once."""
         if mode not in self._lighting:
             self._lighting[mode] = world.world_lighting(self.scene, self.order, dering=self.dering, suns=mode)
         return self._lighting[mode]
 
-    def _target(self, obj):
+    @staticmethod
+    def lighting_mode(meta):
+        """The sun mode whose residual lighting relights this bake ('OFF': plain)."""
+        stored = sun_shadows.stored_suns(meta)
+        return 'OFF' if stored is None or stored_channels(meta) != 1 else stored[0]
+
+    def _target(self, obj, meta):
         import bpy
         try:
             if self._geometry is None:
-                self._geometry = geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+                # The engine the bake cast with (bit-identical sun rays), where it runs here.
+                engine = rays.resolve_or_auto((meta.get("last_bake") or {}).get("ray_engine") or 'AUTO')
+                self._geometry = geometry.SceneGeometry.from_depsgraph(
+                    bpy.context.evaluated_depsgraph_get(), engine)
             return self._geometry.target(obj)
         except geometry.GeometryError as exc:
             raise BakeInputError(f"The suns moved since '{obj.name}' was baked, so its sun shadows must "
@@ -157,12 +170,17 @@ class SunRelight:
         if stored is None or stored_channels(meta) != 1:
             return lighting, 0.0, None
         mode, rays, old = stored
-        lig, info = self._world(mode)
+        lig, info = self.world(mode)
         current = sun_shadows.world_suns(info)
         entry = {"mode": mode, "suns": sun_shadows.describe(current), "visibility": "none",
                  "sun_rays_cast": 0}
         if not current:
             return lig, 0.0, entry
+        key = _sun_key(meta, rays, current)
+        found = _SUN_WEIGHTS.get(obj.data.as_pointer())
+        if found is not None and found[0] == key:          # the same suns over the same bake
+            entry["visibility"] = "stored"
+            return lig, core_sun.sun_colour(found[1], [s.power for s in current], albedo), entry
         vis = sun_shadows.reuse_visibility(obj.data, meta, current, rays)
         normals = None
         if vis is not None:
@@ -172,7 +190,7 @@ class SunRelight:
                 vis = None
         if vis is None:
             t0 = time.perf_counter()
-            target = self._target(obj)
+            target = self._target(obj, meta)
             spread = target.placement.to_items          # per element -> per stored item
             normals = spread(target.normals)
             cast = 0
@@ -188,13 +206,35 @@ class SunRelight:
                          seconds=round(time.perf_counter() - t0, 6))
         else:
             entry["visibility"] = "stored"
-        return lig, sun_shadows.sun_part(normals, current, vis, albedo), entry
+        weights = core_sun.sun_weights(normals, [s.direction for s in current], vis, np.float32)
+        if obj.name in self.pending:                # re-cast: kept once written
+            self.pending[obj.name] += (key, weights)
+        else:
+            _remember_sun_weights(obj.data, key, weights)
+        return lig, core_sun.sun_colour(weights, [s.power for s in current], albedo), entry
 
     def write(self, obj):
         if obj.name in self.pending:
-            vis, normals, entry = self.pending.pop(obj.name)
+            vis, normals, entry, key, weights = self.pending.pop(obj.name)
             storage.write_sun(obj.data, vis, normals)
             storage.update_meta(obj.data, sun=entry)
+            _remember_sun_weights(obj.data, key, weights)
+
+
+#: mesh pointer -> (key, sun weights (V, S) float32, core.sun.sun_weights): what a
+#: relight needs of a sun-aware bake while its suns stay put, without reading the
+#: sun attributes again (the key: bake id, sun rays, the suns' directions and radii).
+_SUN_WEIGHTS = cache.Cache("sun weights", max_entries=64, max_bytes=TRANSFER_CACHE_BYTES // 4)
+
+
+def _sun_key(meta, rays, suns):
+    return (meta.get("bake_id"), int(rays),
+            tuple((tuple(float(x) for x in s.direction), float(s.radius)) for s in suns))
+
+
+def _remember_sun_weights(mesh, key, weights):
+    weights.setflags(write=False)
+    _SUN_WEIGHTS.put(mesh.as_pointer(), (key, weights), size=weights.nbytes)
 
 
 def _generator_value(gen):

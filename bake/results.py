@@ -63,10 +63,12 @@ class JobReport:
     order_choice: dict = None
     auto_order: bool = False
     nonfinite_vertices: dict = None     # object name -> vertices, triangles left out (core.nonfinite)
+    ray_engine: dict = None     # {"setting", "engine", "threads"} (blender/rays.py)
 
     def as_dict(self):
         rep = {"objects": self.objects, "seconds": {k: round(v, 6) for k, v in self.seconds.items()},
-               "world": jsonable(self.world), "cache_hits": dict(self.cache_hits)}
+               "world": jsonable(self.world), "cache_hits": dict(self.cache_hits),
+               "ray_engine": self.ray_engine}
         if self.auto_order:
             rep["order_choice"] = self.order_choice
         if self.nonfinite_vertices:

@@ -47,6 +47,13 @@ SUN_ITEMS = (
     ('3', "3 Suns", "The three brightest compact clusters"),
     ('4', "4 Suns", "The four brightest compact clusters"),
 )
+#: The ray engines (blender/rays.py, which says what each does).
+RAY_ENGINE_ITEMS = (
+    ('AUTO', "Auto", "Embree where its wheel is installed (Linux x64, Windows x64, macOS 13+), "
+                     "else Blender's BVHTree"),
+    ('BVHTREE', "BVHTree", "Blender's mathutils BVHTree: one Python call per ray"),
+    ('EMBREE', "Embree", "Intel Embree (embreex): whole batches of rays in C, on every core"),
+)
 DERING_ITEMS = (
     ('AUTO', "Auto", "Window the lighting only when its reconstruction goes negative"),
     ('NONE', "None", "Use the projected coefficients as they are"),
@@ -143,6 +150,17 @@ SETTINGS = (
     Setting("skip_unchanged", True, bool, ui=False, cli="--force", cli_negate=True,
             cli_help="bake even when nothing changed since the stored bake"),
     Setting("ray_batch", 256, ui=False),    # rays per occlusion call (results depend on it: fixed)
+    # The ray engine and the early stop (issue 17; blender/rays.py, core/stopping.py):
+    Setting("ray_engine", 'AUTO', str, "Ray Engine", "What casts the rays: Embree (fast, on every "
+            "core) where its wheel is installed, or Blender's BVHTree", items=RAY_ENGINE_ITEMS,
+            cli="--ray-engine", cli_type=str.upper, cli_metavar="AUTO|BVHTREE|EMBREE",
+            cli_help="AUTO (Embree where its wheel is installed, else Blender's BVHTree), BVHTREE "
+                     "or EMBREE; default AUTO"),
+    Setting("early_stop", True, bool, "Early Stop", "A vertex stops casting once more rays would not "
+            "change its error under any of the test worlds (Rays stays the cap)",
+            cli="--all-rays", cli_negate=True,
+            cli_help="cast --rays at every vertex the bound test leaves (no early stop: by default "
+                     "a vertex stops once more rays would not change its error under any test world)"),
 )
 BY_NAME = {s.name: s for s in SETTINGS}
 #: The properties the panel copies from Scene.prt_lighting onto the prt.bake operator.
@@ -170,6 +188,9 @@ class _Rules:
         the message in total, not only per vertex."""
         if self.mode not in MODES:
             raise BakeInputError(f"Unknown bake mode '{self.mode}'; use one of {', '.join(MODES)}")
+        engines = tuple(i[0] for i in RAY_ENGINE_ITEMS)
+        if str(self.ray_engine).upper() not in engines:
+            raise BakeInputError(f"Unknown ray engine '{self.ray_engine}'; use one of {', '.join(engines)}")
         if self.auto_order:
             if not 0.0 < float(self.tolerance) < 1.0:
                 raise BakeInputError(f"The Auto order's tolerance must be between 0 and 1 "

@@ -8,9 +8,10 @@ import time
 
 import numpy as np
 
-from ..core import adaptive, sampling, transfer
+from ..core import adaptive, parallel, sampling, stopping, transfer
 from ..core import relight as core_relight
 from ..blender import targets as mesh_targets
+from . import early_stop
 from . import estimate as error_estimate
 from . import fingerprint as bake_fingerprint
 from . import parts as bake_parts
@@ -41,12 +42,47 @@ def adaptive_chunk(job, target, ids, order, seed, tol):
             bound[rest] = cells.occluded_fraction_bound(pos[rest], nrm[rest], lift[rest],
                                                         cap=1.0 / max(int(s.first_rays), 1))
         t_bound = time.perf_counter() - tb
+    occluded_for = lambda rows: target.occlusion(ids[rows], cull=s.leave_out)     # noqa: E731
+    tau = stop_threshold(job, target)
+    first = stopping.first_round(s.rays, s.first_rays)
+    if tau is not None and len(stopping.useful_rounds(s.rays, first, tau)) > 1:
+        # Only the rays the error needs (core.stopping); with one useful round, the
+        # plain loop below casts the very same rays.
+        res = stopping.nested_transfer(target.normals[ids], order, s.rays, occluded_for, ids, seed, tau,
+                                       job.lighting, first=first, open_mask=mask, ray_batch=s.ray_batch)
+        return res, t_bound
     res = adaptive.adaptive_transfer(
-        target.normals[ids], order, s.rays, lambda rows: target.occlusion(ids[rows], cull=s.leave_out),
-        ids, seed,
+        target.normals[ids], order, s.rays, occluded_for, ids, seed,
         job.lighting, tol, first=s.first_rays, open_mask=mask, occluded_bound=bound,
         ray_batch=s.ray_batch)
     return res, t_bound
+
+
+def stop_threshold(job, target):
+    """The early-stop threshold of ``target`` (bake/early_stop.py), once per
+    object, or None when this bake casts every ray."""
+    if not early_stop.applies(job.settings):
+        return None
+    found = job.stops.get(target.object_name)
+    if found is None:
+        cells = job.occluder_cells() if job.settings.leave_out else None
+        found = job.stops[target.object_name] = early_stop.threshold(target, job.settings, cells)
+    return found[0]
+
+
+def chunk_threads(job, target):
+    """How many threads bake ``target``'s chunks: the engine's (1 for the BVHTree,
+    which holds the GIL). What the chunks share and build on first use is built
+    here first."""
+    threads = int(getattr(job.geometry.rays, "threads", 1))
+    if threads > 1:
+        job.geometry.cull
+        target.pressed              # contact rules 3-4 (and the BVH they search)
+        target.may_hit_own_faces()
+        if job.settings.leave_out:
+            job.occluder_cells()
+    stop_threshold(job, target)
+    return threads
 
 
 def bake_estimator(job, target, tol):
@@ -133,9 +169,14 @@ def transfer_pass(job, obj, target, res, span):
         # At most about STEP_RAYS rays between two yields, so the modal bake keeps
         # the UI responsive at any ray count (results do not depend on the step).
         step = max(1, min(int(s.chunk), STEP_RAYS // max(1, int(s.rays))))
-        for start in range(0, len(ids_all), step):
+        starts = range(0, len(ids_all), step)
+        # Chunks in threads where the engine lets go of the GIL (Embree); the
+        # results are one thread's, in order (core.parallel).
+        chunks = parallel.ordered_map(
+            lambda a: adaptive_chunk(job, target, ids_all[a:a + step], s.order, s.seed, tol),
+            starts, chunk_threads(job, target))
+        for start, (r, tb) in zip(starts, chunks):
             ids = ids_all[start:start + step]
-            r, tb = adaptive_chunk(job, target, ids, s.order, s.seed, tol)
             t_bound += tb
             coeffs[ids], noise[ids], per_vertex[ids] = r.transfer, r.noise, r.rays
             miss[ids], open_[ids], valid[ids] = r.miss, r.open, r.valid
@@ -150,6 +191,8 @@ def transfer_pass(job, obj, target, res, span):
         job.culled[obj.name] = sum(int(o.get("rays_culled", 0)) for h, _ in job.parts
                                    for o in h["objects"] if o["name"] == obj.name)
     stats["leave_out"]["rays_culled"] = int(job.culled.get(obj.name, 0))
+    if obj.name in job.stops:
+        stats["early_stop"] = job.stops[obj.name][1]
     # The estimate's Monte Carlo part: the noise and what agreeing rays may have
     # missed (core.adaptive.adaptive_transfer), per vertex.
     noise_std = np.sqrt(noise * noise + miss * miss) * albedo if s.mode in RAY_MODES else None
@@ -179,6 +222,7 @@ def transfer_pass(job, obj, target, res, span):
     report = {
         "name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
         "rays": s.rays if s.mode in RAY_MODES else 0,
+        "ray_engine": job.ray_engine if s.mode in RAY_MODES else None,
         "clamped_values": int(clamped), "albedo": albedo_notes,
         "error_estimate": estimate, "error_estimate_detail": estimate_detail, **stats,
     }

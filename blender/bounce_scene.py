@@ -9,11 +9,9 @@ off its surface, skipping hits on the triangles around the point's own
 vertices (the self-hit rule of ``geometry.BakeTarget``), with the same box
 culling.
 """
-import gc
 
 import bpy
 import numpy as np
-from mathutils import Vector
 
 from ..core.bounce_sources import Surfaces, own_triangle, vertex_normals
 from . import materials, targets
@@ -121,8 +119,7 @@ class SourceRays:
         that is not a self-hit (the back of a triangle around its ``own``
         vertices); ray m starts at ``origins[rows[m]]``."""
         tri_rows = self.geo.triangles
-        starts = [Vector(o) for o in origins.tolist()]      # one per point: parsed once
-        idx, out_t = self._cast(map(starts.__getitem__, rows.tolist()), dirs)
+        idx, out_t = self._cast(origins, dirs, rows)
         out_tri = idx.copy()
         live = np.arange(len(dirs))
         for _ in range(MAX_RECASTS):
@@ -134,24 +131,15 @@ class SourceRays:
                 break
             t = out_t[live] + step[rows[live]]
             from_ = origins[rows[live]] + dirs[live] * t[:, None]
-            idx, dist = self._cast(map(Vector, from_.tolist()), dirs[live])
+            idx, dist = self._cast(from_, dirs[live])
             out_tri[live] = idx
             out_t[live] = t + dist
         return out_tri, out_t
 
-    def _cast(self, origins, dirs):
-        """One ``ray_cast`` per ray, from ``origins`` (an iterable) along ``dirs``
-        (M, 3): (BVH index (M,), 0 on a miss; distance (M,))."""
-        cast = self.geo.bvh.ray_cast
-        x, y, z = dirs.T.tolist()
-        paused = gc.isenabled()
-        gc.disable()
-        try:
-            res = list(map(cast, origins, zip(x, y, z)))
-        finally:
-            if paused:
-                gc.enable()
-        self.cast_count += len(res)
-        idx = np.array([h[2] or 0 for h in res], dtype=np.int64)
-        dist = np.array([h[3] or 0.0 for h in res], dtype=np.float64)
-        return idx, dist
+    def _cast(self, origins, dirs, rows=None):
+        """The scene's ray engine (blender/rays.py) along ``dirs`` (M, 3), ray m from
+        ``origins[rows[m]]`` (``origins[m]`` without rows): (triangle index (M,),
+        0 on a miss; distance (M,), 0 on a miss)."""
+        idx, t = self.geo.rays.intersect(origins, dirs, rows)
+        self.cast_count += len(idx)
+        return idx, np.where(idx != SENTINEL, t, 0.0)

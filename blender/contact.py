@@ -89,7 +89,7 @@ def contact_state(target, scene, own_box):
         height = float((origins[row] - loc) @ n_s)
         if height < off:
             shifts[i] = (off - height) * n_s
-    target.cast_count += len(ids)
+    target.count_rays(cast=len(ids))
     return pressed, facing_tri, (shifts if shifts.any() else None)
 
 

@@ -3,7 +3,8 @@
 ``SceneGeometry.from_depsgraph(depsgraph)`` gathers every visible mesh of an
 evaluated depsgraph (meshes with their modifiers, and the mesh that curves, text,
 metaballs, surfaces, geometry nodes and collection instances evaluate to) in world
-space, as triangles in one ``mathutils.bvhtree.BVHTree``.
+space, as triangles for one ray engine (blender/rays.py: Embree or Blender's
+``BVHTree``, setting ``ray_engine``).
 
 ``SceneGeometry.target(obj)`` gives a ``BakeTarget``: world positions and unit
 normals of the object's evaluated vertices (which must match the original mesh
@@ -18,23 +19,20 @@ visibility callback of the core transfer estimator::
 Self-hits are handled per vertex by two rules: the ray origin is lifted along the
 vertex normal by ``ray_offset`` (see there for the rule and why), and hits on the
 triangles around the vertex are ignored (the ray is cast again from just past the
-hit).
+hit). Both rules live here, in BakeTarget, and hold for either engine alike.
 """
-import gc
 import math
+import threading
 import time
-from itertools import chain, repeat
-from operator import itemgetter
 from typing import NamedTuple
 
 import numpy as np
-from mathutils import Vector
-from mathutils.bvhtree import BVHTree
 
 from ..core import corners
 from ..core import nonfinite
 from ..core.culling import BoxCull
 from ..core.errors import PRTError
+from . import rays as ray_engines
 from . import storage, targets
 from .contact import contact_state
 
@@ -48,8 +46,8 @@ class GeometryError(PRTError):
 # see SceneGeometry.ray_offset for why.
 OFFSET_RELATIVE = 1e-5
 OFFSET_ULPS = 2.0
-# BVH index of the never-hit degenerate triangle: "ray_cast(...)[2] or 0" is 0 on a miss.
-SENTINEL = 0
+# Index of the never-hit degenerate triangle: the engines answer 0 for a miss.
+SENTINEL = ray_engines.SENTINEL
 # How many adjacent-triangle hits one ray may step past before it counts as blocked.
 MAX_RECASTS = 8
 # Padding of the ray-culling boxes (core.culling): CULL_PAD_RELATIVE * scene diagonal
@@ -157,18 +155,22 @@ class _Record:
 
 
 class SceneGeometry:
-    """All visible geometry of a depsgraph, in world space, in one BVHTree.
+    """All visible geometry of a depsgraph, in world space, for one ray engine.
 
-    ``bvh`` holds triangles; a ray_cast index is a triangle index, and
-    ``polygon_range(obj)`` gives each original object's [start, stop) of them.
-    Index 0 (``SENTINEL``) is a degenerate triangle that is never hit, so
-    ``bvh.ray_cast(o, d)[2] or 0`` is 0 exactly on a miss; ``num_polygons``
-    counts the real triangles, 1 .. num_polygons.
+    ``rays`` (blender/rays.py) holds the triangles; a hit's index is a triangle
+    index, and ``polygon_range(obj)`` gives each original object's [start, stop)
+    of them. Index 0 (``SENTINEL``) is a degenerate triangle that is never hit,
+    so 0 means a miss; ``num_polygons`` counts the real triangles,
+    1 .. num_polygons. ``ray_engine`` is the setting ('AUTO', 'BVHTREE',
+    'EMBREE'); ``engine_name`` the engine it resolves to here.
     """
 
-    def __init__(self, bvh, num_polygons, bbox_min, bbox_max, records, mode, seconds):
+    def __init__(self, bvh, num_polygons, bbox_min, bbox_max, records, mode, seconds,
+                 ray_engine='AUTO'):
         self._bvh = bvh
-        self._bvh_source = None     # (corners, triangles) until the tree is first needed
+        self._rays = None
+        self.engine_name = ray_engines.resolve(ray_engine)
+        self._engine_source = None     # (corners, triangles) until the engine is first needed
         self.num_polygons = num_polygons
         self.bbox_min = bbox_min
         self.bbox_max = bbox_max
@@ -181,9 +183,11 @@ class SceneGeometry:
         self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
 
     @classmethod
-    def from_depsgraph(cls, depsgraph):
+    def from_depsgraph(cls, depsgraph, ray_engine='AUTO'):
         """Every visible mesh of an evaluated depsgraph (``context.evaluated_depsgraph_get()``
-        for the viewport, or a render depsgraph), in world space, in one tree."""
+        for the viewport, or a render depsgraph), in world space, for one ray engine
+        (``ray_engine``: 'AUTO', 'BVHTREE' or 'EMBREE'; rays.RayEngineError when
+        Embree is asked for and missing)."""
         t0 = time.perf_counter()
         cache = {}          # evaluated mesh pointer -> arrays: instances share meshes
         records = {}
@@ -245,12 +249,12 @@ class SceneGeometry:
         # tree's bounds do not grow), which no ray can hit, takes index 0.
         all_verts = np.concatenate([all_verts, bbox_min[None]])
         all_tris = np.concatenate([np.full((1, 3), nvert, dtype=np.int64)] + tris)
-        # The tree is built on first use (``bvh``): an UNSHADOWED bake casts no ray and
+        # The engine is built on first use (``rays``): an UNSHADOWED bake casts no ray and
         # never pays for it (1M vertices: about 3 s and 0.5 GB of Python lists).
         geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
-                  time.perf_counter() - t0)
+                  time.perf_counter() - t0, ray_engine)
         geo.depsgraph = depsgraph   # evaluated meshes of evaluated bakes are read through it
-        geo._bvh_source = (all_verts, all_tris)
+        geo._engine_source = (all_verts, all_tris)
         geo._box_source = (np.array(lows).reshape(-1, 3), np.array(highs).reshape(-1, 3))
         # What the tree holds, as arrays (world corners and triangles, sentinel left
         # out): the bake's open-hemisphere bound test and its fingerprint read them.
@@ -265,14 +269,30 @@ class SceneGeometry:
         return geo
 
     @property
-    def bvh(self):
-        """The scene's BVHTree (built from the gathered triangles on first access)."""
-        if self._bvh is None and self._bvh_source is not None:
+    def engine_arrays(self):
+        """(corners (P, 3) float64, triangles (T, 3)) as the engine holds them, the
+        never-hit sentinel triangle 0 included."""
+        return self._engine_source
+
+    @property
+    def rays(self):
+        """The scene's ray engine (built from the gathered triangles on first access)."""
+        if self._rays is None and self._engine_source is not None:
             t0 = time.perf_counter()
-            verts, tris = self._bvh_source
-            self._bvh = BVHTree.FromPolygons(verts.tolist(), tris.tolist(), all_triangles=True)
-            self._bvh_source = None
+            self._rays = ray_engines.make_engine(*self._engine_source, self.engine_name)
             self.seconds += time.perf_counter() - t0
+        return self._rays
+
+    @property
+    def bvh(self):
+        """A BVHTree of the scene (the BVHTree engine's own; for the benchmarks' bare
+        ``ray_cast`` loops and the tests)."""
+        if self._bvh is None:
+            engine = self.rays
+            if isinstance(engine, ray_engines.BVHTreeEngine):
+                self._bvh = engine.bvh
+            elif self._engine_source is not None:
+                self._bvh = ray_engines.BVHTreeEngine(*self._engine_source).bvh
         return self._bvh
 
     def boxes(self):
@@ -324,7 +344,7 @@ class SceneGeometry:
         return np.maximum(OFFSET_RELATIVE * self.diagonal, OFFSET_ULPS * spread)
 
     def polygon_range(self, obj):
-        """[start, stop) of ``obj``'s triangles in ``bvh``, or None if it is not there."""
+        """[start, stop) of ``obj``'s triangles in ``rays``, or None if it is not there."""
         rec = self._records.get(_object_key(obj))
         return None if rec is None else (rec.start, rec.stop)
 
@@ -444,11 +464,12 @@ class BakeTarget:
         self.triangle_range = (rec.start, rec.stop)
         self.cast_count = 0
         self.culled_count = 0
+        self._lock = threading.Lock()        # the counts, from the bake's threads
         # Each element's own triangles (global indices), as CSR: the faces of its
         # corners, which the self-hit rule steps past (contact rules below).
         tri = self._triangles = layout.triangles
-        self._adj_sets = {}
         self._tri_normals = None
+        self._ring_up = None
         flat = tri.ravel()
         order = np.argsort(flat, kind="stable")
         self._adj_tris = (order // 3 + rec.start).astype(np.int64)
@@ -461,19 +482,14 @@ class BakeTarget:
         self._box = rec.box
         self._pressed = self._pressed_tri = self._shifts = None
 
-    @property
-    def _bvh(self):
-        return self.scene.bvh
+    def count_rays(self, cast=0, culled=0):
+        with self._lock:
+            self.cast_count += int(cast)
+            self.culled_count += int(culled)
 
     def adjacent_triangles(self, vertex):
-        """Global BVH indices of the triangles around ``vertex``."""
+        """Global triangle indices of the triangles around ``vertex``."""
         return self._adj_tris[self._adj_ptr[vertex]:self._adj_ptr[vertex + 1]]
-
-    def _adjacent_set(self, vertex):
-        found = self._adj_sets.get(vertex)
-        if found is None:
-            found = self._adj_sets[vertex] = frozenset(self.adjacent_triangles(vertex).tolist())
-        return found
 
     # -- self-hit and contact rules (every ray caster of an element uses these) ----------
     # Cycles bakes a vertex from a point nudged into each of its triangles, offsets
@@ -540,6 +556,36 @@ class BakeTarget:
         rows = self.pressed[ids]
         return rows if rows.any() else None
 
+    def may_hit_own_faces(self):
+        """(V,) bool: whether a ray of the vertex can hit one of its own triangles.
+
+        False where every corner of the element's own triangles lies below its
+        ray origin's height over its tangent plane by at least half the ray lift
+        (less the float32 margin of core.adaptive.OccluderCells, whose bound
+        test this is, on the element's own triangles only): every ray starts at
+        that height and climbs, so it cannot meet them. The height is the
+        origin's as cast, contact rules 1 and 4 included (for a POINT vertex
+        that touches nothing it is the lift). Such rays need only an occlusion
+        query; the others need the nearest hit, to skip own faces.
+        """
+        if self._ring_up is None:
+            tri = self._triangles
+            corner = self.positions[tri]                                  # (T, 3, 3)
+            owner = tri.ravel()                                           # each corner's vertex
+            # Height of every corner of every triangle above each of its three vertices' planes.
+            p = self.positions[owner].reshape(-1, 3, 3)
+            n = self.normals[owner].reshape(-1, 3, 3)
+            height = np.einsum("tvc,tuc->tvu", n, corner) - np.einsum("tvc,tvc->tv", n, p)[:, :, None]
+            reach = height.max(axis=2).ravel()                            # per (triangle, vertex)
+            top = np.full(self.vertex_count, -np.inf)
+            np.maximum.at(top, owner, reach)
+            big = float(np.abs(self.positions).max()) if len(self.positions) else 0.0
+            margin = math.sqrt(3.0) * float(np.spacing(np.float32(big)))
+            ids = np.arange(self.vertex_count)
+            lift = ((self.ray_origins(ids) - self.positions) * self.normals).sum(axis=1)
+            self._ring_up = top > lift - 0.5 * self.offsets - margin
+        return self._ring_up
+
     def occlusion(self, vertex_ids, cull=True):
         """A callback ``occluded(dirs (K, R, 3)) -> (K, R) bool`` for these K vertices.
 
@@ -555,14 +601,20 @@ class BakeTarget:
         is the same (``culled_count`` counts them). A vertex inside one of its
         candidate boxes skips that test.
 
-        The hot loop is ``map`` over bare ``ray_cast`` calls (``_cast_all``; a miss
-        gives the sentinel index 0), turned into an int array in one go; the
-        self-hit test and the re-casts are vectorised, so the per-ray cost stays
-        close to a bare loop's.
+        Rays of vertices that cannot hit their own faces (``may_hit_own_faces``)
+        are occlusion queries; the others ask for the nearest triangle, and those
+        that hit one of their own go on past it (``_past_own_faces``). Whole
+        batches go to the engine (blender/rays.py), so the same rules hold for
+        Embree and the BVHTree.
         """
-        ids, origin_arr, origins, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
-        count, (start, stop), triangles, cast = len(ids), self.triangle_range, self._triangles, self._bvh.ray_cast
+        ids, origin_arr, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
+        count, engine = len(ids), self.scene.rays
         press = self._pressed_rows(ids)
+        own_rows = self.may_hit_own_faces()[ids]
+        if not own_rows.any():
+            own_rows = None
+        elif own_rows.all():
+            own_rows = slice(None)
 
         def occluded(dirs):
             dirs = _ray_batch(dirs, count)
@@ -573,8 +625,8 @@ class BakeTarget:
             need = None if all_finite else np.isfinite(dirs).all(axis=2)
             if may_hit is not None:
                 rows, may = may_hit(dirs)
-                # Casting only some rays costs about 25 ns more per cast ray (the
-                # masked path below), so a few culled rays are cast after all.
+                # Casting only some rays costs a little more per cast ray (a gather),
+                # so a few culled rays are cast after all.
                 if (may.size - int(np.count_nonzero(may))) * CULL_WORTH >= count * nrays:
                     if need is None:
                         need = np.ones((count, nrays), dtype=bool)
@@ -583,41 +635,56 @@ class BakeTarget:
                 if need is None:
                     need = np.ones((count, nrays), dtype=bool)
                 need[press] = False
-            # The hot loop allocates a list per ray; the cyclic GC has nothing to
-            # find in them but would scan them (and every live object) repeatedly.
-            paused = gc.isenabled()
-            gc.disable()
-            try:
-                if need is None or need.all():
-                    rows = chain.from_iterable(map(repeat, origins, repeat(nrays, count)))
-                    hits = np.array(_cast_all(cast, rows, dirs.reshape(-1, 3)),
-                                    dtype=np.int64).reshape(count, nrays)   # 0: a miss
-                    self.cast_count += count * nrays
+            blocked = np.zeros((count, nrays), dtype=bool)
+            if own_rows is None:            # no ray can meet its own faces: one query
+                self._cast_rays(blocked, need, origin_arr, dirs, engine.occluded)
+            else:
+                hits = np.zeros((count, nrays), dtype=np.int64)
+                if isinstance(own_rows, slice):
+                    self._cast_rays(hits, need, origin_arr, dirs, engine.first_triangles)
                 else:
-                    # Only the rays that may hit (finite, and not culled): not blocked
-                    # otherwise.
-                    hits = np.zeros((count, nrays), dtype=np.int64)
-                    k, r = np.nonzero(need)
-                    if len(k):
-                        hits[k, r] = _cast_all(cast, map(origins.__getitem__, k.tolist()), dirs[k, r])
-                    self.cast_count += len(k)
-            finally:
-                if paused:
-                    gc.enable()
-            blocked = hits != SENTINEL
-            # Self-hits: a hit on one of this object's triangles that has the vertex.
-            k, r = np.nonzero((hits >= start) & (hits < stop))
-            if len(k):
-                own = (triangles[hits[k, r] - start] == ids[k, None]).any(axis=1)
-                if own.any():
-                    k, r = k[own], r[own]
-                    blocked[k, r] = self._recast_many(k, r, hits[k, r], dirs, origin_arr,
-                                                      ids, steps_arr)
+                    # Rows split by whether their rays can meet their own faces.
+                    for rows, fn, out in ((np.flatnonzero(~own_rows), engine.occluded, blocked),
+                                          (np.flatnonzero(own_rows), engine.first_triangles, hits)):
+                        sub = np.zeros((len(rows), nrays), dtype=out.dtype)
+                        self._cast_rays(sub, None if need is None else need[rows], origin_arr[rows],
+                                        dirs[rows], fn)
+                        out[rows] = sub
+                blocked |= hits != SENTINEL
+                k, r = self._own_hits(hits, ids)
+                if len(k):
+                    d = dirs[k, r]
+                    d = d / np.sqrt((d * d).sum(axis=1))[:, None]
+                    tri, _ = self._past_own_faces(k, d, hits[k, r], origin_arr, ids, steps_arr)
+                    blocked[k, r] = tri != SENTINEL
             if press is not None:
                 blocked[press] = np.isfinite(dirs[press]).all(axis=2)
             return blocked
 
         return occluded
+
+    def _cast_rays(self, out, need, origins, dirs, fn):
+        """out (K, R) = fn over the rays of ``origins`` (K, 3) along ``dirs`` (K, R, 3)
+        where ``need`` (K, R) is True (every ray for None); counts them."""
+        nrays = dirs.shape[1]
+        if need is None or need.all():
+            out[...] = fn(origins, dirs.reshape(-1, 3), nrays).reshape(out.shape)
+            self.count_rays(cast=out.size)
+            return
+        k, r = np.nonzero(need)
+        if len(k):
+            out[k, r] = fn(origins, dirs[k, r], k)
+        self.count_rays(cast=len(k))
+
+    def _own_hits(self, hits, ids):
+        """(k, r) of the hits (K, R) global triangle indices on a triangle of the
+        ray's own vertex ``ids[k]``."""
+        start, stop = self.triangle_range
+        k, r = np.nonzero((hits >= start) & (hits < stop))
+        if len(k):
+            own = (self._triangles[hits[k, r] - start] == ids[k, None]).any(axis=1)
+            k, r = k[own], r[own]
+        return k, r
 
     def _box_test(self, ids, origin_arr):
         """The box test (core.culling) of these vertices' rays, or None where it
@@ -640,7 +707,7 @@ class BakeTarget:
         """mask[rows] &= may, counting the rays it leaves out in ``culled_count``."""
         before = int(np.count_nonzero(mask))
         mask[rows] &= may
-        self.culled_count += before - int(np.count_nonzero(mask))
+        self.count_rays(culled=before - int(np.count_nonzero(mask)))
 
     def _triangle_normals(self):
         """Unnormalised world normals (T, 3) of this object's triangles (lazily)."""
@@ -664,54 +731,55 @@ class BakeTarget:
         reach = np.sqrt((corners * corners).sum(axis=2)).max(axis=1)
         return np.clip(np.nan_to_num(t), 0.0, reach) + step
 
-    def _recast_many(self, k, r, tri, dirs, origin_arr, ids, steps):
-        """Rays (k, r) of a chunk hit a triangle around their own vertex: cast them on
-        from just past it. The hit distance comes from the triangle's plane, in
-        float64, which saves casting each of them again from its origin."""
-        d = dirs[k, r]
-        d /= np.sqrt((d * d).sum(axis=1))[:, None]
+    def _past_own_faces(self, k, d, tri, origin_arr, ids, steps):
+        """Rays of chunk rows ``k`` (unit directions ``d``) whose nearest hit is
+        ``tri``, a triangle around their own vertex: cast on from just past it
+        (the distance from the triangle's plane, in float64, which saves casting
+        each again from its origin), over and over while the hit is one of the
+        vertex's own, at most MAX_RECASTS times, all these rays at once.
+
+        Returns (triangles (n,), distances (n,) float64 from the origin): the
+        first other triangle hit and how far, ``SENTINEL`` where the ray gets
+        out; a ray still inside its own faces after MAX_RECASTS keeps the last
+        own triangle it hit (it counts as blocked)."""
         o = origin_arr[k]
         step = steps[k]
         t = self._past_own_hit(d, o, tri, step)
-        # Rounds over all these rays at once: a miss is unblocked, a hit on another
-        # triangle blocked, a hit on the vertex's own faces steps on past it.
-        cast = self._bvh.ray_cast
+        engine = self.scene.rays
         start, stop = self.triangle_range
         verts = ids[k]
-        out = np.ones(len(d), dtype=bool)   # still inside its own faces at the end: blocked
+        out_tri = np.array(tri, dtype=np.int64)
+        out_t = np.zeros(len(out_tri))
         live = np.arange(len(d))
         for _ in range(MAX_RECASTS):
             if not live.size:
                 break
-            pts = o[live] + d[live] * t[live, None]
-            hits = list(map(cast, pts.tolist(), d[live].tolist()))
-            self.cast_count += len(live)
-            idx = np.array([h[2] if h[2] is not None else -1 for h in hits], dtype=np.int64)
-            out[live[idx < 0]] = False
-            mine = (idx >= start) & (idx < stop)
+            hit, dist = engine.intersect(o[live] + d[live] * t[live, None], d[live])
+            self.count_rays(cast=len(live))
+            out_tri[live] = hit
+            out_t[live] = t[live] + np.where(hit != SENTINEL, dist, 0.0)
+            mine = (hit >= start) & (hit < stop)
             rows = np.flatnonzero(mine)
-            mine[rows] = (self._triangles[idx[rows] - start] == verts[live[rows], None]).any(axis=1)
+            mine[rows] = (self._triangles[hit[rows] - start] == verts[live[rows], None]).any(axis=1)
             rows = np.flatnonzero(mine)
-            dist = np.array([hits[i][3] for i in rows.tolist()], dtype=np.float64)
             live = live[rows]
-            t[live] += dist + step[live]
-        return out.tolist()
+            t[live] += dist[rows] + step[live]
+        return out_tri, out_t
 
     # -- hit recording (interreflection) --------------------------------------------
     def _ray_setup(self, vertex_ids, cull):
-        """(ids, origins array, origins as Vectors (parsed fastest), re-cast steps,
-        the box test with ``cull`` else None)."""
+        """(ids, origins array, re-cast steps, the box test with ``cull`` else None)."""
         ids = np.asarray(vertex_ids, dtype=np.int64).ravel()
         origin_arr = self.ray_origins(ids)
         may_hit = self._box_test(ids, origin_arr) if cull else None
-        return ids, origin_arr, [Vector(o) for o in origin_arr.tolist()], self.offsets[ids], may_hit
+        return ids, origin_arr, self.offsets[ids], may_hit
 
     def hits(self, vertex_ids, cull=True):
         """Like ``occlusion``, but says what each ray hits (for the bounce gather).
 
         Returns a callback ``cast(dirs (K, R, 3)) -> (triangles, locations)``:
-        triangles (K, R) int64 global BVH indices, ``SENTINEL`` (0) where the ray
-        is not blocked; locations (K, R, 3) float64 world hit points (0 on a
+        triangles (K, R) int64 global triangle indices, ``SENTINEL`` (0) where the
+        ray is not blocked; locations (K, R, 3) float64 world hit points (0 on a
         miss). The origin, self-hit and non-finite rules are those of
         ``occlusion``, so ``triangles != SENTINEL`` is its result ray for ray; a
         ray still inside the vertex's own faces after ``MAX_RECASTS`` reports the
@@ -719,8 +787,8 @@ class BakeTarget:
         not cast (misses), as in ``occlusion``. A separate function, so the boolean
         callback of the shadowed bake keeps its speed.
         """
-        ids, origin_arr, origins, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
-        count, (start, stop), triangles, cast = len(ids), self.triangle_range, self._triangles, self._bvh.ray_cast
+        ids, origin_arr, steps_arr, may_hit = self._ray_setup(vertex_ids, cull)
+        count, engine = len(ids), self.scene.rays
         press = self._pressed_rows(ids)
 
         def cast_hits(dirs):
@@ -737,26 +805,15 @@ class BakeTarget:
             tri = np.zeros((count, nrays), dtype=np.int64)
             dist = np.zeros((count, nrays))
             k, r = np.nonzero(ok)
-            paused = gc.isenabled()
-            gc.disable()
-            try:
-                res = list(map(cast, map(origins.__getitem__, k.tolist()), unit[k, r].tolist()))
-            finally:
-                if paused:
-                    gc.enable()
-            self.cast_count += len(k)
             if len(k):
-                tri[k, r] = [h[2] or 0 for h in res]
-                dist[k, r] = [h[3] or 0.0 for h in res]
+                tri[k, r], t = engine.intersect(origin_arr, unit[k, r], k)
+                dist[k, r] = np.where(tri[k, r] != SENTINEL, t, 0.0)
+            self.count_rays(cast=len(k))
+            k, r = self._own_hits(tri, ids)
+            if len(k):
+                tri[k, r], dist[k, r] = self._past_own_faces(k, unit[k, r], tri[k, r], origin_arr,
+                                                             ids, steps_arr)
             loc = origin_arr[:, None, :] + unit * dist[..., None]
-            k, r = np.nonzero((tri >= start) & (tri < stop))
-            if len(k):
-                own = (triangles[tri[k, r] - start] == ids[k, None]).any(axis=1)
-                if own.any():
-                    k, r = k[own], r[own]
-                    t2, l2 = self._recast_hits(k, r, tri[k, r], unit, origin_arr, ids, steps_arr)
-                    tri[k, r] = t2
-                    loc[k, r] = l2
             if press is not None:       # contact rule 3: the surface it lies on, at its point
                 blocked = finite[press] & (length[press] > 0)
                 tri[press] = np.where(blocked, self._pressed_tri[ids[press], None], SENTINEL)
@@ -766,39 +823,8 @@ class BakeTarget:
 
         return cast_hits
 
-    def _recast_hits(self, k, r, tri, unit, origin_arr, ids, steps):
-        """``_recast_many`` that keeps the hit: (triangles (n,), locations (n, 3))."""
-        d = unit[k, r]
-        o = origin_arr[k]
-        step = steps[k]
-        t = self._past_own_hit(d, o, tri, step)
-        cast = self._bvh.ray_cast
-        adjacent_set = self._adjacent_set
-        out_tri = np.array(tri, dtype=np.int64)
-        out_t = np.zeros(len(out_tri))
-        casts = 0
-        for i, (v, dd, oo, tt, st) in enumerate(zip(ids[k].tolist(), d.tolist(), o.tolist(),
-                                                     t.tolist(), step.tolist())):
-            adj = adjacent_set(v)
-            ux, uy, uz = dd
-            ox, oy, oz = oo
-            for _ in range(MAX_RECASTS):
-                hit = cast((ox + ux * tt, oy + uy * tt, oz + uz * tt), dd)
-                casts += 1
-                idx = hit[2]
-                if idx is None:
-                    out_tri[i] = SENTINEL
-                    break
-                out_tri[i] = idx
-                out_t[i] = tt + hit[3]
-                if idx not in adj:
-                    break
-                tt += hit[3] + st
-        self.cast_count += casts
-        return out_tri, o + d * out_t[:, None]
-
     def surface_points(self, triangles, locations):
-        """Where hits land on this object: for global BVH triangle indices in
+        """Where hits land on this object: for global triangle indices in
         ``triangle_range`` and world hit points, (corner vertex ids (M, 3) of this
         object, barycentrics (M, 3), interpolated unit vertex normal (M, 3))."""
         from ..core.interreflection import barycentric
@@ -810,20 +836,6 @@ class BakeTarget:
         length = np.sqrt((nrm * nrm).sum(axis=1))
         nrm = np.where(length[:, None] > 0, nrm / np.where(length > 0, length, 1.0)[:, None], 0.0)
         return corners, bary, nrm
-
-
-_HIT_INDEX = itemgetter(2)          # the triangle index of a ray_cast result (None: a miss)
-
-
-def _cast_all(cast, origins, dirs):
-    """Hit indices (a list, 0 = miss) of rays from ``origins`` (an iterable, one per
-    ray) along ``dirs`` (N, 3). The loop runs in C (``map``): the directions go in
-    as tuples that zip makes from three flat lists of floats, and only the index of
-    each result is kept (measured 0.1 us per ray cheaper than a comprehension over
-    a nested ``tolist``).
-    """
-    x, y, z = dirs.T.tolist()
-    return [i or 0 for i in map(_HIT_INDEX, map(cast, origins, zip(x, y, z)))]
 
 
 def _world_normals(matrix, normals_local, has_faces, name):

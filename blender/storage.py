@@ -38,7 +38,6 @@ under staging names (``.prt_stage_*``, ``stage_bake``) and swapped in by renames
 """
 import hashlib
 import json
-import zlib
 
 import numpy as np
 
@@ -165,9 +164,33 @@ def topology_signature(mesh):
     for in-memory caches: it changes whenever topology_fingerprint's inputs that
     matter do (a vertex reorder, an edge rotation), at a tenth of its cost."""
     nv, ne, nl, np_ = len(mesh.vertices), len(mesh.edges), len(mesh.loops), len(mesh.polygons)
-    corner = zlib.crc32(_int_array(mesh, ".corner_vert", nl, mesh.loops, "vertex_index")) if nl else 0
-    edges = zlib.crc32(_int_array(mesh, ".edge_verts", 2 * ne, mesh.edges, "vertices")) if ne else 0
+    corner = _check_value(_int_array(mesh, ".corner_vert", nl, mesh.loops, "vertex_index")) if nl else 0
+    edges = _check_value(_int_array(mesh, ".edge_verts", 2 * ne, mesh.edges, "vertices")) if ne else 0
     return (nv, ne, nl, np_, corner, edges)
+
+
+def _check_value(values):
+    """A check value of an int32 array: its values, two to a 64-bit word, times
+    odd 64-bit weights fixed per position, summed modulo 2**64. A change of any
+    value, or two values swapped, changes it (but for a 2**-60 chance); a third
+    of zlib.crc32's time (a relight reads two such arrays per mesh)."""
+    v = np.ascontiguousarray(values, dtype=np.int32)
+    if v.size % 2:
+        v = np.append(v, np.int32(-1))
+    words = v.view(np.uint64)
+    w = _weights(words.size)
+    with np.errstate(over="ignore"):
+        return int(np.dot(words, w))
+
+
+def _weights(count):
+    if _WEIGHTS[0] is None or _WEIGHTS[0].size < count:
+        size = max(count, 2 * (0 if _WEIGHTS[0] is None else _WEIGHTS[0].size))
+        _WEIGHTS[0] = np.random.default_rng(0x70B0).integers(0, 2 ** 63, size, dtype=np.uint64) * 2 + 1
+    return _WEIGHTS[0][:count]
+
+
+_WEIGHTS = [None]
 
 
 def read_meta(mesh):
@@ -247,10 +270,11 @@ def check_colors(mesh, relit, irradiance=None, domain='POINT', count=None):
 def _rgba(values, alpha=0.0):
     """(V, k<=4) float -> flat (V*4,) float32 RGBA, padding with 0 (``alpha``: 1 for colours)."""
     v = values.shape[0]
-    out = np.zeros((v, 4), dtype=np.float32)
-    if values.shape[1] < 4:
-        out[:, 3] = alpha
+    out = np.empty((v, 4), dtype=np.float32)     # every column set below: no fill pass
     out[:, :values.shape[1]] = values
+    if values.shape[1] < 4:
+        out[:, values.shape[1]:3] = 0.0
+        out[:, 3] = alpha
     return out.ravel()
 
 

@@ -81,4 +81,6 @@ def clamp_negative(colors):
     """
     c = np.asarray(colors)
     count = int(np.count_nonzero(c < 0))
+    if not count:               # the usual case: no copy (a relight's fixed cost)
+        return c, 0
     return np.maximum(c, c.dtype.type(0)), count

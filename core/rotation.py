@@ -26,6 +26,7 @@ against eval_sh rather than trusting the derivation.
 
 Pure numpy: never imports bpy or mathutils.
 """
+import functools
 import math
 
 import numpy as np
@@ -175,10 +176,17 @@ def sh_rotation_blocks(R, order):
     Raises ValueError for a non-rotation R or an invalid order.
     """
     order = check_order(order)
-    R = _nearest_rotation(check_rotation(R))
+    R = check_rotation(R)
+    # A relight under an unchanged world asks for the same blocks again: kept.
+    return [b.copy() for b in _blocks_of(np.ascontiguousarray(R, dtype=np.float64).tobytes(), order)]
+
+
+@functools.lru_cache(maxsize=16)
+def _blocks_of(r_bytes, order):
+    R = _nearest_rotation(np.frombuffer(r_bytes, dtype=np.float64).reshape(3, 3))
     blocks = [np.ones((1, 1))]
     if order == 1:
-        return blocks
+        return tuple(blocks)
     r1 = _band1_plain(R)
     plain = r1
     s1 = np.array([-1.0, 1.0, -1.0])
@@ -187,7 +195,7 @@ def sh_rotation_blocks(R, order):
         plain = _next_block(r1, plain, l)
         s = np.where(np.arange(-l, l + 1) % 2 == 0, 1.0, -1.0)
         blocks.append(plain * np.outer(s, s))
-    return blocks
+    return tuple(blocks)
 
 
 def sh_rotation_matrix(R, order):

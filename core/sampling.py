@@ -48,6 +48,7 @@ __all__ = [
     "cosine_hemisphere",
     "random_cosine_hemisphere",
     "directions_batch",
+    "directions_at",
     "SAMPLERS",
 ]
 
@@ -191,16 +192,16 @@ def _to_world(local, frames):
     return np.moveaxis(out, 0, -1)
 
 
-def _ld_local(n, start, stop, seeds):
-    """Samples start..stop-1 of each vertex's shifted n-point Fibonacci set,
-    in local coordinates (x, y, z), each (K, stop-start).
+def _ld_local(n, i, seeds):
+    """Samples ``i`` (a float64 index array, shared by all vertices) of each
+    vertex's shifted n-point Fibonacci set, in local coordinates (x, y, z), each
+    (K, len(i)).
 
     The azimuth 2 pi (frac(i / phi) + s2) takes its cosine and sine by angle
     addition from those of the lattice (one per sample, shared by all vertices)
     and of the shift (one per vertex), so no trigonometric function is
     evaluated per ray.
     """
-    i = np.arange(start, stop, dtype=np.float64)
     s1 = _to_unit(_stream(seeds, _SLOT_SHIFT_RADIAL))[:, None]
     s2 = (2.0 * np.pi) * _to_unit(_stream(seeds, _SLOT_SHIFT_AZIMUTH))[:, None]
     u1 = (i + 0.5) / n + s1
@@ -216,10 +217,10 @@ def _check_n(n):
     return int(n)
 
 
-def _iid_local(start, stop, seeds):
-    """Samples start..stop-1 of each vertex's iid cosine-weighted stream,
-    local coordinates: (K, stop-start, 3)."""
-    slots = np.uint64(_SLOT_IID_BASE) + np.uint64(2) * np.arange(start, stop, dtype=np.uint64)
+def _iid_local(i, seeds):
+    """Samples ``i`` (an index array) of each vertex's iid cosine-weighted stream,
+    local coordinates: (K, len(i), 3)."""
+    slots = np.uint64(_SLOT_IID_BASE) + np.uint64(2) * np.asarray(i).astype(np.uint64)
     u1 = _to_unit(_stream(seeds[:, None], slots[None, :]))
     phi = (2.0 * np.pi) * _to_unit(_stream(seeds[:, None], slots[None, :] + np.uint64(1)))
     return _lift(u1, np.cos(phi), np.sin(phi))
@@ -239,10 +240,19 @@ def directions_batch(sampler, n, start, stop, unit_normals, seeds):
     the transfer code generates its rays batch by batch.  It is a (K, b, 3) view
     of component-major storage (see ``_to_world``).
     """
+    return directions_at(sampler, n, np.arange(start, stop, dtype=np.float64), unit_normals, seeds)
+
+
+def directions_at(sampler, n, indices, unit_normals, seeds):
+    """Directions number ``indices`` (an int or float array, shared by all
+    vertices) of the n-direction set of each vertex, as ``directions_batch``
+    gives them (bit-identical to the same samples of the full set): the
+    early-stop rounds (core.stopping) cast strided subsets of the set."""
+    i = np.asarray(indices, dtype=np.float64)
     if sampler == "low_discrepancy":
-        local = _ld_local(n, start, stop, seeds)
+        local = _ld_local(n, i, seeds)
     elif sampler == "random":
-        local = _iid_local(start, stop, seeds)
+        local = _iid_local(i, seeds)
     else:
         raise ValueError(f"unknown sampler {sampler!r}; expected one of {SAMPLERS}")
     return _to_world(local, _frames_of_unit(unit_normals))

@@ -67,7 +67,7 @@ __all__ = [
     "MAX_SUNS", "THRESHOLD", "MAX_RADIUS", "MIN_SHARE", "LUMA",
     "Sun", "Detection", "parse_mode", "detect_suns", "bright_clusters", "in_world",
     "texel_solid_angles",
-    "disc_directions", "sun_term", "visibility_std",
+    "disc_directions", "sun_term", "sun_weights", "sun_colour", "visibility_std",
 ]
 
 #: Suns stored per mesh (one RGBA attribute).
@@ -486,16 +486,46 @@ def sun_term(normals, directions, powers, visibility, albedo=1.0):
     (S, 3) RGB, visibility (V, S) in [0, 1]; albedo scalar, (3,) or (V, 3).
     Returns (V, 3) float64.
     """
-    n = np.asarray(normals, dtype=np.float64)
+    return sun_colour(sun_weights(normals, directions, visibility), powers, albedo)
+
+
+def sun_weights(normals, directions, visibility, dtype=np.float64):
+    """max(N.s, 0) V_s per sun and vertex: (S, V) of ``dtype``, one contiguous row
+    per sun (a relight keeps them, float32, while the suns stay where they are).
+    Rows of elementwise products: no BLAS call (OpenBLAS threads make small
+    products slow on a busy machine)."""
+    n = np.asarray(normals, dtype=dtype)
     d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-    p = np.asarray(powers, dtype=np.float64).reshape(-1, 3)
-    vis = np.asarray(visibility, dtype=np.float64).reshape(n.shape[0], -1)
-    if d.shape[0] == 0:
-        return np.zeros((n.shape[0], 3))
+    vis = np.asarray(visibility, dtype=dtype).reshape(n.shape[0], -1)
     if vis.shape[1] < d.shape[0]:
         raise ValueError(f"visibility has {vis.shape[1]} suns, directions {d.shape[0]}")
-    cos = np.clip(n @ d.T, 0.0, None) * vis[:, :d.shape[0]]          # (V, S)
-    return (cos @ p) / np.pi * np.asarray(albedo, dtype=np.float64)
+    cols = [np.ascontiguousarray(n[:, i]) for i in range(3)]
+    out = np.empty((d.shape[0], n.shape[0]), dtype=dtype)
+    for s, (x, y, z) in enumerate(d.tolist()):
+        row = out[s]
+        np.multiply(cols[0], dtype(x), out=row)
+        row += cols[1] * dtype(y)
+        row += cols[2] * dtype(z)
+        np.maximum(row, 0.0, out=row)
+        row *= vis[:, s]
+    return out
+
+
+def sun_colour(weights, powers, albedo=1.0):
+    """albedo * sum_s P_s w_s / pi from ``sun_weights`` (S, V): (V, 3) of their dtype."""
+    w = np.asarray(weights)
+    p = np.asarray(powers, dtype=np.float64).reshape(-1, 3) / np.pi
+    alb = np.asarray(albedo, dtype=np.float64)
+    if alb.ndim < 2:
+        p = p * np.broadcast_to(alb, (3,))
+    out = np.zeros((3, w.shape[1]), dtype=w.dtype)
+    for c in range(3):
+        for s in range(p.shape[0]):
+            out[c] += w[s] * w.dtype.type(p[s, c])
+    out = out.T
+    if alb.ndim == 2:
+        out = out * alb.astype(w.dtype)
+    return out
 
 
 def visibility_std(visibility, rays):

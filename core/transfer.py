@@ -106,7 +106,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .sampling import SAMPLERS, _check_n, _check_seeds, directions_batch, normalize_normals
+from .sampling import SAMPLERS, _check_n, _check_seeds, directions_at, normalize_normals
 from .sh import band_of, check_order, eval_sh, eval_sh_rows
 
 __all__ = [
@@ -220,7 +220,8 @@ def _check_lighting(lighting, n):
 
 
 def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=None, *,
-                      sampler="low_discrepancy", ray_batch=256, keep_samples=False):
+                      sampler="low_discrepancy", ray_batch=256, keep_samples=False,
+                      indices=None, known=None, directions=None):
     """Shadowed transfer of one chunk of K vertices by ray casting.
 
     normals: (K, 3); order: SH order; rays: R rays per vertex; occluded: the
@@ -231,10 +232,18 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
     ray_batch: rays per callback call; results are bit-identical for any
     chunking of the vertices at a fixed ray_batch.
     keep_samples: also return the (K, R) occluded mask.
+    indices: use only these samples (sorted, distinct, in 0..rays-1) of each
+    vertex's rays-direction set: R = len(indices) rays (core.stopping's strided
+    rounds); default all of them.  known: their occlusion (K, R) bool, already
+    cast: then ``occluded`` is not called; directions: those rays' directions
+    (K, R, 3), if kept (else they are made again, bit-identical).
     """
     order = check_order(order)
     n = order * order
-    rays = _check_n(rays)
+    set_size = _check_n(rays)
+    ray_ids = (np.arange(set_size, dtype=np.float64) if indices is None
+               else np.asarray(indices, dtype=np.float64).ravel())
+    rays = _check_n(len(ray_ids))
     if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; expected one of {SAMPLERS}")
     ray_batch = _check_n(ray_batch)
@@ -256,10 +265,16 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
     # Pass 1: cast every ray, batch by batch; keep the occluded mask (and, within
     # a memory budget, the directions, which pass 2 would otherwise regenerate).
     occ_v = np.zeros((kv, rays), dtype=bool)
-    kept = [] if kv * rays <= _KEEP_RAYS else None
-    for start in range(0, rays if kv else 0, ray_batch):
+    # (Known occlusion: pass 2 makes the directions of the rows that need them.)
+    kept = [] if kv * rays <= _KEEP_RAYS and known is None else None
+    if known is not None:
+        occ_v[:] = np.asarray(known, dtype=bool).reshape(k_all, rays)[idx]
+        if directions is not None:
+            given = np.asarray(directions, dtype=np.float64)[idx]
+            kept = [given[:, a:a + ray_batch] for a in range(0, rays, ray_batch)]
+    for start in range(0, rays if kv and known is None else 0, ray_batch):
         stop = min(rays, start + ray_batch)
-        dirs_v = directions_batch(sampler, rays, start, stop, unit_v, seeds_v)
+        dirs_v = directions_at(sampler, set_size, ray_ids[start:stop], unit_v, seeds_v)
         if kept is not None:
             kept.append(dirs_v)
         if kv == k_all:
@@ -301,8 +316,8 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
                     rows_p = slice(int(rows_p[0]), int(rows_p[-1]) + 1)
                 comp = np.moveaxis(kept[j], 2, 0)[:, rows_p]
             else:
-                comp = np.moveaxis(directions_batch(sampler, rays, start, stop, unit_p[r0:r1],
-                                                    seeds_p[r0:r1]), 2, 0)
+                comp = np.moveaxis(directions_at(sampler, set_size, ray_ids[start:stop], unit_p[r0:r1],
+                                                 seeds_p[r0:r1]), 2, 0)
             y = eval_sh_rows(np.moveaxis(comp, 0, 2).reshape(-1, 3), order)   # (n, kb * b)
             y3 = y.reshape(n, kb, b)
             vis = (~occ_v[part[r0:r1], start:stop]).astype(np.float64)

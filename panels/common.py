@@ -1,8 +1,10 @@
 """Drawing shared by the panels."""
 import json
 
-from ..bake.settings import UI_NAMES
+from ..bake.settings import RAY_ENGINE_ITEMS, UI_NAMES
 from ..blender import storage, targets
+
+ENGINE_NAMES = {key: name for key, name, _ in RAY_ENGINE_ITEMS}
 
 
 def draw_progress(layout, context):
@@ -39,6 +41,10 @@ def draw_settings(layout, settings):
     sub = row.row()
     sub.enabled = settings.suns != 'OFF' and settings.mode != 'UNSHADOWED'
     sub.prop(settings, "sun_rays", text="Rays")
+    row = col.row()
+    row.enabled = settings.mode != 'UNSHADOWED'
+    row.prop(settings, "ray_engine")
+    row.prop(settings, "early_stop", text="Early Stop")
 
 
 def draw_actions(layout, context):
@@ -71,6 +77,8 @@ def draw_last_bake(layout, obj):
     if where:
         col.label(text=where[0], icon=where[1])
     col.label(text=f"Rays cast {last.get('rays_cast', 0):,} (skipped {last.get('rays_skipped', 0):,})")
+    if last.get("ray_engine"):
+        col.label(text=f"Cast by {ENGINE_NAMES.get(last['ray_engine'], last['ray_engine'])}")
     left = last.get("leave_out") or {}
     if left.get("vertices_analytic"):
         col.label(text=f"Analytic (nothing above) {left['vertices_analytic']:,} vertices")

@@ -2,8 +2,9 @@
 Blender's own extension tool; each is checked for what it holds, and the one for
 this machine is installed into a clean bpy (a subprocess with its own user
 folder) with `package_install_files`, enabled, and baked from the installed
-copy, once reading the HDRI with the bundled OpenEXR and once with OpenEXR
-hidden (Blender's image loader)."""
+copy, once with the bundled OpenEXR and embreex (the HDRI read by OpenEXR, the
+rays cast by Embree) and once with both hidden (Blender's image loader and
+Blender's BVHTree)."""
 import hashlib
 import json
 import os
@@ -89,21 +90,22 @@ def test_wheels_present_where_intended(built):
     _, zips, _ = built
     want = {"linux-x64": "manylinux", "windows-x64": "win_amd64",
             "macos-arm64": "arm64", "macos-x64": "x86_64"}
-    versions = set()
+    versions = {}
     for platform, info in zips.items():
         wheels = [os.path.basename(w) for w in info["wheels"]]
-        tags = sorted(eb.parse_wheel(w)["py"] for w in wheels)
-        assert tags == ["cp311", "cp313"], (platform, wheels)
+        for dist in ("openexr", "embreex"):
+            tags = sorted(eb.parse_wheel(w)["py"] for w in wheels if eb.parse_wheel(w)["dist"].lower() == dist)
+            assert tags == ["cp311", "cp313"], (platform, dist, wheels)
         for w in wheels:
             d = eb.parse_wheel(w)
-            assert d["dist"].lower() == "openexr" and want[platform] in d["plat"], (platform, w)
-            versions.add(d["ver"])
+            assert d["dist"].lower() in ("openexr", "embreex") and want[platform] in d["plat"], (platform, w)
+            versions.setdefault(d["dist"].lower(), set()).add(d["ver"])
         assert not any("numpy" in w.lower() for w in info["files"])
         gen = info["manifest"]["build"]["generated"]
         assert gen["platforms"] == [platform]
         assert sorted(os.path.basename(w) for w in gen["wheels"]) == sorted(wheels)
         assert info["manifest"]["blender_version_min"] == _manifest()["blender_version_min"]
-    assert len(versions) == 1
+    assert all(len(v) == 1 for v in versions.values()) and len(versions) == 2
 
 
 def test_checkout_manifest_rules_and_no_committed_wheels():
@@ -138,13 +140,13 @@ import importlib, importlib.machinery, json, logging, os, site, sys
 zip_path, user_dir, work = sys.argv[1:4]
 os.environ["BLENDER_USER_RESOURCES"] = user_dir
 
-# The venv has OpenEXR too: only the copy the extension installed may be found,
-# and only while the gate is open.
+# The venv has OpenEXR and embreex too: only the copies the extension installed may
+# be found, and only while the gate is open.
 VENV_SITE = [os.path.realpath(p) for p in site.getsitepackages()]
 class OpenEXRGate:
     open = False
     def find_spec(self, name, path=None, target=None):
-        if name not in ("OpenEXR", "Imath"):
+        if name not in ("OpenEXR", "Imath", "embreex"):
             return None
         if not self.open:
             raise ModuleNotFoundError(f"{name} hidden by the test", name=name)
@@ -176,7 +178,7 @@ logging.getLogger(name).setLevel(logging.INFO)
 local = os.path.join(user_dir, "extensions", ".local")
 out["installed_site_files"] = sorted(
     os.path.relpath(os.path.join(d, f), local) for d, _, fs in os.walk(local) for f in fs
-    if f.startswith(("OpenEXR", "Imath")))
+    if f.startswith(("OpenEXR", "Imath", "embreex", "mesh_construction", "rtcore")))
 
 demo = importlib.import_module(name + ".evaluation.demo_scene")
 world = importlib.import_module(name + ".blender.world")
@@ -196,14 +198,18 @@ def bake(tag):
     attr.data.foreach_get("color", buf)
     _, info = world.world_lighting(scene, 3, cache=False)
     np.save(os.path.join(work, tag + ".npy"), buf)
+    storage = importlib.import_module(name + ".blender.storage")
     return {"reader": info["reader"], "log": list(records), "vertices": len(mesh.vertices),
-            "relit_mean": float(buf.reshape(-1, 4)[:, :3].mean())}
+            "relit_mean": float(buf.reshape(-1, 4)[:, :3].mean()),
+            "ray_engine": storage.read_meta(mesh)["last_bake"]["ray_engine"]}
 
 out["hidden"] = bake("hidden")
 gate.open = True
 out["bundled"] = bake("bundled")
 import OpenEXR
+import embreex
 out["openexr_file"] = OpenEXR.__file__
+out["embreex_file"] = embreex.__file__
 cli = importlib.import_module(name + ".cli")
 out["cli_build_rc"] = cli.main(["build", "--out", os.path.join(work, "nope")])
 # farm-submit runs from the installed copy, which holds the job type too
@@ -229,7 +235,7 @@ def installed(built, tmp_path_factory):
     user.mkdir()
     script = work / "probe.py"
     script.write_text(_PROBE)
-    env = {k: v for k, v in os.environ.items() if k not in ("BLENDER_USER_RESOURCES", "PYTHONPATH")}
+    env = {k: v for k, v in os.environ.items() if k not in ("BLENDER_USER_RESOURCES", "PYTHONPATH", "PRT_RAY_ENGINE")}
     res = subprocess.run([sys.executable, str(script), zips[platform]["path"], str(user), str(work)],
                          cwd=str(work), env=env, capture_output=True, text=True, timeout=600)
     line = next((ln for ln in res.stdout.splitlines() if ln.startswith("PROBE ")), None)
@@ -248,8 +254,12 @@ def test_only_the_wheel_for_this_python_is_installed(installed):
     out, _, user, _ = installed
     cp = "cpython-{}{}".format(*out["python"])
     so = [f for f in out["installed_site_files"] if f.endswith((".so", ".pyd"))]
-    assert len(so) == 1 and cp in so[0], out["installed_site_files"]
+    openexr = [f for f in so if "OpenEXR" in f]
+    embree = [f for f in so if "embreex" in f]
+    assert len(openexr) == 1 and cp in openexr[0], out["installed_site_files"]
+    assert len(embree) == 3 and all(cp in f for f in embree), out["installed_site_files"]
     assert os.path.realpath(out["openexr_file"]).startswith(os.path.realpath(user))
+    assert os.path.realpath(out["embreex_file"]).startswith(os.path.realpath(user))
 
 
 def test_bake_from_installed_copy_with_both_exr_readers(installed):
@@ -257,6 +267,7 @@ def test_bake_from_installed_copy_with_both_exr_readers(installed):
     out, work, _, _ = installed
     hidden, bundled = out["hidden"], out["bundled"]
     assert hidden["reader"] == "blender" and bundled["reader"] == "OpenEXR"
+    assert hidden["ray_engine"] == "BVHTREE" and bundled["ray_engine"] == "EMBREE"
     assert any(lvl == "WARNING" and "OpenEXR" in msg and "Blender" in msg for lvl, msg in hidden["log"]), \
         hidden["log"]
     assert any("read with OpenEXR" in msg for _, msg in bundled["log"]), bundled["log"]

@@ -2,7 +2,9 @@
 
 ``python cli.py build --out DIR`` ends here. The steps:
 
-1. Fetch the OpenEXR wheels for Blender's Pythons and platforms with
+1. Fetch the wheels of every bundled distribution (``BUNDLED``: OpenEXR, which
+   reads EXR files, and embreex, the Embree ray engine) for Blender's Pythons
+   and platforms with
    ``pip download --only-binary=:all: --no-deps --platform ... --python-version ...``
    into a wheel cache outside git (default ``build/wheels``; a wheel already in
    the cache is used without asking the index, ``--refresh-wheels`` asks again).
@@ -13,8 +15,8 @@
 3. ``blender_ext.py validate`` the staged folder, then ``blender_ext.py build
    --split-platforms``: one zip per platform, each holding the wheels of every
    Python for that platform (Blender installs the one matching its Python).
-4. Validate each zip again and check that it holds exactly one OpenEXR wheel
-   per Python and no development files.
+4. Validate each zip again and check that it holds exactly one wheel of each
+   bundled distribution per Python and no development files.
 
 ``blender_ext.py`` is the one the bpy module ships
 (``<scripts>/addons_core/bl_pkg/cli/blender_ext.py``) and runs under plain
@@ -43,8 +45,16 @@ PLATFORMS = {
     "macos-arm64": ("macosx_11_0_arm64",),
     "macos-x64": ("macosx_11_0_x86_64",),
 }
-#: The bundled distribution; the same range the development set-up installs.
+#: The bundled distributions; the same ranges the development set-up installs.
 OPENEXR_SPEC = "OpenEXR>=3.3,<4"
+EMBREEX_SPEC = "embreex==4.4.*"
+#: embreex's macOS wheels are for macOS 13 and later (on macOS 11-12, and on
+#: linux-arm64 and windows-arm64, for which it has no wheels, the extension's ray
+#: engine Auto falls back to Blender's BVHTree: blender/rays.py).
+EMBREEX_PLATFORMS = dict(PLATFORMS, **{"macos-arm64": ("macosx_13_0_arm64",),
+                                       "macos-x64": ("macosx_13_0_x86_64",)})
+#: Distribution name (as in wheel file names, lower case) -> (spec, platform tags).
+BUNDLED = {"openexr": (OPENEXR_SPEC, PLATFORMS), "embreex": (EMBREEX_SPEC, EMBREEX_PLATFORMS)}
 WHEEL_DIR = "wheels"            # inside the extension
 MANIFEST = "blender_manifest.toml"
 GENERATED_KEYS = ("platforms", "wheels")
@@ -128,8 +138,9 @@ def _pip_download(spec, python, platform_tags, dest, cache_dir, offline, log):
     return res.returncode == 0
 
 
-def fetch_wheels(cache_dir, spec=OPENEXR_SPEC, refresh=False, log=print):
-    """Download (or take from the cache) one wheel per (Python, platform).
+def fetch_wheels(cache_dir, spec=OPENEXR_SPEC, refresh=False, log=print, platforms=PLATFORMS):
+    """Download (or take from the cache) one wheel of ``spec`` per (Python, platform),
+    ``platforms`` the pip tags of each Blender platform.
 
     Returns {(python, platform): path in cache_dir}. All must be the same
     version of the distribution.
@@ -137,7 +148,7 @@ def fetch_wheels(cache_dir, spec=OPENEXR_SPEC, refresh=False, log=print):
     os.makedirs(cache_dir, exist_ok=True)
     found = {}
     for python in PYTHONS:
-        for platform, tags in PLATFORMS.items():
+        for platform, tags in platforms.items():
             with tempfile.TemporaryDirectory(prefix="prt_wheel_") as dest:
                 ok = (not refresh) and _pip_download(spec, python, tags, dest, cache_dir, True, log)
                 how = "cache"
@@ -162,7 +173,7 @@ def fetch_wheels(cache_dir, spec=OPENEXR_SPEC, refresh=False, log=print):
     versions = {parse_wheel(p)["ver"] for p in found.values()}
     if len(versions) != 1:
         raise BuildError(f"{spec} resolved to different versions per target: {sorted(versions)}; "
-                         "pin one with --openexr")
+                         "pin one with --openexr or --embreex")
     return found
 
 
@@ -242,27 +253,33 @@ def check_zip(info):
     wheels = [os.path.basename(w) for w in info["wheels"]]
     for w in wheels:
         d = parse_wheel(w)
-        if d["dist"].lower() != "openexr":
+        if d["dist"].lower() not in BUNDLED:
             problems.append(f"unexpected wheel {w}")
         elif not wheel_matches_platform(w, platform):
             problems.append(f"wheel {w} is not for {platform}")
-    for python in PYTHONS:
-        cp = "cp" + python.replace(".", "")
-        n = sum(1 for w in wheels if parse_wheel(w)["py"] == cp)
-        if n != 1:
-            problems.append(f"{n} OpenEXR wheels for Python {python} on {platform}, expected 1")
+    for dist in BUNDLED:
+        for python in PYTHONS:
+            cp = "cp" + python.replace(".", "")
+            n = sum(1 for w in wheels if parse_wheel(w)["py"] == cp and parse_wheel(w)["dist"].lower() == dist)
+            if n != 1:
+                problems.append(f"{n} {dist} wheels for Python {python} on {platform}, expected 1")
     listed = [os.path.basename(w) for w in info["manifest"]["build"]["generated"]["wheels"]]
     if sorted(listed) != sorted(wheels):
         problems.append(f"manifest lists {listed}, zip holds {wheels}")
     return problems
 
 
-def build(out_dir, source=None, cache_dir=None, spec=OPENEXR_SPEC, refresh=False, log=print):
+def build(out_dir, source=None, cache_dir=None, spec=OPENEXR_SPEC, refresh=False, log=print,
+          embreex_spec=EMBREEX_SPEC):
     """Build the per-platform zips into out_dir; returns their zip_contents()."""
     source = os.path.abspath(source or checkout_root())
     cache_dir = os.path.abspath(cache_dir or os.path.join(source, "build", WHEEL_DIR))
     out_dir = os.path.abspath(out_dir)
-    wheels = fetch_wheels(cache_dir, spec=spec, refresh=refresh, log=log)
+    specs = {"openexr": spec, "embreex": embreex_spec}
+    wheels = {}
+    for dist, (_, platforms) in BUNDLED.items():
+        found = fetch_wheels(cache_dir, spec=specs[dist], refresh=refresh, log=log, platforms=platforms)
+        wheels.update({(dist,) + key: path for key, path in found.items()})
     with tempfile.TemporaryDirectory(prefix="prt_build_") as tmp:
         stage = os.path.join(tmp, "prt_lighting")
         stage_source(source, stage)

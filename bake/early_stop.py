@@ -1,0 +1,92 @@
+"""The early-stop threshold of one object (core.stopping): the object's band
+energy beyond the order from a pilot of its own rays on fixed vertices, against
+the test worlds (core/reference_spectra.py).
+
+The pilot: ``PILOT_VERTICES`` vertices evenly spaced by index over the object's
+vertices with a normal (so every share of a chunked bake picks the same ones and
+finds the same threshold), each estimated twice at the truncation reference
+order H with the budget's rays and two independent randomisations; the mean of
+the products of the two is an unbiased estimate of the band energy. Vertices the
+exact bound test finds open have the analytic energy and cast nothing. The
+pilot's rays are reported apart (``early_stop.pilot_rays``)."""
+import time
+
+import numpy as np
+
+from ..core import sampling, stopping, transfer
+from ..core.error import truncation_order
+from ..core.reference_spectra import SPECTRA
+
+PILOT_VERTICES = 32
+#: The early stop runs only where the pilot predicts it saves at least this share of
+#: the traced rays: its rounds cost more casts, copies and sums (measured on Suzanne
+#: subdivided twice, 1.3x the CPU time of the plain loop for 2% fewer rays).
+MIN_SAVING = 0.25
+#: Seeds of the pilot's two randomisations, apart from the bake's and the estimate's.
+PILOT_SALT = 0x57_0B_5EED
+#: Orders the test spectra reach: H = truncation_order(order) must be at most their bands.
+MAX_ORDER = 16
+
+
+def applies(settings):
+    """Whether a bake with these settings stops early: SHADOWED (not INTERREFLECTED,
+    whose bounces carry a vertex's direct noise to the vertices that see it, which
+    the rule does not bound), no noise target of the user's (that is the adaptive
+    rounds' rule), the early stop on, a budget of at least two rounds and an order
+    the test spectra cover."""
+    return (bool(settings.early_stop) and settings.mode == 'SHADOWED'
+            and float(settings.noise_target) == 0.0 and not isinstance(settings.order, str)
+            and int(settings.order) <= MAX_ORDER
+            and len(stopping.rounds(settings.rays,
+                                    stopping.first_round(settings.rays, settings.first_rays))) > 1)
+
+
+def threshold(target, settings, cells=None):
+    """(tau, detail) of ``target`` (a geometry.BakeTarget) for these settings;
+    cells: the job's OccluderCells (the exact open test), or None."""
+    t0 = time.perf_counter()
+    order = int(settings.order)
+    high = truncation_order(order)
+    unit, valid = sampling.normalize_normals(target.normals)
+    cand = np.flatnonzero(valid)
+    detail = {"kappa": stopping.KAPPA, "pilot_vertices": 0, "pilot_rays": 0}
+    if not cand.size:
+        return 0.0, dict(detail, tau=0.0)
+    pick = np.unique(cand[np.linspace(0, cand.size - 1, min(PILOT_VERTICES, cand.size)).round()
+                          .astype(np.int64)])
+    open_ = np.zeros(pick.size, dtype=bool)
+    if cells is not None:
+        open_ = cells.open_hemisphere(target.positions[pick], target.normals[pick], target.offsets[pick])
+    energy = np.zeros((pick.size, high))
+    energy[open_] = stopping.unshadowed_band_energy(high)
+    traced = pick[~open_]
+    cast = 0
+    visible = np.ones(0)
+    if traced.size:
+        reps = []
+        for r in range(2):
+            seeds = sampling.vertex_seeds((int(settings.seed) ^ PILOT_SALT) + r, traced)
+            res = transfer.shadowed_transfer(target.normals[traced], high, int(settings.rays),
+                                             target.occlusion(traced, cull=settings.leave_out), seeds,
+                                             ray_batch=int(settings.ray_batch))
+            reps.append(res.transfer)
+            cast += res.rays_cast
+            if r == 0:
+                visible = 1.0 - res.occluded_fraction
+        prod = reps[0] * reps[1]
+        energy[~open_] = np.stack([prod[:, l * l:(l + 1) ** 2].sum(axis=1) for l in range(high)], axis=1)
+    tau, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
+    first = stopping.first_round(settings.rays, settings.first_rays)
+    saving = 0.0
+    if visible.size:
+        saving = 1.0 - float(stopping.predicted_rays(visible, settings.rays, first, tau).mean()) / settings.rays
+    detail.update({k: v for k, v in found.items() if k != "worlds"}, pilot_vertices=int(pick.size),
+                  pilot_rays=int(cast), predicted_saving=round(saving, 4),
+                  seconds=round(time.perf_counter() - t0, 6))
+    if saving < MIN_SAVING:
+        detail["used"] = False
+        detail["reason"] = (f"the pilot predicts {saving:.0%} fewer rays, below {MIN_SAVING:.0%}: "
+                            f"every ray is cast (the rounds would cost more)")
+        return 0.0, detail
+    detail["used"] = True
+    return tau, detail

@@ -1,0 +1,41 @@
+"""Work items in a few threads, results in order: ``ordered_map``.
+
+The bake's chunks of vertices are independent (every per-vertex result depends
+only on that vertex and on object-wide values), and most of their time is spent
+where the GIL is released: Embree's ray casts and numpy's array arithmetic. So
+chunks run in a small thread pool, ``workers`` at a time and a few ahead, and
+come back in the order given: the results are the same as one thread's, bit for
+bit. Pure Python.
+"""
+from concurrent.futures import ThreadPoolExecutor
+
+__all__ = ["ordered_map"]
+
+
+def ordered_map(fn, items, workers=1, ahead=None):
+    """Generator of fn(item) for each item, in order, computed by ``workers``
+    threads (one: in this thread), at most ``ahead`` (default 2 x workers) items
+    in flight. Closing the generator early (a cancelled bake) waits for the items
+    under way and starts no others; an exception in fn is raised here, in order."""
+    items = list(items)
+    workers = max(1, int(workers))
+    if workers == 1 or len(items) < 2:
+        for item in items:
+            yield fn(item)
+        return
+    ahead = max(workers, int(ahead or 2 * workers))
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="prt-bake")
+    pending = []
+    try:
+        pending = [pool.submit(fn, item) for item in items[:ahead]]
+        nxt = len(pending)
+        while pending:
+            result = pending.pop(0).result()
+            if nxt < len(items):
+                pending.append(pool.submit(fn, items[nxt]))
+                nxt += 1
+            yield result
+    finally:
+        for f in pending:
+            f.cancel()
+        pool.shutdown(wait=True)

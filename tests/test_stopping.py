@@ -1,0 +1,183 @@
+"""Only the rays the error needs (core/stopping.py, bake/early_stop.py; issue 17):
+the strided rounds, the quality of their subsets, the threshold's closed form, a
+vertex that goes to the budget is the fixed bake's bit for bit, a bake in shares
+is the one-process bake, and the early stop keeps the error under other worlds."""
+import numpy as np
+import pytest
+
+from blender_helpers import module, select_only
+from test_core_transfer import ref_halfspace
+
+from core import sampling, stopping, transfer
+from core.sh import eval_sh
+
+
+def test_rounds_partition_the_set_into_strided_subsets():
+    plan = stopping.rounds(256, 64)
+    assert [s for s, _ in plan] == [4, 2, 1]
+    assert [len(new) for _, new in plan] == [64, 64, 128]
+    seen = np.concatenate([new for _, new in plan])
+    assert np.array_equal(np.sort(seen), np.arange(256))
+    for s, new in plan:                       # each round completes the set of its stride
+        assert set(np.arange(0, 256, s)) <= set(seen[:np.flatnonzero(np.isin(seen, new))[-1] + 1])
+    assert [s for s, _ in stopping.rounds(100, 32)] == [2, 1]
+    assert [s for s, _ in stopping.rounds(48, 32)] == [1]
+    assert stopping.first_round(256, 32) == 64 and stopping.first_round(64, 32) == 32
+
+
+def _halfspace_error(sets, seeds=4, k=80):
+    """RMS transfer error (relative) of direction sets on random normals, each under
+    its own half-space occluder w.z < h: sets(unit, seeds) -> (K, R, 3). The
+    estimator is core.transfer's on exactly these directions."""
+    rng = np.random.default_rng(7)
+    unit, _ = sampling.normalize_normals(rng.normal(size=(k, 3)))
+    h = rng.uniform(-0.7, 0.7, k)
+    ref = np.array([ref_halfspace(unit[i], h[i], 5) for i in range(k)])
+    tu = transfer.unshadowed_transfer(unit, 5)
+    errs = []
+    for sd in range(seeds):
+        d = np.asarray(sets(unit, sampling.vertex_seeds(sd, np.arange(k))))
+        r = d.shape[1]
+        vis = d[..., 2] >= h[:, None]
+        y = eval_sh(d.reshape(-1, 3), 5).reshape(k, r, -1)
+        v = vis.mean(axis=1)
+        est = v[:, None] * tu + np.pi / r * ((y * vis[..., None]).sum(axis=1) - v[:, None] * y.sum(axis=1))
+        errs.append(np.mean((est - ref) ** 2))
+    return float(np.sqrt(np.mean(errs) / np.mean(ref ** 2)))
+
+
+@pytest.mark.parametrize("n, stride", [(256, 2), (256, 4), (256, 8), (1024, 16)])
+def test_prefix_quality_table_is_conservative(n, stride):
+    m = n // stride
+    fresh = _halfspace_error(lambda u, s: sampling.directions_batch("low_discrepancy", m, 0, m, u, s))
+    subset = _halfspace_error(lambda u, s: sampling.directions_at(
+        "low_discrepancy", n, np.arange(0, n, stride), u, s))
+    # 80 normals x 4 seeds: the ratio is known to about 15%.
+    assert subset / fresh <= stopping.PREFIX_QUALITY[stride] * 1.15, (subset, fresh)
+
+
+def test_threshold_closed_form():
+    order, H = 2, 4
+    energy = np.array([2.0, 1.0, 0.5, 0.25])
+    flat = np.ones(8)                       # P_l = 1 for every band
+    steep = np.array([1.0, 0.5, 0.01, 0.001, 0, 0, 0, 0])
+    tau, detail = stopping.threshold(energy, order, {"flat": flat, "steep": steep}, kappa=0.5)
+    per = lambda p: p[:H] / (2 * np.arange(H) + 1) * energy / np.pi ** 2    # noqa: E731
+    want = {k: 0.25 * 4 * np.pi * per(p)[order:].sum() / p[:order].sum() for k, p in
+            (("flat", flat), ("steep", steep))}
+    assert tau == pytest.approx(min(want.values()))
+    assert detail["binding"] == "steep"
+    assert detail["truncation"] == pytest.approx(np.sqrt(per(steep)[2:].sum() / per(steep)[:2].sum()))
+    # A world without truncation (nothing beyond the order) stops nothing.
+    assert stopping.threshold(energy, order, {"const": [1, 0, 0, 0]})[0] == 0.0
+
+
+def _occluder(h):
+    return lambda rows: (lambda dirs: np.asarray(dirs)[..., 2] < h[rows, None])
+
+
+def test_budget_vertices_are_the_fixed_bake_bit_for_bit():
+    from core import adaptive
+    rng = np.random.default_rng(3)
+    k = 60
+    normals = rng.normal(size=(k, 3))
+    h = rng.uniform(-0.9, 0.9, k)
+    lighting = rng.normal(size=(25, 3))
+    ids = np.arange(k) + 1000
+    plain = adaptive.adaptive_transfer(normals, 5, 256, _occluder(h), ids, 9, lighting, 0.0)
+    none = stopping.nested_transfer(normals, 5, 256, _occluder(h), ids, 9, 0.0, lighting, first=64)
+    assert np.array_equal(none.transfer, plain.transfer) and np.array_equal(none.noise, plain.noise)
+    assert np.array_equal(none.rays, plain.rays)
+    # A large tau stops every vertex after its first round: the strided subset's own estimate.
+    every = stopping.nested_transfer(normals, 5, 256, _occluder(h), ids, 9, 1.0, lighting, first=64)
+    assert (every.rays == 64).all()
+    unit, _ = sampling.normalize_normals(normals)
+    seeds = sampling.vertex_seeds(9, ids)
+    sub = transfer.shadowed_transfer(normals, 5, 256, None, seeds, lighting, indices=np.arange(0, 256, 4),
+                                     known=sampling.directions_at("low_discrepancy", 256, np.arange(0, 256, 4),
+                                                                  unit, seeds)[..., 2] < h[:, None])
+    np.testing.assert_allclose(every.transfer, sub.transfer, rtol=1e-12, atol=1e-12)
+    # In between, each vertex is one of the two.
+    mid = stopping.nested_transfer(normals, 5, 256, _occluder(h), ids, 9, 2e-4, lighting, first=64)
+    assert set(np.unique(mid.rays)) <= {64, 128, 256} and len(np.unique(mid.rays)) > 1
+
+
+@pytest.fixture
+def scene(ext):
+    import bpy
+    demo = module(ext, "demo_scene")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    suzanne, ground = demo.suzanne_over_plane(0, grid=16)
+    demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
+    select_only(bpy.context, [suzanne, ground])
+    return bpy.context, [suzanne, ground]
+
+
+@pytest.fixture
+def always(ext, monkeypatch):
+    """The early stop whatever saving the pilot predicts (its rule, not its gate)."""
+    monkeypatch.setattr(module(ext, "early_stop"), "MIN_SAVING", 0.0)
+
+
+def test_the_gate_casts_every_ray_where_the_saving_is_small(ext, scene):
+    J, S = module(ext, "job"), module(ext, "settings")
+    context, objs = scene
+    out = {}
+    for early in (True, False):
+        job = J.BakeJob(context, objs, S.BakeSettings(order=5, suns='OFF', skip_unchanged=False,
+                                                      early_stop=early))
+        rep = job.run()
+        out[early] = (np.concatenate([job.results[o.name].transfer for o in objs]), rep)
+    stops = [o["early_stop"] for o in out[True][1]["objects"]]
+    assert all(not s["used"] and s["predicted_saving"] < 0.25 and "every ray" in s["reason"] for s in stops)
+    assert np.array_equal(out[True][0], out[False][0])       # the fixed bake, bit for bit
+
+
+def test_shares_give_the_one_process_bake(ext, scene, always):
+    J, S = module(ext, "job"), module(ext, "settings")
+    context, objs = scene
+    settings = S.BakeSettings(order=3, rays=128, suns='OFF', skip_unchanged=False)
+    full = J.BakeJob(context, objs, settings)
+    for _ in full.steps():
+        pass
+    assert any(full.results[o.name].report["leave_out"]["vertices_stopped_early"] for o in objs)
+    for i in range(3):
+        share = J.BakeJob(context, objs, settings, share=(i, 3))
+        for _ in share.steps():
+            pass
+        for o in objs:
+            r = share.results[o.name]
+            assert np.array_equal(r.transfer, full.results[o.name].transfer[r.share.ids])
+            same = {k: v for k, v in r.report["early_stop"].items() if k != "seconds"}
+            assert same == {k: v for k, v in full.results[o.name].report["early_stop"].items()
+                            if k != "seconds"}
+
+
+def test_early_stop_keeps_the_error_under_other_worlds(ext, scene, always):
+    """Against a dense reference, under worlds other than the bake's: the early stop
+    casts fewer rays and its error is within what the rule allows of the fixed bake's."""
+    import bpy
+    J, S, W = module(ext, "job"), module(ext, "settings"), module(ext, "world")
+    demo = module(ext, "demo_scene")
+    context, objs = scene
+
+    def transfers(**kw):
+        job = J.BakeJob(context, objs, S.BakeSettings(order=5, suns='OFF', skip_unchanged=False, **kw))
+        rep = job.run()
+        return np.concatenate([job.results[o.name].transfer for o in objs]), \
+            sum(o["rays_cast"] for o in rep["objects"]), rep
+
+    ref, _, _ = transfers(rays=2048, early_stop=False, seed=5)
+    fixed, cast_fixed, _ = transfers(rays=256, early_stop=False)
+    early, cast_early, rep = transfers(rays=256)
+    assert cast_early < cast_fixed
+    assert all("early_stop" in o and o["early_stop"]["tau"] > 0 for o in rep["objects"])
+    for name in ("sunset", "studio", "city"):
+        demo.make_world(bpy.context.scene, demo.bundled_hdri(name), rotation=(0.3, 0.0, 1.1))
+        lig = W.world_lighting(bpy.context.scene, 5, dering='NONE')[0]
+        r = ref @ lig
+        err = {k: np.sqrt(np.mean((t @ lig - r) ** 2)) / np.sqrt(np.mean(r ** 2))
+               for k, t in (("fixed", fixed), ("early", early))}
+        # The rule lets a stopped vertex keep noise up to half the truncation of the
+        # smoothest test world: the total grows by at most sqrt(1 + 0.5^2) - 1 = 12%.
+        assert err["early"] <= 1.12 * err["fixed"] + 1e-4, (name, err)
