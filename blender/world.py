@@ -15,6 +15,14 @@ An unlinked Background Color is a CONSTANT world; a world without a node tree
 uses ``world.color`` (strength 1); an unlinked Surface renders black.  Images
 are read as Cycles samples them (world_images: colour spaces, alpha, readers).
 
+Every other tree Cycles can render (a Sky Texture, graded or mixed images,
+procedural skies, several Backgrounds, Light Path tricks) is rendered by Cycles
+into an equirect map (world_render, world_tree; docs/worlds.md) and read as an
+IMAGE Environment whose ``source["path"]`` is "render"; the reason (the node the
+direct chain has no place for) is in ``source["reason"]``.  Errors that no
+render would mend (an invalid link, a missing image file, no World Output for
+Cycles) stay errors that name the node.
+
 Rotation.  The Environment's ``rotation`` R is such that the world direction w
 looks the image up at R @ w (FIELD_NOTES "Mapping conventions, checked against
 Cycles").  Blender's Mapping node computes, with E = Euler(rotation, 'XYZ'):

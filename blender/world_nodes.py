@@ -45,6 +45,8 @@ def linked_from(socket, owner):
     """
     seen = 0
     while True:
+        if not socket.is_linked:        # cheap; ``socket.links`` scans every link of the tree
+            return None
         links = [lk for lk in socket.links if not getattr(lk, "is_muted", False)]
         if not links:
             return None

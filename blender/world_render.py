@@ -87,7 +87,7 @@ MAX_CLUSTER = 8
 MAX_BOXES = 8
 
 _MAPS = cache.Cache("world renders", max_entries=4, max_bytes=512 << 20)
-_STATS = {"renders": 0, "cycles_renders": 0}
+_STATS = {"renders": 0}
 _CAMERA_EULER = (math.pi / 2.0, 0.0, -math.pi / 2.0)      # camera x forward -> world +X, up +Z
 
 
@@ -112,9 +112,6 @@ class Plan:
     @property
     def rotation(self):
         return self.capture.rotation
-
-    def cached(self):
-        return self.key in _MAPS
 
     def facts(self):
         """What the report says before anything is rendered."""
@@ -245,12 +242,14 @@ def _sync_values(source_tree, tree):
         src = source_tree.nodes.get(node.name)
         if src is None:
             continue
-        for sock, ssock in zip(node.inputs, src.inputs):
-            if hasattr(sock, "default_value") and not sock.is_linked:
-                try:
-                    sock.default_value = ssock.default_value
-                except (AttributeError, TypeError, ValueError):
-                    pass
+        pairs = list(zip(node.inputs, src.inputs)) + list(zip(node.outputs, src.outputs))
+        for sock, ssock in pairs:             # outputs: Value and RGB nodes keep theirs there
+            if not hasattr(sock, "default_value") or (not sock.is_output and sock.is_linked):
+                continue
+            try:
+                sock.default_value = ssock.default_value
+            except (AttributeError, TypeError, ValueError):
+                pass
         for prop in node.bl_rna.properties:
             if prop.is_readonly or prop.type not in ('FLOAT', 'INT', 'BOOLEAN', 'ENUM'):
                 continue
@@ -408,7 +407,6 @@ class _Session:
         r.filepath = path
         with _quiet():
             bpy.ops.render.render(write_still=True, scene=self.scene.name)
-        _STATS["cycles_renders"] += 1
         image = _read_exr(path)
         if box is not None:
             want = (box.rows * factor, box.cols * factor)

@@ -61,7 +61,8 @@ __all__ = ["DIFFUSE_RAY", "Capture", "analyse", "tree_nodes", "turning_mapping",
 DIFFUSE_RAY = {"Is Camera Ray": 0.0, "Is Diffuse Ray": 1.0, "Is Reflection Ray": 1.0,
                "Ray Depth": 2.0, "Diffuse Depth": 1.0}
 
-#: Node settings that do not change what renders (layout and UI).
+#: Node settings that do not change what renders (layout and UI); inside a
+#: node's structs (curves, ramps, mappings) only _STRUCT_SKIP is left out.
 _UI_PROPS = frozenset((
     "rna_type", "name", "label", "location", "location_absolute", "width", "width_hidden",
     "height", "dimensions", "select", "show_options", "show_preview", "hide", "show_texture",
@@ -71,6 +72,7 @@ _UI_PROPS = frozenset((
     "bl_height_default", "bl_height_min", "bl_height_max", "is_active_output",
     "interface", "node_tree", "image", "object", "script", "filepath", "bytecode",
     "bytecode_hash", "is_expanded", "id_data", "is_readonly"))
+_STRUCT_SKIP = frozenset(("rna_type", "select", "id_data"))
 #: Nodes whose outputs are functions of their inputs alone (or constants): a
 #: turn of the direction entering them turns what leaves them.
 _PURE = frozenset((
@@ -201,9 +203,10 @@ def _struct(struct, depth=0, skip=frozenset()):
     texture mapping ...) as plain nested tuples; ID blocks by name (images,
     objects and scripts are added by ``_node``)."""
     out = []
+    ignored = _UI_PROPS if depth == 0 else _STRUCT_SKIP
     for prop in struct.bl_rna.properties:
         key = prop.identifier
-        if key in _UI_PROPS or key in skip:
+        if key in ignored or key in skip:
             continue
         try:
             value = getattr(struct, key)
@@ -261,6 +264,9 @@ def _node(node, skip):
             items.append((sock.identifier, "factored"))
         elif hasattr(sock, "default_value"):
             items.append((sock.identifier, _value(sock.default_value)))
+    for sock in node.outputs:              # Value and RGB nodes keep their value here
+        if hasattr(sock, "default_value"):
+            items.append(("out", sock.identifier, _value(sock.default_value)))
     return tuple(items)
 
 

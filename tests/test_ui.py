@@ -148,3 +148,21 @@ def test_toggle_switches_the_solid_shading_colour(ext, scene):
     assert view.shading.color_type == 'MATERIAL'
     bpy.ops.prt.toggle()        # -> relit
     assert view.shading.color_type == 'VERTEX'
+
+
+def test_world_panel_says_which_path_and_the_render(ext, scene):
+    """Direct (the constant world of the fixture) or rendered by Cycles (a
+    procedural sky: blender/world_render.py), with the render's size and time."""
+    import bpy
+    from blender_helpers import module
+    panels = ext.panels
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
+    labels = [e[1] for e in draw(panels.world.PRT_PT_world, scene) if e[0] == "label"]
+    assert any(t.startswith("Path: direct") for t in labels), labels
+    module(ext, "world_render").clear_cache()
+    module(ext, "worlds").procedural(scene.scene)
+    bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
+    labels = [e[1] for e in draw(panels.world.PRT_PT_world, scene) if e[0] == "label"]
+    assert "Path: Cycles render of the world" in labels, labels
+    shown = next(t for t in labels if t.startswith("Rendered "))
+    assert shown.startswith("Rendered 256x128, ") and shown.endswith(" s"), shown

@@ -80,6 +80,16 @@ def unfactor(tree, into):
     tree.links.new(mix.outputs[2], into)
 
 
+def node_group(name, output, socket_type):
+    """A shader node group with one output socket: (group, its Group Output node)."""
+    group = bpy.data.node_groups.new(name, "ShaderNodeTree")
+    if hasattr(group, "interface"):                 # 4.0 and later
+        group.interface.new_socket(output, in_out='OUTPUT', socket_type=socket_type)
+    else:
+        group.outputs.new(socket_type, output)
+    return group, group.nodes.new("NodeGroupOutput")
+
+
 def rel(a, b):
     return float(np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(b).max())
 
@@ -124,6 +134,43 @@ def test_unchanged_world_is_not_rendered_again(scene, M, tmp_path):
     c5, i5 = M.world.world_lighting(scene, 3, dering="NONE", cache=False)
     assert not i5["render"]["cache_hit"] and M.world_render.render_count() == count + 4
     np.testing.assert_allclose(c5[0], 2.0 * c1[0], rtol=1e-3)
+
+
+def test_fingerprint_follows_every_setting_and_no_layout(scene, M):
+    """world_tree's fingerprint (nothing rendered): ramp stops, curve points,
+    enums, links and a node group's inside change it; layout does not."""
+    world, n = M.worlds.procedural(scene)
+    out = next(x for x in world.node_tree.nodes if x.bl_idname == "ShaderNodeOutputWorld")
+
+    def fp():
+        return M.world_tree.analyse(world, out).fingerprint
+    first = fp()
+    n["ramp"].location.x += 300.0
+    n["ramp"].select = True
+    n["noise"].hide = True
+    assert fp() == first
+    for change in (lambda: setattr(n["ramp"].color_ramp.elements[1], "position", 0.9),
+                   lambda: setattr(n["ramp"].color_ramp, "interpolation", 'CONSTANT'),
+                   lambda: setattr(n["gradient"], "gradient_type", 'QUADRATIC'),
+                   lambda: n["noise"].inputs["Scale"].__setattr__("default_value", 4.0)):
+        before = fp()
+        change()
+        assert fp() != before
+    world, n = M.worlds.graded_hdri(scene)
+    out = next(x for x in world.node_tree.nodes if x.bl_idname == "ShaderNodeOutputWorld")
+    before = fp()
+    n["curves"].mapping.curves[3].points[1].location = (0.5, 0.7)
+    assert fp() != before
+    # A node group: its inside counts.
+    group, group_out = node_group("Tint", "Color", 'NodeSocketColor')
+    rgb = group.nodes.new("ShaderNodeRGB")
+    group.links.new(rgb.outputs[0], group_out.inputs[0])
+    node = world.node_tree.nodes.new("ShaderNodeGroup")
+    node.node_tree = group
+    world.node_tree.links.new(node.outputs[0], n["mix"].inputs[7])
+    before = fp()
+    rgb.outputs[0].default_value = (0.2, 0.4, 0.8, 1.0)
+    assert fp() != before
 
 
 def test_a_turn_relights_without_rendering(scene, M, tmp_path):
@@ -186,12 +233,7 @@ def test_light_path_world_lights_as_diffuse_rays(scene, M, tmp_path):
     assert rel(c, direct) < 0.01, rel(c, direct)
 
     # The Light Path node inside a node group: the group is copied for the render.
-    group = bpy.data.node_groups.new("Camera switch", "ShaderNodeTree")
-    if hasattr(group, "interface"):
-        group.interface.new_socket("Fac", in_out='OUTPUT', socket_type='NodeSocketFloat')
-    else:
-        group.outputs.new("NodeSocketFloat", "Fac")
-    out = group.nodes.new("NodeGroupOutput")
+    group, out = node_group("Camera switch", "Fac", 'NodeSocketFloat')
     lp = group.nodes.new("ShaderNodeLightPath")
     group.links.new(lp.outputs["Is Camera Ray"], out.inputs[0])
     node = world.node_tree.nodes.new("ShaderNodeGroup")
@@ -358,6 +400,35 @@ def test_live_relight_of_a_rendered_world(scene, M, live_sky, monkeypatch):
         assert M.live._STATE.get("full_for") is None
         # The preview is close to the full render (what the user sees while dragging).
         assert rel(preview[o.name], fresh[o.name]) < 0.1
+
+
+def test_animated_rendered_world_relights_each_frame(scene, M, tmp_path):
+    """A keyframed value of a rendered world (here the Gamma): the frame
+    handler renders the evaluated world of each frame (the render copy gets the
+    frame's values), and the colours equal a relight at that frame."""
+    image = band_limited_exr(M, tmp_path / "anim.exr", seed=3)
+    world, n = graded_world(M, scene, image)
+    sock = n["gamma"].inputs["Gamma"]
+    sock.default_value = 1.0
+    sock.keyframe_insert("default_value", frame=1)
+    sock.default_value = 2.0
+    sock.keyframe_insert("default_value", frame=11)
+    scene.frame_set(1)
+    sphere = uv_sphere(segments=12, rings=6, radius=0.5, location=(0, 0, 0.6))
+    diffuse_material(sphere, (0.8, 0.8, 0.8))
+    select_only(bpy.context, [sphere])
+    bpy.ops.prt.bake(order=3, rays=8)
+    scene.prt_lighting.live = True
+    try:
+        first = relit_colors(sphere.data)
+        scene.frame_set(6)
+        ev = M.live.last_event()
+        assert ev["reason"] == "frame" and ev["path"] == "render" and not ev.get("error"), ev
+        live, fresh = _fresh_relight(scene, [sphere])
+        assert rel(live[sphere.name], first) > 0.05
+        np.testing.assert_allclose(live[sphere.name], fresh[sphere.name], rtol=1e-6, atol=1e-7)
+    finally:
+        scene.prt_lighting.live = False
 
 
 def test_bake_report_and_panel_show_the_render(scene, M):
