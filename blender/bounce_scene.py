@@ -15,7 +15,8 @@ import numpy as np
 
 from ..core.bounce_sources import Surfaces, own_triangle, vertex_normals
 from . import materials, targets
-from .geometry import MAX_RECASTS, SENTINEL
+from .casting import MAX_RECASTS
+from .rays import SENTINEL
 
 
 def _object_albedo(obj, count):

@@ -146,7 +146,7 @@ MODULES = {
                                    "world_render", "geometry",
                                    "materials", "storage", "compat", "progress", "display",
                                    "cache", "files", "linked", "material_nodes", "texture_images", "targets",
-                                   "evaluated", "rays")},
+                                   "evaluated", "rays", "bake_target", "casting")},
     **{n: "bake." + n for n in ("job", "settings", "errors", "results", "lighting", "shadowed", "suns",
                                 "bounces", "fingerprint", "parts", "estimate", "relight_job",
                                 "early_stop")},

@@ -490,7 +490,7 @@ def test_target_in_edit_mode_raises(G, clean_scene):
     assert scene_geometry(G).target(ob).vertex_count == 9
 
 
-def test_callback_matches_a_plain_reference_loop(G, clean_scene):
+def test_callback_matches_a_plain_reference_loop(G, ext, clean_scene):
     """The fast callback (sentinel, vectorised self-hit test, re-cast from the plane hit)
     gives exactly what a plain loop gives: cast, and step past own-face hits."""
     suzanne = link("Suzanne", bm_mesh("Suzanne", lambda bm: bmesh.ops.create_monkey(bm)))
@@ -511,7 +511,7 @@ def test_callback_matches_a_plain_reference_loop(G, clean_scene):
         for j, d in enumerate(dirs[row]):
             d = d / np.linalg.norm(d)
             t, blocked = 0.0, True
-            for _ in range(G.MAX_RECASTS):
+            for _ in range(module(ext, "casting").MAX_RECASTS):
                 _, _, idx, dist = geo.bvh.ray_cast((o + d * t).tolist(), d.tolist())
                 if idx is None:
                     blocked = False
