@@ -10,7 +10,7 @@ import numpy as np
 from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sun as core_sun
-from ..blender import cache, geometry, rays, storage, targets, world
+from ..blender import cache, geometry, rays, storage, targets, topology, world
 from . import suns as sun_shadows
 from .errors import BakeInputError
 from .results import jsonable, report_warnings
@@ -25,10 +25,10 @@ _TRANSFER_CACHE = cache.Cache("relight transfers", max_bytes=TRANSFER_CACHE_BYTE
 
 
 def _mesh_counts(mesh):
-    """Counts and a CRC of the corner vertices and edges (storage.topology_signature):
+    """Counts and a CRC of the corner vertices and edges (topology.topology_signature):
     a topology edit that keeps every count (an edge rotation, a vertex sort)
     changes it too, so a cached transfer is never used for another topology."""
-    return storage.topology_signature(mesh)
+    return topology.topology_signature(mesh)
 
 
 def remember_transfer(mesh, bake_id, transfer_values):

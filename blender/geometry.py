@@ -29,7 +29,7 @@ from ..core import nonfinite
 from ..core.culling import BoxCull
 from ..core.errors import PRTError
 from . import rays as ray_engines
-from . import storage, targets
+from . import targets, topology
 from .bake_target import BakeTarget, has_zero_scale
 
 
@@ -142,7 +142,7 @@ class _Record:
         self.vertex_count = len(positions)
         self.local = local          # evaluated local coordinates (V, 3)
         self.corners = corners      # targets.read_corners of the evaluated mesh (None: smooth)
-        self.signature = signature  # storage.topology_signature of it, when modifiers are on
+        self.signature = signature  # topology.topology_signature of it, when modifiers are on
         self.box = None             # its index in the scene's boxes (SceneGeometry.boxes)
 
 
@@ -217,7 +217,7 @@ class SceneGeometry:
                 rec = records[_object_key(original)] = _Record(
                     original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
                     _edge_pairs(mesh) if modified else None, co, targets.read_corners(mesh),
-                    storage.topology_signature(mesh) if modified else None)
+                    topology.topology_signature(mesh) if modified else None)
                 rec.box = len(lows)
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
@@ -397,7 +397,7 @@ def _stored_on_mesh(mesh, rec, layout):
     if layout.per_vertex or rec.signature is None:
         return True
     return (layout.items == len(mesh.loops)
-            and np.array_equal(storage.corner_vertices(mesh), rec.corners[0]))
+            and np.array_equal(topology.corner_vertices(mesh), rec.corners[0]))
 
 
 def _enabled_modifiers(obj, mode):

@@ -24,7 +24,7 @@ modifier stack now gives another topology.
 import numpy as np
 
 from ..core import corners
-from . import materials, storage
+from . import materials, storage, topology
 from .evaluated import MODIFIER
 
 
@@ -35,7 +35,7 @@ def read_corners(mesh):
     if getattr(mesh, "normals_domain", 'POINT') == 'POINT' or not len(mesh.loops):
         return None
     nl = len(mesh.loops)
-    cv = storage.corner_vertices(mesh)
+    cv = topology.corner_vertices(mesh)
     cn = np.empty(nl * 3, dtype=np.float32)
     mesh.corner_normals.foreach_get("vector", cn)
     tris = mesh.loop_triangles
@@ -212,7 +212,7 @@ def check_evaluated(obj, meta, depsgraph=None):
     places, so it must be re-baked."""
     if meta is None or meta.get("store") != storage.EVALUATED:
         return
-    sig = list(storage.topology_signature(_evaluated_mesh(obj, depsgraph)))
+    sig = list(topology.topology_signature(_evaluated_mesh(obj, depsgraph)))
     if sig != list(meta.get("evaluated_signature") or []):
         raise storage.StorageError(
             f"'{obj.name}': its modifiers now give another mesh than the one baked "

@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from .projection import _order_of, reconstruct_equirect
+from .projection import order_of, reconstruct_equirect
 from .sh import band_of, eval_sh
 from .transfer import clamped_cosine_zonal
 
@@ -74,7 +74,7 @@ def window_weights(window, cutoff, order):
 def apply_window(coeffs, weights):
     """Multiply each coefficient by its band's weight; coeffs (n,) or (n, C)."""
     c = np.asarray(coeffs, dtype=np.float64)
-    order = _order_of(c.shape[0])
+    order = order_of(c.shape[0])
     per = np.asarray(weights, dtype=np.float64)[band_of(order)]
     return c * (per if c.ndim == 1 else per[:, None])
 
@@ -171,7 +171,7 @@ def reconstruction_minimum(coeffs, refine=True):
     c2 = c[:, None] if squeeze else c
     if c2.ndim != 2:
         raise ValueError(f"coefficients must be (n,) or (n, C), got shape {c.shape}")
-    order = _order_of(c2.shape[0])
+    order = order_of(c2.shape[0])
     m = _channel_minima(c2, order, refine)[0]
     return float(m[0]) if squeeze else m
 
@@ -216,7 +216,7 @@ def dering(coeffs, mode="AUTO", window="SINC4", max_cutoff=None):
     c2 = c[:, None] if c.ndim == 1 else c
     if c2.ndim != 2:
         raise ValueError(f"coefficients must be (n,) or (n, C), got shape {c.shape}")
-    order = _order_of(c2.shape[0])
+    order = order_of(c2.shape[0])
     if not np.isfinite(c2).all():
         raise ValueError("coefficients hold NaN or Inf")
     tol = _tolerance(c2)

@@ -295,12 +295,12 @@ def relight(transfer, lighting, albedo=1.0, channels=1):
     lig = np.asarray(lighting, dtype=np.float64)
     if lig.ndim != 2 or lig.shape[1] != 3:
         raise ValueError(f"lighting must have shape (order^2, 3), got {lig.shape}")
-    if not (_relight._is_square(n) and _relight._is_square(lig.shape[0])):
+    if not (_relight.is_square(n) and _relight.is_square(lig.shape[0])):
         raise ValueError(f"transfer ({n} per channel) and lighting ({lig.shape[0]}) counts must be squares")
     k = min(n, lig.shape[0])
-    alb, per_vertex = _relight._albedo(albedo, t.shape[0])
+    alb, per_vertex = _relight.albedo_factor(albedo, t.shape[0])
     scale = np.ones(3) if per_vertex else np.broadcast_to(alb, (3,))
     block = np.zeros((3 * n, 3))
     for c in range(3):
         block[c * n:c * n + k, c] = lig[:k, c] * (scale[c] / np.pi)
-    return _relight._product(t, block, alb, per_vertex)
+    return _relight.weighted_product(t, block, alb, per_vertex)

@@ -496,7 +496,7 @@ def constant_coefficients(rgb, order):
     return out
 
 
-def _order_of(n):
+def order_of(n):
     order = math.isqrt(int(n))
     if order * order != n or order < 1:
         raise ValueError(f"coefficient count must be a square (order^2), got {n}")
@@ -511,7 +511,7 @@ def _coefficient_columns(coeffs):
         c = c[:, None]
     if c.ndim != 2:
         raise ValueError(f"coefficients must be (order^2,) or (order^2, C), got shape {c.shape}")
-    return c, squeeze, _order_of(c.shape[0])
+    return c, squeeze, order_of(c.shape[0])
 
 
 def reconstruct(coeffs, dirs):

@@ -22,12 +22,12 @@ import numpy as np
 __all__ = ["relight", "clamp_negative"]
 
 
-def _is_square(m):
+def is_square(m):
     r = int(round(np.sqrt(m)))
     return m > 0 and r * r == m
 
 
-def _albedo(albedo, rows):
+def albedo_factor(albedo, rows):
     """(albedo as float64, whether it is per vertex), checked: a scalar, (3,) or (rows, 3)."""
     alb = np.asarray(albedo, dtype=np.float64)
     per_vertex = alb.ndim == 2
@@ -36,7 +36,7 @@ def _albedo(albedo, rows):
     return alb, per_vertex
 
 
-def _product(t, matrix, alb, per_vertex):
+def weighted_product(t, matrix, alb, per_vertex):
     """float32 ``t @ matrix`` (in float32 when t is float32, else float64), times
     the albedo where it is per vertex (else it is folded into ``matrix``)."""
     if t.dtype == np.float32:
@@ -64,13 +64,13 @@ def relight(transfer, lighting, albedo=1.0):
     if lig.ndim != 2 or lig.shape[1] != 3:
         raise ValueError(f"lighting must have shape (order^2, 3), got {lig.shape}")
     n, m = t.shape[1], lig.shape[0]
-    if not _is_square(n) or not _is_square(m):
+    if not is_square(n) or not is_square(m):
         raise ValueError(f"transfer ({n}) and lighting ({m}) coefficient counts must be squares")
     k = min(n, m)
 
-    alb, per_vertex = _albedo(albedo, t.shape[0])
+    alb, per_vertex = albedo_factor(albedo, t.shape[0])
     lk = lig[:k] / np.pi if per_vertex else lig[:k] * (alb / np.pi)
-    return _product(t if k == n else t[:, :k], lk, alb, per_vertex)
+    return weighted_product(t if k == n else t[:, :k], lk, alb, per_vertex)
 
 
 def clamp_negative(colors):

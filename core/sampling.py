@@ -88,7 +88,7 @@ def _to_unit(bits):
     return (bits >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
-def _check_seeds(seeds, k):
+def check_seeds(seeds, k):
     s = np.asarray(seeds)
     if s.shape != (k,):
         raise ValueError(f"seeds must have shape ({k},), one per normal, got {s.shape}")
@@ -211,7 +211,7 @@ def _ld_local(n, i, seeds):
     return _lift(u1, cb * cs - sb * ss, sb * cs + cb * ss)
 
 
-def _check_n(n):
+def check_count(n):
     if isinstance(n, bool) or int(n) != n or int(n) < 1:
         raise ValueError(f"number of directions must be a positive whole number, got {n!r}")
     return int(n)
@@ -266,9 +266,9 @@ def cosine_hemisphere(n, normals, seeds):
     Returns (K, n, 3) float64 unit vectors, density cos(theta)/pi about the
     normal; sample i of vertex k depends only on (n, i, normals[k], seeds[k]).
     """
-    n = _check_n(n)
+    n = check_count(n)
     unit, _ = normalize_normals(normals)
-    seeds = _check_seeds(seeds, unit.shape[0])
+    seeds = check_seeds(seeds, unit.shape[0])
     return directions_batch("low_discrepancy", n, 0, n, unit, seeds)
 
 
@@ -278,7 +278,7 @@ def random_cosine_hemisphere(n, normals, seeds):
     The baseline sampler.  Sample i of vertex k depends only on (i, normals[k],
     seeds[k]), so it is also independent of chunking.
     """
-    n = _check_n(n)
+    n = check_count(n)
     unit, _ = normalize_normals(normals)
-    seeds = _check_seeds(seeds, unit.shape[0])
+    seeds = check_seeds(seeds, unit.shape[0])
     return directions_batch("random", n, 0, n, unit, seeds)

@@ -106,7 +106,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .sampling import SAMPLERS, _check_n, _check_seeds, directions_at, normalize_normals
+from .sampling import SAMPLERS, check_count, check_seeds, directions_at, normalize_normals
 from .sh import band_of, check_order, eval_sh, eval_sh_rows
 
 __all__ = [
@@ -240,16 +240,16 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
     """
     order = check_order(order)
     n = order * order
-    set_size = _check_n(rays)
+    set_size = check_count(rays)
     ray_ids = (np.arange(set_size, dtype=np.float64) if indices is None
                else np.asarray(indices, dtype=np.float64).ravel())
-    rays = _check_n(len(ray_ids))
+    rays = check_count(len(ray_ids))
     if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; expected one of {SAMPLERS}")
-    ray_batch = _check_n(ray_batch)
+    ray_batch = check_count(ray_batch)
     unit, valid = normalize_normals(normals)
     k_all = unit.shape[0]
-    seeds = _check_seeds(seeds, k_all)
+    seeds = check_seeds(seeds, k_all)
     lk = None if lighting is None else _check_lighting(lighting, n)
     if lk is not None:
         # Scale the lighting to max |coefficient| 1 for the squared sums; the
