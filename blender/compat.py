@@ -10,7 +10,8 @@ nobody has to re-check them):
 * ``mathutils.Color`` has no ``from_acescg_to_scene_linear`` or
   ``from_rec2020_linear_to_scene_linear`` in 4.2; images in those spaces are
   then read through Blender's loader, which converts them itself.
-* ``World.use_nodes`` is deprecated in 5.x (see ensure_node_tree).
+* ``World.use_nodes`` and ``Material.use_nodes`` are deprecated in 5.x (see
+  ensure_node_tree, uses_nodes).
 * The Sky Texture (measured on 4.2.23 and 5.3.1): 4.2 has ``sky_type``
   PREETHAM, HOSEK_WILKIE and NISHITA (the default); 5.3 has
   SINGLE_SCATTERING (4.2's NISHITA), MULTIPLE_SCATTERING (the default),
@@ -48,6 +49,15 @@ def ensure_node_tree(idblock):
     if getattr(idblock, "node_tree", None) is None:
         idblock.use_nodes = True
     return idblock.node_tree
+
+
+def uses_nodes(idblock):
+    """Whether Cycles renders a material's node tree: ``use_nodes`` in 4.x; always
+    in 5.x, where the property is deprecated (reading it warns) and a tree is
+    always used."""
+    if version() >= (5, 0, 0):
+        return True
+    return bool(getattr(idblock, "use_nodes", True))
 
 
 def sky_types_with_sun_disc():

@@ -103,7 +103,7 @@ def material_albedo(material):
             return np.full(3, 0.8), "empty slot: Cycles' default surface (diffuse 0.8)"
         return principled_default(), "empty slot: Cycles' default surface"
     tree = getattr(material, "node_tree", None)
-    if tree is None or not getattr(material, "use_nodes", True):
+    if tree is None or not compat.uses_nodes(material):
         return np.array(material.diffuse_color[:3], dtype=np.float64), "viewport colour (no nodes)"
     node = _surface_shader(tree)
     if node is None:
@@ -126,7 +126,7 @@ def albedo_source(material):
     weight, the other linked inputs) of a material whose albedo a texture can
     drive; None otherwise."""
     tree = getattr(material, "node_tree", None) if material is not None else None
-    if tree is None or not getattr(material, "use_nodes", True):
+    if tree is None or not compat.uses_nodes(material):
         return None
     node = _surface_shader(tree)
     found = _shader_input(node) if node is not None else None
