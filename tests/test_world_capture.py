@@ -440,7 +440,7 @@ def test_bake_report_and_panel_show_the_render(scene, M):
     w = rep["world"]
     assert w["path"] == "render" and w["render"]["resolution"] == [256, 128]
     assert w["render"]["seconds"] > 0 and not w["render"]["cache_hit"]
-    assert rep["seconds"]["world_render"] == pytest.approx(w["render"]["seconds"], rel=1e-6)
+    assert rep["seconds"]["world_render"] == pytest.approx(w["render"]["seconds"], abs=1e-6)   # reports round to 6 places
     assert rep["seconds"]["world_render"] <= rep["seconds"]["world"]
     M.properties.remember_world(bpy.context, w)
     shown = json.loads(bpy.context.window_manager.prt_world_info)
