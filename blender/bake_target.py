@@ -60,7 +60,7 @@ class BakeTarget:
         counts = np.bincount(flat, minlength=self.vertex_count)
         self._adj_ptr = np.concatenate([[0], np.cumsum(counts)])
         self.normals = _world_normals(rec.matrix, layout.normals, counts > 0)
-        self.offsets = scene.ray_offset(self.positions, self.normals)
+        self.offsets = scene.ray_offset(self.positions, self.normals, rec.box)
         self._nudges = None if layout.per_vertex else corners.contact_nudges(
             self.positions, self.normals, tri, self.offsets)
         self._box = rec.box

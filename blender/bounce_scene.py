@@ -82,7 +82,7 @@ class SourceRays:
         lift = np.asarray(lift, dtype=np.float64).reshape(-1, 3)
         nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         own = np.asarray(own, dtype=np.int64).reshape(len(pos), -1)
-        step = geo.ray_offset(pos, lift)
+        step = geo.ray_offset(pos, lift, geo.box_of_points(own[:, 0]) if own.shape[1] else None)
         origins = pos + lift * step[:, None]
         plan = None
         boxes = geo.cull

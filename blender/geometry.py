@@ -42,6 +42,9 @@ class GeometryError(PRTError):
 # see SceneGeometry.ray_offset for why.
 OFFSET_RELATIVE = 1e-5
 OFFSET_ULPS = 2.0
+# The relative term's length: the scene's diagonal, but at most LOCAL_REACH times the
+# diagonal of the point's own object box (see SceneGeometry.ray_offset).
+LOCAL_REACH = 100.0
 # Index of the never-hit degenerate triangle: the engines answer 0 for a miss.
 SENTINEL = ray_engines.SENTINEL
 # Padding of the ray-culling boxes (core.culling): CULL_PAD_RELATIVE * scene diagonal
@@ -304,12 +307,17 @@ class SceneGeometry:
         return self._cull
 
     # ------------------------------------------------------------------------------
-    def ray_offset(self, positions, normals=None):
+    def ray_offset(self, positions, normals=None, box=None):
         """Distance (V,) to lift ray origins at world ``positions`` (V, 3) along the normal.
 
         ``max(OFFSET_RELATIVE * D, OFFSET_ULPS * sum_i |n_i| ulp32(p_i))``, D the scene
         diagonal, n the unit normal (without normals, the bound for the worst
-        direction, ``sqrt(3) ulp32(|p|_inf)``, stands in for the sum).
+        direction, ``sqrt(3) ulp32(|p|_inf)``, stands in for the sum). With ``box``
+        (an index into ``boxes()``, or one per point, -1 for none: the object the
+        points lie on), D is at most LOCAL_REACH times that box's diagonal, so one
+        far-off face elsewhere (a stray vertex at 1e7 in another mesh makes D 1e7)
+        does not lift every origin by metres and take every shadow with it; where
+        the scene is under LOCAL_REACH times the object, nothing changes.
 
         - The relative term makes the answer independent of the scene's scale (at
           1e-3 or 1e3 it is the same as at 1). 1e-5 D is still about 80 float32 ULPs
@@ -333,7 +341,30 @@ class SceneGeometry:
             spread = math.sqrt(3.0) * ulp.max(axis=1)
         else:
             spread = np.abs(np.asarray(normals, dtype=np.float64).reshape(-1, 3) * ulp).sum(axis=1)
-        return np.maximum(OFFSET_RELATIVE * self.diagonal, OFFSET_ULPS * spread)
+        return np.maximum(OFFSET_RELATIVE * self._relative_length(len(p), box), OFFSET_ULPS * spread)
+
+    def _relative_length(self, count, box):
+        """(count,) the length of ray_offset's relative term: D, capped per point by
+        LOCAL_REACH times the diagonal of its box (``box``: None, an int, or (count,))."""
+        out = np.full(count, self.diagonal)
+        lows, highs = self.boxes()
+        if box is None or not len(lows):
+            return out
+        index = np.broadcast_to(np.asarray(box, dtype=np.int64), (count,))
+        known = (index >= 0) & (index < len(lows))
+        diag = np.sqrt(((highs - lows) ** 2).sum(axis=1))
+        out[known] = np.minimum(out[known], LOCAL_REACH * diag[index[known]])
+        return out
+
+    def box_of_points(self, tree_vertices):
+        """(V,) the box (``boxes()``) of the instance each tree vertex (a row of
+        ``points``) belongs to, -1 for none (a negative input)."""
+        v = np.asarray(tree_vertices, dtype=np.int64)
+        starts = np.array([surf.vert_start for surf in self.surfaces], dtype=np.int64)
+        if not len(starts):
+            return np.full(v.shape, -1, dtype=np.int64)
+        found = np.searchsorted(starts, v, side="right") - 1
+        return np.where(v >= 0, found, -1)
 
     def polygon_range(self, obj):
         """[start, stop) of ``obj``'s triangles in ``rays``, or None if it is not there."""

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core import microfacet
-from . import compat, material_nodes
+from . import compat, material_nodes, topology
 
 
 def _input(node, name, default):
@@ -173,8 +173,17 @@ class Albedo:
     varies_within_vertices: bool = field(init=False)
 
     def __post_init__(self):
-        self.varies_within_vertices = bool(len(self.corner)) and not np.allclose(
-            self.corner, self.point[self.corner_vert], rtol=1e-6, atol=1e-9)
+        self.varies_within_vertices = (self.corner_vert is not None and bool(len(self.corner))
+                                       and not np.allclose(self.corner, self.point[self.corner_vert],
+                                                           rtol=1e-6, atol=1e-9))
+
+    @classmethod
+    def uniform(cls, rgb, vertices, corners, notes, warnings=()):
+        """One albedo on every corner and vertex (read-only broadcasts; no
+        ``corner_vert``, which a uniform albedo never needs)."""
+        rgb = np.asarray(rgb, dtype=np.float64).reshape(3)
+        return cls(np.broadcast_to(rgb, (corners, 3)), np.broadcast_to(rgb, (vertices, 3)), None,
+                   list(notes), list(warnings))
 
     def apply(self, irradiance, domain='POINT'):
         """(relit, irradiance, domain) to store: the irradiance (lighting before the
@@ -182,17 +191,15 @@ class Albedo:
         vertex where every vertex's corners agree; else per corner, each corner's
         albedo times its vertex's irradiance."""
         irr = np.asarray(irradiance)
+        if self.corner_vert is None:        # uniform: one colour (3,), no per-item product
+            rgb = self.point[0] if len(self.point) else np.ones(3)
+            relit = irr if np.all(rgb == 1.0) else irr * rgb.astype(irr.dtype)
+            return relit, irr, domain
         if domain == 'POINT' and not self.varies_within_vertices:
             return irr * self.point.astype(irr.dtype, copy=False), irr, 'POINT'
         if domain == 'POINT':
             irr = irr[self.corner_vert]
         return irr * self.corner.astype(irr.dtype, copy=False), irr, 'CORNER'
-
-
-def _corner_vertices(mesh):
-    out = np.empty(len(mesh.loops), dtype=np.int32)
-    mesh.loops.foreach_get("vertex_index", out)
-    return out
 
 
 def _face_slots(mesh, slots):
@@ -210,11 +217,14 @@ def _face_slots(mesh, slots):
 def mesh_albedo(obj, mesh):
     """The Albedo of ``mesh`` (obj's own mesh, or its evaluated mesh) under obj's
     material slots (see module doc)."""
-    corner_vert = _corner_vertices(mesh)
     nv, nl = len(mesh.vertices), len(mesh.loops)
     slots = [s.material for s in obj.material_slots]
     if not slots:
-        return Albedo(np.ones((nl, 3)), np.ones((nv, 3)), corner_vert, ["no material"])
+        return Albedo.uniform(np.ones(3), nv, nl, ["no material"])
+    same = _same_colour_everywhere(slots)
+    if same is not None:        # nothing to read per corner (a relight's common case)
+        return Albedo.uniform(same[0], nv, nl, same[1])
+    corner_vert = topology.corner_vertices(mesh)
     corner = np.ones((nl, 3))
     notes, warnings = set(), []
     slot_of = _face_slots(mesh, len(slots)) if len(slots) > 1 else np.zeros(nl, dtype=np.int32)
@@ -236,6 +246,23 @@ def mesh_albedo(obj, mesh):
     has = cnt > 0
     point[has] = acc[has] / cnt[has, None]
     return Albedo(corner, point, corner_vert, sorted(notes), warnings)
+
+
+def _same_colour_everywhere(slots):
+    """(rgb, note) when every slot's albedo is one unlinked colour and all slots
+    agree, so every corner has it; else None."""
+    colour, notes = None, set()
+    for material in slots:
+        source = albedo_source(material)
+        if source is not None and source[1].is_linked:
+            return None
+        rgb, note = material_albedo(material)
+        rgb = np.asarray(rgb, dtype=np.float64)
+        if colour is not None and not np.array_equal(colour, rgb):
+            return None
+        colour = rgb
+        notes.add(note)
+    return colour, sorted(notes)
 
 
 def vertex_albedo(obj, mesh):

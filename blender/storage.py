@@ -189,12 +189,14 @@ def check_colors(mesh, relit, irradiance=None, domain='POINT', count=None):
         if np.shape(values) != (n, 3):
             raise StorageError(f"Mesh '{mesh.name}': {what} have shape {np.shape(values)}, expected "
                                f"({n}, 3) for the {domain} domain")
+        # One pass: the largest magnitude is NaN where any value is, inf where one is.
         big = np.finfo(np.float32).max
-        if not np.isnan(values).any() and np.abs(values).max(initial=0.0) > big:
+        top = float(np.abs(values).max(initial=0.0))
+        if top > big:
             raise StorageError(f"Mesh '{mesh.name}': the {what} exceed the float32 range ({big:.3g}) "
                                f"of colour attributes: the world is too bright, lower its Strength; "
                                f"nothing was written")
-        if not np.all(np.isfinite(values)):
+        if not np.isfinite(top):
             raise StorageError(f"Mesh '{mesh.name}': {what} are invalid; nothing was written")
 
 

@@ -224,6 +224,30 @@ def test_scale_and_placement_give_the_unit_scale_result(P, tmp_path, unit_scene_
     assert g.min() < 0.8 * g.max()
 
 
+def test_a_far_off_stray_face_elsewhere_keeps_the_shadows(P, tmp_path, unit_scene_result):
+    """One sliver triangle of another, unbaked mesh reaching to x = 1e7 (a stray
+    vertex) makes the scene's diagonal 1e7; the ray lift is capped by each object's
+    own size (geometry.LOCAL_REACH), so the ball and the ground bake as without it
+    (within 1%; measured 0.03% and 0.15%), shadow included. Uncapped, every origin
+    rose by 100 units and the ball came out 5.1% off."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    P.cache.clear_all()
+    P.scene = bpy.context.scene
+    sky_world(P, tmp_path)
+    objs = small_scene(P, 1.0, 0.0)
+    me = bpy.data.meshes.new("Stray")
+    me.from_pydata([(0.0, 3.0, -5.0), (0.1, 3.0, -5.0), (1e7, 3.0, -5.0)], [], [(0, 1, 2)])
+    link(P, "Stray", me)
+    rep = bake(P, objs, mode='SHADOWED', order=3, rays=64, seed=3)
+    assert not rep.get("warnings") or all("Stray" not in w for w in rep["warnings"])
+    for o in objs:
+        err = rel_rmse(relit(o), unit_scene_result[o.name])
+        print(f"\n{o.name} with a stray face to 1e7: rel RMSE {err:.2e} against the scene without it")
+        assert err < 0.01, (o.name, err)
+    g = relit(objs[1])[:, 0]
+    assert g.min() < 0.8 * g.max()
+
+
 @pytest.mark.parametrize("shape", ["sphere", "bevelled cube", "flat icosphere"])
 @pytest.mark.parametrize("scale, offset", [(1.0, 0.0)] + PLACEMENTS)
 def test_no_self_shadow_acne_on_a_lone_convex_object(P, tmp_path, shape, scale, offset):
