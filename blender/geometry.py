@@ -341,29 +341,15 @@ class SceneGeometry:
             spread = math.sqrt(3.0) * ulp.max(axis=1)
         else:
             spread = np.abs(np.asarray(normals, dtype=np.float64).reshape(-1, 3) * ulp).sum(axis=1)
-        return np.maximum(OFFSET_RELATIVE * self._relative_length(len(p), box), OFFSET_ULPS * spread)
-
-    def _relative_length(self, count, box):
-        """(count,) the length of ray_offset's relative term: D, capped per point by
-        LOCAL_REACH times the diagonal of its box (``box``: None, an int, or (count,))."""
-        out = np.full(count, self.diagonal)
-        lows, highs = self.boxes()
-        if box is None or not len(lows):
-            return out
-        index = np.broadcast_to(np.asarray(box, dtype=np.int64), (count,))
-        known = (index >= 0) & (index < len(lows))
-        diag = np.sqrt(((highs - lows) ** 2).sum(axis=1))
-        out[known] = np.minimum(out[known], LOCAL_REACH * diag[index[known]])
-        return out
+        length = _relative_length(self.diagonal, *self.boxes(), len(p), box)
+        return np.maximum(OFFSET_RELATIVE * length, OFFSET_ULPS * spread)
 
     def box_of_points(self, tree_vertices):
         """(V,) the box (``boxes()``) of the instance each tree vertex (a row of
         ``points``) belongs to, -1 for none (a negative input)."""
         v = np.asarray(tree_vertices, dtype=np.int64)
         starts = np.array([surf.vert_start for surf in self.surfaces], dtype=np.int64)
-        if not len(starts):
-            return np.full(v.shape, -1, dtype=np.int64)
-        found = np.searchsorted(starts, v, side="right") - 1
+        found = np.searchsorted(starts, v, side="right") - 1 if len(starts) else np.full(v.shape, -1)
         return np.where(v >= 0, found, -1)
 
     def polygon_range(self, obj):
@@ -409,6 +395,20 @@ class SceneGeometry:
         target = BakeTarget(self, rec, layout, targets.placement_for(layout, original, evaluated))
         target.evaluated_mesh = lambda: original.evaluated_get(self.depsgraph).data
         return target
+
+
+def _relative_length(diagonal, lows, highs, count, box):
+    """(count,) the length of ray_offset's relative term: the scene's diagonal,
+    capped per point by LOCAL_REACH times the diagonal of its box (``box``: None,
+    an index into the boxes (lows, highs), or one per point, -1 for none)."""
+    out = np.full(count, diagonal)
+    if box is None or not len(lows):
+        return out
+    index = np.broadcast_to(np.asarray(box, dtype=np.int64), (count,))
+    known = (index >= 0) & (index < len(lows))
+    size = np.sqrt(((highs - lows) ** 2).sum(axis=1))
+    out[known] = np.minimum(out[known], LOCAL_REACH * size[index[known]])
+    return out
 
 
 def _local_positions(mesh):
