@@ -247,7 +247,7 @@ class BakeJob:
 
     def engine_info(self):
         """The report's "ray_engine": the setting, the engine that ran and its threads."""
-        engine = getattr(self.geometry, "_rays", None)
+        engine = self.geometry.built_engine if self.geometry is not None else None
         return {"setting": str(self.settings.ray_engine).upper(), "engine": self.ray_engine,
                 "threads": int(getattr(engine, "threads", 1)) if engine is not None else None}
 

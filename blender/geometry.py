@@ -279,6 +279,11 @@ class SceneGeometry:
         return self._rays
 
     @property
+    def built_engine(self):
+        """The ray engine if a bake has built it (``rays``), else None."""
+        return self._rays
+
+    @property
     def bvh(self):
         """A BVHTree of the scene (the BVHTree engine's own; for the benchmarks' bare
         ``ray_cast`` loops and the tests)."""
