@@ -57,6 +57,15 @@ def surfaces(geo, baked):
     return Surfaces(geo.points, geo.triangles, geo.smooth[1:], normals, albedo), starts
 
 
+def _boxes_of(geo, tree_vertices):
+    """(V,) the box (``geo.boxes()``; one per surface, in order) of the instance each
+    tree vertex (a row of ``geo.points``) belongs to, -1 for none (a negative input)."""
+    v = np.asarray(tree_vertices, dtype=np.int64)
+    starts = np.array([surf.vert_start for surf in geo.surfaces], dtype=np.int64)
+    found = np.searchsorted(starts, v, side="right") - 1 if len(starts) else np.full(v.shape, -1)
+    return np.where(v >= 0, found, -1)
+
+
 class SourceRays:
     """Rays from the bounce's sources; ``cast_count`` and ``culled_count`` count
     what they cast and what the box test left out."""
@@ -82,7 +91,7 @@ class SourceRays:
         lift = np.asarray(lift, dtype=np.float64).reshape(-1, 3)
         nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         own = np.asarray(own, dtype=np.int64).reshape(len(pos), -1)
-        step = geo.ray_offset(pos, lift, geo.box_of_points(own[:, 0]) if own.shape[1] else None)
+        step = geo.ray_offset(pos, lift, _boxes_of(geo, own[:, 0]) if own.shape[1] else None)
         origins = pos + lift * step[:, None]
         plan = None
         boxes = geo.cull

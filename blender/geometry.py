@@ -349,14 +349,6 @@ class SceneGeometry:
         length = _relative_length(self.diagonal, *self.boxes(), len(p), box)
         return np.maximum(OFFSET_RELATIVE * length, OFFSET_ULPS * spread)
 
-    def box_of_points(self, tree_vertices):
-        """(V,) the box (``boxes()``) of the instance each tree vertex (a row of
-        ``points``) belongs to, -1 for none (a negative input)."""
-        v = np.asarray(tree_vertices, dtype=np.int64)
-        starts = np.array([surf.vert_start for surf in self.surfaces], dtype=np.int64)
-        found = np.searchsorted(starts, v, side="right") - 1 if len(starts) else np.full(v.shape, -1)
-        return np.where(v >= 0, found, -1)
-
     def polygon_range(self, obj):
         """[start, stop) of ``obj``'s triangles in ``rays``, or None if it is not there."""
         rec = self._records.get(_object_key(obj))
