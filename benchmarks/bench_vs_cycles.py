@@ -20,7 +20,7 @@ bunny   A dense scanned-like mesh (there is no Stanford bunny file here):
         rays of random vertices), and the accuracy of both the default bake and
         the plain 256-ray BVHTree bake against Cycles (``--bunny-samples``).
 paper   The seed paper's case (benchmarks/bench_bake.py: Suzanne subdivided twice
-        over an 88x88 grid, forest, 15,702 vertices, order 5): the default bake
+        over an 88x88 grid, forest, 15,879 vertices, order 5): the default bake
         against the bare 256-ray loop, and its error against Cycles
         (``--reference-samples``).
 relight Relighting a 250k-vertex grid (bench_bake.section_relight at 500x500)
@@ -46,14 +46,19 @@ def load_average():
     return os.getloadavg()[0]
 
 
-def irradiance(M, job, objs):
-    """PRT's relit colours without the albedo (what a Cycles DIRECT bake gives)."""
-    from importlib import import_module
-    materials = import_module(M["job"].__name__.rsplit(".", 2)[0] + ".blender.materials")
+def irradiance(job, objs):
+    """PRT's relit colours before the albedo (what a Cycles DIRECT bake gives), one
+    row per vertex: the bake's own ``irradiance``. The scenes here are stored per
+    vertex (POINT); a per-corner bake would need a CORNER reference, so it stops."""
     out = []
     for o in objs:
-        albedo = np.broadcast_to(materials.vertex_albedo(o, o.data)[0], (len(o.data.vertices), 3))
-        out.append(job.results[o.name].relit / np.where(albedo > 0, albedo, 1.0))
+        res = job.results[o.name]
+        domain = getattr(res.placement, "domain", 'POINT')
+        if domain != 'POINT':
+            raise SystemExit(f"'{o.name}' was baked per {domain}; this benchmark's Cycles "
+                             f"references are per vertex")
+        out.append(np.asarray(res.placement.to_items(res.irradiance) if res.placement is not None
+                              else res.irradiance, dtype=np.float64))
     return np.concatenate(out)
 
 
@@ -63,7 +68,7 @@ def prt_bake(M, objs, **kw):
     t0 = time.perf_counter()
     job = M["job"].BakeJob(bpy.context, objs, M["settings"].BakeSettings(skip_unchanged=False, **kw))
     rep = job.run()
-    return time.perf_counter() - t0, irradiance(M, job, objs), rep
+    return time.perf_counter() - t0, irradiance(job, objs), rep
 
 
 def warm_up(M, objs):
@@ -129,12 +134,17 @@ def bare_loop_seconds(M, objs, rays=256, sample=200_000, seed=0):
 
 
 def describe(rep):
+    """Engine, threads, rays cast per object and what the early stop did for each
+    (on, or off where the pilot predicts too small a saving: bake/early_stop.py)."""
     e = rep.get("ray_engine") or {}
     cast = sum(o["rays_cast"] for o in rep["objects"])
-    stops = [o.get("early_stop") for o in rep["objects"] if o.get("early_stop")]
     stop = ", ".join(f"{o['name']} {o['rays_cast']:,}" for o in rep["objects"])
-    return (f"{e.get('engine')} ({e.get('threads')} threads), {cast:,} rays ({stop})"
-            + (f", early stop set by '{stops[0].get('binding')}'" if stops else ""))
+    stops = [(o["name"], o["early_stop"]) for o in rep["objects"] if o.get("early_stop")]
+    how = "; ".join(f"{n} {'on' if d.get('used', True) else 'off'} (pilot predicts "
+                    f"{d.get('predicted_saving', 0):.0%} fewer rays)" for n, d in stops)
+    if stops:
+        how = f"; early stop set by '{stops[0][1].get('binding')}': {how}"
+    return f"{e.get('engine')} ({e.get('threads')} threads), {cast:,} rays ({stop}){how}"
 
 
 # --- the scenes ---------------------------------------------------------------------
