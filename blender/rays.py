@@ -185,9 +185,11 @@ class EmbreeEngine:
 
         def piece(a, b):
             dist = None if far32 is None else far32[a:b].copy()      # embreex writes into it
-            if query == 'OCCLUDED':
-                return run(o32[a:b], d32[a:b], dist, 'OCCLUDED')
-            return run(o32[a:b], d32[a:b], dist, 'INTERSECT', 1)
+            if query == 'INTERSECT':
+                return run(o32[a:b], d32[a:b], dist, 'INTERSECT', 1)
+            if query == 'PRIMITIVE':        # the nearest hit's primID alone, -1: none
+                return run(o32[a:b], d32[a:b], dist, 'INTERSECT')
+            return run(o32[a:b], d32[a:b], dist, 'OCCLUDED')         # 0 where occluded
         return n, self._map(piece, n)
 
     def occluded(self, origins, dirs, index=None, tnear=None, tfar=None):
@@ -206,7 +208,11 @@ class EmbreeEngine:
         return tri, t
 
     def first_triangles(self, origins, dirs, index=None, tnear=None, tfar=None):
-        return self.intersect(origins, dirs, index, tnear, tfar)[0]
+        # The nearest hit's primitive alone (embreex's INTERSECT without its hit
+        # record): the same triangle as ``intersect`` gives, a little sooner.
+        n, parts = self._run(origins, dirs, index, tnear, tfar, 'PRIMITIVE')
+        prim = np.concatenate(parts).astype(np.int64) if parts else np.zeros(n, dtype=np.int64)
+        return np.where(prim >= 0, prim, SENTINEL)
 
     def close(self):
         if self._pool is not None:

@@ -7,7 +7,8 @@ sin(theta) and the poles and the seam need no special case.
 """
 import numpy as np
 
-__all__ = ["num_coeffs", "sh_index", "band_of", "eval_sh", "eval_sh_rows", "MAX_ORDER"]
+__all__ = ["num_coeffs", "sh_index", "band_of", "eval_sh", "eval_sh_rows", "eval_sh_components",
+           "MAX_ORDER"]
 
 #: Largest order accepted anywhere (bands 0..MAX_ORDER-1).  The evaluation is
 #: accurate beyond it; the cap bounds memory (a (N, L*L) float64 matrix).
@@ -72,41 +73,74 @@ def eval_sh_rows(unit_dirs, order):
     (measured about 3x faster at order 5).  Each column depends only on its own
     direction, whatever N.
     """
-    order = check_order(order)
     d = np.asarray(unit_dirs, dtype=np.float64).reshape(-1, 3)
-    x, y, z = d[:, 0], d[:, 1], d[:, 2]
-    n = d.shape[0]
-    # Fill coefficient-major (each coefficient one contiguous row): column writes
-    # into an (n, L^2) array are strided and several times slower.
-    out = np.empty((order * order, n), dtype=np.float64)
+    return eval_sh_components(d[:, 0], d[:, 1], d[:, 2], order)
+
+
+def eval_sh_components(x, y, z, order, out=None):
+    """``eval_sh_rows`` of the directions with components x, y, z (each (N,),
+    unit length together), into ``out`` ((order*order, N) float64) if given.
+
+    Contiguous components (the ray directions' component-major storage,
+    core.sampling) are read without a copy, and every step writes into a few
+    reused buffers; the arithmetic, operation for operation, is that of the
+    recurrence below, so the values are the same bit for bit whatever the layout.
+    """
+    order = check_order(order)
+    x, y, z = (np.asarray(c, dtype=np.float64).reshape(-1) for c in (x, y, z))
+    n = x.shape[0]
+    if out is None:
+        # Fill coefficient-major (each coefficient one contiguous row): column
+        # writes into an (n, L^2) array are strided and several times slower.
+        out = np.empty((order * order, n), dtype=np.float64)
 
     # Q_l^m = Pbar_l^m(z) / sin(theta)^m, Pbar normalised with the CS phase;
-    # C_m + i S_m = (x + i y)^m = sin(theta)^m e^{i m phi}.
+    # C_m + i S_m = (x + i y)^m = sin(theta)^m e^{i m phi}.  Q_m^m is the same
+    # number at every direction, so it is a scalar here.
     sqrt2 = np.sqrt(2.0)
-    qmm = np.full(n, np.sqrt(1.0 / (4.0 * np.pi)))
-    cm = np.ones(n)
-    sm = np.zeros(n)
+    qmm = np.sqrt(1.0 / (4.0 * np.pi))
+    out[0] = qmm
+    if order == 1:
+        return out
+    buf = np.empty((7, n))
+    cm, sm, c2, s2, tmp = buf[0], buf[1], buf[2], buf[3], buf[4]
+    spare = [buf[5], buf[6]]
+    cm[:] = 1.0
+    sm[:] = 0.0
     for m in range(order):
         if m > 0:
             qmm = -np.sqrt((2.0 * m + 1.0) / (2.0 * m)) * qmm
-            cm, sm = x * cm - y * sm, x * sm + y * cm
-            sqrt2_cm, sqrt2_sm = sqrt2 * cm, sqrt2 * sm
-        q_prev2 = None
-        q_prev = qmm
-        for l in range(m, order):
-            if l == m:
-                q = qmm
-            elif l == m + 1:
-                q = np.sqrt(2.0 * m + 3.0) * z * qmm
-            else:
+            # cm, sm = x cm - y sm, x sm + y cm
+            np.multiply(x, cm, out=c2)
+            np.multiply(y, sm, out=tmp)
+            c2 -= tmp
+            np.multiply(x, sm, out=s2)
+            np.multiply(y, cm, out=tmp)
+            s2 += tmp
+            cm[:], sm[:] = c2, s2
+            np.multiply(sqrt2, cm, out=c2)          # sqrt(2) C_m, sqrt(2) S_m
+            np.multiply(sqrt2, sm, out=s2)
+            np.multiply(qmm, c2, out=out[sh_index(m, m)])
+            np.multiply(qmm, s2, out=out[sh_index(m, -m)])
+        if m + 1 >= order:
+            break
+        # l = m + 1: the q of band l lives in out's row (m = 0) or in a spare row.
+        q_prev2 = qmm
+        q_prev = out[sh_index(m + 1, 0)] if m == 0 else spare[0]
+        np.multiply(np.sqrt(2.0 * m + 3.0), z, out=q_prev)
+        q_prev *= qmm
+        rows = [q_prev] if m == 0 else [spare[0], spare[1], np.empty(n)]
+        for l in range(m + 1, order):
+            if l > m + 1:
                 a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
                 b = np.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
-                q = a * (z * q_prev - b * q_prev2)
-            if l > m:
+                q = out[sh_index(l, 0)] if m == 0 else rows[(l - m - 1) % 3]
+                np.multiply(z, q_prev, out=q)
+                np.multiply(b, q_prev2, out=tmp)
+                q -= tmp
+                q *= a
                 q_prev2, q_prev = q_prev, q
-            if m == 0:
-                out[sh_index(l, 0)] = q
-            else:
-                np.multiply(q, sqrt2_cm, out=out[sh_index(l, m)])
-                np.multiply(q, sqrt2_sm, out=out[sh_index(l, -m)])
+            if m > 0:
+                np.multiply(q_prev, c2, out=out[sh_index(l, m)])
+                np.multiply(q_prev, s2, out=out[sh_index(l, -m)])
     return out

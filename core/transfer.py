@@ -107,7 +107,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .sampling import SAMPLERS, check_count, check_seeds, directions_at, normalize_normals
-from .sh import band_of, check_order, eval_sh, eval_sh_rows
+from .sh import band_of, check_order, eval_sh, eval_sh_components
 
 __all__ = [
     "clamped_cosine_zonal",
@@ -318,7 +318,7 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
             else:
                 comp = np.moveaxis(directions_at(sampler, set_size, ray_ids[start:stop], unit_p[r0:r1],
                                                  seeds_p[r0:r1]), 2, 0)
-            y = eval_sh_rows(np.moveaxis(comp, 0, 2).reshape(-1, 3), order)   # (n, kb * b)
+            y = eval_sh_components(comp[0], comp[1], comp[2], order)        # (n, kb * b)
             y3 = y.reshape(n, kb, b)
             vis = (~occ_v[part[r0:r1], start:stop]).astype(np.float64)
             s_all[r0:r1] += y3.sum(axis=2).T
