@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from ..core import error as core_error
-from ..core import sampling, transfer
+from ..core import parallel, sampling, transfer
 
 
 #: Vertices per object in the error estimate's random subset, and the number of
@@ -28,7 +28,7 @@ def _estimate_seed(seed, replicate):
 
 
 def draw_replicates(estimator, normals, albedo, noise_std, noisy, seed, rng, scope, count,
-                    order_full, replicates=ESTIMATE_REPLICATES):
+                    order_full, replicates=ESTIMATE_REPLICATES, workers=1):
     """The replicate part of the estimate for the vertices ``scope`` (global ids):
     ``count`` of them drawn (with replacement) with probability ESTIMATE_UNIFORM_SHARE
     / len + (1 - it) x (the vertex's share of the bake's own variance, only where its
@@ -40,6 +40,7 @@ def draw_replicates(estimator, normals, albedo, noise_std, noisy, seed, rng, sco
     draws of all shares.  Returns {"ids" (S,), "weights" (S,): 1 / (count x
     probability), an estimate of the stratum's total, or 1 where every vertex is
     taken once; "reps" (K, S, order_full^2); "noises" (K, S, 3) or None; "rays"}.
+    The replicates run in ``workers`` threads (core.parallel: the same results).
     """
     scope = np.asarray(scope, dtype=np.int64)
     std_all = None if noise_std is None else np.nan_to_num(
@@ -60,8 +61,8 @@ def draw_replicates(estimator, normals, albedo, noise_std, noisy, seed, rng, sco
     sub_ids = scope[rows_sel]
     albedo = np.broadcast_to(np.asarray(albedo, dtype=np.float64), (len(normals), 3))
     reps, noises, rays = [], [], 0
-    for r in range(int(replicates)):
-        t, nz, cast = estimator(sub_ids, order_full, _estimate_seed(seed, r))
+    for t, nz, cast in parallel.ordered_map(
+            lambda r: estimator(sub_ids, order_full, _estimate_seed(seed, r)), range(int(replicates)), workers):
         reps.append(np.asarray(t, dtype=np.float64))
         noises.append(None if nz is None else np.asarray(nz, dtype=np.float64) * albedo[sub_ids])
         rays += int(cast)
@@ -82,7 +83,7 @@ def share_count(valid, scope, vertices=ESTIMATE_VERTICES):
 
 def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, noise_std=None,
                    seed=0, vertices=ESTIMATE_VERTICES, replicates=ESTIMATE_REPLICATES,
-                   analytic_vertices=ESTIMATE_ANALYTIC_VERTICES, noisy=None, draws=None):
+                   analytic_vertices=ESTIMATE_ANALYTIC_VERTICES, noisy=None, draws=None, workers=1):
     """The bake's predicted error against the exact integral, for one object.
 
     estimator(ids, order, seed) -> (transfer (len(ids), order^2), noise (len(ids), 3)
@@ -99,6 +100,7 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
     draws: the replicate draws already made (``draw_replicates``, one per share of a
         parallel or chunked bake, each over its own vertices): then no ray is cast
         here, and the estimate is stratified by share.
+    workers: threads for the replicates (``draw_replicates``).
 
     Method (core.error.replicate_error / combine): ``replicates`` independent
     randomisations of the bake's estimator on ``vertices`` random vertices, at
@@ -148,7 +150,7 @@ def estimate_error(estimator, normals, albedo, relit, lighting, lighting_full, n
         # sampled more often, and every vertex keeps a chance.
         if draws is None:
             draws = [draw_replicates(estimator, normals, albedo, noise_std, noisy, seed, rng,
-                                     ids_valid, vertices, order_full, replicates)]
+                                     ids_valid, vertices, order_full, replicates, workers)]
         draws = [d for d in draws if len(d["ids"])]
         sub_ids = np.concatenate([d["ids"] for d in draws]).astype(np.int64)
         weights = np.concatenate([d["weights"] for d in draws])

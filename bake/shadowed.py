@@ -70,11 +70,15 @@ def stop_threshold(job, target):
     return found[0]
 
 
+def engine_threads(job):
+    """The ray engine's threads (1 for the BVHTree, which holds the GIL)."""
+    return int(getattr(job.geometry.rays, "threads", 1))
+
+
 def chunk_threads(job, target):
-    """How many threads bake ``target``'s chunks: the engine's (1 for the BVHTree,
-    which holds the GIL). What the chunks share and build on first use is built
-    here first."""
-    threads = int(getattr(job.geometry.rays, "threads", 1))
+    """How many threads bake ``target``'s chunks: the engine's. What the chunks
+    share and build on first use is built here first."""
+    threads = engine_threads(job)
     if threads > 1:
         job.geometry.cull
         target.pressed              # contact rules 3-4 (and the BVH they search)
@@ -215,7 +219,8 @@ def transfer_pass(job, obj, target, res, span):
         bake_estimator(job, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
         relit, job.lighting, estimate_lighting(job, s.order), noise_std, seed=s.seed,
         noisy=noise.max(axis=1) > 0,
-        draws=None if job.parts is None else bake_parts.estimate_draws(job.parts, obj.name))
+        draws=None if job.parts is None else bake_parts.estimate_draws(job.parts, obj.name),
+        workers=engine_threads(job) if s.mode in RAY_MODES and job.parts is None else 1)
     if s.mode == 'INTERREFLECTED':
         estimate_detail["covers"] = "direct light only (before the bounces)"
     job.add_seconds("error_estimate", t0, obj)
@@ -249,6 +254,7 @@ def _share_draw(job, obj, target, albedo, noise, noise_std, ids_all, tol):
     draw = error_estimate.draw_replicates(
         bake_estimator(job, target, tol), target.normals, albedo, noise_std,
         noise.max(axis=1) > 0, s.seed, rng, ids_all[all_valid[ids_all]],
-        error_estimate.share_count(all_valid, ids_all), int(round(np.sqrt(len(lighting_full)))))
+        error_estimate.share_count(all_valid, ids_all), int(round(np.sqrt(len(lighting_full)))),
+        workers=engine_threads(job))
     job.add_seconds("error_estimate", t0, obj)
     return draw

@@ -130,9 +130,11 @@ __all__ = [
 LD_STD_CALIBRATION = {16: 0.42, 64: 0.30, 256: 0.20, 1024: 0.135, 4096: 0.09}
 
 #: Budget, in float64 values, for the SH basis evaluated at one block of rays:
-#: about 2 MB, which stays in cache (measured 0.15 us per ray for the whole
-#: shadowed_transfer at order 5 and 256 rays, against 0.20 at 16 MB).
-_BLOCK_VALUES = 256_000
+#: about 1 MB, which stays in cache (measured 0.15 us per ray for the whole
+#: shadowed_transfer at order 5 and 256 rays, against 0.20 at 16 MB; 1 MB was
+#: 15% faster than 2 MB, 20 vertices of 256 rays a block; the results do not
+#: depend on it).
+_BLOCK_VALUES = 128_000
 #: Rays of one call whose directions pass 1 keeps for pass 2 (24 bytes each);
 #: above it they are regenerated, bit-identical.
 _KEEP_RAYS = 2_000_000
