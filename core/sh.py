@@ -102,22 +102,22 @@ def eval_sh_components(x, y, z, order, out=None):
     out[0] = qmm
     if order == 1:
         return out
-    buf = np.empty((7, n))
-    cm, sm, c2, s2, tmp = buf[0], buf[1], buf[2], buf[3], buf[4]
-    spare = [buf[5], buf[6]]
+    buf = np.empty((10, n))
+    cm, sm, cm_next, sm_next, c2, s2, tmp = buf[:7]
+    spare = [buf[7], buf[8], buf[9]]
     cm[:] = 1.0
     sm[:] = 0.0
     for m in range(order):
         if m > 0:
             qmm = -np.sqrt((2.0 * m + 1.0) / (2.0 * m)) * qmm
             # cm, sm = x cm - y sm, x sm + y cm
-            np.multiply(x, cm, out=c2)
+            np.multiply(x, cm, out=cm_next)
             np.multiply(y, sm, out=tmp)
-            c2 -= tmp
-            np.multiply(x, sm, out=s2)
+            cm_next -= tmp
+            np.multiply(x, sm, out=sm_next)
             np.multiply(y, cm, out=tmp)
-            s2 += tmp
-            cm[:], sm[:] = c2, s2
+            sm_next += tmp
+            cm, sm, cm_next, sm_next = cm_next, sm_next, cm, sm
             np.multiply(sqrt2, cm, out=c2)          # sqrt(2) C_m, sqrt(2) S_m
             np.multiply(sqrt2, sm, out=s2)
             np.multiply(qmm, c2, out=out[sh_index(m, m)])
@@ -129,7 +129,7 @@ def eval_sh_components(x, y, z, order, out=None):
         q_prev = out[sh_index(m + 1, 0)] if m == 0 else spare[0]
         np.multiply(np.sqrt(2.0 * m + 3.0), z, out=q_prev)
         q_prev *= qmm
-        rows = [q_prev] if m == 0 else [spare[0], spare[1], np.empty(n)]
+        rows = [q_prev] if m == 0 else spare
         for l in range(m + 1, order):
             if l > m + 1:
                 a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
