@@ -20,7 +20,7 @@ import uuid
 from ..core import adaptive
 from ..blender import geometry, linked, progress, rays, storage
 from ..blender import targets as mesh_targets
-from . import bounces, lighting, parts as bake_parts, relight_job, shadowed
+from . import blas_threads, bounces, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
 from .errors import BakeInputError
@@ -123,7 +123,13 @@ class BakeJob:
 
     # -- the passes -------------------------------------------------------------
     def steps(self):
-        """Generator of (fraction, text); the work happens between yields."""
+        """Generator of (fraction, text); the work happens between yields, with
+        numpy's OpenBLAS on one thread (blas_threads.py: its spinning threads
+        would take cores from the bake's own)."""
+        with blas_threads.one_thread():
+            yield from self._steps()
+
+    def _steps(self):
         s = self.settings
         yield 0.0, "reading the world"
         if not s.auto_order:
