@@ -46,6 +46,7 @@ from operator import itemgetter
 
 import numpy as np
 
+from ..core import parallel
 from ..core.errors import PRTError
 
 ENGINES = ('AUTO', 'BVHTREE', 'EMBREE')
@@ -158,8 +159,11 @@ class EmbreeEngine:
         self._lock = threading.Lock()
 
     def _map(self, fn, count):
-        """fn(a, b) over pieces [a, b) of count rays, in order, on the pool."""
-        if self.threads == 1 or count < 2 * PIECE_RAYS:
+        """fn(a, b) over pieces [a, b) of count rays, in order, on the pool; in
+        one piece in the calling thread where that is a worker of the bake's own
+        threads (core.parallel), which already keep every core busy (handing the
+        pieces to this pool and back cost about 15% there)."""
+        if self.threads == 1 or count < 2 * PIECE_RAYS or parallel.in_worker():
             return [fn(0, count)]
         pieces = min(self.threads * 4, -(-count // PIECE_RAYS))
         edges = np.linspace(0, count, pieces + 1).astype(np.int64).tolist()

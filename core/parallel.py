@@ -5,11 +5,25 @@ only on that vertex and on object-wide values), and most of their time is spent
 where the GIL is released: Embree's ray casts and numpy's array arithmetic. So
 chunks run in a small thread pool, ``workers`` at a time and a few ahead, and
 come back in the order given: the results are the same as one thread's, bit for
-bit. Pure Python.
+bit. ``in_worker()`` tells code that would start threads of its own (the Embree
+engine's pieces) that it already runs in one of these. Pure Python.
 """
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["ordered_map"]
+__all__ = ["ordered_map", "in_worker"]
+
+_local = threading.local()
+
+
+def in_worker():
+    """True in a worker thread of ``ordered_map`` (its items already share the cores)."""
+    return getattr(_local, "worker", False)
+
+
+def _as_worker(fn, item):
+    _local.worker = True
+    return fn(item)
 
 
 def ordered_map(fn, items, workers=1, ahead=None):
@@ -27,12 +41,12 @@ def ordered_map(fn, items, workers=1, ahead=None):
     pool = ThreadPoolExecutor(workers, thread_name_prefix="prt-bake")
     pending = []
     try:
-        pending = [pool.submit(fn, item) for item in items[:ahead]]
+        pending = [pool.submit(_as_worker, fn, item) for item in items[:ahead]]
         nxt = len(pending)
         while pending:
             result = pending.pop(0).result()
             if nxt < len(items):
-                pending.append(pool.submit(fn, items[nxt]))
+                pending.append(pool.submit(_as_worker, fn, items[nxt]))
                 nxt += 1
             yield result
     finally:
