@@ -46,6 +46,7 @@ from operator import itemgetter
 
 import numpy as np
 
+from ..core import parallel
 from ..core.errors import PRTError
 
 ENGINES = ('AUTO', 'BVHTREE', 'EMBREE')
@@ -158,8 +159,11 @@ class EmbreeEngine:
         self._lock = threading.Lock()
 
     def _map(self, fn, count):
-        """fn(a, b) over pieces [a, b) of count rays, in order, on the pool."""
-        if self.threads == 1 or count < 2 * PIECE_RAYS:
+        """fn(a, b) over pieces [a, b) of count rays, in order, on the pool; in
+        one piece in the calling thread where that is a worker of the bake's own
+        threads (core.parallel), which already keep every core busy (handing the
+        pieces to this pool and back cost about 15% there)."""
+        if self.threads == 1 or count < 2 * PIECE_RAYS or parallel.in_worker():
             return [fn(0, count)]
         pieces = min(self.threads * 4, -(-count // PIECE_RAYS))
         edges = np.linspace(0, count, pieces + 1).astype(np.int64).tolist()
@@ -185,9 +189,11 @@ class EmbreeEngine:
 
         def piece(a, b):
             dist = None if far32 is None else far32[a:b].copy()      # embreex writes into it
-            if query == 'OCCLUDED':
-                return run(o32[a:b], d32[a:b], dist, 'OCCLUDED')
-            return run(o32[a:b], d32[a:b], dist, 'INTERSECT', 1)
+            if query == 'INTERSECT':
+                return run(o32[a:b], d32[a:b], dist, 'INTERSECT', 1)
+            if query == 'PRIMITIVE':        # the nearest hit's primID alone, -1: none
+                return run(o32[a:b], d32[a:b], dist, 'INTERSECT')
+            return run(o32[a:b], d32[a:b], dist, 'OCCLUDED')         # 0 where occluded
         return n, self._map(piece, n)
 
     def occluded(self, origins, dirs, index=None, tnear=None, tfar=None):
@@ -206,7 +212,11 @@ class EmbreeEngine:
         return tri, t
 
     def first_triangles(self, origins, dirs, index=None, tnear=None, tfar=None):
-        return self.intersect(origins, dirs, index, tnear, tfar)[0]
+        # The nearest hit's primitive alone (embreex's INTERSECT without its hit
+        # record): the same triangle as ``intersect`` gives, a little sooner.
+        n, parts = self._run(origins, dirs, index, tnear, tfar, 'PRIMITIVE')
+        prim = np.concatenate(parts).astype(np.int64) if parts else np.zeros(n, dtype=np.int64)
+        return np.where(prim >= 0, prim, SENTINEL)
 
     def close(self):
         if self._pool is not None:

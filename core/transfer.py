@@ -107,7 +107,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .sampling import SAMPLERS, check_count, check_seeds, directions_at, normalize_normals
-from .sh import band_of, check_order, eval_sh, eval_sh_rows
+from .sh import band_of, check_order, eval_sh, eval_sh_components
 
 __all__ = [
     "clamped_cosine_zonal",
@@ -130,9 +130,11 @@ __all__ = [
 LD_STD_CALIBRATION = {16: 0.42, 64: 0.30, 256: 0.20, 1024: 0.135, 4096: 0.09}
 
 #: Budget, in float64 values, for the SH basis evaluated at one block of rays:
-#: about 2 MB, which stays in cache (measured 0.15 us per ray for the whole
-#: shadowed_transfer at order 5 and 256 rays, against 0.20 at 16 MB).
-_BLOCK_VALUES = 256_000
+#: about 1 MB, which stays in cache (measured 0.15 us per ray for the whole
+#: shadowed_transfer at order 5 and 256 rays, against 0.20 at 16 MB; 1 MB was
+#: 15% faster than 2 MB, 20 vertices of 256 rays a block; the results do not
+#: depend on it).
+_BLOCK_VALUES = 128_000
 #: Rays of one call whose directions pass 1 keeps for pass 2 (24 bytes each);
 #: above it they are regenerated, bit-identical.
 _KEEP_RAYS = 2_000_000
@@ -318,7 +320,7 @@ def shadowed_transfer(normals, order, rays, occluded: Callable, seeds, lighting=
             else:
                 comp = np.moveaxis(directions_at(sampler, set_size, ray_ids[start:stop], unit_p[r0:r1],
                                                  seeds_p[r0:r1]), 2, 0)
-            y = eval_sh_rows(np.moveaxis(comp, 0, 2).reshape(-1, 3), order)   # (n, kb * b)
+            y = eval_sh_components(comp[0], comp[1], comp[2], order)        # (n, kb * b)
             y3 = y.reshape(n, kb, b)
             vis = (~occ_v[part[r0:r1], start:stop]).astype(np.float64)
             s_all[r0:r1] += y3.sum(axis=2).T
