@@ -11,7 +11,8 @@ cycles  Suzanne subdivided twice over a 60x60 ground, Blender's courtyard HDRI:
         (``--reference-samples``, default 1024). Cycles' time for PRT's error is
         interpolated in log-log between the two sample counts around it. Also
         the same bake with the BVHTree engine, and without the early stop.
-bunny   A dense scanned-like mesh (there is no Stanford bunny file here):
+bunny   With ``--bunny-obj PATH``, the Stanford bunny (an OBJ file, not shipped
+        here) resting on the stand-in's ground. Without it, a stand-in:
         Suzanne subdivided three times (31,658 vertices, 63k triangles) with a
         clouds-texture displacement, smooth-shaded, on a 50x50 ground (2,601
         vertices), courtyard. The default bake against the bare
@@ -177,6 +178,49 @@ def bunny_scene(M):
     return scene, [suzanne, ground]
 
 
+def read_obj(path):
+    """(vertices (V, 3), triangles (T, 3)) of a Wavefront OBJ: its ``v`` and ``f``
+    lines (polygons fanned into triangles; ``a/b/c`` corners read by vertex)."""
+    verts, tris = [], []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            part = line.split()
+            if not part:
+                continue
+            if part[0] == "v":
+                verts.append([float(x) for x in part[1:4]])
+            elif part[0] == "f":
+                ids = [int(c.split("/")[0]) for c in part[1:]]
+                ids = [i - 1 if i > 0 else len(verts) + i for i in ids]
+                tris += [[ids[0], ids[k], ids[k + 1]] for k in range(1, len(ids) - 1)]
+    return np.array(verts), np.array(tris, dtype=np.int64)
+
+
+def real_bunny_scene(M, path):
+    """The Stanford bunny (an OBJ at ``path``: 35,947 vertices, 69,451 triangles),
+    smooth-shaded, about 1.6 m long, resting on the stand-in's 50x50 ground."""
+    import bpy
+    D = M["demo_scene"]
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=50, y_subdivisions=50, size=4.0)
+    ground = bpy.context.object          # the ground of suzanne_over_plane(grid=50)
+    ground.name = "Ground"
+    ground.data.materials.append(D.principled("Ground", (0.7, 0.7, 0.7)))
+    verts, tris = read_obj(path)
+    verts = verts[:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0])     # OBJ's y up -> Blender's z up
+    verts = (verts - verts.mean(axis=0)) * (1.6 / np.ptp(verts[:, 0]))
+    verts[:, 2] -= verts[:, 2].min() - 0.002                     # resting just above the ground
+    mesh = bpy.data.meshes.new("Bunny")
+    mesh.from_pydata(verts.tolist(), [], tris.tolist())
+    mesh.shade_smooth()
+    mesh.materials.append(D.principled("Bunny", (0.8, 0.8, 0.8)))
+    bunny = bpy.data.objects.new("Bunny", mesh)
+    scene.collection.objects.link(bunny)
+    D.make_world(scene, D.bundled_hdri("courtyard"))
+    return scene, [bunny, ground]
+
+
 def paper_scene(M):
     import bpy
     scene, objs = bench_bake.demo(M, subdivisions=2, grid=88)
@@ -246,6 +290,10 @@ def _against_loop(M, args, scene, objs, label, reference_samples):
 def section_bunny(M, args):
     print("\n== bunny-like: a dense scanned-like mesh (Suzanne subdivided three times, displaced) "
           "on a 50x50 ground, courtyard; target: at most 0.2x the bare loop ==")
+    if args.bunny_obj:
+        print(f"   (the real Stanford bunny from {args.bunny_obj})")
+        scene, objs = real_bunny_scene(M, args.bunny_obj)
+        return _against_loop(M, args, scene, objs, "bunny", args.bunny_samples)
     scene, objs = bunny_scene(M)
     return _against_loop(M, args, scene, objs, "scan", args.bunny_samples)
 
@@ -273,6 +321,10 @@ def main():
     ap.add_argument("--sections", default="cycles,bunny,paper,relight")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--reference-samples", type=int, default=1024)
+    ap.add_argument("--bunny-obj", default=None,
+                    help="the Stanford bunny as an OBJ file (e.g. data/stanford-bunny.obj of "
+                         "github.com/alecjacobson/common-3d-test-models; not shipped here): "
+                         "the bunny section bakes it instead of the stand-in")
     ap.add_argument("--bunny-samples", type=int, default=256,
                     help="Cycles samples of the bunny-like scene's reference (default 256)")
     ap.add_argument("--cycles-samples", default="8,16,32,64",
