@@ -59,7 +59,6 @@ __all__ = [
     "Environment",
     "read_environment",
     "world_lighting",
-    "clear_projection_cache",
     "exr_reader_available",
 ]
 
@@ -275,14 +274,6 @@ def _constant(rgb, strength, source):
     source["sanitized"] = dict(counts)
     return Environment(kind="CONSTANT", color=np.asarray(clean, dtype=np.float64).reshape(3),
                        strength=float(strength), source=source)
-
-
-def clear_projection_cache():
-    """Forget the world's projections, dering decisions and sun detections
-    (``cache.clear_all`` empties these and every other cache)."""
-    _PROJECTION_CACHE.clear()
-    _DERING_CACHE.clear()
-    _SUN_CACHE.clear()
 
 
 def _sun_detection(env, mode, cache):

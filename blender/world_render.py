@@ -56,7 +56,7 @@ from . import cache, world_tree
 from .world_images import exr_reader_available
 from .world_nodes import WorldError, input_socket
 
-__all__ = ["QUALITIES", "Plan", "plan", "is_cached", "render_count", "clear_cache"]
+__all__ = ["QUALITIES", "Plan", "plan", "is_cached", "render_count"]
 
 QUALITIES = ("FULL", "PREVIEW")
 #: Coarse rows (the map is 2 rows wide) up to order 16; 8 rows per band above.
@@ -169,10 +169,6 @@ def is_cached(key):
 def render_count():
     """How many world maps were rendered (not taken from the cache) so far."""
     return _STATS["renders"]
-
-
-def clear_cache():
-    _MAPS.clear()
 
 
 # --------------------------------------------------------------------------

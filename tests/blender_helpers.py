@@ -156,6 +156,13 @@ MODULES = {
 }
 
 
+def modules(ext, *names):
+    """A namespace of the extension's modules ``names`` (as for ``module``), each
+    under the last part of its name: ``modules(ext, "world", "core.sh").sh``."""
+    import types
+    return types.SimpleNamespace(**{n.rsplit(".", 1)[-1]: module(ext, n) for n in names})
+
+
 def module(ext, name):
     """The extension's module ``name`` (a short name from MODULES, or a dotted path
     inside the package such as ``core.sh``)."""

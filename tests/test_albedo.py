@@ -9,17 +9,13 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blender_helpers import module, relit_colors, select_only, snapshot  # noqa: E402
+from blender_helpers import module, modules, relit_colors, select_only, snapshot  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def M(ext):
-    class Mods:
-        pass
-    m = Mods()
-    for name in ("materials", "material_nodes", "references", "storage", "job", "settings", "relight_job",
-                 "demo_scene", "core.error", "core.color_nodes"):
-        setattr(m, name.split(".")[-1], module(ext, name))
+    m = modules(ext, "materials", "material_nodes", "references", "storage", "job", "settings", "relight_job",
+                "demo_scene", "core.error", "core.color_nodes")
     m.use_in_material = module(ext, "operators.use_in_material")
     m.ext = ext
     return m

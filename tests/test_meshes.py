@@ -31,7 +31,6 @@ def M(ext):
     for name in ("demo_scene", "references", "storage", "evaluated", "world", "relight_job"):
         setattr(ns, name, module(ext, name))
     ns.error = module(ext, "core.error")
-    ns.world.clear_projection_cache()
     module(ext, "cache").clear_all()
     ns.scene = bpy.context.scene
     return ns

@@ -26,7 +26,6 @@ def P(ext):
         setattr(ns, name, module(ext, name))
     ns.hdri = module(ext, "core.hdri")
     ns.ext = ext
-    ns.world.clear_projection_cache()
     module(ext, "cache").clear_all()
     ns.scene = bpy.context.scene
     return ns

@@ -159,7 +159,7 @@ def test_world_panel_says_which_path_and_the_render(ext, scene):
     bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
     labels = [e[1] for e in draw(panels.world.PRT_PT_world, scene) if e[0] == "label"]
     assert any(t.startswith("Path: direct") for t in labels), labels
-    module(ext, "world_render").clear_cache()
+    module(ext, "cache").clear_all()          # the next bake renders the world again
     module(ext, "worlds").procedural(scene.scene)
     bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
     labels = [e[1] for e in draw(panels.world.PRT_PT_world, scene) if e[0] == "label"]

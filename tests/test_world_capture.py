@@ -13,27 +13,21 @@ import os
 import numpy as np
 import pytest
 
-from blender_helpers import diffuse_material, module, relit_colors, select_only, snapshot, uv_sphere
+from blender_helpers import diffuse_material, module, modules, relit_colors, select_only, snapshot, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
 
 @pytest.fixture(scope="module")
 def M(ext):
-    class Mods:
-        pass
-    m = Mods()
-    for name in ("world", "world_render", "world_tree", "compat", "storage", "live", "properties",
-                 "worlds", "job", "settings", "core.hdri", "core.projection", "core.rotation"):
-        setattr(m, name.rsplit(".", 1)[-1], module(ext, name))
-    return m
+    return modules(ext, "world", "world_render", "world_tree", "compat", "storage", "live", "properties",
+                   "worlds", "job", "settings", "core.hdri", "core.projection", "core.rotation")
 
 
 @pytest.fixture
 def scene(ext, M):
     bpy.ops.wm.read_homefile(use_empty=True)
-    M.world.clear_projection_cache()
-    M.world_render.clear_cache()
+    module(ext, "cache").clear_all()
     return bpy.context.scene
 
 
