@@ -203,10 +203,7 @@ def real_bunny_scene(M, path):
     D = M["demo_scene"]
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=50, y_subdivisions=50, size=4.0)
-    ground = bpy.context.object          # the ground of suzanne_over_plane(grid=50)
-    ground.name = "Ground"
-    ground.data.materials.append(D.principled("Ground", (0.7, 0.7, 0.7)))
+    bunny, ground = D.suzanne_over_plane(0, grid=50)      # its Suzanne gets the bunny's mesh
     verts, tris = read_obj(path)
     verts = verts[:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0])     # OBJ's y up -> Blender's z up
     verts = (verts - verts.mean(axis=0)) * (1.6 / np.ptp(verts[:, 0]))
@@ -214,9 +211,9 @@ def real_bunny_scene(M, path):
     mesh = bpy.data.meshes.new("Bunny")
     mesh.from_pydata(verts.tolist(), [], tris.tolist())
     mesh.shade_smooth()
-    mesh.materials.append(D.principled("Bunny", (0.8, 0.8, 0.8)))
-    bunny = bpy.data.objects.new("Bunny", mesh)
-    scene.collection.objects.link(bunny)
+    mesh.materials.append(bunny.data.materials[0])
+    bunny.data, bunny.name = mesh, "Bunny"
+    bunny.location, bunny.rotation_euler = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
     D.make_world(scene, D.bundled_hdri("courtyard"))
     return scene, [bunny, ground]
 
