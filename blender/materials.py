@@ -133,11 +133,18 @@ def albedo_source(material):
     return None if found is None else (node, *found)
 
 
+def _linked_source(material):
+    """albedo_source of a material whose albedo colour is linked (read per corner),
+    else None (one colour: material_albedo)."""
+    source = albedo_source(material)
+    return source if source is not None and source[1].is_linked else None
+
+
 def _slot_albedo(material, points):
     """(albedo (N, 3) at the points, note, warnings) of one material slot."""
     rgb, note = material_albedo(material)
-    source = albedo_source(material)
-    if source is None or not source[1].is_linked:
+    source = _linked_source(material)
+    if source is None:
         return np.broadcast_to(rgb, (points.count, 3)), note, []
     node, socket, weight, others = source
     try:
@@ -253,8 +260,7 @@ def _same_colour_everywhere(slots):
     agree, so every corner has it; else None."""
     colour, notes = None, set()
     for material in slots:
-        source = albedo_source(material)
-        if source is not None and source[1].is_linked:
+        if _linked_source(material) is not None:
             return None
         rgb, note = material_albedo(material)
         rgb = np.asarray(rgb, dtype=np.float64)
