@@ -96,7 +96,11 @@ class BakeTarget:
     #    box on the ground) gets its origin moved back in front of that surface, one
     #    offset above it (blender/contact.py), so the rays that go under it are
     #    blocked by it and the others leave.
-    # POINT elements (smooth meshes) keep rules 1-2 exactly as before; rules 3-4 touch
+    # 5. Edge-on: an element whose point lies on a surface it does not face, its
+    #    origin less than a quarter offset above it (a split cube's side faces'
+    #    bottom row on the ground, baked per vertex), gets its origin one offset
+    #    in front of that surface (blender/contact.py).
+    # POINT elements (smooth meshes) keep rules 1-2 exactly as before; rules 3-5 touch
     # only the ones inside another object's box that do touch it.
 
     @property
@@ -120,7 +124,7 @@ class BakeTarget:
         return origins
 
     def _contact(self):
-        """Rules 3-4, found once (blender/contact.py; needs the scene's BVH)."""
+        """Rules 3-5, found once (blender/contact.py; needs the scene's BVH)."""
         if self._pressed is None:
             self._pressed, self._pressed_tri, self._shifts = contact_state(self, self.scene, self._box)
 
@@ -154,7 +158,7 @@ class BakeTarget:
         (less the float32 margin of core.adaptive.OccluderCells, whose bound
         test this is, on the element's own triangles only): every ray starts at
         that height and climbs, so it cannot meet them. The height is the
-        origin's as cast, contact rules 1 and 4 included (for a POINT vertex
+        origin's as cast, contact rules 1, 4 and 5 included (for a POINT vertex
         that touches nothing it is the lift). Such rays need only an occlusion
         query; the others need the nearest hit, to skip own faces.
         """

@@ -2,7 +2,7 @@
 occlusion and hit callbacks of geometry's BakeTarget, and contact rule 2 (hits
 on an element's own faces are stepped past).
 
-Where a ray starts (rules 1, 3, 4) is the target's (bake_target.py); what the
+Where a ray starts (rules 1, 3, 4, 5) is the target's (bake_target.py); what the
 box test leaves out is core.culling's. Whole batches go to the engine, so every
 rule holds for Embree and the BVHTree alike.
 """

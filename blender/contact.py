@@ -1,6 +1,6 @@
-"""Where a bake element touches another surface (geometry.py's contact rules 3 and 4).
+"""Where a bake element touches another surface (geometry.py's contact rules 3 to 5).
 
-Two cases, both found with the scene's BVH (``find_nearest_range``) around the
+Three cases, both found with the scene's BVH (``find_nearest_range``) around the
 element's point, among the triangles that are not around its own vertex:
 
 * **Pressed** (rule 3): every one of the element's own faces, near its point,
@@ -17,6 +17,15 @@ element's point, among the triangles that are not around its own vertex:
   under the surface are blocked by it, the others leave.  A point already
   behind the surface (a chin dipping through the ground) is left alone: it
   sees what is behind, as it does in Cycles.
+* **Edge-on** (rule 5): the element's point lies on a surface it does not face
+  (normals at right angles or facing the same way, but its lift leaves the origin
+  less than ``ON_SURFACE`` offsets above that surface): the bottom row of a
+  cube's side face whose vertices are its own (an applied Edge Split, or a mesh
+  imported from OBJ, FBX or glTF) resting on the ground.  Its origin would lie
+  on the ground, where every ray meets the ground at once (black, where Cycles,
+  which starts the rays inside the face, gives about the light of the row
+  above).  The origin is moved one offset in front of that surface, along its
+  normal (in the element's own plane where they are at right angles).
 
 Elements of the CORNER layout are all tested (self-contact too: two parts of one
 mesh).  POINT elements (smooth meshes) are tested only where they lie inside
@@ -32,6 +41,8 @@ ON_SURFACE = 0.25
 FACE_TO_FACE = -0.5
 #: How far around the element's point (in ray offsets) contact is looked for.
 REACH = 2.0
+#: Normals within this of right angles (cosine) meet edge-on (rule 5), not face to face.
+EDGE_ON = 1e-6
 
 
 def contact_state(target, scene, own_box):
@@ -52,8 +63,9 @@ def contact_state(target, scene, own_box):
     nudges = target.nudges
     origins = target.ray_origins(ids, shifted=False)
 
-    def facing(point, n, reach, i):
-        """Surfaces near ``point`` that face normal n: [(dot, location, normal, index)]."""
+    def facing(point, n, reach, i, below=-EDGE_ON):
+        """Surfaces near ``point`` whose normal's cosine with n is below ``below``
+        (default: those that face it): [(dot, location, normal, index)]."""
         out = []
         for loc, normal, idx, _ in near(point, reach):
             if start <= idx < stop and (per_vertex or (around[idx - start] == vertex[i]).any()):
@@ -61,7 +73,7 @@ def contact_state(target, scene, own_box):
             if idx == 0:        # geometry.SENTINEL
                 continue
             d = normal.dot(n)
-            if d < -1e-6:
+            if d < below:
                 out.append((d, loc, normal, idx))
         return out
 
@@ -70,6 +82,10 @@ def contact_state(target, scene, own_box):
         off = float(target.offsets[i])
         p = target.positions[i] + (nudges[i] if nudges is not None else 0.0)
         found = facing(p.tolist(), n, REACH * off, i)
+        shift = _edge_on(facing(p.tolist(), n, ON_SURFACE * off, i, below=ON_SURFACE),
+                         origins[row], off)
+        if shift is not None:
+            shifts[i] = shift
         if not found:
             continue
         best = min(found, key=lambda f: f[0])
@@ -86,11 +102,28 @@ def contact_state(target, scene, own_box):
         loc = np.array(best[1])
         if float((np.asarray(p) - loc) @ n_s) < -ON_SURFACE * off:
             continue
-        height = float((origins[row] - loc) @ n_s)
+        height = float((origins[row] + shifts[i] - loc) @ n_s)
         if height < off:
-            shifts[i] = (off - height) * n_s
+            shifts[i] += (off - height) * n_s
     target.count_rays(cast=len(ids))
     return pressed, facing_tri, (shifts if shifts.any() else None)
+
+
+def _edge_on(surfaces, origin, off):
+    """Rule 5: the shift (3,) that puts ``origin`` one offset ``off`` in front of
+    every surface the element's point lies on edge-on (``surfaces``: those within
+    ``ON_SURFACE`` offsets, from ``facing``), or None.  The origin must be less than
+    ``ON_SURFACE`` offsets above such a surface and not behind it (a point passing
+    through a surface is rule 4's, or sees what is behind)."""
+    shift = np.zeros(3)
+    for d, loc, normal, _ in surfaces:
+        if d < -EDGE_ON:
+            continue                        # faced: rules 3-4
+        n_s = np.array(normal)
+        height = float((origin + shift - np.array(loc)) @ n_s)
+        if -ON_SURFACE * off <= height < ON_SURFACE * off:
+            shift += (off - height) * n_s
+    return shift if shift.any() else None
 
 
 def _samples(target, i, off):
