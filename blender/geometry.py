@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..core import nonfinite
+from ..core.extent import body_diagonal
 from ..core.culling import BoxCull
 from ..core.errors import PRTError
 from . import rays as ray_engines
@@ -174,6 +175,7 @@ class SceneGeometry:
         self.mode = mode
         self._records = records
         self._box_source = None     # (lows, highs) per instance, until ``cull`` is first used
+        self._body_sizes = {}       # box index -> its body's diagonal (core.extent), as asked for
         self._cull = None
         self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
 
@@ -346,8 +348,28 @@ class SceneGeometry:
             spread = math.sqrt(3.0) * ulp.max(axis=1)
         else:
             spread = np.abs(np.asarray(normals, dtype=np.float64).reshape(-1, 3) * ulp).sum(axis=1)
-        length = _relative_length(self.diagonal, *self.boxes(), len(p), box)
+        length = _relative_length(self.diagonal, self.body_sizes(box), len(p), box)
         return np.maximum(OFFSET_RELATIVE * length, OFFSET_ULPS * spread)
+
+    def body_sizes(self, box=None):
+        """(B,) per box of ``boxes()``, the diagonal of its instance's body: its
+        faces' corners without the stray ones (core.extent.body_diagonal, a
+        LOCAL_REACH-fold jump in distance), so a stray vertex of an object's own
+        mesh does not grow its ray lift.  Found for the boxes in ``box`` (an
+        index, an array of them, or None: none), NaN for the others."""
+        lows, highs = self.boxes()
+        out = np.full(len(lows), np.nan)
+        if box is None or not len(lows):
+            return out
+        for b in np.unique(np.asarray(box, dtype=np.int64)).tolist():
+            if not 0 <= b < len(lows):
+                continue
+            if b not in self._body_sizes:
+                surface = self.surfaces[b]
+                corners = np.unique(self.triangles[surface.tri_start - 1:surface.tri_stop - 1])
+                self._body_sizes[b] = body_diagonal(self.points[corners], LOCAL_REACH)
+            out[b] = self._body_sizes[b]
+        return out
 
     def polygon_range(self, obj):
         """[start, stop) of ``obj``'s triangles in ``rays``, or None if it is not there."""
@@ -394,17 +416,17 @@ class SceneGeometry:
         return target
 
 
-def _relative_length(diagonal, lows, highs, count, box):
+def _relative_length(diagonal, sizes, count, box):
     """(count,) the length of ray_offset's relative term: the scene's diagonal,
-    capped per point by LOCAL_REACH times the diagonal of its box (``box``: None,
-    an index into the boxes (lows, highs), or one per point, -1 for none)."""
+    capped per point by LOCAL_REACH times the diagonal of its box's body
+    (``sizes``, SceneGeometry.body_sizes; ``box``: None, an index into the boxes,
+    or one per point, -1 for none)."""
     out = np.full(count, diagonal)
-    if box is None or not len(lows):
+    if box is None or not len(sizes):
         return out
     index = np.broadcast_to(np.asarray(box, dtype=np.int64), (count,))
-    known = (index >= 0) & (index < len(lows))
-    size = np.sqrt(((highs - lows) ** 2).sum(axis=1))
-    out[known] = np.minimum(out[known], LOCAL_REACH * size[index[known]])
+    known = (index >= 0) & (index < len(sizes))
+    out[known] = np.minimum(out[known], LOCAL_REACH * sizes[index[known]])
     return out
 
 
