@@ -82,9 +82,10 @@ class BakeTarget:
     # Here, per element:
     # 1. Origin: the element's point lifted along its normal by ``offsets``
     #    (ray_offset).  A CORNER element (a face's own normal: the geometric one on
-    #    flat faces) is also moved into its own faces by up to the same distance
+    #    flat faces) is also moved into its own faces by up to ten times that distance
     #    (core.corners.contact_nudges), so where a face meets another surface along an edge
-    #    (a cube's side on the ground) its rays start above that surface, not on it.
+    #    (a cube's side on the ground) its rays start above that surface, not on it, and
+    #    the origin lies nearly on the face, as Cycles' does.
     # 2. Skip: a hit on one of the element's own triangles (the faces of its corners)
     #    is stepped past; every other triangle blocks, the neighbours across a sharp
     #    edge included (a concave corner shadows itself, as in Cycles).  In the POINT

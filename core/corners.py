@@ -22,6 +22,14 @@ import numpy as np
 #: Corner normals within this angle of their vertex normal (1 - cos) count as the
 #: vertex normal: a smooth mesh stays POINT, also after float noise in custom normals.
 SAME_NORMAL = 1e-6
+#: How far a CORNER element's ray origin is moved into its own faces, in ray offsets
+#: (contact_nudges): ten times its lift off the face, so the origin lies nearly on
+#: the face, as Cycles' does (it starts a corner's rays from a point moved 1e-4 of
+#: the way into the triangle, lifted only as rounding needs).  Where other faces
+#: meet at the vertex (fins on one edge, a concave corner's apex), what the origin
+#: sees depends on the ratio of lift to move: at 1 : 1 three fins at 120 degrees saw
+#: 0.91 of the sky from their shared edge's end, Cycles 0.85; at 1 : 10, 0.86.
+NUDGE_OFFSETS = 10.0
 
 
 class Layout:
@@ -85,8 +93,9 @@ class Layout:
 def contact_nudges(positions, normals, triangles, offsets):
     """Moves (E, 3) of ray origins into each element's own faces (geometry.py's
     contact rule 1): towards the mean centroid of the element's own triangles
-    (``triangles`` (T, 3) element ids), in its tangent plane, ``offsets`` (E,) long
-    at most and half the distance to that centroid where the faces are smaller."""
+    (``triangles`` (T, 3) element ids), in its tangent plane, ``NUDGE_OFFSETS``
+    times ``offsets`` (E,) long at most and half the distance to that centroid
+    where the faces are smaller."""
     pos = np.asarray(positions, dtype=np.float64)
     tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     cent = pos[tri].mean(axis=1)
@@ -97,7 +106,7 @@ def contact_nudges(positions, normals, triangles, offsets):
     to_c = acc / np.maximum(count, 1.0)[:, None] - pos
     to_c -= (to_c * normals).sum(axis=1)[:, None] * normals
     length = np.sqrt((to_c * to_c).sum(axis=1))
-    step = np.minimum(offsets, 0.5 * length)
+    step = np.minimum(NUDGE_OFFSETS * np.asarray(offsets, dtype=np.float64), 0.5 * length)
     scale = np.divide(step, length, out=np.zeros_like(length), where=length > 0)
     return to_c * scale[:, None]
 

@@ -378,6 +378,12 @@ def exact_reference(scene, objects, resolution=DEFAULT_RESOLUTION, with_color=Fa
     is L * (visible share of the cosine lobe, over the same direction set), so
     exactly L unshadowed.  Albedo is materials.vertex_albedo when with_color.
     Rays: about H * W / 2 per vertex (4096 at 64 x 128).
+
+    Not independent of the bake: it shares its ray origins, self-hit and contact
+    rules, world reader and albedo, so it measures the SH and sampling error only.
+    A test of a geometry feature (origins, contact, layouts), of the world reader
+    or of the albedo compares with ``cycles_bake`` instead (tests/test_contact.py
+    checks this reference against Cycles where the contact rules decide).
     """
     import bpy
     objects = _mesh_objects(objects)

@@ -1,7 +1,14 @@
 """Scene builders and snapshots shared by the Blender tests."""
 import hashlib
+import os
 
 import numpy as np
+
+
+def on_ci():
+    """Whether the tests run under CI (env CI=true, as .ci/run and CI services set):
+    there a missing prerequisite fails instead of skipping."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
 
 
 def snapshot(mesh):
@@ -30,6 +37,44 @@ def snapshot(mesh):
         "render_color_index": ca.render_color_index,
         "counts": (len(mesh.vertices), len(mesh.edges), len(mesh.polygons)),
     }
+
+
+def bm_mesh(name, build, smooth=True):
+    """A mesh built by ``build(bm)`` on a new bmesh; smooth (vertex normals, the POINT
+    layout) unless ``smooth`` is False (flat faces: the CORNER layout, core.corners)."""
+    import bmesh
+    import bpy
+    bm = bmesh.new()
+    build(bm)
+    for f in bm.faces:
+        f.smooth = smooth
+    me = bpy.data.meshes.new(name)
+    bm.to_mesh(me)
+    bm.free()
+    return me
+
+
+def link_object(name, mesh, location=(0, 0, 0), scale=(1, 1, 1), collection=None):
+    """A new object of ``mesh`` linked into ``collection`` (the scene's by default)."""
+    import bpy
+    obj = bpy.data.objects.new(name, mesh)
+    (collection or bpy.context.scene.collection).objects.link(obj)
+    obj.location = location
+    obj.scale = scale
+    return obj
+
+
+def equirect_directions(H, W):
+    """Texel-centre directions (H, W, 3) of an H x W equirect map, from the README's
+    mapping (azimuth pi - 2 pi u, elevation (v - 0.5) pi, row 0 at the top), written
+    out here rather than taken from core.projection."""
+    u = (np.arange(W) + 0.5) / W
+    v = 1.0 - (np.arange(H) + 0.5) / H
+    phi = np.pi - 2.0 * np.pi * u
+    el = (v - 0.5) * np.pi
+    return np.stack(np.broadcast_arrays(np.cos(el)[:, None] * np.cos(phi)[None],
+                                        np.cos(el)[:, None] * np.sin(phi)[None],
+                                        np.sin(el)[:, None]), axis=-1)
 
 
 def ensure_node_tree(idblock):

@@ -5,17 +5,21 @@ file or option, no traceback, and nothing on disk changed (no partial output, th
 
 Most cases run ``cli.main`` in this process (fast: a small scene, no bake); a few
 run ``python cli.py`` for what only the script does (the help printed once)."""
+import functools
 import hashlib
 import json
 import os
+import pathlib
 import re
+import shutil
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
 
-from blender_helpers import constant_world, module, select_only, uv_sphere
+from blender_helpers import constant_world, module, on_ci, select_only, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
@@ -233,24 +237,106 @@ def test_paths_with_spaces_and_non_ascii_characters(ext, files, capsys, tmp_path
     assert "prt_relit" in bpy.data.objects["A"].data.color_attributes
 
 
-@pytest.fixture
-def read_only(files, tmp_path):
-    """A folder holding a copy of scene.blend that nothing can be written into
-    (chmod 555, and chattr +i where the tests run as root), or skip."""
-    folder = tmp_path / "read only"
+#: An unprivileged user (nobody) the read-only cases run as where root cannot make a
+#: folder read-only (no chattr, as in many containers).
+NOBODY = 65534
+
+
+def _drop_to_nobody():
+    os.setgid(NOBODY)
+    os.setuid(NOBODY)
+
+
+@functools.lru_cache(maxsize=None)
+def _can_drop_to_nobody():
+    """Whether this process (root) can start this Python, with bpy, as NOBODY (a
+    user namespace may not map it; the interpreter may sit in root's home)."""
+    if not hasattr(os, "setuid") or os.geteuid() != 0:
+        return False
+    try:
+        return subprocess.run([sys.executable, "-c", "import bpy"], capture_output=True, cwd="/",
+                              preexec_fn=_drop_to_nobody, timeout=300).returncode == 0
+    except OSError:
+        return False
+
+
+class ReadOnly:
+    """A folder ``folder`` holding a copy of scene.blend that the command cannot
+    write into, the inputs folder ``inputs`` ({d}) and ``run(argv) -> (rc, stderr)``."""
+
+    def __init__(self, folder, inputs, run):
+        self.folder, self.inputs, self.run = folder, inputs, run
+
+
+def _as_nobody(inputs, home):
+    """run(argv): ``python cli.py ARGV`` in a child process that runs as NOBODY."""
+    def run(argv):
+        env = dict(os.environ, HOME=str(home), BLENDER_USER_RESOURCES=str(home / "user"))
+        proc = subprocess.run([sys.executable, CLI, *argv], cwd=str(home), env=env, capture_output=True,
+                              text=True, timeout=600, preexec_fn=_drop_to_nobody)
+        return proc.returncode, proc.stderr
+    return run
+
+
+def _read_only_copy(files, base, chattr=True):
+    """base/"read only" holding a copy of scene.blend, chmod 555; chattr +i as well
+    where that is needed (root) and works.  (folder, immutable)."""
+    folder = base / "read only"
     folder.mkdir()
     (folder / "scene.blend").write_bytes((files / "scene.blend").read_bytes())
     os.chmod(folder, 0o555)
-    immutable = os.access(folder, os.W_OK) and \
+    immutable = chattr and os.access(folder, os.W_OK) and shutil.which("chattr") is not None and \
         subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0
+    return folder, immutable
+
+
+def _nobody_inputs(files):
+    """A world-readable copy of the inputs and a home for NOBODY: (base, inputs, home)."""
+    base = pathlib.Path(tempfile.mkdtemp(prefix="prt_ro_"))
+    os.chmod(base, 0o755)
+    inputs = base / "inputs"
+    shutil.copytree(files, inputs)
+    for path in [inputs, *inputs.iterdir()]:
+        os.chmod(path, 0o755 if path.is_dir() else 0o644)
+    home = base / "home"
+    home.mkdir()
+    os.chown(home, NOBODY, NOBODY)
+    return base, inputs, home
+
+
+@pytest.fixture
+def read_only(ext, files, tmp_path, capsys):
+    """A ReadOnly: chmod 555 (enough for a user who is not root); as root, chattr +i
+    as well, or, where chattr is missing or fails (containers), the command run as
+    an unprivileged user in a child process over world-readable copies of the
+    inputs (forced with env PRT_TEST_READ_ONLY=nobody).  Skips where none of these
+    works, but fails under CI (env CI=true)."""
+    base = None
+    folder, immutable = _read_only_copy(files, tmp_path)
+    if os.environ.get("PRT_TEST_READ_ONLY") == "nobody" or (os.access(folder, os.W_OK) and not immutable):
+        if immutable:
+            subprocess.run(["chattr", "-i", str(folder)])
+        os.chmod(folder, 0o755)
+        immutable = False
+        if not _can_drop_to_nobody():
+            if on_ci():
+                pytest.fail("CI: cannot make a read-only folder here (root without chattr, "
+                            "and no unprivileged user to run the command as)")
+            pytest.skip("cannot make a read-only folder here (as root: no chattr, and this Python "
+                        "does not run as an unprivileged user)")
+        base, inputs, home = _nobody_inputs(files)
+        folder, _ = _read_only_copy(files, base, chattr=False)
+        ro = ReadOnly(folder, inputs, _as_nobody(inputs, home))
+    else:
+        ro = ReadOnly(folder, files, lambda argv: run_main(ext, capsys, argv))
     try:
-        if os.access(folder, os.W_OK) and not immutable:
-            pytest.skip("cannot make a read-only folder here")
-        yield folder
+        yield ro
     finally:
         if immutable:
             subprocess.run(["chattr", "-i", str(folder)])
         os.chmod(folder, 0o755)
+        if base is not None:
+            shutil.rmtree(base, ignore_errors=True)
 
 
 @pytest.mark.parametrize("argv", [
@@ -262,12 +348,13 @@ def read_only(files, tmp_path):
     ["relight", "{ro}/scene.blend"],
     ["demo", "--out", "{ro}/demo"],
 ])
-def test_read_only_folders_are_refused_before_any_work(ext, files, capsys, read_only, argv):
-    argv = [a.format(d=files, ro=read_only) for a in argv]
-    before, before_ro = tree(files), tree(read_only)
-    rc, err = run_main(ext, capsys, argv)
-    assert_one_clear_line(rc, err, argv[0], "is not writable", str(read_only))
-    assert tree(files) == before and tree(read_only) == before_ro
+def test_read_only_folders_are_refused_before_any_work(read_only, argv):
+    inputs, folder = read_only.inputs, read_only.folder
+    argv = [a.format(d=inputs, ro=folder) for a in argv]
+    before, before_ro = tree(inputs), tree(folder)
+    rc, err = read_only.run(argv)
+    assert_one_clear_line(rc, err, argv[0], "is not writable", str(folder))
+    assert tree(inputs) == before and tree(folder) == before_ro
 
 
 def test_a_newer_blend_opened_by_blender_is_refused(ext):

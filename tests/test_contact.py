@@ -150,7 +150,7 @@ def test_pressed_flat_cube_per_corner(M):
 def test_edge_on_per_corner_on_a_long_low_box(M):
     """Rule 5 in the CORNER layout: a long low box (4 m x 0.2 m, 5 cm tall) on the
     ground.  Rule 1 moves a long side face's bottom corners towards the face's
-    centroid, nearly along the ground (a hundredth of an offset up): rule 5 lifts
+    centroid, nearly along the ground (an eighth of an offset up): rule 5 lifts
     those origins to one offset above it."""
     _, box = ground_and_cube(M, 0.0, size=(4.0, 0.2, 0.05))
     tgt = target(M, box)
@@ -174,7 +174,7 @@ def relit(mesh):
 
 @pytest.mark.parametrize("split,size,tol,tol_low", [
     (True, (1.0, 1.0, 1.0), 0.08, 0.10),       # issue 26: 53% off, the bottom row black
-    (False, (4.0, 0.2, 0.05), 0.10, 0.12),     # CORNER: rule 1 lifts them a hundredth of an offset
+    (False, (4.0, 0.2, 0.05), 0.10, 0.12),     # CORNER: rule 1 lifts them an eighth of an offset
 ])
 def test_resting_box_against_cycles(M, split, size, tol, tol_low):
     """A box resting on the ground, baked as the layout has it (the split cube per
@@ -202,3 +202,22 @@ def test_resting_box_against_cycles(M, split, size, tol, tol_low):
     print(f"\nresting box {size} ({domain}): {err:.2%}, side faces' bottom row {err_low:.2%}")
     assert low.sum() >= 8 and (got[low].min(axis=1) > 0.3 * ref[low].min(axis=1)).all()
     assert err < tol and err_low < tol_low
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_exact_reference_at_contact_against_cycles(M, split):
+    """evaluation/references.exact_reference takes the bake's own ray origins,
+    self-hit and contact rules, so a test that takes it as truth cannot see a bug
+    there: here it is checked against Cycles itself where those rules decide (a
+    cube resting on the ground, per corner, and split, per vertex), under a
+    constant world (the visible share of each element's cosine lobe), 128 spp."""
+    from blender_helpers import constant_world
+    constant_world(M.scene)
+    ground, cube = ground_and_cube(M, 0.0, split=split)
+    domain = 'POINT' if split else 'CORNER'
+    exact = M.references.exact_reference(M.scene, [cube], resolution=(32, 64))["Cube"]
+    ref = M.references.cycles_bake(M.scene, [cube], samples=128, domain=domain)["Cube"]
+    assert exact.shape == ref.shape
+    err = M.error.rel_rmse(exact, ref)
+    print(f"\nexact reference, resting cube ({domain}), against Cycles: {err:.2%}")
+    assert err < 0.04

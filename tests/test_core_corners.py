@@ -82,16 +82,16 @@ def test_spread_and_gather():
 
 def test_contact_nudges_move_into_the_own_faces():
     """The nudge of a face corner points into its face, in its plane, never longer
-    than the offset nor than half the way to the faces' centre."""
+    than NUDGE_OFFSETS offsets nor than half the way to the faces' centre."""
     co, cv, cn, vn, tc = cube()
     layout = corners.element_layout(cv, cn, vn, tc, cv[tc])
     pos = co[layout.vertex]
     n = layout.normals
-    offsets = np.full(layout.elements, 1e-3)
+    offsets = np.full(layout.elements, 1e-4)
     nudge = corners.contact_nudges(pos, n, layout.triangles, offsets)
     assert np.abs((nudge * n).sum(axis=1)).max() < 1e-15              # in the tangent plane
     length = np.linalg.norm(nudge, axis=1)
-    np.testing.assert_allclose(length, 1e-3)
+    np.testing.assert_allclose(length, corners.NUDGE_OFFSETS * 1e-4)
     # into the face: towards its centre
     centre = np.zeros_like(pos)
     for e in range(layout.elements):

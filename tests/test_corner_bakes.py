@@ -7,7 +7,7 @@ the linear world a + b z (a + (2/3) b N_z per corner normal) is the reference.
 import numpy as np
 import pytest
 
-from blender_helpers import select_only
+from blender_helpers import module, select_only
 from test_geometry_extreme import A, B_, bm_mesh, linear_world, snapshot
 from test_modifiers import P, relight_or_turn_live, turn_world  # noqa: F401 (P: the fixture)
 
@@ -127,10 +127,9 @@ def test_chunks_merge_to_the_one_process_bake(P, tmp_path):
         np.testing.assert_array_equal(colors(box.data, name, 4), values, err_msg=name)
 
 
-def test_suns_and_bounces_keep_the_corners(P, tmp_path):
+def test_suns_keep_the_corners(P, tmp_path):
     """A sun-aware bake (the sun's visibility per corner) relights after a turn (its
-    sun rays cast again per element, spread to the corners); an interreflected bake
-    bounces light between the box's faces and the ground."""
+    sun rays cast again per element, spread to the corners)."""
     P.demo_scene.make_world(P.scene, P.demo_scene.bundled_hdri("sunset"), rotation=(0.0, 0.0, 0.6))
     box, ground = scene_objects(P)
     bake([box, ground], mode='SHADOWED', order=3, rays=16, suns='AUTO')
@@ -142,10 +141,33 @@ def test_suns_and_bounces_keep_the_corners(P, tmp_path):
     select_only(bpy.context, [box, ground])
     bpy.ops.prt.relight()
     assert not np.array_equal(colors(box.data, ".prt_sun", 4), vis)
+
+
+def test_bounces_keep_the_corners_against_cycles(P):
+    """An interreflected bake (1 bounce) bounces the ground's light onto the box's
+    faces per corner, as Cycles' one-bounce bake (DIRECT + INDIRECT, max and diffuse
+    bounces 1, 128 spp, per corner) does: the faces turned to the ground, which
+    see little sky, gain many times their direct light (measured: 0.036 -> 0.600,
+    Cycles 0.031 -> 0.591), and every corner is within 8% of Cycles."""
+    P.demo_scene.make_world(P.scene, P.demo_scene.bundled_hdri("forest"), rotation=(0.0, 0.0, 0.6))
+    box, ground = scene_objects(P)
+    for o in (box, ground):
+        o.data.materials.append(P.demo_scene.principled(o.name, (0.8, 0.8, 0.8)))
+    bake([box, ground], mode='SHADOWED', order=8, rays=64)
     direct = colors(box.data)
-    bake([box, ground], mode='INTERREFLECTED', order=3, rays=16, bounces=1)
+    bake([box, ground], mode='INTERREFLECTED', order=8, rays=64, bounces=1)
     bounced = colors(box.data)
-    assert bounced.shape == (24, 3) and np.all(np.isfinite(bounced))
+    assert box.data.attributes["prt_relit"].domain == 'CORNER' and bounced.shape == (24, 3)
+    P.scene.cycles.max_bounces = P.scene.cycles.diffuse_bounces = 1
+    refs = module(P.ext, "references")
+    ref_direct = refs.cycles_bake(P.scene, [box], samples=128, with_color=True, domain='CORNER')["Box"]
+    ref = refs.cycles_bake(P.scene, [box], samples=128, with_color=True, indirect=True,
+                           domain='CORNER')["Box"]
     down = np.array([n[2] < -0.5 for n in world_normals(box)])
-    assert bounced[down].mean() > 0 and np.all(bounced >= 0)
-    assert direct.shape == bounced.shape
+    gain, ref_gain = (bounced - direct)[down].mean(), (ref - ref_direct)[down].mean()
+    err = module(P.ext, "core.error").rel_rmse(bounced, ref)
+    print(f"\nbox per corner, 1 bounce: down faces {direct[down].mean():.3f} -> {bounced[down].mean():.3f}"
+          f" (Cycles {ref_direct[down].mean():.3f} -> {ref[down].mean():.3f}), all corners {err:.2%}")
+    assert ref_gain > 5 * ref_direct[down].mean()          # the reference does bounce
+    assert 0.85 < gain / ref_gain < 1.15
+    assert err < 0.08

@@ -17,7 +17,7 @@ import types
 import numpy as np
 import pytest
 
-from blender_helpers import module, image_world, snapshot
+from blender_helpers import bm_mesh, image_world, link_object, module, snapshot
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -59,17 +59,7 @@ def set_strength(scene, value):
 
 
 def mesh_object(F, name, build, location=(0, 0, 0), smooth=True):
-    bm = bmesh.new()
-    build(bm)
-    for f in bm.faces:
-        f.smooth = smooth
-    me = bpy.data.meshes.new(name)
-    bm.to_mesh(me)
-    bm.free()
-    obj = bpy.data.objects.new(name, me)
-    F.scene.collection.objects.link(obj)
-    obj.location = location
-    return obj
+    return link_object(name, bm_mesh(name, build, smooth), location, collection=F.scene.collection)
 
 
 def pydata_object(F, name, verts, faces, location=(0, 0, 0)):

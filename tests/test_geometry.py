@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from blender_helpers import module
+from blender_helpers import bm_mesh, link_object, module
 
 bpy = pytest.importorskip("bpy")
 import bmesh  # noqa: E402
@@ -22,12 +22,7 @@ def G(ext):
 
 # --- helpers ---------------------------------------------------------------------------
 
-def link(name, mesh, location=(0, 0, 0), scale=(1, 1, 1), collection=None):
-    ob = bpy.data.objects.new(name, mesh)
-    (collection or bpy.context.scene.collection).objects.link(ob)
-    ob.location = location
-    ob.scale = scale
-    return ob
+link = link_object
 
 
 def grid_mesh(name, half, n, z=0.0):
@@ -39,19 +34,6 @@ def grid_mesh(name, half, n, z=0.0):
     me = bpy.data.meshes.new(name)
     me.from_pydata(verts, [], faces)
     me.update()
-    return me
-
-
-def bm_mesh(name, build, smooth=True):
-    """A mesh built by bmesh; smooth (vertex normals, the POINT layout) unless
-    ``smooth`` is False (flat faces: the CORNER layout, core.corners)."""
-    bm = bmesh.new()
-    build(bm)
-    for f in bm.faces:
-        f.smooth = smooth
-    me = bpy.data.meshes.new(name)
-    bm.to_mesh(me)
-    bm.free()
     return me
 
 

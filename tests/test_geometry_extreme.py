@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from blender_helpers import module, constant_world, diffuse_material, fast_uv_sphere, image_world
+from blender_helpers import (bm_mesh, constant_world, diffuse_material, equirect_directions, fast_uv_sphere,
+                             image_world, link_object, module, snapshot)
 from core import hdri
 
 bpy = pytest.importorskip("bpy")
@@ -42,14 +43,7 @@ def P(ext):
 
 def linear_world(P, tmp_path, axis=2, a=A, b=B_, name="linear"):
     """Equirect map of a + b w[axis] (rows/columns at pixel centres)."""
-    H, W = 32, 64
-    u = (np.arange(W) + 0.5) / W
-    v = 1.0 - (np.arange(H) + 0.5) / H
-    phi = np.pi - 2.0 * np.pi * u
-    el = (v - 0.5) * np.pi
-    d = np.stack(np.broadcast_arrays(np.cos(el)[:, None] * np.cos(phi)[None],
-                                     np.cos(el)[:, None] * np.sin(phi)[None],
-                                     np.sin(el)[:, None]), axis=-1)
+    d = equirect_directions(32, 64)
     img = np.repeat((a + b * d[..., axis])[..., None], 3, axis=2).astype(np.float32)
     path = tmp_path / f"{name}_{axis}.exr"
     hdri.write_exr(path, img)
@@ -58,13 +52,8 @@ def linear_world(P, tmp_path, axis=2, a=A, b=B_, name="linear"):
 
 def sky_world(P, tmp_path):
     """A smooth sky, bright above and towards +X, dark below: shadows matter."""
-    H, W = 32, 64
-    u = (np.arange(W) + 0.5) / W
-    v = 1.0 - (np.arange(H) + 0.5) / H
-    phi = np.pi - 2.0 * np.pi * u
-    el = (v - 0.5) * np.pi
-    x = np.cos(el)[:, None] * np.cos(phi)[None]
-    z = np.broadcast_to(np.sin(el)[:, None], x.shape)
+    d = equirect_directions(32, 64)
+    x, z = d[..., 0], d[..., 2]
     val = 0.05 + np.maximum(z, 0) ** 3 * 4.0 + 0.5 * np.maximum(x, 0) ** 4
     img = np.stack([val, 0.9 * val, 0.8 * val], axis=-1).astype(np.float32)
     path = tmp_path / "sky.exr"
@@ -73,22 +62,7 @@ def sky_world(P, tmp_path):
 
 
 def link(P, name, mesh, location=(0, 0, 0), scale=(1, 1, 1)):
-    obj = bpy.data.objects.new(name, mesh)
-    P.scene.collection.objects.link(obj)
-    obj.location = location
-    obj.scale = scale
-    return obj
-
-
-def bm_mesh(name, build, smooth=True):
-    bm = bmesh.new()
-    build(bm)
-    for f in bm.faces:
-        f.smooth = smooth
-    me = bpy.data.meshes.new(name)
-    bm.to_mesh(me)
-    bm.free()
-    return me
+    return link_object(name, mesh, location, scale, P.scene.collection)
 
 
 def sphere_mesh(name="Sphere", segments=24, rings=12, radius=1.0):
@@ -166,19 +140,6 @@ def select(objects):
     bpy.context.view_layer.objects.active = objects[0] if objects else None
 
 
-def snapshot(mesh):
-    out = {}
-    for a in mesh.attributes:
-        n = len(a.data)
-        if a.data_type in {'FLOAT_COLOR', 'BYTE_COLOR'}:
-            buf = np.empty(n * 4, dtype=np.float32)
-            a.data.foreach_get("color", buf)
-            out[a.name] = buf.tobytes()
-        else:
-            out[a.name] = (a.domain, a.data_type)
-    return out, {k: str(mesh[k]) for k in mesh.keys()}
-
-
 # --- scene scale and placement ----------------------------------------------------
 
 PLACEMENTS = [(1e-3, 0.0), (1e3, 1e4), (1.0, 1e4), (1.0, 1e5)]
@@ -245,6 +206,40 @@ def test_a_far_off_stray_face_elsewhere_keeps_the_shadows(P, tmp_path, unit_scen
         print(f"\n{o.name} with a stray face to 1e7: rel RMSE {err:.2e} against the scene without it")
         assert err < 0.01, (o.name, err)
     g = relit(objs[1])[:, 0]
+    assert g.min() < 0.8 * g.max()
+
+
+def test_a_stray_vertex_in_the_baked_mesh_keeps_its_shadows(P, tmp_path, unit_scene_result):
+    """A sliver triangle of the baked ball's own mesh reaching to x = 1e7 (a stray
+    vertex, below the ground) makes the ball's own box 1e7 long; its ray lift is
+    capped by its body's size (core.extent: the stray left out), so its vertices
+    keep their lift (a few thousandths, against 100 units from the box alone) and
+    ball and ground bake as without the stray (within 1%), the ground's shadow
+    included."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    P.cache.clear_all()
+    P.scene = bpy.context.scene
+    sky_world(P, tmp_path)
+    ball, ground = objs = small_scene(P, 1.0, 0.0)
+    count = len(ball.data.vertices)
+    bm = bmesh.new()
+    bm.from_mesh(ball.data)
+    stray = [bm.verts.new(co) for co in ((0.0, 3.0, -5.0), (0.1, 3.0, -5.0), (1e7, 3.0, -5.0))]
+    bm.faces.new(stray).smooth = True                 # the ball stays POINT
+    bm.to_mesh(ball.data)
+    bm.free()
+    geo = P.geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+    lows, highs = geo.boxes()
+    assert (highs - lows).max() > 1e6
+    lift = geo.target(ball).offsets[:count]
+    assert lift.max() < 1e-5 * P.geometry.LOCAL_REACH * 10.0, lift.max()      # the body: 7.6 m across
+    bake(P, objs, mode='SHADOWED', order=3, rays=64, seed=3)
+    for o, n in ((ball, count), (ground, None)):
+        err = rel_rmse(relit(o)[:n], unit_scene_result[o.name])
+        print(f"\n{o.name} with a stray vertex to 1e7 in the ball's mesh: rel RMSE {err:.2e} against the scene "
+              f"without it")
+        assert err < 0.01, (o.name, err)
+    g = relit(ground)[:, 0]
     assert g.min() < 0.8 * g.max()
 
 
@@ -351,19 +346,31 @@ def test_ngons_convex_and_concave(P, tmp_path):
             np.testing.assert_allclose(relit(o), A + 2 * B_ / 3, rtol=1e-5)
 
 
-def test_non_manifold_edges(P):
-    """Three fins sharing one edge (a non-manifold edge): bakes; under a constant
-    world of 1 each vertex's relit value is its visible fraction, in [0, 1], and
-    the shared-edge vertices, between the fins, see less than a free fin tip."""
+def test_non_manifold_edges(P, ext):
+    """Three flat fins sharing one edge (a non-manifold edge), at 120 degrees about
+    it: bakes per corner; under a constant world of 1 each corner's relit value is
+    its visible fraction, in [0, 1], within 5% of a Cycles CORNER bake (128 spp),
+    and the corners on the shared edge, each facing the next fin (120 degrees of
+    open wedge: 0.75 of the sky were the fins infinite), see less than the free fin
+    tips, by at least 0.05 in both."""
     verts = [(0, 0, 0), (0, 0, 1),                     # the shared edge
              (1, 0, 0.5), (-0.5, 0.866, 0.5), (-0.5, -0.866, 0.5)]
     obj = link(P, "Fins", pydata_mesh("Fins", verts, [], [(0, 1, 2), (1, 0, 3), (0, 1, 4)]))
     constant_world(P.scene)
-    rep = bake(P, [obj], mode='SHADOWED', order=3, rays=64, suns='OFF')
+    rep = bake(P, [obj], mode='SHADOWED', order=3, rays=256, suns='OFF')
     values = relit(obj)[:, 0]
     assert np.all(np.isfinite(values))
     assert values.min() >= 0.0 and values.max() <= 1.0 + 1e-5
     assert entry(rep, "Fins")["rays_cast"] > 0
+    assert obj.data.color_attributes["prt_relit"].domain == 'CORNER' and len(values) == 9
+    ref = module(ext, "references").cycles_bake(P.scene, [obj], samples=128, domain='CORNER')["Fins"][:, 0]
+    on_edge = np.array([loop.vertex_index < 2 for loop in obj.data.loops])
+    print(f"\nfins: shared edge {values[on_edge].mean():.3f} (Cycles {ref[on_edge].mean():.3f}), "
+          f"tips {values[~on_edge].mean():.3f} (Cycles {ref[~on_edge].mean():.3f}), "
+          f"{rel_rmse(values, ref):.2%}")
+    assert rel_rmse(values, ref) < 0.05
+    for v in (values, ref):
+        assert v[on_edge].max() < v[~on_edge].min() - 0.05
 
 
 def test_flipped_normals_are_lit_from_the_side_they_face(P, tmp_path):

@@ -13,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from blender_helpers import module, select_only
+from blender_helpers import module, on_ci, select_only
 
 bpy = pytest.importorskip("bpy")
 
@@ -113,20 +113,42 @@ def test_per_vertex_cube_was_far_off(M):
     assert err > 0.25
 
 
-def test_smooth_box_resting_on_the_ground_against_cycles(M):
+def job_bake(ext, objects, **kw):
+    """A bake of ``objects`` through BakeJob, unchanged objects baked again."""
+    J, S = module(ext, "job"), module(ext, "settings")
+    return J.BakeJob(bpy.context, objects, S.BakeSettings(skip_unchanged=False, **kw)).run()
+
+
+def without_contact_rules(monkeypatch, ext):
+    """Contact rules 3-5 off: nothing pressed, no origin moved (the bake before them)."""
+    def none(target, scene, own_box):
+        n = target.vertex_count
+        return np.zeros(n, dtype=bool), np.zeros(n, dtype=np.int64), None
+    monkeypatch.setattr(module(ext, "bake_target"), "contact_state", none)
+
+
+def test_smooth_box_resting_on_the_ground_against_cycles(M, ext, monkeypatch):
     """A smooth-shaded box resting on the ground, per vertex against Cycles' POINT
     bake (its corners averaged): contact rules 3-4 put the bottom rim's ray origins
     above the ground and black out the vertices pressed on it.  What is left is
     Cycles' per-corner average at the rim, which one origin per vertex cannot give
-    (docs/meshes.md: 11% overall, against 14% before the contact rules)."""
+    (docs/meshes.md: 11% overall).  The same bake with the rules off, in this run
+    against the same Cycles bake, is the baseline the rules must beat by a margin
+    (measured: 11.8% and 63% against 14.4% and 82%)."""
     cube = smooth_cube_bake(M, 0.0, rays=128)
     got = colors(cube.data)
     ref = M.references.cycles_bake(M.scene, [cube], samples=128, with_color=True)["Cube"]
-    err = M.error.rel_rmse(got, ref)
+    with monkeypatch.context() as m:
+        without_contact_rules(m, ext)
+        job_bake(ext, [bpy.data.objects["Ground"], cube], mode='SHADOWED', order=8, rays=128, suns='OFF')
+        before = colors(cube.data)
     low = np.array([v.co.z < 0 for v in cube.data.vertices])
-    err_low = M.error.rel_rmse(got[low], ref[low])
-    print(f"\nsmooth box resting on the ground, per vertex: {err:.1%}, bottom vertices {err_low:.0%}")
-    assert err < 0.13 and err_low < 0.72          # before the contact rules: 14% and 82%
+    err, err_before = M.error.rel_rmse(got, ref), M.error.rel_rmse(before, ref)
+    low_err, low_before = M.error.rel_rmse(got[low], ref[low]), M.error.rel_rmse(before[low], ref[low])
+    print(f"\nsmooth box resting on the ground, per vertex: {err:.1%}, bottom vertices {low_err:.0%}"
+          f" (without the contact rules {err_before:.1%} and {low_before:.0%})")
+    assert err < 0.125 and low_err < 0.70
+    assert err < err_before - 0.015 and low_err < low_before - 0.1
 
 
 def test_unapplied_subdivision_against_cycles_of_an_applied_copy(M):
@@ -163,12 +185,43 @@ def _git_has(commit):
         return False
 
 
-@pytest.mark.skipif(not _git_has(BEFORE), reason="the pre-issue-15 commit is not in this repository")
+def prt_attributes(objs):
+    return {o.name: {a.name: colors(o.data, a.name, 4) for a in o.data.color_attributes
+                     if a.name.startswith((".prt", "prt"))} for o in objs}
+
+
+def test_smooth_meshes_bake_as_without_the_contact_rules(M, ext, monkeypatch):
+    """Smooth Suzanne over a (flat, one-normal) ground, shadowed with suns: every PRT
+    attribute bit for bit what the bake with contact rules 3-5 off stores (the rules
+    move nothing there: Suzanne's chin dips 1 cm through the ground, a point behind
+    a surface keeps its rays).  Needs no history, unlike the test below."""
+    M.demo_scene.make_world(M.scene, M.demo_scene.bundled_hdri("sunset"), rotation=(0.0, 0.0, 0.6))
+    objs = list(M.demo_scene.suzanne_over_plane(0, grid=8))
+    rep = job_bake(ext, objs, mode='SHADOWED', order=5, rays=32)
+    now = prt_attributes(objs)
+    assert all(".prt_sun" in v for v in now.values())             # the sun path was taken
+    assert all(o.get("elements_in_contact", 0) == 0 for o in rep["objects"])
+    with monkeypatch.context() as m:
+        without_contact_rules(m, ext)
+        job_bake(ext, objs, mode='SHADOWED', order=5, rays=32)
+        plain = prt_attributes(objs)
+    for name, attrs in now.items():
+        assert set(attrs) == set(plain[name])
+        for attr, values in attrs.items():
+            np.testing.assert_array_equal(values, plain[name][attr], err_msg=f"{name} {attr}")
+
+
 def test_smooth_meshes_bake_bit_for_bit_as_before(M, tmp_path):
     """Smooth Suzanne over a (flat, one-normal) ground, shadowed with suns: every PRT
     attribute bit for bit what the code before issue 15 stores (its checkout baked
     the same file in another process).  Suzanne's chin dips 1 cm through the ground:
-    a point behind a surface keeps its rays (contact rule 4 leaves it alone)."""
+    a point behind a surface keeps its rays (contact rule 4 leaves it alone).  Skips
+    in a clone without that commit (a shallow one), but fails under CI (env CI=true),
+    whose checkout must have it."""
+    if not _git_has(BEFORE):
+        if on_ci():
+            pytest.fail(f"CI: the pre-issue-15 commit {BEFORE} is not in this clone (fetch full history)")
+        pytest.skip(f"the pre-issue-15 commit {BEFORE} is not in this repository (a shallow clone)")
     M.demo_scene.make_world(M.scene, M.demo_scene.bundled_hdri("sunset"), rotation=(0.0, 0.0, 0.6))
     suzanne, ground = M.demo_scene.suzanne_over_plane(0, grid=8)
     scene_path = str(tmp_path / "scene.blend")
@@ -186,8 +239,7 @@ def test_smooth_meshes_bake_bit_for_bit_as_before(M, tmp_path):
     objs = [bpy.data.objects["Suzanne"], bpy.data.objects["Ground"]]
     select_only(bpy.context, objs)
     bpy.ops.prt.bake(mode='SHADOWED', order=5, rays=32)
-    now = {o.name: {a.name: colors(o.data, a.name, 4) for a in o.data.color_attributes
-                    if a.name.startswith((".prt", "prt"))} for o in objs}
+    now = prt_attributes(objs)
     assert all(".prt_sun" in v for v in now.values())             # the sun path was taken
     bpy.ops.wm.open_mainfile(filepath=out)
     for name, attrs in now.items():

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from blender_helpers import constant_world, module, select_only, uv_sphere
+from blender_helpers import constant_world, module, on_ci, select_only, uv_sphere
 
 bpy = pytest.importorskip("bpy")
 
@@ -20,9 +20,15 @@ ENGINES = ("BVHTREE", "EMBREE")
 
 @pytest.fixture
 def R(ext):
+    """The ray engines' module, with Embree there: without it the Embree items skip,
+    but under CI (env CI=true), whose set-up installs embreex, they fail (else the
+    "5.3 on Embree" leg would quietly run the BVHTree)."""
     rays = module(ext, "rays")
-    if not rays.embree_status()[0]:
-        pytest.skip("embreex is not installed here")
+    ok, why = rays.embree_status()
+    if not ok:
+        if on_ci():
+            pytest.fail(f"CI: embreex does not import ({why}); .ci/setup installs it")
+        pytest.skip(f"embreex is not installed here ({why})")
     return rays
 
 

@@ -133,6 +133,27 @@ def test_the_gate_casts_every_ray_where_the_saving_is_small(ext, scene):
     assert np.array_equal(out[True][0], out[False][0])       # the fixed bake, bit for bit
 
 
+def test_the_shipped_gate_opens_and_its_saving_is_achieved(ext, scene):
+    """The gate as shipped (MIN_SAVING, not forced open): at order 3 with 256 rays the
+    pilot predicts more than MIN_SAVING fewer rays, the early stop runs, and the
+    saving the bake achieves (rays cast against the fixed bake's, the pilot's own
+    rays apart and then counted in) is the predicted one within 0.1 (measured:
+    predicted 0.54 and 0.61, achieved 0.57 and 0.55)."""
+    J, S, E = module(ext, "job"), module(ext, "settings"), module(ext, "early_stop")
+    context, objs = scene
+    assert E.MIN_SAVING == 0.25
+    reps = {early: J.BakeJob(context, objs, S.BakeSettings(order=3, rays=256, suns='OFF', skip_unchanged=False,
+                                                          early_stop=early)).run()
+            for early in (True, False)}
+    for got, fixed in zip(reps[True]["objects"], reps[False]["objects"]):
+        stop = got["early_stop"]
+        assert stop["used"] and stop["predicted_saving"] > E.MIN_SAVING, (got["name"], stop)
+        achieved = 1.0 - got["rays_cast"] / fixed["rays_cast"]
+        print(f"\n{got['name']}: predicted {stop['predicted_saving']:.3f}, achieved {achieved:.3f}")
+        assert abs(achieved - stop["predicted_saving"]) < 0.1, (got["name"], achieved, stop)
+        assert got["rays_cast"] + stop["pilot_rays"] < fixed["rays_cast"]
+
+
 def test_shares_give_the_one_process_bake(ext, scene, always):
     J, S = module(ext, "job"), module(ext, "settings")
     context, objs = scene

@@ -15,7 +15,7 @@ import zlib
 import numpy as np
 import pytest
 
-from blender_helpers import ensure_node_tree, module
+from blender_helpers import ensure_node_tree, equirect_directions, module
 
 
 # --------------------------------------------------------------------------
@@ -74,13 +74,7 @@ def srgb_to_linear(c):
 def texel_directions(H, W):
     """Texel-centre directions (H, W, 3) and exact solid angles (H,), from the
     README mapping (not from core.projection)."""
-    u = (np.arange(W) + 0.5) / W
-    v = 1.0 - (np.arange(H) + 0.5) / H
-    phi = np.pi - 2.0 * np.pi * u
-    el = (v - 0.5) * np.pi
-    d = np.stack(np.broadcast_arrays(np.cos(el)[:, None] * np.cos(phi)[None],
-                                     np.cos(el)[:, None] * np.sin(phi)[None],
-                                     np.sin(el)[:, None]), axis=-1)
+    d = equirect_directions(H, W)
     edges = np.pi / 2 - np.arange(H + 1) * np.pi / H
     dom = (2.0 * np.pi / W) * (np.sin(edges[:-1]) - np.sin(edges[1:]))
     return d, dom
