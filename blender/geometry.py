@@ -175,7 +175,7 @@ class SceneGeometry:
         self.mode = mode
         self._records = records
         self._box_source = None     # (lows, highs) per instance, until ``cull`` is first used
-        self._body_sizes = {}       # box index -> its body's diagonal (core.extent), as asked for
+        self._body_sizes = {}       # box index -> its body's diagonal (body_sizes), as asked for
         self._cull = None
         self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
 
@@ -348,28 +348,8 @@ class SceneGeometry:
             spread = math.sqrt(3.0) * ulp.max(axis=1)
         else:
             spread = np.abs(np.asarray(normals, dtype=np.float64).reshape(-1, 3) * ulp).sum(axis=1)
-        length = _relative_length(self.diagonal, self.body_sizes(box), len(p), box)
+        length = _relative_length(self.diagonal, body_sizes(self, box), len(p), box)
         return np.maximum(OFFSET_RELATIVE * length, OFFSET_ULPS * spread)
-
-    def body_sizes(self, box=None):
-        """(B,) per box of ``boxes()``, the diagonal of its instance's body: its
-        faces' corners without the stray ones (core.extent.body_diagonal, a
-        LOCAL_REACH-fold jump in distance), so a stray vertex of an object's own
-        mesh does not grow its ray lift.  Found for the boxes in ``box`` (an
-        index, an array of them, or None: none), NaN for the others."""
-        lows, highs = self.boxes()
-        out = np.full(len(lows), np.nan)
-        if box is None or not len(lows):
-            return out
-        for b in np.unique(np.asarray(box, dtype=np.int64)).tolist():
-            if not 0 <= b < len(lows):
-                continue
-            if b not in self._body_sizes:
-                surface = self.surfaces[b]
-                corners = np.unique(self.triangles[surface.tri_start - 1:surface.tri_stop - 1])
-                self._body_sizes[b] = body_diagonal(self.points[corners], LOCAL_REACH)
-            out[b] = self._body_sizes[b]
-        return out
 
     def polygon_range(self, obj):
         """[start, stop) of ``obj``'s triangles in ``rays``, or None if it is not there."""
@@ -414,6 +394,29 @@ class SceneGeometry:
         target = BakeTarget(self, rec, layout, targets.placement_for(layout, original, evaluated))
         target.evaluated_mesh = lambda: original.evaluated_get(self.depsgraph).data
         return target
+
+
+def body_sizes(geo, box=None):
+    """(B,) per box of ``geo.boxes()``, the diagonal of its instance's body: its
+    faces' corners without the stray ones (core.extent.body_diagonal, a
+    LOCAL_REACH-fold jump in distance), so a stray vertex of an object's own
+    mesh does not grow its ray lift.  Found (once per SceneGeometry) for the
+    boxes in ``box`` (an index, an array of them, or None: none), NaN for the
+    others."""
+    lows, _ = geo.boxes()
+    out = np.full(len(lows), np.nan)
+    if box is None or not len(lows):
+        return out
+    found = geo._body_sizes
+    for b in np.unique(np.asarray(box, dtype=np.int64)).tolist():
+        if not 0 <= b < len(lows):
+            continue
+        if b not in found:
+            surface = geo.surfaces[b]
+            corners = np.unique(geo.triangles[surface.tri_start - 1:surface.tri_stop - 1])
+            found[b] = body_diagonal(geo.points[corners], LOCAL_REACH)
+        out[b] = found[b]
+    return out
 
 
 def _relative_length(diagonal, sizes, count, box):
