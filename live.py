@@ -6,7 +6,8 @@ lighting changes:
 
 * ``depsgraph_update_post``: after an edit that touches a World, a node tree,
   an Image or the Scene (the Mapping rotation, the Background Strength, another
-  image, another world), and after a Material edit (a new albedo).
+  image, another world), and after a Material edit or an edit of an image a
+  baked mesh's material samples (painted or reloaded: a new albedo).
 * ``frame_change_post``: every frame, from the *evaluated* world of the
   depsgraph it is given, so keyframes (or drivers) on the Mapping rotation or
   the Strength relight each frame, in the viewport and in an animation render
@@ -262,15 +263,40 @@ def _guarded(scene, **kwargs):
 # --------------------------------------------------------------------------
 # handlers
 
+def _texture_updated(scene, depsgraph):
+    """Whether an image that a baked mesh's material samples (an Image Texture node,
+    also inside node groups) is among the depsgraph's updates: painted, reloaded or
+    replaced on its own, which need not tag the material."""
+    if not depsgraph.id_type_updated('IMAGE'):
+        return False
+    updated = {_uid(getattr(u.id, "original", None) or u.id) for u in depsgraph.updates
+               if isinstance(u.id, bpy.types.Image)}
+    trees, seen = [], set()
+    for obj in baked_objects(scene):
+        trees += [s.material.node_tree for s in obj.material_slots
+                  if s.material is not None and s.material.node_tree is not None]
+    while trees:
+        tree = trees.pop()
+        if _uid(tree) in seen:
+            continue
+        seen.add(_uid(tree))
+        for node in tree.nodes:
+            if node.bl_idname == "ShaderNodeTexImage" and node.image is not None and _uid(node.image) in updated:
+                return True
+            if getattr(node, "node_tree", None) is not None:
+                trees.append(node.node_tree)
+    return False
+
+
 @bpy.app.handlers.persistent
 def on_depsgraph_update(scene, depsgraph=None):
     if not _live(scene) or depsgraph is None:
         return
-    material = depsgraph.id_type_updated('MATERIAL')
-    if material:
+    albedo_changed = depsgraph.id_type_updated('MATERIAL') or _texture_updated(scene, depsgraph)
+    if albedo_changed:
         _ALBEDO.clear()
-    if material or any(depsgraph.id_type_updated(t) for t in _WATCHED):
-        _guarded(scene, force=material, reason="depsgraph")
+    if albedo_changed or any(depsgraph.id_type_updated(t) for t in _WATCHED):
+        _guarded(scene, force=albedo_changed, reason="depsgraph")
 
 
 @bpy.app.handlers.persistent

@@ -368,3 +368,102 @@ def test_panels_show_live_and_rotate_lighting(ext, mods, live_scene):
     assert "prt.add_world_rotation" in [e[1] for e in log if e[0] == "operator"]
     assert "prt.add_world_rotation" not in [e[1] for e in draw(ext.panels.view3d.PRT_PT_view3d, ctx)
                                             if e[0] == "operator"]
+
+
+def _grey(value):
+    """8 x 8 RGBA pixels of one grey ``value``, opaque."""
+    px = np.full((64, 4), value, dtype=np.float32)
+    px[:, 3] = 1.0
+    return px.ravel()
+
+
+def _textured_ground(live_scene, tmp_path, value):
+    """The ground's material: an 8 x 8 image texture of one grey ``value`` (saved to a
+    PNG and loaded) into a Principled Base Color.  Returns the image."""
+    img = bpy.data.images.new("Paint", 8, 8)
+    img.pixels.foreach_set(_grey(value))
+    img.filepath_raw = str(tmp_path / "paint.png")
+    img.file_format = 'PNG'
+    img.save()
+    loaded = bpy.data.images.load(img.filepath_raw)
+    bpy.data.images.remove(img)
+    mat, bsdf = _principled_material("Painted", (1.0, 1.0, 1.0))
+    tree = mat.node_tree
+    tex = tree.nodes.new("ShaderNodeTexImage")
+    tex.image = loaded
+    tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    ground = live_scene["objects"][1]
+    ground.data.materials.clear()
+    ground.data.materials.append(mat)
+    return loaded
+
+
+def _ground_mean(live_scene):
+    return relit_colors(live_scene["objects"][1].data).mean()
+
+
+@pytest.mark.parametrize("how", ["paint", "reload"])
+def test_a_texture_painted_or_reloaded_relights_live(ext, mods, live_scene, tmp_path, how):
+    """A texture edited on its own (painted in Blender: its pixels change and the
+    image is tagged, as a paint stroke does; or its file rewritten and the image
+    reloaded) relights the baked mesh that reads it, with Live on, to what Relight
+    gives: the ground's relit colour follows its albedo (a grey of 0.8 to 0.2: a
+    quarter in linear light, within the 8-bit sRGB steps)."""
+    image = _textured_ground(live_scene, tmp_path, 0.8)
+    bpy.context.view_layer.update()
+    bright = _ground_mean(live_scene)
+    if how == "paint":
+        image.pixels.foreach_set(_grey(0.2))
+        image.update()
+        image.update_tag()
+    else:
+        other = bpy.data.images.new("Other", 8, 8)
+        other.pixels.foreach_set(_grey(0.2))
+        other.filepath_raw = image.filepath_raw
+        other.file_format = 'PNG'
+        other.save()
+        bpy.data.images.remove(other)
+        image.reload()
+    bpy.context.view_layer.update()
+    live_value = _ground_mean(live_scene)
+    select_only(bpy.context, [live_scene["objects"][1]])
+    bpy.ops.prt.relight()
+    relit = _ground_mean(live_scene)
+    print(f"\n{how}: before {bright:.4f}, live {live_value:.4f}, Relight {relit:.4f}")
+    assert live_value == pytest.approx(relit, rel=1e-6)
+    srgb = lambda c: ((c + 0.055) / 1.055) ** 2.4          # noqa: E731 (decode)
+    assert live_value / bright == pytest.approx(srgb(0.2) / srgb(0.8), rel=0.05)
+
+
+class _ImageOnlyUpdate:
+    """A depsgraph whose only update is ``image`` (as a paint stroke or a reload may
+    send, without tagging the materials that sample it)."""
+
+    def __init__(self, image):
+        self.updates = [type("Update", (), {"id": image})()]
+
+    def id_type_updated(self, kind):
+        return kind == 'IMAGE'
+
+
+def test_an_image_only_update_relights_what_samples_it(ext, mods, live_scene, tmp_path):
+    """The Live handler given an update of the image alone (no Material in it): the
+    mesh whose material samples the image relights with the new pixels, to what
+    Relight gives; an update of an image no baked material reads relights nothing."""
+    live = mods["live"]
+    image = _textured_ground(live_scene, tmp_path, 0.8)
+    bpy.context.view_layer.update()
+    bright = _ground_mean(live_scene)
+    image.pixels.foreach_set(_grey(0.2))
+    image.update()                                   # pixels changed; no depsgraph update of its own
+    unrelated = bpy.data.images.new("Unrelated", 4, 4)
+    count = live.relight_count()
+    live.on_depsgraph_update(live_scene["scene"], _ImageOnlyUpdate(unrelated))
+    assert live.relight_count() == count and _ground_mean(live_scene) == bright
+    live.on_depsgraph_update(live_scene["scene"], _ImageOnlyUpdate(image))
+    assert live.relight_count() == count + 1
+    live_value = _ground_mean(live_scene)
+    select_only(bpy.context, [live_scene["objects"][1]])
+    bpy.ops.prt.relight()
+    assert live_value == pytest.approx(_ground_mean(live_scene), rel=1e-6)
+    assert live_value < 0.1 * bright
