@@ -4,9 +4,9 @@ farm-submit, relight, demo, build and benchmark.  Each raises a core.errors.PRTE
 anything the user can fix; cli.main prints it."""
 import os
 
-from .core.errors import PRTError
-from .bake.settings import RAY_ENGINE_ITEMS, from_arguments
-from .cli_workers import Workers, split_shares
+from ..core.errors import PRTError
+from ..bake.settings import RAY_ENGINE_ITEMS, from_arguments
+from .workers import Workers, split_shares
 
 
 class CliError(PRTError):
@@ -17,7 +17,7 @@ def _open(path):
     """Open the .blend (or keep the one Blender has open), after checking it is one
     this Blender can read and save without loss (blender/files.py)."""
     import bpy
-    from .blender import files
+    from ..blender import files
     if path:
         files.check_blend(path, bpy.app.version_file)
         try:
@@ -38,7 +38,7 @@ def _blender_message(exc):
 def _check_outputs(args):
     """Before any work: every output this command writes can be written (--output
     a .blend, --report, --chunk-out)."""
-    from .blender import files
+    from ..blender import files
     files.check_output_file(getattr(args, "output", None), "--output", suffix=".blend")
     files.check_output_file(getattr(args, "report", None), "--report")
     files.check_output_file(getattr(args, "chunk_out", None), "--chunk-out")
@@ -48,7 +48,7 @@ def _save_target(output):
     """Where the .blend will be saved (--output, else the open file, in place),
     checked before any work."""
     import bpy
-    from .blender import files
+    from ..blender import files
     if not (output or bpy.data.filepath):
         raise CliError("nothing to save to: give --output")
     if not output:
@@ -84,8 +84,8 @@ def _settings(args):
 
 
 def _bake(context, objects, args):
-    from .bake.job import BakeJob
-    from .blender.progress import Progress
+    from ..bake.job import BakeJob
+    from ..blender.progress import Progress
     return BakeJob(context, objects, _settings(args)).run(Progress(context, "PRT bake"))
 
 
@@ -163,9 +163,9 @@ def cmd_bake(args):
 
 def _bake_chunk(context, objects, args):
     """bake --chunk I/N --chunk-out PART: one share, written as a part; nothing saved."""
-    from .bake import parts as bake_parts
-    from .bake.job import BakeJob
-    from .blender.progress import Progress
+    from ..bake import parts as bake_parts
+    from ..bake.job import BakeJob
+    from ..blender.progress import Progress
     share = bake_parts.parse_chunk(args.chunk)
     spec = bake_parts.format_chunk(*share)
     job = BakeJob(context, objects, _settings(args), share=share)
@@ -178,7 +178,7 @@ def _bake_chunk(context, objects, args):
 
 
 def _format_chunk(indices, count):
-    from .bake import parts as bake_parts
+    from ..bake import parts as bake_parts
     return bake_parts.format_chunk(indices, count)
 
 
@@ -190,10 +190,10 @@ def _bake_parallel(context, objects, args, workers=None):
     import tempfile
     import time
     import bpy
-    from .bake import parts as bake_parts
-    from .bake.job import BakeJob
-    from .bake.settings import NO_SHARES_MESSAGE
-    from .blender.progress import Progress
+    from ..bake import parts as bake_parts
+    from ..bake.job import BakeJob
+    from ..bake.settings import NO_SHARES_MESSAGE
+    from ..blender.progress import Progress
     t_start = time.perf_counter()
     settings = _settings(args)
     if settings.mode == 'INTERREFLECTED':       # before any worker or copy of the scene
@@ -238,9 +238,9 @@ def _bake_parallel(context, objects, args, workers=None):
 def cmd_merge(args):
     """merge PARTS... --output OUT.blend: join the shares of a chunked bake."""
     import bpy
-    from .bake import parts as bake_parts
-    from .bake.job import BakeJob
-    from .blender.progress import Progress
+    from ..bake import parts as bake_parts
+    from ..bake.job import BakeJob
+    from ..blender.progress import Progress
     _check_outputs(args)
     loaded = [bake_parts.read_part(p) for p in args.parts]
     settings, names = bake_parts.check_parts(loaded)
@@ -259,7 +259,7 @@ def cmd_merge(args):
 
 def cmd_farm_submit(args):
     """farm-submit: post a prt-bake job to a Flamenco Manager (farm/command.py)."""
-    from .farm import command, submit
+    from ..farm import command, submit
     try:
         return command.farm_submit(args)
     except submit.FarmError as exc:
@@ -267,7 +267,7 @@ def cmd_farm_submit(args):
 
 
 def cmd_relight(args):
-    from .bake import relight_job
+    from ..bake import relight_job
     _check_outputs(args)
     scene = _open(args.file)
     _save_target(args.output)
@@ -280,8 +280,8 @@ def cmd_relight(args):
 
 def cmd_demo(args):
     import bpy
-    from .blender import files
-    from .evaluation import demo_scene
+    from ..blender import files
+    from ..evaluation import demo_scene
     _check_hdri(args.hdri)
     files.check_output_folder(args.out, "--out")
     out = os.path.abspath(args.out)
@@ -298,17 +298,17 @@ def cmd_demo(args):
 
 
 def _check_hdri(name):
-    from .evaluation import demo_scene
+    from ..evaluation import demo_scene
     if name not in demo_scene.HDRIS:
         raise CliError(f"--hdri {name!r} is not one of Blender's bundled HDRIs: "
                        f"{', '.join(demo_scene.HDRIS)}")
 
 
 def cmd_build(args):
-    from .blender import files
+    from ..blender import files
     files.check_output_folder(args.out, "--out")
     try:
-        from .tools import extension_build
+        from ..tools import extension_build
     except ModuleNotFoundError as exc:
         if not (exc.name or "").endswith(".tools"):
             raise
@@ -337,7 +337,7 @@ def _option_value(text):
 def cmd_benchmark(args):
     """benchmark: writes OUT/benchmark.csv, benchmark.json and error_vs_time.png."""
     import bpy
-    from .evaluation import benchmark
+    from ..evaluation import benchmark
     orders = benchmark.parse_int_list(args.orders, "orders")
     rays = benchmark.parse_int_list(args.rays, "rays")
     cycles = ([] if args.cycles_samples.strip().lower() in ("", "none", "0")
@@ -352,7 +352,7 @@ def cmd_benchmark(args):
         if not sep or not key.strip():
             raise CliError(f"--bake-option needs KEY=VALUE, got '{item}'")
         options[key.strip()] = _option_value(value)
-    from .blender import files
+    from ..blender import files
     files.check_output_folder(args.out, "--out")
     if args.file or bpy.data.filepath:      # a file given, or the one Blender has open
         scene = _open(args.file)
@@ -361,7 +361,7 @@ def cmd_benchmark(args):
         else:
             objects = [o for o in scene.objects if o.select_get() and o.type == 'MESH']
     else:
-        from .evaluation import demo_scene
+        from ..evaluation import demo_scene
         _check_hdri(args.hdri)
         scene, objects = demo_scene.build(hdri=args.hdri)
         if args.objects is not None:

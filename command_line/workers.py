@@ -8,7 +8,7 @@ starts the workers before it imports bpy (cli.start_workers_early).
 import os
 import sys
 
-from .bake import settings as bake_settings
+from ..bake import settings as bake_settings
 
 #: Seconds a worker process needs before it casts its first ray (Python, bpy, the
 #: file, the world and the BVH; measured 1.5-2.5 s here), and a bake's cost per ray:

@@ -16,7 +16,7 @@ import os
 import sys
 
 try:
-    from .core.errors import PRTError
+    from ..core.errors import PRTError
 except ImportError:     # run as a script (python cli.py): only the parser and the early workers
     PRTError = Exception
 
@@ -159,9 +159,9 @@ def main(argv, early_workers=None):
     started before bpy was imported (start_workers_early)."""
     args = build_parser().parse_args(list(argv))
     args.early_workers = early_workers
-    from . import cli_commands
+    from . import commands
     try:
-        return getattr(cli_commands, "cmd_" + args.command.replace("-", "_"))(args)
+        return getattr(commands, "cmd_" + args.command.replace("-", "_"))(args)
     except PRTError as exc:     # every user-fixable error, whichever part of PRT raised it
         print(f"prt {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -206,7 +206,7 @@ def start_workers_early(argv):
     if (args.command != "bake" or args.workers <= 1 or args.chunk or args.chunk_out
             or args.mode == "INTERREFLECTED" or not args.file or not os.path.isfile(args.file)):
         return None             # (Interreflected bakes have no shares: the bake says so)
-    workers = _own("cli_workers")
+    workers = _own("command_line.workers")
     own, theirs, count = workers.split_shares(args.workers, 1, 1, startup=0.0)
     return workers.Workers(os.path.abspath(args.file), args, args.workers, own, theirs, count, binary="")
 
