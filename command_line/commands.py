@@ -1,7 +1,7 @@
-"""The commands of `prt` (cli.py parses and dispatches: `prt X` runs ``cmd_X``):
+"""The commands of `prt` (parser.py parses and dispatches: `prt X` runs ``cmd_X``):
 bake (one process, a share with --chunk, or --workers W processes), merge,
 farm-submit, relight, demo, build and benchmark.  Each raises a core.errors.PRTError for
-anything the user can fix; cli.main prints it."""
+anything the user can fix; parser.main prints it."""
 import os
 
 from ..core.errors import PRTError

@@ -1,58 +1,15 @@
-"""Command line of PRT Lighting: one argument parser for both ways in.
+"""The parser of `prt` and its dispatch: `prt X-Y` runs commands.cmd_X_Y.
 
-Inside Blender (the extension registers it as the CLI command ``prt``)::
-
-    blender scene.blend -c prt bake --order 5
-
-From a checkout with the bpy module (the checkout is loaded as the extension)::
-
-    python cli.py demo --out out/
-
-Here: the parser and the dispatch (`prt X-Y` runs cli_commands.cmd_X_Y); the commands
-are in cli_commands.py, the worker processes of `bake --workers` in cli_workers.py.
+One parser for both ways in (cli.py, the entry point): Blender's ``prt`` command
+and ``python cli.py``.  In script mode this module is imported before bpy, from
+the checkout (cli.py), to answer --help and usage errors at once and to start the
+workers of `bake --workers` early; it imports nothing that needs bpy.
 """
 import argparse
 import os
 import sys
 
-try:
-    from ..core.errors import PRTError
-except ImportError:     # run as a script (python cli.py): only the parser and the early workers
-    PRTError = Exception
-
-EXT_ID = "prt_lighting"
-REPO_MODULE = "prt_checkout"
-
-
-def load_checkout_as_extension(checkout=None, repo_module=REPO_MODULE):
-    """Load a source checkout as a real extension, as Blender does, and return it.
-
-    A symlink named ``prt_lighting`` to the checkout goes into a temporary folder,
-    which becomes a user extension repository; the add-on is then enabled as
-    ``bl_ext.<repo_module>.prt_lighting``.
-    """
-    import importlib
-    import tempfile
-
-    import bpy  # noqa: F401  (must come first: it provides addon_utils)
-    import addon_utils
-
-    module_name = f"bl_ext.{repo_module}.{EXT_ID}"
-    if module_name in sys.modules and addon_utils.check(module_name)[1]:
-        return sys.modules[module_name]
-    checkout = os.path.abspath(checkout or os.path.dirname(os.path.abspath(__file__)))
-    repos = bpy.context.preferences.extensions.repos
-    repo = next((r for r in repos if r.module == repo_module), None)
-    if repo is None:
-        folder = tempfile.mkdtemp(prefix="prt_ext_repo_")
-        os.symlink(checkout, os.path.join(folder, EXT_ID))
-        repos.new(name=repo_module, module=repo_module, custom_directory=folder, source='USER')
-    addon_utils.enable(module_name, default_set=True, handle_error=_raise)
-    return importlib.import_module(module_name)
-
-
-def _raise(exc):
-    raise exc
+from ..core.errors import PRTError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -168,19 +125,11 @@ def main(argv, early_workers=None):
 
 
 def _own(name):
-    """A bpy-free module of the extension (``bake.settings``, ``cli_workers``): the
-    package's, or when this file runs as a script (python cli.py, before bpy is
-    imported) the checkout's, imported under a package name of its own."""
+    """A bpy-free module of the package this one is in (``bake.settings``,
+    ``command_line.workers``): the extension's, or in script mode the checkout's,
+    imported without bpy under a name of its own (cli.py)."""
     import importlib
-    if __package__:
-        return importlib.import_module(f"{__package__}.{name}")
-    package_name = "_prt_checkout_without_bpy"
-    if package_name not in sys.modules:
-        import types
-        package = types.ModuleType(package_name)
-        package.__path__ = [os.path.dirname(os.path.abspath(__file__))]
-        sys.modules[package_name] = package
-    return importlib.import_module(f"{package_name}.{name}")
+    return importlib.import_module(f"{__package__.rsplit('.', 1)[0]}.{name}")
 
 
 def _bake_settings():
@@ -209,30 +158,3 @@ def start_workers_early(argv):
     workers = _own("command_line.workers")
     own, theirs, count = workers.split_shares(args.workers, 1, 1, startup=0.0)
     return workers.Workers(os.path.abspath(args.file), args, args.workers, own, theirs, count, binary="")
-
-
-if __name__ == "__main__":
-    # Script mode: `python cli.py ...` (or `blender -b --python cli.py -- ...`).
-    args = sys.argv[1:]
-    if "--" in args:
-        args = args[args.index("--") + 1:]
-    try:            # --help and usage errors: answered before bpy loads (it takes seconds)
-        build_parser().parse_args(args)
-    except SystemExit as exc:
-        sys.exit(exc.code)
-    os.environ.setdefault("BLENDER_USER_RESOURCES",
-                          __import__("tempfile").mkdtemp(prefix="prt_user_"))
-    early = start_workers_early(args)
-    ext = load_checkout_as_extension()
-    # compat.exit_process: the bpy module before 5.0 crashes or hangs at exit.
-    compat = __import__("importlib").import_module(ext.__name__ + ".blender.compat")
-    try:
-        rc = ext.cli.main(args, early)
-    except SystemExit as exc:                   # argparse: --help, usage errors
-        rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    except BaseException:
-        __import__("traceback").print_exc()
-        rc = 1
-    if early is not None:       # the bake closes them; this covers a bake that never ran
-        early.close()
-    compat.exit_process(rc)

@@ -3,7 +3,7 @@ this process and its workers (split_shares), a worker's command line
 (worker_command) and the processes (Workers).
 
 Imports no bpy and nothing of the extension but bake/settings.py: ``python cli.py``
-starts the workers before it imports bpy (cli.start_workers_early).
+starts the workers before it imports bpy (parser.start_workers_early).
 """
 import os
 import sys
@@ -50,7 +50,7 @@ def worker_command(blend, args, indices, count, part, binary=None):
         head = [binary, "--background", blend, "--command", "prt"]
         file_args = []
     else:
-        head = [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)), "cli.py")]
+        head = [sys.executable, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cli.py")]
         file_args = [blend]
     objects = getattr(args, "worker_objects", None)   # as this process resolved them, or
     if objects is None and args.objects:               # as given (the selection is the file's)

@@ -1,5 +1,5 @@
 """``prt farm-submit``: the .blend and its meshes as Blender sees them, then
-submit.run posts the prt-bake job (the parser is cli.py's)."""
+submit.run posts the prt-bake job (the parser is command_line/parser.py's)."""
 import os
 
 from . import submit

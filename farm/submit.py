@@ -1,6 +1,6 @@
 """Submit a PRT bake to a Flamenco Manager (job type ``prt-bake``,
 farm/flamenco/prt_bake.js) over its HTTP API, wait for it if asked, and say how it
-ended.  ``prt farm-submit`` ends here (cli.py picks the file and the objects).
+ended.  ``prt farm-submit`` ends here (command_line/commands.py picks the file and the objects).
 
 Standard library only (urllib), so it runs in any Blender and any Python, with or
 without bpy.  The Manager's API (v3): ``POST /api/v3/jobs`` submits (the job type's

@@ -196,8 +196,7 @@ MODULES = {
                                 "bounces", "fingerprint", "parts", "estimate", "relight_job",
                                 "early_stop")},
     **{n: "evaluation." + n for n in ("benchmark", "references", "demo_scene", "worlds")},
-    "live": "live", "properties": "properties", "cli": "cli", "cli_commands": "cli_commands",
-    "cli_workers": "cli_workers",
+    "live": "live", "properties": "properties", "cli": "cli",
 }
 
 

@@ -191,7 +191,7 @@ def test_share_ids_cover_every_vertex_once(ext):
 
 
 def test_split_shares_give_this_process_its_head_start(ext):
-    C = module(ext, "cli_workers")
+    C = module(ext, "command_line.workers")
     for workers, verts, rays in ((2, 15000, 256), (2, 15000, 4096), (3, 100, 16), (4, 10 ** 6, 1024)):
         own, theirs, n = C.split_shares(workers, verts, rays)
         assert n == 16 * workers and len(theirs) == workers - 1 and all(theirs)

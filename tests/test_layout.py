@@ -12,7 +12,7 @@ import os
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHIPPED = ("core", "blender", "bake", "evaluation", "farm", "operators", "panels")
+SHIPPED = ("core", "blender", "bake", "command_line", "evaluation", "farm", "operators", "panels")
 LAYER = {"core": 0, "blender": 1, "bake": 2}
 BLENDER_MODULES = {"bpy", "mathutils", "bmesh", "gpu", "bl_math", "idprop"}
 MAX_MODULE_LINES = 600

@@ -61,9 +61,8 @@ def test_one_zip_per_platform_named_by_blender(built):
 def _expected_sources():
     """Every file that should ship: the package's Python sources, and the Flamenco
     job type (farm/flamenco/prt_bake.js) beside the client that submits it."""
-    files = {"__init__.py", "cli.py", "cli_commands.py", "cli_workers.py", "live.py", "properties.py",
-             "blender_manifest.toml"}
-    for top in ("core", "blender", "bake", "evaluation", "operators", "panels", "farm"):
+    files = {"__init__.py", "cli.py", "live.py", "properties.py", "blender_manifest.toml"}
+    for top in ("core", "blender", "bake", "command_line", "evaluation", "operators", "panels", "farm"):
         for folder, dirs, names in os.walk(os.path.join(ROOT, top)):
             dirs[:] = [d for d in dirs if d != "__pycache__"]
             for n in names:
