@@ -81,8 +81,9 @@ def contact_state(target, scene, own_box):
         n = Vector(target.normals[i].tolist())
         off = float(target.offsets[i])
         p = target.positions[i] + (nudges[i] if nudges is not None else 0.0)
-        found = facing(p.tolist(), n, REACH * off, i)
-        shift = _edge_on(facing(p.tolist(), n, ON_SURFACE * off, i, below=ON_SURFACE),
+        around_p = facing(p.tolist(), n, REACH * off, i, below=ON_SURFACE)      # one query, rules 3-5
+        found = [f for f in around_p if f[0] < -EDGE_ON]
+        shift = _edge_on([f for f in around_p if (f[1] - Vector(p.tolist())).length <= ON_SURFACE * off],
                          origins[row], off)
         if shift is not None:
             shifts[i] = shift
