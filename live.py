@@ -21,10 +21,14 @@ SH order differ.  world.py caches the image projection per (image, order) and
 applies the rotation ``D(R)^T`` and the strength afterwards, so a rotation or a
 strength change costs one ``rotate_coeffs`` (no re-projection); a new image is
 projected once, and every later turn of it is again a rotation.  Each baked
-mesh keeps its transfer in memory (relight_job.cached_transfer: read from its
-attributes once, checked against its bake id and counts on every use), so a relight
-is one matrix product, a clamp and one ``foreach_set`` of ``prt_relit`` per
-mesh (benchmarks/bench_live.py measures it against the bare matmul plus write).
+mesh keeps its transfer in memory (relight_job.load: read from its attributes
+once, checked against its bake id and corner signature on every use, its
+metadata decoded once while unchanged), and a relight is one pass over the
+scene (relight_job.relight_loaded): the world and suns read once, one matrix
+product for the small objects together, a clamp and one write per mesh
+(benchmarks/bench_live.py and bench_scale.py measure it).  An object whose bake
+no longer fits it (bake/stale.py) is skipped, named in the event's ``stale`` and
+``warning``, and flagged in its panel; the others are relit.
 
 Worlds rendered by Cycles (blender/world_render.py: any world that is not the
 direct Environment Texture chain) are read the same way: the rendered map is
@@ -55,9 +59,8 @@ import time
 import bpy
 import numpy as np
 
-from .core import relight as core_relight
 from .core.errors import PRTError
-from .bake import relight_job
+from .bake import relight_job, stale
 from .blender import cache, materials, storage, targets, world, world_nodes, world_render, world_tree
 
 _log = logging.getLogger(__name__)
@@ -71,33 +74,17 @@ _STATE = {"busy": False, "last": None, "relights": 0}
 _WATCHED = ('WORLD', 'NODETREE', 'IMAGE', 'SCENE')
 
 
-class _Baked:
-    __slots__ = ("transfer", "meta", "order", "channels")
-
-    def __init__(self, transfer, meta):
-        self.transfer = transfer
-        self.meta = meta
-        self.channels = relight_job.stored_channels(meta)
-        self.order = int(meta.get("order") or round(np.sqrt(transfer.shape[1] // self.channels)))
-
-
 def _uid(idblock):
     uid = getattr(idblock, "session_uid", None)
     return uid if uid is not None else idblock.as_pointer()
 
 
-def baked(obj):
-    """The object's stored transfer (relight_job.cached_transfer: in memory while the
-    bake id and the mesh's counts are unchanged); StorageError if stale."""
-    t, meta, _ = relight_job.cached_transfer(obj.data, obj)
-    return _Baked(t, meta)
-
-
-def albedo(obj):
-    """The object's materials.Albedo, kept until a material changes."""
+def albedo(obj, meta=None):
+    """The object's materials.Albedo, kept until a material changes (``meta``: its
+    bake's metadata, when read)."""
     key = _uid(obj)
     found = _ALBEDO.get(key)
-    mesh = targets.albedo_mesh(obj)
+    mesh = targets.albedo_mesh(obj, meta)
     if found is not None and found.point.shape[0] == len(mesh.vertices) and \
             found.corner.shape[0] == len(mesh.loops):
         return found
@@ -170,17 +157,14 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
     if not objs:
         return None
     t_start = time.perf_counter()
-    entries, skipped = [], []
-    for obj in objs:
-        try:
-            entries.append((obj, baked(obj)))
-        except storage.StorageError as exc:
-            skipped.append(f"{obj.name}: {exc}")
-    if not entries:
-        return _event(reason, skipped=skipped, error="no valid bake")
+    loaded = relight_job.load_objects(objs)
+    skipped = [f"{name}: needs a re-bake: {why}" for name, why in loaded.stale]
+    if not loaded.entries:
+        return _event(reason, skipped=skipped, stale=list(loaded.stale), error="no valid bake",
+                      warning=stale.warning(loaded.stale))
     settings = getattr(scene, "prt_lighting", None)
     dering = settings.dering if settings is not None else 'AUTO'
-    order = max(e.order for _, e in entries)
+    order = loaded.order
     src = source if source is not None else scene
     env = world.read_environment(src, load_image=False, order=order)
     sig = _signature(env, order, dering)
@@ -193,34 +177,22 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
         src = _WorldSource(scene.name, src.world, getattr(src, "frame_current", None), "PREVIEW")
         sig = _signature(world.read_environment(src, load_image=False, order=order), order, dering)
         schedule_full_render(scene.name)
-    t0 = time.perf_counter()
-    lighting, info = world.world_lighting(src, order, dering)
-    t_world = time.perf_counter() - t0
-    t_relight = t_write = 0.0
-    clamped = 0
-    suns = relight_job.SunRelight(src, order, dering)      # sun-aware bakes (adapters/suns.py)
-    for obj, entry in entries:
-        t1 = time.perf_counter()
-        lig, sun_part, _ = suns.prepare(obj, entry.meta, lighting, 1.0)
-        irradiance = relight_job.relight_stored(entry.transfer, entry.meta, lig, 1.0) + sun_part
-        irradiance, c = core_relight.clamp_negative(irradiance)
-        clamped += c
-        colors = targets.item_colors(obj, entry.meta, irradiance, albedo(obj))[0]
-        t2 = time.perf_counter()
-        storage.write_relit(obj.data, *colors)
-        suns.write(obj)
-        t_write += time.perf_counter() - t2
-        t_relight += t2 - t1
+    # One pass over the scene (relight_job.relight_loaded): the world and the suns
+    # read once, the small objects' products as one, one write per object.
+    rep, info = relight_job.relight_loaded(src, loaded, dering, albedo_of=albedo)
     _APPLIED.put(key, sig)
     _STATE["relights"] += 1
     render = info.get("render") or {}
-    return _event(reason, objects=[o.name for o, _ in entries], skipped=skipped, clamped=clamped,
+    seconds = dict(rep["seconds"], total=time.perf_counter() - t_start)
+    skipped = [f"{name}: needs a re-bake: {why}" for name, why in loaded.stale]
+    return _event(reason, objects=[o["name"] for o in rep["objects"]], skipped=skipped,
+                  stale=list(loaded.stale), warning=stale.warning(loaded.stale),
+                  clamped=sum(o["clamped_values"] for o in rep["objects"]),
                   cache_hit=bool(info.get("cache_hit")), kind=info.get("kind"), path=info.get("path"),
                   render={k: render.get(k) for k in ("quality", "resolution", "seconds", "cache_hit")}
                   if render else None,
                   rotation_matrix=info.get("rotation_matrix"), strength=info.get("strength"),
-                  seconds={"world": t_world, "relight": t_relight, "attribute_writes": t_write,
-                           "total": time.perf_counter() - t_start})
+                  seconds=seconds)
 
 
 def _event(reason, **fields):

@@ -200,6 +200,11 @@ def describe_store(obj, meta):
 
 # --- evaluated bakes ------------------------------------------------------------------
 
+def evaluated_mesh(obj, depsgraph=None):
+    """The mesh obj's modifiers give now (the viewport's evaluated mesh)."""
+    return _evaluated_mesh(obj, depsgraph)
+
+
 def _evaluated_mesh(obj, depsgraph=None):
     import bpy
     depsgraph = depsgraph if depsgraph is not None else bpy.context.evaluated_depsgraph_get()

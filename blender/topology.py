@@ -51,6 +51,15 @@ def topology_signature(mesh):
     return (nv, ne, nl, np_, corner, edges)
 
 
+def corner_signature(mesh):
+    """Counts and a check value of the corner vertices only: what a relight's stored
+    values depend on (one per vertex or per corner, each corner at its vertex), at a
+    third of topology_signature's cost (no edges: a relight runs it per object)."""
+    nl = len(mesh.loops)
+    corner = _check_value(_int_array(mesh, ".corner_vert", nl, mesh.loops, "vertex_index")) if nl else 0
+    return (len(mesh.vertices), len(mesh.edges), nl, len(mesh.polygons), corner)
+
+
 def _check_value(values):
     """A check value of an int32 array: its values, two to a 64-bit word, times
     odd 64-bit weights fixed per position, summed modulo 2**64. A change of any
@@ -60,9 +69,8 @@ def _check_value(values):
     if v.size % 2:
         v = np.append(v, np.int32(-1))
     words = v.view(np.uint64)
-    w = _weights(words.size)
-    with np.errstate(over="ignore"):
-        return int(np.dot(words, w))
+    # integer products wrap modulo 2**64 without a warning (no errstate needed)
+    return int(np.dot(words, _weights(words.size)))
 
 
 def _weights(count):

@@ -2,6 +2,7 @@
 import json
 
 from ..bake.settings import RAY_ENGINE_ITEMS, UI_NAMES
+from ..bake import stale
 from ..blender import storage, targets
 
 ENGINE_NAMES = {key: name for key, name, _ in RAY_ENGINE_ITEMS}
@@ -76,6 +77,9 @@ def draw_last_bake(layout, obj):
     where = targets.describe_store(obj, meta)
     if where:
         col.label(text=where[0], icon=where[1])
+    reason = stale.reason_for(obj, meta)        # the last relight skipped it (bake/stale.py)
+    if reason:
+        col.label(text=f"Needs a re-bake: {reason}", icon='ERROR')
     col.label(text=f"Rays cast {last.get('rays_cast', 0):,} (skipped {last.get('rays_skipped', 0):,})")
     if last.get("ray_engine"):
         col.label(text=f"Cast by {ENGINE_NAMES.get(last['ray_engine'], last['ray_engine'])}")

@@ -32,6 +32,7 @@ def F(ext):
                  "cache"):
         setattr(ns, name, module(ext, name))
     ns.PRTError = module(ext, "core.errors").PRTError
+    ns.stale = module(ext, "bake.stale")
     ns.bake_op = module(ext, "operators.bake")
     ns.transfer = module(ext, "core.transfer")
     ns.cache.clear_all()
@@ -357,6 +358,14 @@ def triangulated_grid(F, name="Tri", location=(0, 0, 0)):
     return mesh_object(F, name, build, location)
 
 
+def relit(obj):
+    """The object's prt_relit colours (RGB rows)."""
+    attr = obj.data.color_attributes["prt_relit"]
+    buf = np.empty(len(attr.data) * 4, dtype=np.float32)
+    attr.data.foreach_get("color", buf)
+    return buf.reshape(-1, 4)[:, :3]
+
+
 def edit_mesh(obj, fn):
     bm = bmesh.new()
     bm.from_mesh(obj.data)
@@ -377,10 +386,11 @@ def rotate_one_edge(bm):
 @pytest.mark.parametrize("edit", ["delete a vertex", "rotate an edge (counts unchanged)",
                                   "subdivide", "merge two vertices"])
 @pytest.mark.parametrize("cached", [True, False])
-def test_topology_edit_makes_relight_refuse_and_write_nothing(F, tmp_path, edit, cached):
-    """After a topology edit, relight refuses with a clear message naming the mesh,
-    and writes nothing to any object (the untouched baked one included) -- whether
-    or not the transfer is in the relight's in-memory cache."""
+def test_topology_edit_makes_relight_skip_that_object_and_relight_the_others(F, tmp_path, edit, cached):
+    """After a topology edit, a relight leaves that object as it was, names it in one
+    warning an artist can act on ("needs a re-bake", what changed), and relights
+    the untouched baked one -- whether or not the transfer is in the relight's
+    in-memory cache; over the edited object alone it refuses and writes nothing."""
     sun_sky_world(F, tmp_path)
     tri = triangulated_grid(F)
     other = triangulated_grid(F, "Other", (3, 0, 0))
@@ -401,13 +411,32 @@ def test_topology_edit_makes_relight_refuse_and_write_nothing(F, tmp_path, edit,
     if edit.startswith("rotate"):
         assert (len(tri.data.vertices), len(tri.data.edges), len(tri.data.polygons),
                 len(tri.data.loops)) == counts
-    before = snapshots([tri, other])
-    with pytest.raises(F.PRTError, match="'Tri'.*(re-bake|topology)"):
-        F.relight_job.relight_objects(F.scene, [tri, other])
+    tri_before = snapshot(tri.data)
+    with pytest.raises(F.PRTError, match="Nothing was relit: 1 object kept its old colours and needs a re-bake: 'Tri' "
+                                      r"\(its mesh was edited since the bake"):
+        F.relight_job.relight_objects(F.scene, [tri])
+    assert snapshot(tri.data) == tri_before
+    # the other object is relit: a brighter world gives it brighter colours
+    F.scene.world.node_tree.nodes["Background"].inputs["Strength"].default_value *= 2.0
+    old = relit(other)
+    rep = F.relight_job.relight_objects(F.scene, [tri, other])
+    assert [o["name"] for o in rep["objects"]] == ["Other"]
+    assert rep["stale"] == [{"name": "Tri", "reason": F.stale.EDITED}]
+    assert any(w.startswith("1 object kept its old colours and needs a re-bake: 'Tri' (its mesh was edited")
+               for w in rep["warnings"]), rep["warnings"]
+    np.testing.assert_allclose(relit(other), 2.0 * old, rtol=1e-5, atol=1e-7)
+    assert snapshot(tri.data) == tri_before
+    # the operator: the same (a warning, not an error), and the panel flags 'Tri'
+    F.scene.world.node_tree.nodes["Background"].inputs["Strength"].default_value *= 2.0
+    assert bpy.ops.prt.relight() == {'FINISHED'}
+    np.testing.assert_allclose(relit(other), 4.0 * old, rtol=1e-5, atol=1e-7)
+    assert snapshot(tri.data) == tri_before
+    assert F.stale.reason_for(tri) == F.stale.EDITED and F.stale.reason_for(other) is None
+    from test_ui import draw
     select([tri])
-    with pytest.raises(RuntimeError, match="re-bake"):
-        bpy.ops.prt.relight()
-    assert snapshots([tri, other]) == before
+    bpy.context.view_layer.objects.active = tri
+    lines = [e[1] for e in draw(F.ext.panels.object_data.PRT_PT_object_data, bpy.context) if e[0] == "label"]
+    assert f"Needs a re-bake: {F.stale.EDITED}" in lines, lines
 
 
 def test_moving_vertices_keeps_the_bake_usable(F, tmp_path):

@@ -1,0 +1,161 @@
+"""Production scenes (issue 24), as ratios measured in one run (prints only; no asserts).
+
+Sections (``--sections``, default relight,bake):
+
+relight  The 400-prop scene: ``--props`` icospheres (subdivisions 3, 162 vertices
+         each, flat shaded, so stored per face corner) over a 64x64 ground grid,
+         forest HDRI, order 5, all baked; against the very same triangles joined into
+         one object (and the ground), baked the same way.  The time of
+         relight_job.relight_objects over all of them (transfer in memory, best of
+         ``--repeat``, interleaved), props against joined; then Live's relight
+         (live.relight_scene with force) the same way.
+bake     The same two scenes baked (default settings: shadowed, suns Auto, early
+         stop, Embree), wall time of BakeJob.run, props against joined, interleaved.
+memory   A smooth UV sphere over a grid (``--grid``: the default 961k vertices in
+         all), order 5, default settings: bake wall time and the process's peak
+         RSS above what it held with the meshes built (ru_maxrss and a sampler),
+         per vertex; against the bare cost of casting 256 rays per vertex through
+         embreex in 2 threads over the same triangles.
+
+Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,bake,memory] [--props 400]
+"""
+import argparse
+import importlib
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="prt_user_"))
+
+
+def load():
+    import bpy  # noqa: F401
+    import cli
+    ext = cli.load_checkout_as_extension()
+    names = {"job": "bake", "settings": "bake", "relight_job": "bake", "demo_scene": "evaluation",
+             "storage": "blender", "rays": "blender"}
+    M = {n: importlib.import_module(f"{ext.__name__}.{pkg}.{n}") for n, pkg in names.items()}
+    M["live"] = importlib.import_module(f"{ext.__name__}.live")
+    return M
+
+
+def settings(M, **kw):
+    base = {"order": 5, "skip_unchanged": False}
+    base.update(kw)
+    return M["settings"].BakeSettings(**base)
+
+
+def props_scene(M, props, joined):
+    """The ground and ``props`` flat icospheres on a square lattice above it; with
+    ``joined`` the icospheres are one object.  Returns the mesh objects."""
+    import bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    M["demo_scene"].make_world(scene, M["demo_scene"].bundled_hdri("forest"))
+    side = int(np.ceil(np.sqrt(props)))
+    size = 1.2 * side
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=63, y_subdivisions=63, size=size)
+    ground = bpy.context.object
+    ground.name = "Ground"
+    objs = []
+    for i in range(props):
+        x, y = (i % side - (side - 1) / 2) * 1.2, (i // side - (side - 1) / 2) * 1.2
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=0.4, location=(x, y, 0.45))
+        o = bpy.context.object
+        o.name = f"Prop{i:03d}"
+        objs.append(o)
+    if joined:
+        bpy.ops.object.select_all(action='DESELECT')
+        for o in objs:
+            o.select_set(True)
+        bpy.context.view_layer.objects.active = objs[0]
+        bpy.ops.object.join()
+        objs = [bpy.context.object]
+        objs[0].name = "Props"
+    for o in objs:
+        for p in o.data.polygons:
+            p.use_smooth = False
+    return [ground] + objs
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def section_relight(M, props, repeat, rays, reuse=False):
+    import bpy
+    print(f"\n== relight: {props} props of 162 vertices against them joined, order 5 ==")
+    files = {}
+    for joined in (False, True):
+        path = os.path.join(tempfile.gettempdir(), f"prt_scale_{'joined' if joined else 'props'}.blend")
+        if reuse and os.path.exists(path):
+            files[joined] = path
+            continue
+        objs = props_scene(M, props, joined)
+        t, _ = timed(lambda: M["job"].BakeJob(bpy.context, objs, settings(M, rays=rays)).run())
+        bpy.ops.wm.save_as_mainfile(filepath=path)
+        files[joined] = path
+        print(f"  baked {'joined' if joined else 'props '} ({len(objs)} objects, {rays} rays): {t:.1f} s")
+    best = {}
+    for kind in ("relight_objects", "live"):
+        for _ in range(repeat):
+            for joined in (False, True):
+                bpy.ops.wm.open_mainfile(filepath=files[joined])
+                scene = bpy.context.scene
+                objs = [o for o in scene.objects if o.type == 'MESH']
+                if kind == "relight_objects":
+                    fn = lambda: M["relight_job"].relight_objects(scene, objs)
+                else:
+                    fn = lambda: M["live"].relight_scene(scene, force=True)
+                fn()                                    # warm: transfers and world in memory
+                ts = [timed(fn)[0] for _ in range(5)]
+                best[kind, joined] = min(best.get((kind, joined), 1e9), min(ts))
+        p, j = best[kind, False], best[kind, True]
+        print(f"  {kind}: props {p * 1e3:.1f} ms, joined {j * 1e3:.1f} ms: {p / j:.2f}x (target 2x)")
+    return best
+
+
+def section_bake(M, props, repeat):
+    import bpy
+    print(f"\n== bake: {props} props of 162 vertices against them joined, default settings, order 5 ==")
+    best = {}
+    for _ in range(repeat):
+        for joined in (False, True):
+            objs = props_scene(M, props, joined)
+            t, job = timed(lambda: M["job"].BakeJob(bpy.context, objs, settings(M)).run())
+            best[joined] = min(best.get(joined, 1e9), t)
+            print(f"  {'joined' if joined else 'props '}: {t:.1f} s")
+    print(f"  props {best[False]:.1f} s, joined {best[True]:.1f} s: {best[False] / best[True]:.2f}x (target 1.3x)")
+    return best
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sections", default="relight,bake")
+    ap.add_argument("--props", type=int, default=400)
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--relight-rays", type=int, default=32,
+                    help="rays of the bakes the relight section relights (the relight does not depend on them)")
+    ap.add_argument("--reuse", action="store_true", help="relight: the bakes of an earlier run, if there")
+    args = ap.parse_args()
+    M = load()
+    import bpy
+    print(f"bench_scale: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, bpy {bpy.app.version_string}, "
+          f"load average {os.getloadavg()[0]:.2f}")
+    sections = args.sections.split(",")
+    if "relight" in sections:
+        section_relight(M, args.props, args.repeat, args.relight_rays, args.reuse)
+    if "bake" in sections:
+        section_bake(M, args.props, args.repeat)
+    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,196 @@
+"""Relighting a scene in one pass (bake/relight_job.py) and the objects it skips
+(bake/stale.py): issues 24 and 26.
+
+* Many small objects relit together (their products stacked into one) get the
+  colours each gets from its own stored data, computed here independently:
+  the stored transfer (read back from the attributes) times the world's SH
+  lighting, plus the suns from the stored visibility and normals
+  (core.sun.sun_term), times the object's own albedo.
+* One stale object no longer stops the relight: a smooth Suzanne baked without
+  modifiers, then given a Subdivision Surface or a Mirror modifier, or with a
+  vertex deleted, is skipped and named in words an artist can act on (no
+  internal "sun visibility has shape" message), and the baked sphere beside it
+  is relit; Live does the same.
+* The metadata is decoded once while it is unchanged, and again once it changes.
+"""
+import numpy as np
+import pytest
+
+from blender_helpers import diffuse_material, module, relit_colors, select_only, snapshot, uv_sphere
+
+bpy = pytest.importorskip("bpy")
+import bmesh  # noqa: E402
+
+
+@pytest.fixture
+def R(ext):
+    import types
+    bpy.ops.wm.read_homefile(use_empty=True)
+    ns = types.SimpleNamespace(ext=ext, scene=bpy.context.scene)
+    for name in ("job", "settings", "relight_job", "storage", "world", "live", "cache", "demo_scene"):
+        setattr(ns, name, module(ext, name))
+    ns.stale = module(ext, "bake.stale")
+    ns.sun = module(ext, "core.sun")
+    ns.PRTError = module(ext, "core.errors").PRTError
+    ns.cache.clear_all()
+    ns.demo_scene.make_world(ns.scene, ns.demo_scene.bundled_hdri("forest"))
+    return ns
+
+
+def bake(R, objs, **kw):
+    base = dict(order=3, rays=16, skip_unchanged=False, early_stop=False)
+    base.update(kw)
+    return R.job.BakeJob(bpy.context, objs, R.settings.BakeSettings(**base)).run()
+
+
+def strength(R, factor):
+    bg = next(n for n in R.scene.world.node_tree.nodes if n.bl_idname == "ShaderNodeBackground")
+    bg.inputs["Strength"].default_value *= factor
+
+
+def expected_relit(R, obj):
+    """The object's relit colours from its own stored data, without the relight's code:
+    read the transfer and sun attributes back, T . L / pi + the suns' term, times
+    the object's one albedo colour."""
+    t, meta = R.storage.read_transfer(obj.data)
+    mode = (meta.get("sun") or {}).get("mode", "OFF")
+    lighting, info = R.world.world_lighting(R.scene, meta["order"], dering=meta["dering"], suns=mode)
+    irr = t.astype(np.float64) @ np.asarray(lighting, dtype=np.float64)[:t.shape[1]] / np.pi
+    suns = [R.sun.Sun.from_dict(d) for d in info.get("suns", [])] if mode != "OFF" else []
+    if suns:
+        vis, normals = R.storage.read_sun(obj.data, len(suns))
+        irr = irr + R.sun.sun_term(normals.astype(np.float64), [s.direction for s in suns],
+                                   [s.power for s in suns], vis.astype(np.float64))
+    mat = obj.data.materials[0]
+    rgb = np.array(mat.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value[:3])
+    return np.maximum(irr, 0.0) * rgb
+
+
+def test_props_relit_together_get_each_its_own_colours(R):
+    """Nine flat icospheres of six colours over a ground, sun-aware (forest, suns
+    Auto): one relight pass (stacked product, one RGBA buffer for all) gives each
+    the colours computed from its own stored data, after a world change too."""
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=8, y_subdivisions=8, size=6.0)
+    ground = bpy.context.object
+    diffuse_material(ground, (0.8, 0.8, 0.8))
+    props = []
+    for i in range(9):
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1, radius=0.4,
+                                              location=((i % 3 - 1) * 1.2, (i // 3 - 1) * 1.2, 0.45))
+        o = bpy.context.object
+        o.name = f"Prop{i}"
+        diffuse_material(o, (0.2 + 0.1 * (i % 6), 0.9 - 0.1 * (i % 6), 0.5))
+        props.append(o)
+    bake(R, [ground] + props, suns='AUTO')
+    assert R.storage.read_meta(props[0].data).get("domain") == 'CORNER'
+    assert R.storage.read_meta(props[0].data)["sun"]["mode"] != "OFF"
+    for step in range(2):
+        rep = R.relight_job.relight_objects(R.scene, [ground] + props)
+        assert len(rep["objects"]) == 10 and not rep["stale"]
+        for o in [ground] + props:
+            np.testing.assert_allclose(relit_colors(o.data), expected_relit(R, o), rtol=2e-5, atol=1e-6)
+        strength(R, 1.7)
+    # two props sharing one matrix product still differ by their own colour
+    a, b = relit_colors(props[0].data), relit_colors(props[1].data)
+    assert not np.allclose(a.mean(axis=0) / a.mean(), b.mean(axis=0) / b.mean(), rtol=1e-3)
+
+
+def suzanne_and_sphere(R):
+    bpy.ops.mesh.primitive_monkey_add(location=(-1.5, 0, 0))
+    suz = bpy.context.object
+    suz.name = "Suzanne"
+    bpy.ops.object.shade_smooth()
+    ball = uv_sphere("Ball", segments=16, rings=8, location=(1.5, 0, 0))
+    for o in (suz, ball):
+        diffuse_material(o, (0.7, 0.7, 0.7))
+    bake(R, [suz, ball], suns='AUTO')
+    return suz, ball
+
+
+def add_subdivision(obj):
+    obj.modifiers.new("Subdivision", 'SUBSURF').levels = 1
+
+
+def add_mirror(obj):
+    obj.modifiers.new("Mirror", 'MIRROR')
+
+
+def delete_a_vertex(obj):
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    bm.verts.ensure_lookup_table()
+    bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')
+    bm.to_mesh(obj.data)
+    bm.free()
+    obj.data.update()
+
+
+EDITS = {"Subdivision": (add_subdivision, "modifier 'Subdivision' now changes its mesh, which was baked without it"),
+         "Mirror": (add_mirror, "modifier 'Mirror' now changes its mesh, which was baked without it"),
+         "delete a vertex": (delete_a_vertex, "its mesh was edited since the bake")}
+
+
+@pytest.mark.parametrize("edit", list(EDITS))
+def test_one_stale_object_does_not_stop_the_relight(R, edit):
+    """Issue 26: a smooth Suzanne baked without modifiers beside a baked sphere,
+    then edited: prt.relight, relight_objects and Live relight the sphere (a
+    brighter world, brighter colours), leave Suzanne as it was, and say in one
+    warning that it needs a re-bake and why; the panel flags it."""
+    suz, ball = suzanne_and_sphere(R)
+    fn, reason = EDITS[edit]
+    fn(suz)
+    bpy.context.view_layer.update()
+    suz_before = snapshot(suz.data)
+    old = relit_colors(ball.data)
+    strength(R, 2.0)
+    rep = R.relight_job.relight_objects(R.scene, R.scene.objects)
+    assert [o["name"] for o in rep["objects"]] == ["Ball"]
+    assert [s["name"] for s in rep["stale"]] == ["Suzanne"] and rep["stale"][0]["reason"].startswith(reason)
+    told = [w for w in rep["warnings"] if "re-bake" in w]
+    assert told == [f"1 object kept its old colours and needs a re-bake: 'Suzanne' ({rep['stale'][0]['reason']})"]
+    assert not any("shape" in w or "expected" in w for w in rep["warnings"]), rep["warnings"]
+    np.testing.assert_allclose(relit_colors(ball.data), 2.0 * old, rtol=1e-5, atol=1e-7)
+    assert snapshot(suz.data) == suz_before
+    assert R.stale.reason_for(suz).startswith(reason) and R.stale.reason_for(ball) is None
+    # the operator: finishes (a warning), the same colours
+    strength(R, 1.5)
+    assert bpy.ops.prt.relight() == {'FINISHED'}
+    np.testing.assert_allclose(relit_colors(ball.data), 3.0 * old, rtol=1e-5, atol=1e-7)
+    assert snapshot(suz.data) == suz_before
+    # Live: the same
+    strength(R, 0.5)
+    ev = R.live.relight_scene(R.scene, force=True)
+    assert ev["objects"] == ["Ball"] and [n for n, _ in ev["stale"]] == ["Suzanne"] and "re-bake" in ev["warning"]
+    np.testing.assert_allclose(relit_colors(ball.data), 1.5 * old, rtol=1e-5, atol=1e-7)
+    assert snapshot(suz.data) == suz_before
+    # over Suzanne alone: one clear error, nothing written
+    with pytest.raises(R.PRTError, match="Nothing was relit: 1 object kept its old colours and needs a re-bake"):
+        R.relight_job.relight_objects(R.scene, [suz])
+    assert snapshot(suz.data) == suz_before
+
+
+def test_a_re_bake_clears_the_flag(R):
+    suz, ball = suzanne_and_sphere(R)
+    add_subdivision(suz)
+    bpy.context.view_layer.update()
+    R.relight_job.relight_objects(R.scene, R.scene.objects)
+    assert R.stale.reason_for(suz) is not None
+    bake(R, [suz], suns='AUTO')                 # now an evaluated bake through the modifier
+    assert R.stale.reason_for(suz) is None
+    rep = R.relight_job.relight_objects(R.scene, R.scene.objects)
+    assert sorted(o["name"] for o in rep["objects"]) == ["Ball", "Suzanne"] and not rep["stale"]
+
+
+def test_metadata_is_decoded_once_while_it_is_unchanged(R):
+    ball = uv_sphere("Ball", segments=8, rings=4)
+    bake(R, [ball], mode='UNSHADOWED')
+    first = R.storage.read_meta_shared(ball.data)
+    assert R.storage.read_meta_shared(ball.data) is first
+    assert first == R.storage.read_meta(ball.data)
+    R.storage.update_meta(ball.data, display="ORIGINAL")
+    second = R.storage.read_meta_shared(ball.data)
+    assert second is not first and second["display"] == "ORIGINAL"
+    bake(R, [ball], mode='UNSHADOWED')
+    third = R.storage.read_meta_shared(ball.data)
+    assert third["bake_id"] != first["bake_id"]
+    select_only(bpy.context, [ball])
