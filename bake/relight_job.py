@@ -1,7 +1,7 @@
 """Relighting baked meshes from their stored transfer (the Relight operator, the
 CLI's relight, live relight), in one pass over the scene: each object's bake
 is loaded once (``load_objects``: the metadata decoded once while it is unchanged,
-storage.read_meta_shared; the transfer kept in memory, checked against the bake id
+stored_meta.read_meta_shared; the transfer kept in memory, checked against the bake id
 and the corner signature), the lighting and the suns read once and shared, the
 products of the small objects made as one (``STACK_ROWS``), and each object's
 colours checked, then written in one call (relight_loaded).  An object whose
@@ -15,7 +15,7 @@ import numpy as np
 from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sun as core_sun
-from ..blender import cache, geometry, materials, rays, storage, targets, topology, world
+from ..blender import cache, geometry, materials, rays, storage, stored_meta, targets, topology, world
 from . import blas_threads
 from . import stale as stale_bakes
 from . import suns as sun_shadows
@@ -67,7 +67,7 @@ def load(obj, depsgraph=None):
     now change the mesh."""
     mesh = obj.data
     try:
-        meta = storage.read_meta_shared(mesh)
+        meta = stored_meta.read_meta_shared(mesh)
     except storage.StorageError as exc:
         raise stale_bakes.NeedsRebake(obj.name, "its PRT data is unreadable") from exc
     if meta is None:
@@ -143,7 +143,7 @@ def load_objects(objects, depsgraph=None):
             entry, meta, hit = load(obj, depsgraph)
         except storage.StorageError as exc:
             try:
-                meta = storage.read_meta_shared(obj.data)
+                meta = stored_meta.read_meta_shared(obj.data)
             except storage.StorageError:
                 meta = None
             out.skip(obj, meta, exc)
@@ -255,10 +255,26 @@ def _stacked_colours(members, out, rows):
     relit = irr.copy()
     relit[:, :3] *= np.repeat(colours, np.diff(rows), axis=0)
     for values in (relit, irr):
-        storage.check_rgba(values, [w.obj.data.name for w in members], rows[:-1])
+        _check_rgba(values, [w.obj.data.name for w in members], rows[:-1])
     for w, a, b, c in zip(members, rows[:-1], rows[1:], counts):
         w.rgba = (relit[a:b].ravel(), irr[a:b].ravel())
         w.clamped = int(c)
+
+
+def _check_rgba(values, names, starts):
+    """StorageError unless the RGBA rows (N, 4) are finite and within float32's
+    range (what colour attributes hold); the rows from ``starts[k]`` on are mesh
+    ``names[k]``'s, for the message."""
+    big = np.finfo(np.float32).max
+    top = float(np.abs(values).max(initial=0.0))
+    if np.isfinite(top) and top <= big:
+        return
+    bad = ~(np.abs(values) <= big).all(axis=1)
+    row = int(np.flatnonzero(bad)[0]) if bad.any() else 0
+    name = names[int(np.searchsorted(starts, row, side="right")) - 1]
+    raise storage.StorageError(f"Mesh '{name}': the relit colours are invalid or exceed the float32 range "
+                               f"({big:.3g}) of colour attributes: the world is too bright, lower its "
+                               f"Strength; nothing was written")
 
 
 def _albedo_reader():
@@ -353,7 +369,7 @@ def relight_loaded(source, loaded, dering='AUTO', albedo_of=None):
     t0 = time.perf_counter()
     for w, (obj, colors, meta) in zip(works, writes):      # every object checked: now write them
         if colors is None:
-            storage.write_relit_rgba(obj.data, *w.rgba, meta.get("domain", 'POINT'), meta)
+            storage.write_relit(obj.data, *w.rgba, meta.get("domain", 'POINT'), meta=meta, checked=True)
         else:
             storage.write_relit(obj.data, *colors, meta=meta, checked=True)
         sun_relight.write(obj)

@@ -135,29 +135,6 @@ def read_meta(mesh):
         raise StorageError(f"Mesh '{mesh.name}': PRT metadata is unreadable ({exc}); re-bake") from exc
 
 
-#: mesh pointer -> (the stored metadata string, its decoded dict): read_meta_shared.
-_DECODED = {}
-
-
-def read_meta_shared(mesh):
-    """The stored metadata like read_meta, decoded once while the stored string stays
-    the same (any write of it, by a bake, a relight, undo or a file load, changes the
-    string, so it is decoded again): the same dict on every call, which callers must
-    not modify (a relight reads it for every object each time)."""
-    raw = mesh.get(META_KEY)
-    if raw is None:
-        return None
-    key = mesh.as_pointer()
-    found = _DECODED.get(key)
-    if found is not None and found[0] == raw:
-        return found[1]
-    meta = read_meta(mesh)
-    if len(_DECODED) > 100000:
-        _DECODED.clear()
-    _DECODED[key] = (raw, meta)
-    return meta
-
-
 def _write_meta(mesh, meta):
     mesh[META_KEY] = json.dumps(meta, sort_keys=True)
 
@@ -474,51 +451,23 @@ def finish_bake(mesh, staged, meta):
     mesh.update()
 
 
-def write_relit_rgba(mesh, relit_rgba, irradiance_rgba, domain, meta):
-    """A relight's write of ready RGBA float32 buffers (flat, alpha 1) on a mesh
-    baked on itself (not an evaluated bake): their length is checked against the
-    domain, their values were checked by the caller (check_rgba)."""
-    n = domain_count(mesh, domain) * 4
-    for what, values in (("relit colours", relit_rgba), ("irradiance", irradiance_rgba)):
-        if values.dtype != np.float32 or values.shape != (n,):
-            raise StorageError(f"Mesh '{mesh.name}': {what} have {values.shape} values, expected {n} "
-                               f"for the {domain} domain")
-    _write_relit_attr(mesh, relit_rgba, irradiance_rgba, domain, meta, rgba=True)
-    mesh.update()
-
-
-def check_rgba(values, names, starts):
-    """StorageError unless the RGBA rows (N, 4) are finite and within float32's
-    range; the rows from ``starts[k]`` on are mesh ``names[k]``'s, for the message."""
-    big = np.finfo(np.float32).max
-    top = float(np.abs(values).max(initial=0.0))
-    if np.isfinite(top) and top <= big:
-        return
-    bad = ~(np.abs(values) <= big).all(axis=1)
-    row = int(np.flatnonzero(bad)[0]) if bad.any() else 0
-    name = names[int(np.searchsorted(starts, row, side="right")) - 1]
-    raise StorageError(f"Mesh '{name}': the relit colours are invalid or exceed the float32 range "
-                       f"({big:.3g}) of colour attributes: the world is too bright, lower its Strength; "
-                       f"nothing was written")
-
-
 def _write_relit_attr(mesh, relit, irradiance=None, domain='POINT', meta=None, rgba=False):
-    """Write prt_relit (and prt_irradiance) in ``domain``: both buffers are made
-    before either attribute is touched; an irradiance left from an earlier
-    write that is not renewed is removed, so the two never disagree.  An evaluated
-    bake's go to its store (POINT there), and the base-level colours to the mesh."""
+    """Write prt_relit (and prt_irradiance) in ``domain``: both buffers are made before
+    either attribute is touched; an irradiance left from an earlier write that is not renewed
+    is removed.  An evaluated bake's go to its store (POINT), its base-level colours here."""
     where, _ = _where(mesh, meta)
     if where is not mesh:
         domain = 'POINT'
+    size = {(domain_count(mesh, domain) * 4,)}
+    if rgba and (where is not mesh or {np.shape(relit), np.shape(irradiance)} != size):
+        raise StorageError(f"Mesh '{mesh.name}': relit RGBA buffers of the wrong size; nothing was written")
     buffers = [(RELIT, relit if rgba else _relit_rgba(relit))]
     if irradiance is not None:
         buffers.append((IRRADIANCE, irradiance if rgba else _relit_rgba(irradiance)))
     ca = where.color_attributes
-    attrs = [ca.get(name) for name, _ in buffers]
+    attrs = [ca.get(name) for name, _ in buffers]       # all there: no active colour can move
     if all(a is not None and a.data_type == 'FLOAT_COLOR' and a.domain == domain for a in attrs) \
             and (irradiance is not None or IRRADIANCE not in ca) and where is mesh:
-        # The usual relight: the attributes are there, nothing is created or removed,
-        # so the active and render colours cannot move.
         for attr, (_, rgba) in zip(attrs, buffers):
             attr.data.foreach_set("color", rgba)
         return
@@ -555,8 +504,8 @@ def _read_colors(mesh, meta, names, what):
 
 
 def read_transfer(mesh, meta=None):
-    """(transfer (D, n) float32 per stored item, meta). StorageError when missing or stale.
-    ``meta``: the mesh's metadata when the caller has read it."""
+    """(transfer (D, n) float32 per stored item, meta (given: the mesh's, if read)).
+    StorageError when missing or stale."""
     meta = read_meta(mesh) if meta is None else meta
     if meta is None:
         raise StorageError(f"Mesh '{mesh.name}' has no PRT bake; bake it first")
@@ -602,14 +551,13 @@ def write_relit(mesh, relit, irradiance=None, domain='POINT', placement=None, me
     """Write relit colours (one per item of ``domain``) into prt_relit and the
     irradiance (the same shape) into prt_irradiance; the mesh must already be
     baked.  With the ``placement`` of an evaluated bake (a skipped re-bake), a
-    deleted "PRT Lighting" modifier is put back.  ``meta``: the mesh's metadata
-    when the caller has read it; ``checked``: the caller ran check_colors on these
-    very values (a relight checks every object before it writes any)."""
+    deleted "PRT Lighting" modifier is put back.  ``meta``: the mesh's, if read;
+    ``checked``: these values were checked (a relight checks all before any write),
+    both may be flat RGBA float32 buffers then (alpha 1; a mesh baked on itself)."""
     meta = read_meta(mesh) if meta is None else meta
     if not checked:
-        check_colors(mesh, relit, irradiance, domain, stored_items(mesh, meta)
-                     if meta is not None and meta.get("store") == EVALUATED else None)
-    _write_relit_attr(mesh, relit, irradiance, domain, meta)
+        check_colors(mesh, relit, irradiance, domain, stored_items(mesh, meta) if (meta or {}).get("store") else None)
+    _write_relit_attr(mesh, relit, irradiance, domain, meta, rgba=checked and np.ndim(relit) == 1)
     if placement is not None and placement.evaluated is not None and placement.obj is not None:
         from . import evaluated
         evaluated.link(placement.obj, _where(mesh, meta)[0], placement.domain, RENDERED)

@@ -30,6 +30,7 @@ def R(ext):
     for name in ("job", "settings", "relight_job", "storage", "world", "live", "cache", "demo_scene"):
         setattr(ns, name, module(ext, name))
     ns.stale = module(ext, "bake.stale")
+    ns.stored_meta = module(ext, "blender.stored_meta")
     ns.sun = module(ext, "core.sun")
     ns.PRTError = module(ext, "core.errors").PRTError
     ns.cache.clear_all()
@@ -184,13 +185,13 @@ def test_a_re_bake_clears_the_flag(R):
 def test_metadata_is_decoded_once_while_it_is_unchanged(R):
     ball = uv_sphere("Ball", segments=8, rings=4)
     bake(R, [ball], mode='UNSHADOWED')
-    first = R.storage.read_meta_shared(ball.data)
-    assert R.storage.read_meta_shared(ball.data) is first
+    first = R.stored_meta.read_meta_shared(ball.data)
+    assert R.stored_meta.read_meta_shared(ball.data) is first
     assert first == R.storage.read_meta(ball.data)
     R.storage.update_meta(ball.data, display="ORIGINAL")
-    second = R.storage.read_meta_shared(ball.data)
+    second = R.stored_meta.read_meta_shared(ball.data)
     assert second is not first and second["display"] == "ORIGINAL"
     bake(R, [ball], mode='UNSHADOWED')
-    third = R.storage.read_meta_shared(ball.data)
+    third = R.stored_meta.read_meta_shared(ball.data)
     assert third["bake_id"] != first["bake_id"]
     select_only(bpy.context, [ball])
