@@ -34,11 +34,11 @@ class Baked:
     read-only), the bake id and corner signature it was read under, and, while
     the suns stay where they were, the sun weights (S, V) and the key they were
     made under."""
-    __slots__ = ("bake_id", "signature", "transfer", "sun_key", "sun_weights")
+    __slots__ = ("bake_id", "signature", "transfer", "sun_key", "sun_weights", "bound")
 
     def __init__(self, bake_id, signature, transfer):
         self.bake_id, self.signature, self.transfer = bake_id, signature, transfer
-        self.sun_key = self.sun_weights = None
+        self.sun_key = self.sun_weights = self.bound = None
 
 
 #: mesh pointer -> Baked; see load.
@@ -172,7 +172,7 @@ def relight_stored(transfer, meta, lighting, albedo):
 #: Objects of at most this many stored items share one matrix product per relight
 #: (their transfers, and sun weights, stacked once and kept: _stacked).
 STACK_ROWS = 1 << 16
-#: The last stacks made: key (the members' arrays) -> (matrix, row offsets, members).
+#: The last stacks made: key (the members' arrays) -> (matrix, row offsets, bound, members).
 _STACKS = cache.Cache("relight stacks", max_entries=4, max_bytes=TRANSFER_CACHE_BYTES // 4)
 
 
@@ -188,12 +188,21 @@ class _Work:
 
 
 def _stacked(works):
-    """(matrix (sum V, n + S) float32, row offsets) of the works' transfers and sun
-    weights side by side, made once while the same arrays are in use."""
+    """(matrix (sum V, n + S) float32, row offsets, bound) of the works' transfers and
+    sun weights side by side, made once while the same arrays are in use; a single
+    work without suns is its own transfer (no copy).  ``bound``: the largest row sum
+    of |matrix|, so that no product with a lighting of largest value L exceeds
+    bound x L (kept with it: the relight's overflow check without a pass over the
+    colours)."""
+    if len(works) == 1 and (works[0].weights is None or len(works[0].baked.transfer) > STACK_ROWS):
+        baked = works[0].baked          # alone: its transfer as it is (the suns added after)
+        if baked.bound is None:
+            baked.bound = _row_bound(baked.transfer)
+        return baked.transfer, np.array([0, len(baked.transfer)]), baked.bound
     key = tuple((id(w.baked.transfer), id(w.weights)) for w in works)
     found = _STACKS.get(key)
     if found is not None:
-        return found[0], found[1]
+        return found[0], found[1], found[2]
     n = works[0].baked.transfer.shape[1]
     s = 0 if works[0].weights is None else works[0].weights.shape[0]
     rows = np.cumsum([0] + [w.baked.transfer.shape[0] for w in works])
@@ -202,37 +211,66 @@ def _stacked(works):
         matrix[a:b, :n] = w.baked.transfer
         if s:
             matrix[a:b, n:] = w.weights.T
+    bound = _row_bound(matrix)
     members = [(w.baked.transfer, w.weights) for w in works]      # keeps the ids unique
-    _STACKS.put(key, (matrix, rows, members), size=matrix.nbytes)
-    return matrix, rows
+    _STACKS.put(key, (matrix, rows, bound, members), size=matrix.nbytes)
+    return matrix, rows, bound
+
+
+def _row_bound(matrix, step=1 << 16):
+    """The largest row sum of |matrix| (float64), a block of rows at a time."""
+    top = 0.0
+    for a in range(0, len(matrix), step):
+        top = max(top, float(np.abs(matrix[a:a + step], dtype=np.float64).sum(axis=1).max(initial=0.0)))
+    return top
+
+
+class _Product:
+    """One matrix product of a relight pass: its works, their row offsets, the
+    irradiance in the first three columns of an RGBA buffer (N, 4) float32, and the
+    bound on its values (_stacked) times the lighting's largest value."""
+    __slots__ = ("members", "rows", "rgba", "bound")
 
 
 def _products(works):
     """Each work's irradiance (V, 3) float32 (before clamping): T . L / pi plus its
-    suns; the small plain-channel ones as one product per lighting and shape.
-    Returns [(members, product (sum V, 3), row offsets)] of those products."""
-    groups, stacks = {}, []
+    suns.  The plain-channel float32 ones make one product per lighting and shape
+    (the small ones stacked, STACK_ROWS; a large one alone), written straight into
+    an RGBA buffer; returns those _Products."""
+    groups, products = {}, []
     for w in works:
         t = w.baked.transfer
-        if stored_channels(w.meta) == 1 and t.shape[0] <= STACK_ROWS and t.dtype == np.float32 \
-                and t.shape[1] <= w.lighting.shape[0]:
+        if stored_channels(w.meta) == 1 and t.dtype == np.float32 and t.shape[1] <= w.lighting.shape[0]:
             s = 0 if w.weights is None else w.weights.shape[0]
-            groups.setdefault((id(w.lighting), id(w.powers), t.shape[1], s), []).append(w)
+            key = (id(w.lighting), id(w.powers), t.shape[1], s) if t.shape[0] <= STACK_ROWS else id(w)
+            groups.setdefault(key, []).append(w)
             continue
         w.irradiance = relight_stored(t, w.meta, w.lighting, 1.0)
         if w.weights is not None:
             w.irradiance = w.irradiance + core_sun.sun_colour(w.weights, w.powers)
-    for (_, _, n, s), members in groups.items():
-        matrix, rows = _stacked(members)
+    for members in groups.values():
+        matrix, rows, bound = _stacked(members)
         first = members[0]
+        n = first.baked.transfer.shape[1]
         lk = np.asarray(first.lighting, dtype=np.float64)[:n] / np.pi
-        if s:
-            lk = np.vstack([lk, np.asarray(first.powers, dtype=np.float64).reshape(-1, 3) / np.pi])
-        out = matrix @ lk.astype(np.float32)
+        suns = None if first.weights is None else np.asarray(first.powers, dtype=np.float64).reshape(-1, 3) / np.pi
+        apart = suns is not None and matrix.shape[1] == n       # a large one: its suns added after
+        if suns is not None and not apart:
+            lk = np.vstack([lk, suns])
+        p = _Product()
+        p.members, p.rows = members, rows
+        p.rgba = np.empty((len(matrix), 4), dtype=np.float32)
+        np.matmul(matrix, lk.astype(np.float32), out=p.rgba[:, :3])
+        p.bound = bound * float(np.abs(lk).max(initial=0.0))
+        if apart:                       # sum_s P_s w_s / pi, in place (core.sun.sun_colour)
+            for c in range(3):
+                for k in range(len(suns)):
+                    p.rgba[:, c] += first.weights[k] * np.float32(suns[k, c])
+            p.bound += float(np.abs(suns).sum(axis=0).max(initial=0.0))   # weights are in [0, 1]
         for w, a, b in zip(members, rows[:-1], rows[1:]):
-            w.irradiance = out[a:b]
-        stacks.append((members, out, rows))
-    return stacks
+            w.irradiance = p.rgba[a:b, :3]
+        products.append(p)
+    return products
 
 
 def _uniform(w):
@@ -240,22 +278,33 @@ def _uniform(w):
     return w.albedo.corner_vert is None and len(w.albedo.point) and w.meta.get("store") != storage.EVALUATED
 
 
-def _stacked_colours(members, out, rows):
-    """The RGBA buffers (relit, irradiance) of the works of one product whose
-    albedo is one colour each, made for all of them at once (clamped at 0,
-    checked finite and in range): each work's ``rgba`` two flat views, its
+def _product_colours(p):
+    """The RGBA buffers (relit, irradiance) of the works of one product whose albedo
+    is one colour each, made for all of them at once in the product's own buffer
+    (clamped at 0; checked finite and within float32: by the product's bound where
+    that proves it, else value by value): each work's ``rgba`` two flat views, its
     ``clamped`` count."""
+    members, rows, irr = p.members, p.rows, p.rgba
     counts = np.zeros(len(members), dtype=np.int64)
-    if np.count_nonzero(out < 0):       # ringing somewhere: count it per object
-        counts = np.add.reduceat((out < 0).sum(axis=1), rows[:-1])
-    irr = np.empty((len(out), 4), dtype=np.float32)
-    np.maximum(out, 0.0, out=irr[:, :3])
+    rgb = irr[:, :3]
+    if np.count_nonzero(rgb < 0):       # ringing somewhere: count it per object, clamp
+        counts = np.add.reduceat((rgb < 0).sum(axis=1), rows[:-1])
+        np.maximum(rgb, 0.0, out=rgb)
     irr[:, 3] = 1.0
-    colours = np.array([w.albedo.point[0] for w in members], dtype=np.float32)
-    relit = irr.copy()
-    relit[:, :3] *= np.repeat(colours, np.diff(rows), axis=0)
-    for values in (relit, irr):
-        _check_rgba(values, [w.obj.data.name for w in members], rows[:-1])
+    colours = np.array([w.albedo.point[0] for w in members], dtype=np.float64)
+    top = max(1.0, float(np.abs(colours).max(initial=0.0)))
+    if np.all(colours == 1.0):
+        relit = irr                     # white: the same colours
+    else:
+        relit = irr.copy()
+        if len(members) == 1:
+            relit[:, :3] *= colours[0].astype(np.float32)
+        else:
+            relit[:, :3] *= np.repeat(colours.astype(np.float32), np.diff(rows), axis=0)
+    # Finite transfer and lighting give finite products no larger than the bound.
+    if not (np.isfinite(p.bound) and p.bound * top < 0.5 * np.finfo(np.float32).max):
+        for values in (relit, irr):
+            _check_rgba(values, [w.obj.data.name for w in members], rows[:-1])
     for w, a, b, c in zip(members, rows[:-1], rows[1:], counts):
         w.rgba = (relit[a:b].ravel(), irr[a:b].ravel())
         w.clamped = int(c)
@@ -343,9 +392,9 @@ def relight_loaded(source, loaded, dering='AUTO', albedo_of=None):
         stacks = _products(works)
     for w in works:
         w.albedo = albedo_of(w.obj, w.meta)
-    for members, product, rows in stacks:
-        if len(members) > 1 and all(_uniform(w) for w in members):
-            _stacked_colours(members, product, rows)
+    for product in stacks:
+        if all(_uniform(w) for w in product.members):
+            _product_colours(product)
     out, writes = [], []
     for w in works:
         obj, meta = w.obj, w.meta

@@ -1,6 +1,6 @@
 """Production scenes (issue 24), as ratios measured in one run (prints only; no asserts).
 
-Sections (``--sections``, default relight,bake):
+Sections (``--sections``, default relight,relight_cost,bake):
 
 relight  The 400-prop scene: ``--props`` icospheres (subdivisions 3, 162 vertices
          each, flat shaded, so stored per face corner) over a 64x64 ground grid,
@@ -9,6 +9,8 @@ relight  The 400-prop scene: ``--props`` icospheres (subdivisions 3, 162 vertice
          relight_job.relight_objects over all of them (transfer in memory, best of
          ``--repeat``, interleaved), props against joined; then Live's relight
          (live.relight_scene with force) the same way.
+relight_cost  One grid of 250k vertices (issue 26): relight_objects against one matmul
+         plus one RGBA fill and one foreach_set, interleaved, best of 15.
 bake     The same two scenes baked (default settings: shadowed, suns Auto, early
          stop, Embree), wall time of BakeJob.run, props against joined, interleaved.
 memory   A smooth UV sphere over a grid (``--grid``: the default 961k vertices in
@@ -122,6 +124,48 @@ def section_relight(M, props, repeat, rays, reuse=False):
     return best
 
 
+def section_relight_cost(M, grid=500, repeat=15):
+    """Issue 26: one object of grid^2 vertices (UNSHADOWED bake, order 5): relight_objects
+    against one float32 (V x 25) @ (25 x 3) matmul plus one RGBA fill and one
+    foreach_set, interleaved, best of ``repeat``; the matmul with numpy's OpenBLAS
+    held to one thread as the relight holds it (bake/blas_threads.py) and as it
+    comes (two threads)."""
+    import bpy
+    blas = importlib.import_module(M["job"].__name__.rsplit(".", 1)[0] + ".blas_threads")
+    print(f"\n== relight cost: {grid * grid:,} vertices, order 5 ==")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    M["demo_scene"].make_world(bpy.context.scene, M["demo_scene"].bundled_hdri("forest"))
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=grid - 1, y_subdivisions=grid - 1, size=4.0)
+    obj = bpy.context.object
+    nv = len(obj.data.vertices)
+    M["job"].BakeJob(bpy.context, [obj], settings(M, mode='UNSHADOWED')).run()
+    scene = bpy.context.scene
+    R = M["relight_job"]
+    R.relight_objects(scene, [obj])
+    transfer, _, _ = R.cached_transfer(obj.data)
+    lig = (np.random.default_rng(0).normal(size=(25, 3)) / np.pi).astype(np.float32)
+    attr = obj.data.color_attributes["prt_relit"]
+    rgba = np.ones((nv, 4), dtype=np.float32)
+
+    def limit():
+        rgba[:, :3] = transfer @ lig
+        attr.data.foreach_set("color", rgba.ravel())
+
+    def limit_one():
+        with blas.one_thread():
+            limit()
+    best = {}
+    for _ in range(repeat):
+        for name, fn in (("limit, BLAS as it comes", limit), ("limit, one BLAS thread", limit_one),
+                         ("relight_objects", lambda: R.relight_objects(scene, [obj]))):
+            best[name] = min(best.get(name, 1e9), timed(fn)[0])
+    rel = best["relight_objects"]
+    for name in ("limit, BLAS as it comes", "limit, one BLAS thread"):
+        print(f"  {name}: {best[name] * 1e3:.1f} ms; relight {rel * 1e3:.1f} ms = {rel / best[name]:.2f}x "
+              f"(bound 3x)")
+    return best
+
+
 def section_bake(M, props, repeat):
     import bpy
     print(f"\n== bake: {props} props of 162 vertices against them joined, default settings, order 5 ==")
@@ -138,7 +182,7 @@ def section_bake(M, props, repeat):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sections", default="relight,bake")
+    ap.add_argument("--sections", default="relight,relight_cost,bake")
     ap.add_argument("--props", type=int, default=400)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--relight-rays", type=int, default=32,
@@ -152,6 +196,8 @@ def main():
     sections = args.sections.split(",")
     if "relight" in sections:
         section_relight(M, args.props, args.repeat, args.relight_rays, args.reuse)
+    if "relight_cost" in sections:
+        section_relight_cost(M)
     if "bake" in sections:
         section_bake(M, args.props, args.repeat)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
