@@ -13,13 +13,9 @@ relight_cost  One grid of 250k vertices (issue 26): relight_objects against one 
          plus one RGBA fill and one foreach_set, interleaved, best of 15.
 bake     The same two scenes baked (default settings: shadowed, suns Auto, early
          stop, Embree), wall time of BakeJob.run, props against joined, interleaved.
-memory   A smooth UV sphere over a grid (``--grid``: the default 961k vertices in
-         all), order 5, default settings: bake wall time and the process's peak
-         RSS above what it held with the meshes built (ru_maxrss and a sampler),
-         per vertex; against the bare cost of casting 256 rays per vertex through
-         embreex in 2 threads over the same triangles.
 
-Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,bake,memory] [--props 400]
+Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,relight_cost,bake] [--props 400]
+     [--reuse: the relight section relights the bakes of an earlier run]
 """
 import argparse
 import importlib
