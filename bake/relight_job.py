@@ -287,7 +287,7 @@ def _product_colours(p):
     members, rows, irr = p.members, p.rows, p.rgba
     counts = np.zeros(len(members), dtype=np.int64)
     rgb = irr[:, :3]
-    if np.count_nonzero(rgb < 0):       # ringing somewhere: count it per object, clamp
+    if len(rgb) and rgb.min() < 0:      # ringing somewhere: count it per object, clamp
         counts = np.add.reduceat((rgb < 0).sum(axis=1), rows[:-1])
         np.maximum(rgb, 0.0, out=rgb)
     irr[:, 3] = 1.0

@@ -195,3 +195,37 @@ def test_metadata_is_decoded_once_while_it_is_unchanged(R):
     third = R.stored_meta.read_meta_shared(ball.data)
     assert third["bake_id"] != first["bake_id"]
     select_only(bpy.context, [ball])
+
+
+def test_ringing_is_clamped_and_counted_per_object(R, tmp_path):
+    """A one-texel sun, plain SH (suns Off, no deringing): the relit values go
+    negative on the dark sides; each object's report counts its own negative
+    values (stacked product) and its colours are the product clamped at 0."""
+    from blender_helpers import image_world
+    from core import hdri
+    img = np.full((32, 64, 3), 0.05, np.float32)
+    img[6, 20] = 4000.0
+    path = tmp_path / "sun.exr"
+    hdri.write_exr(path, img)
+    image_world(R.scene, bpy.data.images.load(str(path), check_existing=False))
+    props = []
+    for i in range(4):                  # other sizes: other counts per object
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1 + i % 3, radius=0.4, location=(i * 1.2, 0, 0))
+        o = bpy.context.object
+        o.name = f"Prop{i}"
+        diffuse_material(o, (0.5 + 0.1 * i, 0.5, 0.5))
+        props.append(o)
+    bake(R, props, suns='OFF', dering='NONE', mode='UNSHADOWED')
+    rep = R.relight_job.relight_objects(R.scene, props, dering='NONE')
+    counts = {o["name"]: o["clamped_values"] for o in rep["objects"]}
+    total = 0
+    for o in props:
+        t, meta = R.storage.read_transfer(o.data)
+        lighting, _ = R.world.world_lighting(R.scene, meta["order"], dering='NONE', suns='OFF')
+        raw = t.astype(np.float64) @ np.asarray(lighting, dtype=np.float64)[:t.shape[1]] / np.pi
+        # float32 against float64: only values within 1e-6 of 0 may fall either way
+        assert abs(counts[o.name] - int(np.count_nonzero(raw < 0))) <= int(np.count_nonzero(np.abs(raw) < 1e-6))
+        rgb = np.array([0.5 + 0.1 * int(o.name[-1]), 0.5, 0.5])
+        np.testing.assert_allclose(relit_colors(o.data), np.maximum(raw, 0.0) * rgb, rtol=2e-5, atol=1e-5)
+        total += counts[o.name]
+    assert total > 0 and len(set(counts.values())) > 1, counts
