@@ -13,6 +13,10 @@ relight_cost  One grid of 250k vertices (issue 26): relight_objects against one 
          plus one RGBA fill and one foreach_set, interleaved, best of 15.
 bake     The same two scenes baked (default settings: shadowed, suns Auto, early
          stop, Embree), wall time of BakeJob.run, props against joined, interleaved.
+memory   (not in the default) A smooth UV sphere over a grid (default 961k vertices in
+         all: ``--sphere 700``, ``--grid 693``), default settings, order 5: bake time,
+         peak RSS above the process with the meshes built, per vertex and per stage;
+         against the bare cost of 256 embreex rays per vertex in 2 threads.
 
 Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,relight_cost,bake] [--props 400]
      [--reuse: the relight section relights the bakes of an earlier run]
@@ -162,6 +166,97 @@ def section_relight_cost(M, grid=500, repeat=15):
     return best
 
 
+def rss_bytes():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def section_memory(M, grid, sphere):
+    """A smooth UV sphere (``sphere`` segments and rings) over a grid x grid ground,
+    default settings, order 5: the bake's wall time and the peak RSS above the
+    process with the meshes built, per vertex, and per stage of the bake (the
+    progress text the job yields; the commit apart), sampled every 5 ms; then the
+    bare cost of the same number of rays (256 per vertex, random directions from
+    each vertex, Embree occlusion in 2 threads) over the same triangles."""
+    import threading
+    import bpy
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    from blender_helpers import fast_uv_sphere
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    M["demo_scene"].make_world(scene, M["demo_scene"].bundled_hdri("forest"))
+    ball = bpy.data.objects.new("Sphere", fast_uv_sphere("Sphere", sphere, sphere))
+    ball.location.z = 1.05
+    scene.collection.objects.link(ball)
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=grid - 1, y_subdivisions=grid - 1, size=8.0)
+    ground = bpy.context.object
+    objs = [ball, ground]
+    nv = sum(len(o.data.vertices) for o in objs)
+    bpy.context.view_layer.update()
+    base = rss_bytes()
+    print(f"\n== memory: {nv:,} vertices (sphere {len(ball.data.vertices):,}, ground "
+          f"{len(ground.data.vertices):,}), default settings, order 5 ==")
+    print(f"  RSS with the meshes built: {base / 2**20:.0f} MB")
+    state = {"stage": "start", "peak": {}, "stop": False}
+
+    def sample():
+        while not state["stop"]:
+            r = rss_bytes()
+            st = state["stage"]
+            state["peak"][st] = max(state["peak"].get(st, 0), r)
+            time.sleep(0.005)
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    t0 = time.perf_counter()
+    job = M["job"].BakeJob(bpy.context, objs, settings(M))
+    for _, text in job.steps():
+        state["stage"] = text
+    state["stage"] = "commit (writes)"
+    job.commit()
+    t_bake = time.perf_counter() - t0
+    state["stage"] = "after"
+    time.sleep(0.05)
+    state["stop"] = True
+    th.join()
+    peak = max(state["peak"].values())
+    print(f"  bake {t_bake:.1f} s; peak RSS {peak / 2**20:.0f} MB, +{(peak - base) / 2**20:.0f} MB over the "
+          f"meshes: {(peak - base) / nv:.0f} bytes per vertex")
+    for st, r in state["peak"].items():
+        print(f"    {st:<28} peak +{(r - base) / 2**20:7.0f} MB  ({(r - base) / nv:6.0f} B/vertex)")
+    tris = []
+    for o in objs:
+        me = o.data
+        me.calc_loop_triangles()
+        co = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3) @ np.asarray(o.matrix_world, dtype=np.float32)[:3, :3].T \
+            + np.asarray(o.matrix_world, dtype=np.float32)[:3, 3]
+        lt = np.empty(len(me.loop_triangles) * 3, np.int32)
+        me.loop_triangles.foreach_get("vertices", lt)
+        tris.append(co[lt.reshape(-1, 3)])
+    tris = np.concatenate(tris).astype(np.float32)
+    from embreex import mesh_construction, rtcore_scene
+    from concurrent.futures import ThreadPoolExecutor
+    emb = rtcore_scene.EmbreeScene()
+    mesh_construction.TriangleMesh(emb, tris)
+    rng = np.random.default_rng(0)
+    pts = tris.reshape(-1, 3)[rng.integers(0, tris.shape[0] * 3, nv)]
+    per = 256
+    chunk = 4096
+
+    def cast(a):
+        o = np.repeat(pts[a:a + chunk], per, axis=0) + np.float32(1e-3)
+        d = rng.normal(size=o.shape).astype(np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return int((emb.run(o, d, query='OCCLUDED') >= 0).sum())
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(cast, range(0, nv, chunk)))
+    t_bare = time.perf_counter() - t0
+    print(f"  bare embreex, {per} rays per vertex in 2 threads: {t_bare:.1f} s; bake / bare {t_bake / t_bare:.2f}x")
+    return peak - base, t_bake, t_bare
+
+
 def section_bake(M, props, repeat):
     import bpy
     print(f"\n== bake: {props} props of 162 vertices against them joined, default settings, order 5 ==")
@@ -183,6 +278,8 @@ def main():
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--relight-rays", type=int, default=32,
                     help="rays of the bakes the relight section relights (the relight does not depend on them)")
+    ap.add_argument("--grid", type=int, default=693, help="memory: the ground's vertices per side")
+    ap.add_argument("--sphere", type=int, default=700, help="memory: the sphere's segments (and rings)")
     ap.add_argument("--reuse", action="store_true", help="relight: the bakes of an earlier run, if there")
     args = ap.parse_args()
     M = load()
@@ -196,6 +293,8 @@ def main():
         section_relight_cost(M)
     if "bake" in sections:
         section_bake(M, args.props, args.repeat)
+    if "memory" in sections:
+        section_memory(M, args.grid, args.sphere)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
