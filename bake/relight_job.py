@@ -72,7 +72,9 @@ def load(obj, depsgraph=None):
         raise stale_bakes.NeedsRebake(obj.name, "its PRT data is unreadable") from exc
     if meta is None:
         raise storage.StorageError(f"Mesh '{mesh.name}' has no PRT bake; bake it first")
-    if meta.get("store") == storage.EVALUATED:
+    if isinstance(obj, _MeshOnly):
+        pass                            # a mesh alone: no modifiers to check against
+    elif meta.get("store") == storage.EVALUATED:
         try:
             targets.check_evaluated(obj, meta, depsgraph)
         except storage.StorageError as exc:
