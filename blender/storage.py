@@ -451,18 +451,27 @@ def finish_bake(mesh, staged, meta):
     mesh.update()
 
 
-def _write_relit_attr(mesh, relit, irradiance=None, domain='POINT', meta=None):
-    """Write prt_relit (and prt_irradiance) in ``domain``: both buffers are made
-    before either attribute is touched; an irradiance left from an earlier
-    write that is not renewed is removed, so the two never disagree.  An evaluated
-    bake's go to its store (POINT there), and the base-level colours to the mesh."""
+def _write_relit_attr(mesh, relit, irradiance=None, domain='POINT', meta=None, rgba=False):
+    """Write prt_relit (and prt_irradiance) in ``domain``: both buffers are made before
+    either attribute is touched; an irradiance left from an earlier write that is not renewed
+    is removed.  An evaluated bake's go to its store (POINT), its base-level colours here."""
     where, _ = _where(mesh, meta)
     if where is not mesh:
         domain = 'POINT'
-    state = _color_state(mesh)
-    buffers = [(RELIT, _relit_rgba(relit))]
+    size = {(domain_count(mesh, domain) * 4,)}
+    if rgba and (where is not mesh or {np.shape(relit), np.shape(irradiance)} != size):
+        raise StorageError(f"Mesh '{mesh.name}': relit RGBA buffers of the wrong size; nothing was written")
+    buffers = [(RELIT, relit if rgba else _relit_rgba(relit))]
     if irradiance is not None:
-        buffers.append((IRRADIANCE, _relit_rgba(irradiance)))
+        buffers.append((IRRADIANCE, irradiance if rgba else _relit_rgba(irradiance)))
+    ca = where.color_attributes
+    attrs = [ca.get(name) for name, _ in buffers]       # all there: no active colour can move
+    if all(a is not None and a.data_type == 'FLOAT_COLOR' and a.domain == domain for a in attrs) \
+            and (irradiance is not None or IRRADIANCE not in ca) and where is mesh:
+        for attr, (_, rgba) in zip(attrs, buffers):
+            attr.data.foreach_set("color", rgba)
+        return
+    state = _color_state(mesh)
     for name, rgba in buffers:
         _float_color(where, name, domain).data.foreach_set("color", rgba)
     if irradiance is None and IRRADIANCE in where.color_attributes:
@@ -494,9 +503,10 @@ def _read_colors(mesh, meta, names, what):
     return out
 
 
-def read_transfer(mesh):
-    """(transfer (D, n) float32 per stored item, meta). StorageError when missing or stale."""
-    meta = read_meta(mesh)
+def read_transfer(mesh, meta=None):
+    """(transfer (D, n) float32 per stored item, meta (given: the mesh's, if read)).
+    StorageError when missing or stale."""
+    meta = read_meta(mesh) if meta is None else meta
     if meta is None:
         raise StorageError(f"Mesh '{mesh.name}' has no PRT bake; bake it first")
     if meta.get("format_version") not in READABLE_VERSIONS:
@@ -520,10 +530,10 @@ def _write_sun_attrs(mesh, visibility, normals=None):
     _set_color_state(mesh, *state)
 
 
-def read_sun(mesh, count):
+def read_sun(mesh, count, meta=None):
     """(visibility (D, count) float32, world normals (D, 3) float32) of a
     sun-aware bake, per stored item; StorageError when the attributes are missing."""
-    vis, normals = _read_colors(mesh, None, (SUN, SUN_NORMAL), "sun")
+    vis, normals = _read_colors(mesh, meta, (SUN, SUN_NORMAL), "sun")
     return vis[:, :int(count)], normals[:, :3]
 
 
@@ -537,14 +547,17 @@ def write_sun(mesh, visibility, normals=None):
     mesh.update()
 
 
-def write_relit(mesh, relit, irradiance=None, domain='POINT', placement=None):
+def write_relit(mesh, relit, irradiance=None, domain='POINT', placement=None, meta=None, checked=False):
     """Write relit colours (one per item of ``domain``) into prt_relit and the
     irradiance (the same shape) into prt_irradiance; the mesh must already be
     baked.  With the ``placement`` of an evaluated bake (a skipped re-bake), a
-    deleted "PRT Lighting" modifier is put back."""
-    meta = read_meta(mesh)
-    check_colors(mesh, relit, irradiance, domain)
-    _write_relit_attr(mesh, relit, irradiance, domain, meta)
+    deleted "PRT Lighting" modifier is put back.  ``meta``: the mesh's, if read;
+    ``checked``: these values were checked (a relight checks all before any write),
+    both may be flat RGBA float32 buffers then (alpha 1; a mesh baked on itself)."""
+    meta = read_meta(mesh) if meta is None else meta
+    if not checked:
+        check_colors(mesh, relit, irradiance, domain, stored_items(mesh, meta) if (meta or {}).get("store") else None)
+    _write_relit_attr(mesh, relit, irradiance, domain, meta, rgba=checked and np.ndim(relit) == 1)
     if placement is not None and placement.evaluated is not None and placement.obj is not None:
         from . import evaluated
         evaluated.link(placement.obj, _where(mesh, meta)[0], placement.domain, RENDERED)

@@ -1,0 +1,302 @@
+"""Production scenes (issue 24), as ratios measured in one run (prints only; no asserts).
+
+Sections (``--sections``, default relight,relight_cost,bake):
+
+relight  The 400-prop scene: ``--props`` icospheres (subdivisions 3, 162 vertices
+         each, flat shaded, so stored per face corner) over a 64x64 ground grid,
+         forest HDRI, order 5, all baked; against the very same triangles joined into
+         one object (and the ground), baked the same way.  The time of
+         relight_job.relight_objects over all of them (transfer in memory, best of
+         ``--repeat``, interleaved), props against joined; then Live's relight
+         (live.relight_scene with force) the same way.
+relight_cost  One grid of 250k vertices (issue 26): relight_objects against one matmul
+         plus one RGBA fill and one foreach_set, interleaved, best of 15.
+bake     The same two scenes baked (default settings: shadowed, suns Auto, early
+         stop, Embree), wall time of BakeJob.run, props against joined, interleaved.
+memory   (not in the default) A smooth UV sphere over a grid (default 961k vertices in
+         all: ``--sphere 700``, ``--grid 693``), default settings, order 5: bake time,
+         peak RSS above the process with the meshes built, per vertex and per stage;
+         against the bare cost of 256 embreex rays per vertex in 2 threads.
+
+Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,relight_cost,bake] [--props 400]
+     [--reuse: the relight section relights the bakes of an earlier run]
+"""
+import argparse
+import importlib
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="prt_user_"))
+
+
+def load():
+    import bpy  # noqa: F401
+    import cli
+    ext = cli.load_checkout_as_extension()
+    names = {"job": "bake", "settings": "bake", "relight_job": "bake", "demo_scene": "evaluation",
+             "storage": "blender", "rays": "blender"}
+    M = {n: importlib.import_module(f"{ext.__name__}.{pkg}.{n}") for n, pkg in names.items()}
+    M["live"] = importlib.import_module(f"{ext.__name__}.live")
+    return M
+
+
+def settings(M, **kw):
+    base = {"order": 5, "skip_unchanged": False}
+    base.update(kw)
+    return M["settings"].BakeSettings(**base)
+
+
+def props_scene(M, props, joined):
+    """The ground and ``props`` flat icospheres on a square lattice above it; with
+    ``joined`` the icospheres are one object.  Returns the mesh objects."""
+    import bpy
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    M["demo_scene"].make_world(scene, M["demo_scene"].bundled_hdri("forest"))
+    side = int(np.ceil(np.sqrt(props)))
+    size = 1.2 * side
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=63, y_subdivisions=63, size=size)
+    ground = bpy.context.object
+    ground.name = "Ground"
+    objs = []
+    for i in range(props):
+        x, y = (i % side - (side - 1) / 2) * 1.2, (i // side - (side - 1) / 2) * 1.2
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=0.4, location=(x, y, 0.45))
+        o = bpy.context.object
+        o.name = f"Prop{i:03d}"
+        objs.append(o)
+    if joined:
+        bpy.ops.object.select_all(action='DESELECT')
+        for o in objs:
+            o.select_set(True)
+        bpy.context.view_layer.objects.active = objs[0]
+        bpy.ops.object.join()
+        objs = [bpy.context.object]
+        objs[0].name = "Props"
+    for o in objs:
+        for p in o.data.polygons:
+            p.use_smooth = False
+    return [ground] + objs
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def section_relight(M, props, repeat, rays, reuse=False):
+    import bpy
+    print(f"\n== relight: {props} props of 162 vertices against them joined, order 5 ==")
+    files = {}
+    for joined in (False, True):
+        path = os.path.join(tempfile.gettempdir(), f"prt_scale_{'joined' if joined else 'props'}.blend")
+        if reuse and os.path.exists(path):
+            files[joined] = path
+            continue
+        objs = props_scene(M, props, joined)
+        t, _ = timed(lambda: M["job"].BakeJob(bpy.context, objs, settings(M, rays=rays)).run())
+        bpy.ops.wm.save_as_mainfile(filepath=path)
+        files[joined] = path
+        print(f"  baked {'joined' if joined else 'props '} ({len(objs)} objects, {rays} rays): {t:.1f} s")
+    best = {}
+    for kind in ("relight_objects", "live"):
+        for _ in range(repeat):
+            for joined in (False, True):
+                bpy.ops.wm.open_mainfile(filepath=files[joined])
+                scene = bpy.context.scene
+                objs = [o for o in scene.objects if o.type == 'MESH']
+                if kind == "relight_objects":
+                    fn = lambda: M["relight_job"].relight_objects(scene, objs)
+                else:
+                    fn = lambda: M["live"].relight_scene(scene, force=True)
+                fn()                                    # warm: transfers and world in memory
+                ts = [timed(fn)[0] for _ in range(5)]
+                best[kind, joined] = min(best.get((kind, joined), 1e9), min(ts))
+        p, j = best[kind, False], best[kind, True]
+        print(f"  {kind}: props {p * 1e3:.1f} ms, joined {j * 1e3:.1f} ms: {p / j:.2f}x (target 2x)")
+    return best
+
+
+def section_relight_cost(M, grid=500, repeat=15):
+    """Issue 26: one object of grid^2 vertices (UNSHADOWED bake, order 5): relight_objects
+    against one float32 (V x 25) @ (25 x 3) matmul plus one RGBA fill and one
+    foreach_set, interleaved, best of ``repeat``; the matmul with numpy's OpenBLAS
+    held to one thread as the relight holds it (bake/blas_threads.py) and as it
+    comes (two threads)."""
+    import bpy
+    blas = importlib.import_module(M["job"].__name__.rsplit(".", 1)[0] + ".blas_threads")
+    print(f"\n== relight cost: {grid * grid:,} vertices, order 5 ==")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    M["demo_scene"].make_world(bpy.context.scene, M["demo_scene"].bundled_hdri("forest"))
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=grid - 1, y_subdivisions=grid - 1, size=4.0)
+    obj = bpy.context.object
+    nv = len(obj.data.vertices)
+    M["job"].BakeJob(bpy.context, [obj], settings(M, mode='UNSHADOWED')).run()
+    scene = bpy.context.scene
+    R = M["relight_job"]
+    R.relight_objects(scene, [obj])
+    transfer, _, _ = R.cached_transfer(obj.data)
+    lig = (np.random.default_rng(0).normal(size=(25, 3)) / np.pi).astype(np.float32)
+    attr = obj.data.color_attributes["prt_relit"]
+    rgba = np.ones((nv, 4), dtype=np.float32)
+
+    def limit():
+        rgba[:, :3] = transfer @ lig
+        attr.data.foreach_set("color", rgba.ravel())
+
+    def limit_one():
+        with blas.one_thread():
+            limit()
+    best = {}
+    for _ in range(repeat):
+        for name, fn in (("limit, BLAS as it comes", limit), ("limit, one BLAS thread", limit_one),
+                         ("relight_objects", lambda: R.relight_objects(scene, [obj]))):
+            best[name] = min(best.get(name, 1e9), timed(fn)[0])
+    rel = best["relight_objects"]
+    for name in ("limit, BLAS as it comes", "limit, one BLAS thread"):
+        print(f"  {name}: {best[name] * 1e3:.1f} ms; relight {rel * 1e3:.1f} ms = {rel / best[name]:.2f}x "
+              f"(bound 3x)")
+    return best
+
+
+def rss_bytes():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def section_memory(M, grid, sphere):
+    """A smooth UV sphere (``sphere`` segments and rings) over a grid x grid ground,
+    default settings, order 5: the bake's wall time and the peak RSS above the
+    process with the meshes built, per vertex, and per stage of the bake (the
+    progress text the job yields; the commit apart), sampled every 5 ms; then the
+    bare cost of the same number of rays (256 per vertex, random directions from
+    each vertex, Embree occlusion in 2 threads) over the same triangles."""
+    import threading
+    import bpy
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    from blender_helpers import fast_uv_sphere
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    M["demo_scene"].make_world(scene, M["demo_scene"].bundled_hdri("forest"))
+    ball = bpy.data.objects.new("Sphere", fast_uv_sphere("Sphere", sphere, sphere))
+    ball.location.z = 1.05
+    scene.collection.objects.link(ball)
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=grid - 1, y_subdivisions=grid - 1, size=8.0)
+    ground = bpy.context.object
+    objs = [ball, ground]
+    nv = sum(len(o.data.vertices) for o in objs)
+    bpy.context.view_layer.update()
+    base = rss_bytes()
+    print(f"\n== memory: {nv:,} vertices (sphere {len(ball.data.vertices):,}, ground "
+          f"{len(ground.data.vertices):,}), default settings, order 5 ==")
+    print(f"  RSS with the meshes built: {base / 2**20:.0f} MB")
+    state = {"stage": "start", "peak": {}, "stop": False}
+
+    def sample():
+        while not state["stop"]:
+            r = rss_bytes()
+            st = state["stage"]
+            state["peak"][st] = max(state["peak"].get(st, 0), r)
+            time.sleep(0.005)
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    t0 = time.perf_counter()
+    job = M["job"].BakeJob(bpy.context, objs, settings(M))
+    for _, text in job.steps():
+        state["stage"] = text
+    state["stage"] = "commit (writes)"
+    job.commit()
+    t_bake = time.perf_counter() - t0
+    state["stage"] = "after"
+    time.sleep(0.05)
+    state["stop"] = True
+    th.join()
+    peak = max(state["peak"].values())
+    print(f"  bake {t_bake:.1f} s; peak RSS {peak / 2**20:.0f} MB, +{(peak - base) / 2**20:.0f} MB over the "
+          f"meshes: {(peak - base) / nv:.0f} bytes per vertex")
+    for st, r in state["peak"].items():
+        print(f"    {st:<28} peak +{(r - base) / 2**20:7.0f} MB  ({(r - base) / nv:6.0f} B/vertex)")
+    tris = []
+    for o in objs:
+        me = o.data
+        me.calc_loop_triangles()
+        co = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3) @ np.asarray(o.matrix_world, dtype=np.float32)[:3, :3].T \
+            + np.asarray(o.matrix_world, dtype=np.float32)[:3, 3]
+        lt = np.empty(len(me.loop_triangles) * 3, np.int32)
+        me.loop_triangles.foreach_get("vertices", lt)
+        tris.append(co[lt.reshape(-1, 3)])
+    tris = np.concatenate(tris).astype(np.float32)
+    from embreex import mesh_construction, rtcore_scene
+    from concurrent.futures import ThreadPoolExecutor
+    emb = rtcore_scene.EmbreeScene()
+    mesh_construction.TriangleMesh(emb, tris)
+    rng = np.random.default_rng(0)
+    pts = tris.reshape(-1, 3)[rng.integers(0, tris.shape[0] * 3, nv)]
+    per = 256
+    chunk = 4096
+
+    def cast(a):
+        o = np.repeat(pts[a:a + chunk], per, axis=0) + np.float32(1e-3)
+        d = rng.normal(size=o.shape).astype(np.float32)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        return int((emb.run(o, d, query='OCCLUDED') >= 0).sum())
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(cast, range(0, nv, chunk)))
+    t_bare = time.perf_counter() - t0
+    print(f"  bare embreex, {per} rays per vertex in 2 threads: {t_bare:.1f} s; bake / bare {t_bake / t_bare:.2f}x")
+    return peak - base, t_bake, t_bare
+
+
+def section_bake(M, props, repeat):
+    import bpy
+    print(f"\n== bake: {props} props of 162 vertices against them joined, default settings, order 5 ==")
+    best = {}
+    for _ in range(repeat):
+        for joined in (False, True):
+            objs = props_scene(M, props, joined)
+            t, job = timed(lambda: M["job"].BakeJob(bpy.context, objs, settings(M)).run())
+            best[joined] = min(best.get(joined, 1e9), t)
+            print(f"  {'joined' if joined else 'props '}: {t:.1f} s")
+    print(f"  props {best[False]:.1f} s, joined {best[True]:.1f} s: {best[False] / best[True]:.2f}x (target 1.3x)")
+    return best
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sections", default="relight,relight_cost,bake")
+    ap.add_argument("--props", type=int, default=400)
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--relight-rays", type=int, default=32,
+                    help="rays of the bakes the relight section relights (the relight does not depend on them)")
+    ap.add_argument("--grid", type=int, default=693, help="memory: the ground's vertices per side")
+    ap.add_argument("--sphere", type=int, default=700, help="memory: the sphere's segments (and rings)")
+    ap.add_argument("--reuse", action="store_true", help="relight: the bakes of an earlier run, if there")
+    args = ap.parse_args()
+    M = load()
+    import bpy
+    print(f"bench_scale: {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores, bpy {bpy.app.version_string}, "
+          f"load average {os.getloadavg()[0]:.2f}")
+    sections = args.sections.split(",")
+    if "relight" in sections:
+        section_relight(M, args.props, args.repeat, args.relight_rays, args.reuse)
+    if "relight_cost" in sections:
+        section_relight_cost(M)
+    if "bake" in sections:
+        section_bake(M, args.props, args.repeat)
+    if "memory" in sections:
+        section_memory(M, args.grid, args.sphere)
+    print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
