@@ -1,0 +1,173 @@
+"""A .glb of baked meshes with their transfer, through Blender's own glTF exporter.
+
+``write_glb(path, scene, meshes, extras)`` exports temporary copies, never the
+user's data: each ``ExportMesh`` becomes a new mesh (the object's evaluated mesh
+as the depsgraph has it, modifiers applied, moved into world space) on a new
+object in a new collection, with the PRT values as custom attributes, which
+``bpy.ops.export_scene.gltf(export_attributes=True)`` writes as glTF vertex
+attributes (names that start with "_"):
+
+* ``_PRT_T0``, ``_PRT_T1``, ...: FLOAT_COLOR (glTF VEC4 float), coefficients
+  4k..4k+3 of the transfer (zero past the last one), in the bake's domain
+  (POINT per vertex, CORNER per face corner: the exporter splits vertices where
+  the corners differ, as the render shades them);
+* ``_PRT_ALBEDO``: FLOAT_COLOR (RGB, A = 1), the albedo the relight multiplies by
+  (per corner where it differs within a vertex, blender/materials.py);
+* ``_PRT_SUN``: FLOAT_COLOR, the stored visible fraction of suns 0..3 (sun-aware
+  bakes only).
+
+The scene's active camera goes along (a temporary object showing its camera
+data), and ``extras`` become the glTF scene's ``extras["prt"]`` (a temporary
+custom property of the scene, removed afterwards).  Whatever happens, the
+temporaries are removed and the view layer's active collection restored: the
+user's file is left as it was.  Geometry is in world space (identity node
+transforms), Y up as glTF wants; the PRT data (transfer, lighting, suns) keep
+Blender's world frame, +Z up (= glTF +Y).
+"""
+import numpy as np
+
+import bpy
+
+from ..core.errors import PRTError
+
+TRANSFER_ATTR = "_PRT_T{}"
+ALBEDO_ATTR = "_PRT_ALBEDO"
+SUN_ATTR = "_PRT_SUN"
+EXTRAS_KEY = "prt"
+TEMP_PREFIX = ".PRT export "
+
+
+class ExportError(PRTError):
+    """An export that cannot be written (nothing baked, the exporter failed...)."""
+
+
+class ExportMesh:
+    """One object's values to export: ``transfer`` (D, n) per stored item of
+    ``domain``; ``albedo`` (A, 3) per item of ``albedo_domain``; ``sun`` None or
+    (D, S<=4) visibility per stored item."""
+
+    def __init__(self, obj, transfer, domain, albedo, albedo_domain, sun=None):
+        self.obj, self.domain, self.albedo_domain = obj, domain, albedo_domain
+        self.transfer = np.asarray(transfer, dtype=np.float32)
+        self.albedo = np.asarray(albedo, dtype=np.float32)
+        self.sun = None if sun is None else np.asarray(sun, dtype=np.float32)
+
+
+def transfer_attribute_names(num_coeffs):
+    return [TRANSFER_ATTR.format(k) for k in range((int(num_coeffs) + 3) // 4)]
+
+
+def _count(mesh, domain):
+    return len(mesh.loops) if domain == 'CORNER' else len(mesh.vertices)
+
+
+def _rgba(values, alpha=0.0):
+    v = np.asarray(values, dtype=np.float32)
+    out = np.full((v.shape[0], 4), alpha, dtype=np.float32)
+    out[:, :3] = 0.0
+    out[:, :v.shape[1]] = v
+    return out.ravel()
+
+
+def _put(mesh, name, domain, values, alpha=0.0):
+    attr = mesh.attributes.new(name, 'FLOAT_COLOR', domain)
+    attr.data.foreach_set("color", _rgba(values, alpha))
+
+
+def world_mesh(obj, depsgraph):
+    """A new mesh: ``obj``'s evaluated mesh in world space (temporary, caller removes)."""
+    mesh = bpy.data.meshes.new_from_object(obj.evaluated_get(depsgraph), preserve_all_data_layers=True,
+                                           depsgraph=depsgraph)
+    mesh.name = TEMP_PREFIX + obj.name
+    matrix = obj.matrix_world
+    mesh.transform(matrix)
+    if matrix.determinant() < 0.0:
+        mesh.flip_normals()
+    mesh.materials.clear()
+    return mesh
+
+
+def _fill(item, mesh):
+    """Write one ExportMesh's attributes onto its temporary mesh."""
+    name = item.obj.name
+    for what, domain, rows in (("transfer", item.domain, len(item.transfer)),
+                               ("albedo", item.albedo_domain, len(item.albedo))):
+        if _count(mesh, domain) != rows:
+            raise ExportError(f"'{name}': its mesh now has {_count(mesh, domain)} values per "
+                              f"{domain.lower()}, the bake's {what} {rows}: re-bake it")
+    n = item.transfer.shape[1]
+    for k, attr in enumerate(transfer_attribute_names(n)):
+        _put(mesh, attr, item.domain, item.transfer[:, 4 * k:4 * k + 4])
+    _put(mesh, ALBEDO_ATTR, item.albedo_domain, item.albedo, alpha=1.0)
+    if item.sun is not None:
+        _put(mesh, SUN_ATTR, item.domain, item.sun)
+
+
+def exporter_options(path, **extra):
+    """The exporter's arguments, those this Blender's exporter knows (4.2 .. 5.x)."""
+    wanted = dict(filepath=path, export_format='GLB', export_attributes=True, export_extras=True,
+                  export_cameras=True, export_lights=False, export_materials='NONE',
+                  export_vertex_color='NONE', export_texcoords=False, export_normals=True,
+                  export_yup=True, export_apply=False, use_active_collection=True,
+                  use_active_collection_with_nested=False, use_selection=False, use_visible=False,
+                  use_active_scene=True, export_animations=False, **extra)
+    known = {p.identifier for p in bpy.ops.export_scene.gltf.get_rna_type().properties}
+    return {k: v for k, v in wanted.items() if k in known}
+
+
+def write_glb(path, scene, meshes, extras, view_layer=None, **options):
+    """Export ``meshes`` (ExportMesh) and the scene's camera to ``path`` (.glb);
+    ``extras`` (a dict of plain values) go into the glTF scene's extras["prt"].
+    ``options``: more exporter arguments (e.g. Draco compression)."""
+    view_layer = view_layer or bpy.context.view_layer
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    made_meshes, made_objects = [], []
+    collection = bpy.data.collections.new(TEMP_PREFIX.strip())
+    layer_before = view_layer.active_layer_collection
+    had_key = EXTRAS_KEY in scene.keys()
+    old_value = scene.get(EXTRAS_KEY) if had_key else None
+    try:
+        scene.collection.children.link(collection)
+        for item in meshes:
+            mesh = world_mesh(item.obj, depsgraph)
+            made_meshes.append(mesh)
+            _fill(item, mesh)
+            obj = bpy.data.objects.new(mesh.name, mesh)
+            made_objects.append(obj)
+            collection.objects.link(obj)
+        if scene.camera is not None and scene.camera.type == 'CAMERA':
+            cam = bpy.data.objects.new(TEMP_PREFIX + scene.camera.name, scene.camera.data)
+            cam.matrix_world = scene.camera.matrix_world
+            made_objects.append(cam)
+            collection.objects.link(cam)
+        scene[EXTRAS_KEY] = extras
+        view_layer.active_layer_collection = _layer_collection(view_layer.layer_collection, collection)
+        try:
+            bpy.ops.export_scene.gltf(**exporter_options(path, **options))
+        except RuntimeError as exc:
+            raise ExportError(f"Blender's glTF exporter failed on '{path}': {exc}") from None
+    finally:
+        if had_key:
+            scene[EXTRAS_KEY] = old_value
+        elif EXTRAS_KEY in scene.keys():
+            del scene[EXTRAS_KEY]
+        try:
+            view_layer.active_layer_collection = layer_before
+        except (TypeError, ReferenceError, RuntimeError):
+            pass
+        for obj in made_objects:
+            bpy.data.objects.remove(obj)
+        for mesh in made_meshes:
+            bpy.data.meshes.remove(mesh)
+        bpy.data.collections.remove(collection)
+    return path
+
+
+def _layer_collection(layer, collection):
+    if layer.collection == collection:
+        return layer
+    for child in layer.children:
+        found = _layer_collection(child, collection)
+        if found is not None:
+            return found
+    return None
