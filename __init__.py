@@ -17,6 +17,7 @@ def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     properties.attach()
+    operators.export.add_menu()     # File > Export
     live.register()         # live relighting handlers (depsgraph, frame change, load)
     from . import cli
     _cli_handle = bpy.utils.register_cli_command("prt", cli.main)
@@ -31,6 +32,7 @@ def unregister():
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None
     live.unregister()
+    operators.export.remove_menu()
     cache.clear_all()       # every in-memory cache of the extension (blender/cache.py)
     properties.detach()
     for cls in reversed(classes):

@@ -112,6 +112,15 @@ def build_parser():
     sp.add_argument("--output")
     sp.add_argument("--report")
 
+    sp = sub.add_parser("export", help="write OUT/scene.glb (the transfer as glTF vertex attributes, the "
+                                       "lighting in its extras) and a web viewer beside it (docs/export.md)")
+    sp.add_argument("file", nargs="?", help="baked .blend (default: the file Blender has open)")
+    sp.add_argument("--out", required=True, help="output folder (must exist)")
+    sp.add_argument("--order", type=int, help="export fewer bands: the first ORDER² coefficients "
+                                              "(default: the baked order)")
+    sp.add_argument("--no-viewer", action="store_true", help="write scene.glb only")
+    sp.add_argument("--report", help="write the export's report (JSON) here")
+
     sp = sub.add_parser("demo", help="bake and relight the built-in demo scene, save .blend, PNG, report")
     sp.add_argument("--out", default="out", help="output folder (default: ./out)")
     sp.add_argument("--hdri", default="forest", help="bundled HDRI name (default: forest)")

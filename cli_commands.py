@@ -278,6 +278,12 @@ def cmd_relight(args):
     return 0
 
 
+def cmd_export(args):
+    """export: scene.glb and the web viewer (export_command.py)."""
+    from . import export_command
+    return export_command.run(args, _open, _write_report)
+
+
 def cmd_demo(args):
     import bpy
     from .blender import files
