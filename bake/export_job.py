@@ -8,7 +8,7 @@ What is exported is what a relight would write (bake/relight_job.py): the world'
 SH lighting now (deringed as the scene's Deringing setting says; for sun-aware
 bakes the residual, the suns apart with their stored visibility), so a viewer
 computing ``albedo * max(T . L / pi + sum_s P_s max(N . s, 0) V_s / pi, 0)`` per
-vertex shows what ``prt_relit`` holds.  ``order`` exports fewer bands (the
+vertex (N the normal the bake used) shows what ``prt_relit`` holds.  ``order`` exports fewer bands (the
 transfer's first order² coefficients and the lighting at that order).
 
 Everything is checked before the folder is touched: one clear error each for
@@ -70,10 +70,10 @@ def _export_mesh(obj, order, sun_relight):
             if vis is None:
                 raise BakeInputError(f"The suns moved since '{obj.name}' was baked or relit: press "
                                      f"Relight first (it casts their shadows again), then export")
-            sun = vis[:, :storage.MAX_SUNS]
+            sun = (vis[:, :storage.MAX_SUNS], storage.read_sun(obj.data, len(current))[1])
     entry = {"name": obj.name, "order": int(round(np.sqrt(n))), "baked_order": int(meta.get("order") or 0),
              "mode": meta.get("mode"), "domain": meta.get("domain", 'POINT'), "items": int(items),
-             "store": meta.get("store", "mesh"), "suns": 0 if sun is None else int(sun.shape[1])}
+             "store": meta.get("store", "mesh"), "suns": 0 if sun is None else int(sun[0].shape[1])}
     return gltf_export.ExportMesh(obj, transfer[:, :n], meta.get("domain", 'POINT'),
                                   np.asarray(albedo)[:, :3], albedo_domain, sun), entry
 
@@ -118,6 +118,7 @@ def export_scene(scene, folder, order=None, objects=None, viewer=True, dering=No
         "transfer_attributes": gltf_export.transfer_attribute_names(order * order),
         "albedo_attribute": gltf_export.ALBEDO_ATTR,
         "sun_attribute": gltf_export.SUN_ATTR if suns else "",
+        "sun_normal_attribute": gltf_export.SUN_NORMAL_ATTR if suns else "",
         "suns": [{"direction": _flat(s.direction), "power": _flat(s.power), "radius": float(s.radius)}
                  for s in suns[:4]],
         "world_rotation_euler": _flat(info.get("rotation_euler") or (0.0, 0.0, 0.0)),

@@ -13,8 +13,9 @@ attributes (names that start with "_"):
   the corners differ, as the render shades them);
 * ``_PRT_ALBEDO``: FLOAT_COLOR (RGB, A = 1), the albedo the relight multiplies by
   (per corner where it differs within a vertex, blender/materials.py);
-* ``_PRT_SUN``: FLOAT_COLOR, the stored visible fraction of suns 0..3 (sun-aware
-  bakes only).
+* ``_PRT_SUN``: FLOAT_COLOR, the stored visible fraction of suns 0..3, and
+  ``_PRT_SUN_N`` the world normal the bake shaded them with (RGB, Blender's
+  frame; sun-aware bakes only).
 
 The scene's active camera goes along (a temporary object showing its camera
 data), and ``extras`` become the glTF scene's ``extras["prt"]`` (a temporary
@@ -33,6 +34,7 @@ from ..core.errors import PRTError
 TRANSFER_ATTR = "_PRT_T{}"
 ALBEDO_ATTR = "_PRT_ALBEDO"
 SUN_ATTR = "_PRT_SUN"
+SUN_NORMAL_ATTR = "_PRT_SUN_N"
 EXTRAS_KEY = "prt"
 TEMP_PREFIX = ".PRT export "
 
@@ -44,13 +46,13 @@ class ExportError(PRTError):
 class ExportMesh:
     """One object's values to export: ``transfer`` (D, n) per stored item of
     ``domain``; ``albedo`` (A, 3) per item of ``albedo_domain``; ``sun`` None or
-    (D, S<=4) visibility per stored item."""
+    (visibility (D, S<=4), world normals (D, 3)) per stored item."""
 
     def __init__(self, obj, transfer, domain, albedo, albedo_domain, sun=None):
         self.obj, self.domain, self.albedo_domain = obj, domain, albedo_domain
         self.transfer = np.asarray(transfer, dtype=np.float32)
         self.albedo = np.asarray(albedo, dtype=np.float32)
-        self.sun = None if sun is None else np.asarray(sun, dtype=np.float32)
+        self.sun = None if sun is None else tuple(np.asarray(a, dtype=np.float32) for a in sun)
 
 
 def transfer_attribute_names(num_coeffs):
@@ -100,7 +102,8 @@ def _fill(item, mesh):
         _put(mesh, attr, item.domain, item.transfer[:, 4 * k:4 * k + 4])
     _put(mesh, ALBEDO_ATTR, item.albedo_domain, item.albedo, alpha=1.0)
     if item.sun is not None:
-        _put(mesh, SUN_ATTR, item.domain, item.sun)
+        _put(mesh, SUN_ATTR, item.domain, item.sun[0])
+        _put(mesh, SUN_NORMAL_ATTR, item.domain, item.sun[1])
 
 
 def exporter_options(path, **extra):

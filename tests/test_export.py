@@ -171,6 +171,7 @@ def _matched(glb_positions, positions):
     from scipy.spatial import cKDTree
     dist, idx = cKDTree(positions).query(_blender_frame(glb_positions))
     assert dist.max() < 1e-5
+    assert len(np.unique(idx)) == len(idx)          # a one-to-one match
     return idx
 
 
@@ -265,3 +266,166 @@ def test_the_viewers_rotation_is_blenders_sh_rotation(chromium, m):
         d = page.evaluate("([s, d]) => window.prt.rotateDirectionZ(s, d)", [s.tolist(), degrees])
         assert np.allclose(d, rz.T @ s, atol=1e-12)        # the sun where the turned world has it
     page.close()
+
+
+# --- bad input: one clear error each, nothing written ------------------------------------
+
+def _export_error(ext, capsys, argv):
+    capsys.readouterr()
+    rc = ext.cli.main(argv)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert rc == 2 and len(err) == 1 and err[0].startswith("prt export: error: "), (rc, err)
+    assert "Traceback" not in err[0]
+    return err[0]
+
+
+def test_an_unbaked_scene_is_refused(ext, m, capsys, tmp_path):
+    blend = build_scene(m, str(tmp_path))
+    out = tmp_path / "out"
+    out.mkdir()
+    line = _export_error(ext, capsys, ["export", blend, "--out", str(out)])
+    assert "No baked mesh in the scene: bake first" in line
+    assert os.listdir(out) == []
+    with pytest.raises(RuntimeError, match="No baked mesh in the scene"):
+        bpy.ops.prt.export(directory=str(out))
+    assert os.listdir(out) == []
+
+
+def test_a_missing_output_folder_is_refused(ext, exported, capsys, tmp_path):
+    missing = tmp_path / "no such folder"
+    line = _export_error(ext, capsys, ["export", exported["baked"], "--out", str(missing)])
+    assert f"--out '{missing}' does not exist" in line
+    assert not missing.exists()
+    with pytest.raises(RuntimeError, match="does not exist"):
+        bpy.ops.prt.export(directory=str(missing))
+    assert not missing.exists()
+
+
+@pytest.fixture
+def read_only(tmp_path):
+    """A folder nothing can be written into: chmod 555, and chattr +i where the
+    tests run as root (root ignores permission bits), or skip."""
+    folder = tmp_path / "read only"
+    folder.mkdir()
+    os.chmod(folder, 0o555)
+    immutable = os.access(folder, os.W_OK) and \
+        subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode == 0
+    try:
+        if os.access(folder, os.W_OK) and not immutable:
+            pytest.skip("cannot make a read-only folder here")
+        yield folder
+    finally:
+        if immutable:
+            subprocess.run(["chattr", "-i", str(folder)])
+        os.chmod(folder, 0o755)
+
+
+def test_a_read_only_output_folder_is_refused(ext, exported, capsys, read_only):
+    line = _export_error(ext, capsys, ["export", exported["baked"], "--out", str(read_only)])
+    assert "is not writable" in line and str(read_only) in line
+    assert os.listdir(read_only) == []
+
+
+def test_per_corner_and_evaluated_bakes_export_as_the_render_has_them(ext, m, tmp_path):
+    """A flat cube (stored per face corner) and a sphere under a live Subdivision
+    Surface (stored per evaluated vertex on its store mesh): each glTF vertex holds
+    the transfer of its corner, resp. of its evaluated vertex."""
+    from blender_helpers import constant_world, uv_sphere
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    constant_world(scene, (0.6, 0.7, 0.8))
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(2.0, 0.5, 0.5))
+    cube = bpy.context.object
+    cube.name = "Cube"
+    sphere = uv_sphere("Ball", segments=12, rings=6, location=(0.0, 0.0, 1.0), color=(0.5, 0.6, 0.7))
+    sphere.modifiers.new("Subdivision", 'SUBSURF').levels = 1
+    blend = str(tmp_path / "s.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    baked = str(tmp_path / "baked.blend")
+    assert ext.cli.main(["bake", blend, "--objects", "Cube,Ball", "--order", "3", "--rays", "16",
+                         "--suns", "OFF", "--output", baked]) == 0
+    assert ext.cli.main(["export", baked, "--out", str(tmp_path), "--no-viewer"]) == 0
+    gltf, meshes = read_glb(str(tmp_path / "scene.glb"))
+    bpy.ops.wm.open_mainfile(filepath=baked)
+    cube, sphere = bpy.data.objects["Cube"], bpy.data.objects["Ball"]
+    from scipy.spatial import cKDTree
+
+    # The cube: per corner; a glTF vertex is a (position, face normal) pair.
+    meta = m.storage.read_meta(cube.data)
+    assert meta["domain"] == 'CORNER'
+    stored, _ = m.storage.read_transfer(cube.data)
+    me = cube.data
+    cv = np.empty(len(me.loops), dtype=np.int64)
+    me.loops.foreach_get("vertex_index", cv)
+    cn = np.empty(len(me.loops) * 3)
+    me.corner_normals.foreach_get("vector", cn)
+    keys = np.concatenate([_world_positions(cube)[cv], cn.reshape(-1, 3)], axis=1)
+    attrs = meshes[".PRT export Cube"]
+    assert len(attrs["POSITION"]) == 24
+    glb_keys = np.concatenate([_blender_frame(attrs["POSITION"]), _blender_frame(attrs["NORMAL"])], axis=1)
+    dist, idx = cKDTree(keys).query(glb_keys)
+    assert dist.max() < 1e-4
+    t = _glb_transfer(attrs, 9)[:, :9]
+    assert np.array_equal(t, stored[idx])
+    assert len({tuple(r) for r in np.round(t, 5)}) > 8      # the corners of a vertex differ
+
+    # The sphere: per evaluated vertex (its store), as many as the modifiers make.
+    meta = m.storage.read_meta(sphere.data)
+    assert meta.get("store") == "evaluated"
+    stored, _ = m.storage.read_transfer(sphere.data)
+    evaluated = sphere.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+    assert len(stored) == len(evaluated.vertices) > len(sphere.data.vertices)
+    attrs = meshes[".PRT export Ball"]
+    idx = _matched(attrs["POSITION"], _world_positions(sphere, evaluated))
+    assert sorted(idx) == list(range(len(evaluated.vertices)))
+    assert np.array_equal(_glb_transfer(attrs, 9)[:, :9], stored[idx])
+    lighting = np.reshape(gltf["scenes"][0]["extras"]["prt"]["lighting"], (9, 3))
+    relit = np.empty(len(evaluated.vertices) * 4, dtype=np.float32)
+    evaluated.color_attributes["prt_relit"].data.foreach_get("color", relit)
+    mine = attrs["_PRT_ALBEDO"][:, :3] * np.maximum(stored[idx] @ lighting / np.pi, 0.0)
+    assert m.error.rel_rmse(mine, relit.reshape(-1, 4)[idx, :3]) < 1e-5
+
+
+def test_sun_aware_bakes_export_their_suns_and_the_viewer_adds_them(ext, m, tmp_path):
+    """Sunrise (a compact sun, taken out of the SH): the glb's suns and visibility
+    with the residual lighting give the stored prt_relit, and the viewer's picture
+    matches Cycles' render of it."""
+    scene, _ = m.demo_scene.build("sunrise", subdivisions=1)    # 1: no two vertices coincide
+    scene.render.resolution_x, scene.render.resolution_y = RESOLUTION
+    blend = str(tmp_path / "s.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    baked = str(tmp_path / "baked.blend")
+    assert ext.cli.main(["bake", blend, "--objects", "Suzanne,Ground", "--order", "3", "--rays", "32",
+                         "--suns", "AUTO", "--output", baked]) == 0
+    out = tmp_path / "out"
+    out.mkdir()
+    assert ext.cli.main(["export", baked, "--out", str(out)]) == 0
+    gltf, meshes = read_glb(str(out / "scene.glb"))
+    extras = gltf["scenes"][0]["extras"]["prt"]
+    assert len(extras["suns"]) >= 1 and extras["sun_attribute"] == "_PRT_SUN"
+    lighting = np.reshape(extras["lighting"], (9, 3))
+    bpy.ops.wm.open_mainfile(filepath=baked)
+    obj = bpy.data.objects["Suzanne"]
+    attrs = meshes[".PRT export Suzanne"]
+    idx = _matched(attrs["POSITION"], _world_positions(obj))
+    normals = attrs["_PRT_SUN_N"][:, :3].astype(np.float64)           # the bake's, Blender's frame
+    irr = _glb_transfer(attrs, 9)[:, :9].astype(np.float64) @ lighting / np.pi
+    for s, sun in enumerate(extras["suns"]):
+        cos = np.maximum(normals @ np.asarray(sun["direction"]), 0.0)
+        irr += np.outer(cos * attrs["_PRT_SUN"][:, s], sun["power"]) / np.pi
+    assert attrs["_PRT_SUN"][:, 0].min() < 0.5 < attrs["_PRT_SUN"][:, 0].max()     # shadowed and lit
+    relit = np.empty(len(obj.data.vertices) * 4, dtype=np.float32)
+    obj.data.color_attributes["prt_relit"].data.foreach_get("color", relit)
+    mine = attrs["_PRT_ALBEDO"][:, :3] * np.maximum(irr, 0.0)
+    assert m.error.rel_rmse(mine, relit.reshape(-1, 4)[idx, :3]) < 1e-5
+
+    ref = cycles_relit(bpy.context.scene, 0, str(tmp_path / "cycles.exr"))
+    b = browser.Browser(out)
+    try:
+        shot = b.linear_shot("nohud", RESOLUTION)
+    finally:
+        b.close()
+    mask = objects_mask(ref[..., 3]) & (ref[..., :3].max(axis=-1) < 1.0)      # not clipped by the view
+    error = m.error.rel_rmse(shot[mask], ref[mask][:, :3])
+    print("sun-aware viewer against Cycles:", error)
+    assert error < 0.03

@@ -2,7 +2,7 @@
 //
 // Each mesh carries its transfer as custom attributes _PRT_T0.._PRT_Tk (VEC4:
 // coefficients 4k..4k+3), its albedo (_PRT_ALBEDO) and, for sun-aware bakes, the
-// suns' visibility (_PRT_SUN); the glTF scene's extras.prt hold the SH lighting
+// suns' visibility and the bake's normal (_PRT_SUN, _PRT_SUN_N); the glTF scene's extras.prt hold the SH lighting
 // (RGB per coefficient, Blender's world frame, +Z up), the suns and the order.
 // The vertex shader computes albedo * max(T . L / pi + sum_s P_s max(N . s, 0) V_s / pi, 0),
 // as Blender's relight does (core/relight.py, core/sun.py), and the fragment
@@ -53,14 +53,14 @@ function vertexShader(blocks, suns) {
     sum.push(`e += vec3(dot(prtT${k}, uLr[${k}]), dot(prtT${k}, uLg[${k}]), dot(prtT${k}, uLb[${k}]));`);
   }
   const sunCode = suns ? `
-    vec3 nb = normalize(vec3(normal.x, -normal.z, normal.y));   // glTF Y up -> Blender Z up
+    vec3 nb = prtSunNormal.xyz;          // the bake's world normal, Blender's frame
     for (int s = 0; s < ${suns}; s++) {
       e += uSunPower[s] * max(dot(nb, uSunDir[s]), 0.0) * prtSun[s];
     }` : '';
   return `
     ${decl.join('\n    ')}
     attribute vec4 prtAlbedo;
-    ${suns ? 'attribute vec4 prtSun;\n    uniform vec3 uSunDir[' + suns + '];\n    uniform vec3 uSunPower[' + suns + '];' : ''}
+    ${suns ? 'attribute vec4 prtSun;\n    attribute vec4 prtSunNormal;\n    uniform vec3 uSunDir[' + suns + '];\n    uniform vec3 uSunPower[' + suns + '];' : ''}
     uniform vec4 uLr[${blocks}];
     uniform vec4 uLg[${blocks}];
     uniform vec4 uLb[${blocks}];
@@ -112,8 +112,11 @@ class Viewer {
     }
     if (!blocks || !g.getAttribute('_prt_albedo')) return;     // not a PRT mesh: left as loaded
     g.setAttribute('prtAlbedo', g.getAttribute('_prt_albedo'));
-    const suns = g.getAttribute('_prt_sun') && g.getAttribute('normal') ? this.suns.length : 0;
-    if (suns) g.setAttribute('prtSun', g.getAttribute('_prt_sun'));
+    const suns = g.getAttribute('_prt_sun') && g.getAttribute('_prt_sun_n') ? this.suns.length : 0;
+    if (suns) {
+      g.setAttribute('prtSun', g.getAttribute('_prt_sun'));
+      g.setAttribute('prtSunNormal', g.getAttribute('_prt_sun_n'));
+    }
     const uniforms = {
       uLr: { value: [] }, uLg: { value: [] }, uLb: { value: [] },
       uSunDir: { value: [] }, uSunPower: { value: [] },
