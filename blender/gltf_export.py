@@ -110,7 +110,8 @@ def exporter_options(path, **extra):
     """The exporter's arguments, those this Blender's exporter knows (4.2 .. 5.x)."""
     wanted = dict(filepath=path, export_format='GLB', export_attributes=True, export_extras=True,
                   export_cameras=True, export_lights=False, export_materials='NONE',
-                  export_vertex_color='NONE', export_texcoords=False, export_normals=True,
+                  export_vertex_color='NONE', export_colors=False, export_all_vertex_colors=False,
+                  export_texcoords=False, export_normals=True,
                   export_yup=True, export_apply=False, use_active_collection=True,
                   use_active_collection_with_nested=False, use_selection=False, use_visible=False,
                   use_active_scene=True, export_animations=False, **extra)

@@ -44,16 +44,27 @@ def srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-class Browser:
-    """Headless Chromium showing pages of ``folder`` (a static server on loopback)."""
+class Chromium:
+    """One headless Chromium (one Playwright per thread: tests share it)."""
 
-    def __init__(self, folder):
+    def __init__(self):
         sync_api = require()
+        self.playwright = sync_api.sync_playwright().start()
+        self.browser = self.playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+
+    def close(self):
+        self.browser.close()
+        self.playwright.stop()
+
+
+class Site:
+    """Pages of ``folder``, served on loopback, shown by a ``Chromium``."""
+
+    def __init__(self, chromium, folder):
+        self.browser = chromium.browser
         self.server = socketserver.TCPServer(("127.0.0.1", 0), functools.partial(_Quiet, directory=str(folder)))
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
         self.base = f"http://127.0.0.1:{self.server.server_address[1]}/"
-        self.playwright = sync_api.sync_playwright().start()
-        self.browser = self.playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         self.errors = []
 
     def open(self, query="", size=(320, 200), timeout=60000):
@@ -79,7 +90,5 @@ class Browser:
         return srgb_to_linear(rgb)
 
     def close(self):
-        self.browser.close()
-        self.playwright.stop()
         self.server.shutdown()
         self.server.server_close()

@@ -78,10 +78,18 @@ def exported(ext, m, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def chromium(exported):
-    b = browser.Browser(exported["out"])
+def browser_process():
+    b = browser.Chromium()
     yield b
     b.close()
+
+
+@pytest.fixture(scope="module")
+def chromium(browser_process, exported):
+    """The exported folder's pages in headless Chromium."""
+    site = browser.Site(browser_process, exported["out"])
+    yield site
+    site.close()
 
 
 def cycles_relit(scene, angle_degrees, path):
@@ -386,7 +394,7 @@ def test_per_corner_and_evaluated_bakes_export_as_the_render_has_them(ext, m, tm
     assert m.error.rel_rmse(mine, relit.reshape(-1, 4)[idx, :3]) < 1e-5
 
 
-def test_sun_aware_bakes_export_their_suns_and_the_viewer_adds_them(ext, m, tmp_path):
+def test_sun_aware_bakes_export_their_suns_and_the_viewer_adds_them(ext, m, tmp_path, request):
     """Sunrise (a compact sun, taken out of the SH): the glb's suns and visibility
     with the residual lighting give the stored prt_relit, and the viewer's picture
     matches Cycles' render of it."""
@@ -420,11 +428,11 @@ def test_sun_aware_bakes_export_their_suns_and_the_viewer_adds_them(ext, m, tmp_
     assert m.error.rel_rmse(mine, relit.reshape(-1, 4)[idx, :3]) < 1e-5
 
     ref = cycles_relit(bpy.context.scene, 0, str(tmp_path / "cycles.exr"))
-    b = browser.Browser(out)
+    site = browser.Site(request.getfixturevalue("browser_process"), out)
     try:
-        shot = b.linear_shot("nohud", RESOLUTION)
+        shot = site.linear_shot("nohud", RESOLUTION)
     finally:
-        b.close()
+        site.close()
     mask = objects_mask(ref[..., 3]) & (ref[..., :3].max(axis=-1) < 1.0)      # not clipped by the view
     error = m.error.rel_rmse(shot[mask], ref[mask][:, :3])
     print("sun-aware viewer against Cycles:", error)
