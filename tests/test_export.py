@@ -109,7 +109,10 @@ def cycles_relit(scene, angle_degrees, path):
         bpy.ops.prt.use_in_material()
         r = scene.render
         r.engine = 'CYCLES'
-        scene.cycles.samples = 16
+        scene.cycles.samples = 2             # emission only, each sample at the pixel centre
+        scene.cycles.max_bounces = 0
+        scene.cycles.use_denoising = False
+        scene.world.cycles.sampling_method = 'NONE'     # no importance map: nothing is lit
         scene.cycles.device = 'CPU'
         scene.cycles.filter_width = 0.01        # the pixel's centre, as a rasteriser samples it
         r.film_transparent = True
