@@ -191,16 +191,29 @@ class Viewer {
   }
 
   // Milliseconds per frame over `frames` frames, each with a new angle (the
-  // lighting rotated and uploaded, the scene drawn, the GPU waited for).
-  benchmark(frames = 60) {
+  // lighting rotated and uploaded, the scene drawn, the GPU waited for).  With
+  // `plain`, the same meshes drawn with three's unlit MeshBasicMaterial instead
+  // (the baseline: what any viewer pays for the geometry).
+  benchmark(frames = 60, plain = false) {
     const gl = this.renderer.getContext();
+    const swapped = [];
+    if (plain) {
+      const basic = new THREE.MeshBasicMaterial({ color: 0xcccccc, side: THREE.DoubleSide });
+      this.scene.traverse((o) => {
+        if (o.isMesh && this.materials.includes(o.material)) { swapped.push([o, o.material]); o.material = basic; }
+      });
+    }
+    this.draw();
+    gl.finish();
     const t0 = performance.now();
     for (let i = 0; i < frames; i++) {
       this.setAngle(this.angle + 1);
       this.draw();
       gl.finish();
     }
-    return (performance.now() - t0) / frames;
+    const ms = (performance.now() - t0) / frames;
+    for (const [o, m] of swapped) o.material = m;
+    return ms;
   }
 }
 
