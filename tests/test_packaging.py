@@ -59,10 +59,13 @@ def test_one_zip_per_platform_named_by_blender(built):
 
 
 def _expected_sources():
-    """Every file that should ship: the package's Python sources, and the Flamenco
-    job type (farm/flamenco/prt_bake.js) beside the client that submits it."""
-    files = {"__init__.py", "cli.py", "cli_commands.py", "cli_workers.py", "live.py", "properties.py",
-             "blender_manifest.toml"}
+    """Every file that should ship: the package's Python sources, the Flamenco
+    job type (farm/flamenco/prt_bake.js) beside the client that submits it, and the
+    web viewer that export copies (viewer/: its page, script and three.js)."""
+    files = {"__init__.py", "cli.py", "cli_commands.py", "cli_workers.py", "export_command.py", "live.py",
+             "properties.py", "blender_manifest.toml"}
+    for folder, _, names in os.walk(os.path.join(ROOT, "viewer")):
+        files.update(os.path.relpath(os.path.join(folder, n), ROOT).replace(os.sep, "/") for n in names)
     for top in ("core", "blender", "bake", "evaluation", "operators", "panels", "farm"):
         for folder, dirs, names in os.walk(os.path.join(ROOT, top)):
             dirs[:] = [d for d in dirs if d != "__pycache__"]
