@@ -58,7 +58,8 @@ class Chromium:
 
 
 class Site:
-    """Pages of ``folder``, served on loopback, shown by a ``Chromium``."""
+    """Pages of ``folder``, served on loopback, shown by a ``Chromium``; any request
+    elsewhere is refused and listed in ``outside`` (the viewer needs no network)."""
 
     def __init__(self, chromium, folder):
         self.browser = chromium.browser
@@ -66,11 +67,20 @@ class Site:
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
         self.base = f"http://127.0.0.1:{self.server.server_address[1]}/"
         self.errors = []
+        self.outside = []           # requests to anywhere but this server: there must be none
+
+    def _route(self, route):
+        if route.request.url.startswith(self.base):
+            route.continue_()
+        else:
+            self.outside.append(route.request.url)
+            route.abort()
 
     def open(self, query="", size=(320, 200), timeout=60000):
         """A page of index.html?query at ``size`` (CSS px), once it set data-ready (or an error)."""
         page = self.browser.new_page(viewport={"width": int(size[0]), "height": int(size[1])})
         page.on("pageerror", lambda exc: self.errors.append(str(exc)))
+        page.route("**/*", self._route)
         page.goto(self.base + "index.html" + (f"?{query}" if query else ""))
         page.wait_for_function("document.body.dataset.ready === '1' || !!document.body.dataset.error",
                                timeout=timeout)

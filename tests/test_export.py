@@ -161,7 +161,7 @@ def test_the_viewer_matches_blenders_relight_at_0_and_90_degrees(exported, chrom
     wrong = m.error.rel_rmse(chromium.linear_shot("angle=-90&nohud", RESOLUTION)[mask], ref90[mask])
     print("turned the other way:", wrong)
     assert wrong > 0.06, wrong
-    assert chromium.errors == []
+    assert chromium.errors == [] and chromium.outside == []
 
 
 def _world_positions(obj, mesh=None):
@@ -277,6 +277,29 @@ def test_the_viewers_rotation_is_blenders_sh_rotation(chromium, m):
         d = page.evaluate("([s, d]) => window.prt.rotateDirectionZ(s, d)", [s.tolist(), degrees])
         assert np.allclose(d, rz.T @ s, atol=1e-12)        # the sun where the turned world has it
     page.close()
+
+
+def test_dragging_turns_the_lighting(chromium):
+    """A drag of 180 px to the right turns the lighting by 90 degrees (0.5 degree a
+    pixel): the picture is then ?angle=90's."""
+    page = chromium.open("nohud", RESOLUTION)
+    before = page.screenshot()
+    page.mouse.move(40, 100)
+    page.mouse.down()
+    for x in range(40, 221, 20):
+        page.mouse.move(x, 100)
+    page.mouse.up()
+    assert page.evaluate("window.prt.viewer.angle") == 90
+    dragged = page.screenshot()
+    page.close()
+    target = chromium.open("angle=90&nohud", RESOLUTION)
+    assert dragged == target.screenshot() != before
+    target.close()
+
+
+def test_the_export_is_in_file_export(ext):
+    draws = getattr(bpy.types.TOPBAR_MT_file_export.draw, "_draw_funcs", [])
+    assert any(getattr(f, "__module__", "").endswith("operators.export") for f in draws)
 
 
 # --- bad input: one clear error each, nothing written ------------------------------------

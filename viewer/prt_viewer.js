@@ -217,13 +217,16 @@ class Viewer {
   }
 }
 
+let hud = true;             // ?nohud: no text over the picture (tests, screenshots)
+
 function status(text) {
   const el = document.getElementById('status');
-  if (el) el.textContent = text;
+  if (el) el.textContent = hud ? text : '';
 }
 
 async function main() {
   const params = new URLSearchParams(window.location.search);
+  hud = !params.has('nohud');
   const gltf = await new GLTFLoader().loadAsync(params.get('file') || 'scene.glb');
   const extras = (gltf.scene.userData || {}).prt || (gltf.userData || {}).prt;
   if (!extras || !extras.lighting) throw new Error('scene.glb has no PRT lighting (extras.prt): export it with PRT Lighting');
@@ -231,7 +234,7 @@ async function main() {
   viewer.setAngle(parseFloat(params.get('angle') || '0') || 0);
   viewer.draw();
   window.prt = { viewer, rotateLightingZ, rotateDirectionZ, extras };
-  status(params.has('nohud') ? '' : 'drag to turn the lighting');
+  status('drag to turn the lighting');
   document.body.dataset.ready = '1';
 }
 
