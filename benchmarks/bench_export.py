@@ -10,7 +10,8 @@ frame  The web viewer's frame in headless Chromium (SwiftShader: software WebGL2
        with the lighting turned every frame, against the same meshes drawn with
        three's unlit MeshBasicMaterial in the same page (the baseline).
 
-Run: .venv/bin/python benchmarks/bench_export.py [--orders 2,3,5,7] [--size 640x400] [--frames 60]
+Run: .venv/bin/python benchmarks/bench_export.py [--orders 2,3,5,7] [--size 640x400] [--frames 10]
+     [--subdivisions 1]
 """
 import argparse
 import os
@@ -26,8 +27,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--orders", default="2,3,5,7")
     ap.add_argument("--size", default="640x400")
-    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--rays", type=int, default=32)
+    ap.add_argument("--subdivisions", type=int, default=1,
+                    help="Suzanne's subdivision levels (1: 2,012 vertices; 3: 31,520)")
     args = ap.parse_args()
     orders = [int(x) for x in args.orders.split(",")]
     width, height = (int(x) for x in args.size.split("x"))
@@ -41,7 +44,7 @@ def main():
     export_job = import_module(ext.__name__ + ".bake.export_job")
     print("load average:", " ".join(f"{x:.2f}" for x in os.getloadavg()))
     work = tempfile.mkdtemp(prefix="prt_bench_export_")
-    scene, objects = demo.build("forest", subdivisions=1)
+    scene, objects = demo.build("forest", subdivisions=args.subdivisions)
     scene.render.resolution_x, scene.render.resolution_y = width, height
     scene.render.resolution_percentage = 100
     blend = os.path.join(work, "scene.blend")
@@ -67,8 +70,8 @@ def main():
             page = site.open("nohud", (width, height))
             page.evaluate(f"window.prt.viewer.benchmark({args.frames})")          # warm-up
             runs = [(page.evaluate(f"window.prt.viewer.benchmark({args.frames})"),
-                     page.evaluate(f"window.prt.viewer.benchmark({args.frames}, true)")) for _ in range(5)]
-            prt, plain = min(r[0] for r in runs), min(r[1] for r in runs)     # interleaved, best of 5
+                     page.evaluate(f"window.prt.viewer.benchmark({args.frames}, true)")) for _ in range(3)]
+            prt, plain = min(r[0] for r in runs), min(r[1] for r in runs)     # interleaved, best of 3
             page.close()
             site.close()
             rows.append((order, rep["bytes"], vertices, (geometry + indices) / vertices, prt, plain))

@@ -191,7 +191,7 @@ class Viewer {
   }
 
   // Milliseconds per frame over `frames` frames, each with a new angle (the
-  // lighting rotated and uploaded, the scene drawn, the GPU waited for).  With
+  // lighting rotated and uploaded, the scene drawn, a pixel read back so the GPU finished).  With
   // `plain`, the same meshes drawn with three's unlit MeshBasicMaterial instead
   // (the baseline: what any viewer pays for the geometry).
   benchmark(frames = 60, plain = false) {
@@ -203,13 +203,15 @@ class Viewer {
         if (o.isMesh && this.materials.includes(o.material)) { swapped.push([o, o.material]); o.material = basic; }
       });
     }
+    const pixel = new Uint8Array(4);
+    const wait = () => gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);   // the frame done
     this.draw();
-    gl.finish();
+    wait();
     const t0 = performance.now();
     for (let i = 0; i < frames; i++) {
       this.setAngle(this.angle + 1);
       this.draw();
-      gl.finish();
+      wait();
     }
     const ms = (performance.now() - t0) / frames;
     for (const [o, m] of swapped) o.material = m;
