@@ -43,6 +43,12 @@ def bake_fingerprint(job, target):
                     leave_out=bool(s.leave_out), ray_batch=int(s.ray_batch),
                     ray_engine=job.ray_engine, early_stop=bool(s.early_stop))
         lighting_matters |= s.noise_target > 0
+        rays = getattr(job, "denoise_rays", None)     # inside bake/denoised.py's pass
+        if rays is None:
+            from . import denoised          # (it imports shadowed.py, which imports this module)
+            rays = denoised.cast_rays(s) if denoised.applies(job) else None
+        if rays:                            # a denoised bake: these rays, then the filter
+            keys.update(rays=int(rays), early_stop=False, denoise=["core-denoise-1", int(rays)])
     if job.order_requested == AUTO:
         keys["tolerance"] = float(s.tolerance)
     if s.mode == 'INTERREFLECTED':

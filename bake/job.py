@@ -7,6 +7,7 @@ operator can draw progress and cancel between steps) and touches no mesh until
 commit().  Operators and the CLI both drive it.  The passes, one module each:
 
     shadowed.transfer_pass   per object: the transfer (analytic, rays, or merged parts)
+    denoised.transfer_pass   ... or, by default, a quarter of the rays and the filter over the surface
     suns.sun_pass            per object: the suns' shadows and relit part (sun-aware)
     bounces.bounce_pass      all objects together: the bounces (INTERREFLECTED)
 
@@ -20,7 +21,7 @@ import uuid
 from ..core import adaptive
 from ..blender import geometry, linked, progress, rays, storage
 from ..blender import targets as mesh_targets
-from . import blas_threads, bounces, lighting, parts as bake_parts, relight_job, shadowed
+from . import blas_threads, bounces, denoised, lighting, parts as bake_parts, relight_job
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
 from .errors import BakeInputError
@@ -30,7 +31,7 @@ from .settings import AUTO, NO_SHARES_MESSAGE, RAY_MODES
 #: The passes run on each object in turn: (job, obj, target, result so far or None,
 #: the object's progress.Range of the job) -> generator of (fraction, text) returning
 #: the object's ObjectResult.
-OBJECT_PASSES = (shadowed.transfer_pass, sun_shadows.sun_pass)
+OBJECT_PASSES = (denoised.transfer_pass, sun_shadows.sun_pass)
 #: The passes run over all objects together, after the object passes: (job, targets)
 #: -> generator of (fraction of the whole job, text).
 SCENE_PASSES = (bounces.bounce_pass,)

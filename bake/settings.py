@@ -161,6 +161,12 @@ SETTINGS = (
             cli="--all-rays", cli_negate=True,
             cli_help="cast --rays at every vertex the bound test leaves (no early stop: by default "
                      "a vertex stops once more rays would not change its error under any test world)"),
+    # Fewer rays at equal error (issue 25; bake/denoised.py, core/denoise.py):
+    Setting("denoise", True, bool, "Denoise", "Cast a quarter of the rays and filter the transfer across "
+            "the surface, stopped at shadow edges, contact and creases (with Early Stop; Rays stays the cap)",
+            cli="--no-denoise", cli_negate=True,
+            cli_help="cast --rays at every vertex and do not filter the transfer (by default a shadowed "
+                     "bake casts a quarter of --rays and denoises the transfer across the surface)"),
 )
 BY_NAME = {s.name: s for s in SETTINGS}
 #: The properties the panel copies from Scene.prt_lighting onto the prt.bake operator.

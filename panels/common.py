@@ -45,6 +45,9 @@ def draw_settings(layout, settings):
     row.enabled = settings.mode != 'UNSHADOWED'
     row.prop(settings, "ray_engine")
     row.prop(settings, "early_stop", text="Early Stop")
+    sub = row.row()
+    sub.enabled = settings.early_stop and settings.mode == 'SHADOWED'
+    sub.prop(settings, "denoise", text="Denoise")
 
 
 def draw_actions(layout, context):

@@ -1,0 +1,127 @@
+"""The denoised transfer pass (issue 25): a quarter of the rays, then the
+transfer filtered across the surface (core/denoise.py), at the error of the
+full budget.
+
+``transfer_pass`` takes the place of ``shadowed.transfer_pass`` in the job's
+object passes.  Where it applies (``applies``: SHADOWED, early stop and denoise
+on, no chunked share or merge) it runs the plain transfer pass with
+``cast_rays`` rays per element (``--rays`` / ``FRACTION``, at least
+``MIN_RAYS``; ``--rays`` stays the cap) and no early stop, then filters the
+object's transfer over its element graph (its own triangles) and relights it.
+Elsewhere it is the plain pass, unchanged: ``--all-rays`` (and ``--no-denoise``)
+is the exact old bake.
+
+The report's error estimate is carried through the filter (``adjust_estimate``):
+the replicates measure the noise of the rays actually cast; simulated noise of
+each element's own size pushed through the filter's very passes gives the share
+of it that remains, and the change the filter made, less the noise it removed,
+measures the bias it added, which joins the truncation (systematic error).
+"""
+import dataclasses
+import time
+
+import numpy as np
+
+from ..core import denoise as core_denoise
+from ..core import relight as core_relight
+from ..core import sampling, transfer
+from ..blender import targets as mesh_targets
+from . import shadowed
+
+#: A denoised bake casts this fraction of ``--rays``.
+FRACTION = 2
+#: ... and never fewer rays than this per element.
+MIN_RAYS = 16
+#: Draws of simulated noise for the estimate's noise ratio.
+SIMULATED_DRAWS = 4
+
+
+def applies(job):
+    """Whether this job's transfer pass denoises."""
+    s = job.settings
+    return (bool(getattr(s, "denoise", False)) and bool(s.early_stop) and s.mode == 'SHADOWED'
+            and float(s.noise_target) == 0.0 and job.share is None and job.parts is None
+            and int(s.rays) >= 2 * MIN_RAYS)
+
+
+def cast_rays(settings):
+    """Rays per element a denoised bake casts (``--rays`` is the cap)."""
+    return min(int(settings.rays), max(MIN_RAYS, int(settings.rays) // FRACTION))
+
+
+def transfer_pass(job, obj, target, res, span):
+    """The object's transfer, denoised where ``applies`` (module docstring); a
+    generator as shadowed.transfer_pass, returning the ObjectResult."""
+    if not applies(job):
+        return (yield from shadowed.transfer_pass(job, obj, target, res, span))
+    full = job.settings
+    job.settings = dataclasses.replace(full, rays=cast_rays(full), early_stop=False)
+    job.denoise_rays = cast_rays(full)          # the fingerprint's (bake/fingerprint.py)
+    try:
+        res = yield from shadowed.transfer_pass(job, obj, target, res, span)
+    finally:
+        job.settings, job.denoise_rays = full, None
+    if res.skipped:
+        return res
+    t0 = time.perf_counter()
+    filtered, filt, variance = filter_transfer(target, res.transfer, cast_rays(full), int(full.order))
+    albedo, _ = mesh_targets.element_albedo(obj, target)
+    irradiance, clamped = core_relight.clamp_negative(
+        core_relight.relight(filtered, job.lighting, 1.0).astype(np.float64))
+    relit = irradiance * albedo
+    est, detail = adjust_estimate(res.report["error_estimate"], res.report["error_estimate_detail"],
+                                  res.relit, relit, variance, filt, albedo, target, job.lighting, full.seed)
+    res.report.update(error_estimate=est, error_estimate_detail=detail, clamped_values=int(clamped),
+                      rays=int(full.rays))
+    res.report["denoise"] = dict(filt.summary(), rays_cast_per_element=cast_rays(full),
+                                 rays_cap=int(full.rays), seconds=round(time.perf_counter() - t0, 6))
+    res.transfer, res.relit, res.irradiance = filtered, relit, irradiance
+    job.add_seconds("denoise", t0, obj)
+    return res
+
+
+def filter_transfer(target, coeffs, rays, order):
+    """(filtered transfer, core.denoise.Filter, each element's transfer variance
+    before the filter) of a target's shadowed transfer cast with ``rays`` rays."""
+    unit, valid = sampling.normalize_normals(target.normals)
+    tu = transfer.unshadowed_transfer(target.normals, order)
+    variance = core_denoise.transfer_variance(core_denoise.visible_fraction(coeffs), rays, order)
+    variance[~valid] = 0.0
+    edges = core_denoise.element_edges(target.own_triangles(), target.vertex_count)
+    filtered, filt = core_denoise.denoise(coeffs, tu, variance, edges, target.positions, unit,
+                                          keep=np.asarray(target.pressed, dtype=bool) | ~valid)
+    return filtered, filt, variance
+
+
+def adjust_estimate(estimate, detail, relit_before, relit_after, variance, filt, albedo, target,
+                    lighting, seed):
+    """The error estimate of the unfiltered transfer carried through the filter:
+    (estimate, detail).  Noise: times the share of simulated noise (each element's
+    own size, ``variance`` relit under ``lighting`` with its albedo) the filter
+    keeps.  Bias: the mean square change the filter made, less the part of it the
+    removed noise explains, joins the truncation."""
+    level = float(detail.get("level") or 0.0)
+    if not level > 0.0:
+        return estimate, detail
+    valid = sampling.normalize_normals(target.normals)[1]
+    lig = np.asarray(lighting, dtype=np.float64)
+    size = np.sqrt(variance * float((lig * lig).sum(axis=0).mean()) / (4.0 * np.pi)) / np.pi
+    size = size * np.sqrt((np.asarray(albedo, dtype=np.float64) ** 2).mean(axis=-1))
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0xDE9015E])
+    eps = rng.standard_normal((len(size), SIMULATED_DRAWS)) * size[:, None]
+    after = core_denoise.apply(filt, eps)
+    e2 = float((eps[valid] ** 2).sum())
+    kept = float((after[valid] ** 2).sum()) / e2 if e2 > 0 else 1.0
+    removed = float(((after - eps)[valid] ** 2).sum()) / e2 if e2 > 0 else 0.0
+    noise_ms = (float(estimate["noise"]) * level) ** 2
+    trunc_ms = (float(estimate["truncation"]) * level) ** 2
+    change = np.asarray(relit_after, dtype=np.float64) - np.asarray(relit_before, dtype=np.float64)
+    change_ms = float(np.mean(change[valid] ** 2)) if valid.any() else 0.0
+    bias_ms = max(change_ms - removed * noise_ms, 0.0)
+    noise_f = np.sqrt(kept * noise_ms) / level
+    trunc_f = np.sqrt(trunc_ms + bias_ms) / level
+    out = {"noise": float(noise_f), "truncation": float(trunc_f), "total": float(np.hypot(noise_f, trunc_f))}
+    detail = dict(detail, denoise={"noise_before": float(estimate["noise"]), "noise_kept": round(kept, 6),
+                                   "bias": float(np.sqrt(bias_ms) / level),
+                                   "truncation_before": float(estimate["truncation"])})
+    return out, detail

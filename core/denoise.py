@@ -1,0 +1,204 @@
+"""Denoising the shadowed transfer across the surface (issue 25).
+
+Neighbouring elements (vertices, corners, texels) see almost the same sky, so the
+Monte Carlo noise of few rays can be averaged away over the mesh graph, as a
+renderer denoises few samples.  What is averaged is the *occluded part* of each
+element's transfer, ``D = T - Tu`` (``Tu`` the analytic unshadowed transfer of
+its own normal): it is exactly zero where nothing occludes and varies with the
+occluders, not with the cosine lobe, so mixing neighbours of slightly different
+normals does not smear the lobe.  One pass replaces each noisy element's ``D_i``
+by a weighted mean of itself (weight 1) and its graph neighbours ``j``:
+
+    w_ij = [n_i . n_j >= MIN_NORMAL_COS]                       creases stop it
+           * exp(-l_ij^2 / (2 (DISTANCE * h)^2))                 distance
+           * exp(-|D_i - D_j|^2 / (2 RANGE^2 (s_i^2 + s_j^2)))   visibility edges
+
+with ``l_ij`` the edge's length, ``h`` the object's median edge length and
+``s_i^2`` the element's own expected squared transfer noise (``transfer_variance``,
+from its visible fraction and ray count alone).  The last factor is the edge stop:
+where two neighbours differ by more than their noise can explain (a shadow edge,
+a contact shadow), they do not mix.  Elements that were not traced or whose rays
+all agreed (``s_i = 0``) keep their value; elements marked ``keep`` (faces pressed
+on another surface) neither change nor lend their value.  ``PASSES`` passes, each
+with the variances carried through the previous one.
+
+The filter acts on transfer vectors only, never on the world: its weights depend
+on the rays (visible fractions, ray counts) and the geometry, so the filtered
+transfer is the same for every world it is relit with.
+
+``apply`` repeats the same linear passes on any other per-element values (the
+error estimate pushes simulated noise through it).  Pure numpy.
+"""
+import numpy as np
+
+from .adaptive import calibrated_std
+
+__all__ = ["MIN_NORMAL_COS", "RANGE", "DISTANCE", "PASSES", "element_edges", "transfer_variance",
+           "visible_fraction", "Filter", "denoise", "apply"]
+
+#: Neighbours whose normals differ by more than about 25 degrees do not mix.
+MIN_NORMAL_COS = float(np.cos(np.radians(25.0)))
+#: The edge stop: neighbours mix fully when their difference is well within
+#: RANGE times the noise both carry, and hardly at all beyond about 2 RANGE.
+RANGE = 1.0
+#: Neighbours further apart than a few median edges of the object hardly mix.
+DISTANCE = 2.0
+#: Passes over the one-ring (a second one adds more bias than it removes noise: measured).
+PASSES = 1
+#: The noise model (``transfer_variance``) is checked against the data: the median
+#: over the one-ring of |D_i - D_j|^2 / (s_i^2 + s_j^2) over CALIBRATION_MEDIAN (what
+#: pure noise of that size gives) scales every variance, by at least 1, at most
+#: MAX_CALIBRATION (low-discrepancy rays converge more slowly across the shadows of
+#: real meshes than across the half-space occluders of the calibration).
+CALIBRATION_MEDIAN = 0.8
+MAX_CALIBRATION = 16.0
+#: Directed edges handled at once (memory: about 8 x order^2 bytes each).
+_EDGE_BLOCK = 200_000
+
+
+def element_edges(triangles, count=None):
+    """The undirected edges (E, 2) int64, i < j, of triangles (T, 3) over element ids."""
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if not len(t):
+        return np.zeros((0, 2), dtype=np.int64)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    e.sort(axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    n = int(count) if count is not None else int(t.max()) + 1
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
+
+
+def visible_fraction(transfer):
+    """Each element's visible fraction from its shadowed transfer: the estimator
+    (core.transfer) gives T_00 = v A_0 Y_00 = v sqrt(pi) / 2 exactly."""
+    return np.clip(np.asarray(transfer, dtype=np.float64)[:, 0] * 2.0 / np.sqrt(np.pi), 0.0, 1.0)
+
+
+def transfer_variance(visible, rays, order, sampler="low_discrepancy"):
+    """(K,) the expected squared norm of an element's transfer noise, over its
+    order^2 coefficients: by the addition theorem sum_m Y_lm^2 = (2l + 1) / (4 pi),
+    so for R iid rays it is at most pi^2 v (1 - v) order^2 / (4 pi (R - 1)); times
+    the low-discrepancy calibration c(R)^2 (core.adaptive.calibrated_std).  Zero
+    where every ray agreed (v = 0 or 1) and where no ray was cast (rays 0)."""
+    v = np.clip(np.asarray(visible, dtype=np.float64), 0.0, 1.0)
+    r = np.broadcast_to(np.asarray(rays, dtype=np.float64), v.shape)
+    out = np.zeros(v.shape)
+    ok = r > 1
+    if ok.any():
+        c = np.array([float(calibrated_std(1.0, int(x), sampler)) for x in np.unique(r[ok])])
+        cr = c[np.searchsorted(np.unique(r[ok]), r[ok])]
+        out[ok] = cr * cr * np.pi * v[ok] * (1.0 - v[ok]) * int(order) ** 2 / (4.0 * (r[ok] - 1.0))
+    return out
+
+
+class Filter:
+    """The passes one ``denoise`` made: per pass the directed edges (dst, src) and
+    their weights, the elements it changed and their normalisers; ``apply``
+    repeats them on other values.  ``reduction``: each element's predicted noise
+    variance after the passes over before (1 where it was not changed)."""
+
+    def __init__(self, count):
+        self.count = int(count)
+        self.passes = []            # (dst, src, w, changed (K,) bool, den (K,))
+        self.reduction = np.ones(self.count)
+        self.edges = 0
+        self.calibration = 1.0
+
+    def summary(self):
+        """A report's view: passes, edges kept, elements changed, the predicted noise."""
+        changed = np.zeros(self.count, dtype=bool)
+        for p in self.passes:
+            changed |= p[3]
+        red = self.reduction[changed]
+        return {"passes": len(self.passes), "edges": int(self.edges), "calibration": round(self.calibration, 4), "elements_changed": int(changed.sum()),
+                "mean_variance_ratio": float(red.mean()) if red.size else 1.0}
+
+
+def _neighbour_sums(values, dst, src, w, count):
+    """sum_j w_ij values_j per destination i, (count, ...); ``dst`` sorted.  Blocked
+    over edges (each block one reduceat over its runs of equal destinations)."""
+    out = np.zeros((count,) + values.shape[1:])
+    for a in range(0, len(dst), _EDGE_BLOCK):
+        d = dst[a:a + _EDGE_BLOCK]
+        ww = w[a:a + _EDGE_BLOCK]
+        starts = np.flatnonzero(np.concatenate([[True], d[1:] != d[:-1]]))
+        contrib = values[src[a:a + _EDGE_BLOCK]] * (ww if values.ndim == 1 else ww[:, None])
+        out[d[starts]] += np.add.reduceat(contrib, starts, axis=0)
+    return out
+
+
+def denoise(transfer, unshadowed, variance, edges, positions, normals, keep=None, passes=None,
+            strength=None, distance=None, min_cos=None):
+    """(filtered transfer (K, n), Filter) of the shadowed transfer (K, n).
+
+    unshadowed (K, n): each element's analytic transfer; variance (K,): its
+    ``transfer_variance`` (0: keep it as it is); edges (E, 2): the element graph
+    (``element_edges``); positions, normals (K, 3); keep (K,) bool: elements that
+    neither change nor lend their value (pressed faces).  passes, strength,
+    distance, min_cos: PASSES, RANGE, DISTANCE, MIN_NORMAL_COS by default."""
+    passes = PASSES if passes is None else passes
+    strength = RANGE if strength is None else strength
+    distance = DISTANCE if distance is None else distance
+    min_cos = MIN_NORMAL_COS if min_cos is None else min_cos
+    t = np.asarray(transfer, dtype=np.float64)
+    tu = np.asarray(unshadowed, dtype=np.float64)
+    k = len(t)
+    var = np.asarray(variance, dtype=np.float64).copy()
+    var[~np.isfinite(var)] = 0.0
+    filt = Filter(k)
+    keep = np.zeros(k, dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if not len(e) or not (var > 0).any():
+        return t.copy(), filt
+    i, j = e[:, 0], e[:, 1]
+    nrm = np.asarray(normals, dtype=np.float64)
+    pos = np.asarray(positions, dtype=np.float64)
+    ok = ((nrm[i] * nrm[j]).sum(axis=1) >= min_cos) & ~keep[i] & ~keep[j]
+    length = np.linalg.norm(pos[i] - pos[j], axis=1)
+    ok &= np.isfinite(length)
+    i, j, length = i[ok], j[ok], length[ok]
+    if not len(i):
+        return t.copy(), filt
+    h = float(np.median(length)) or 1.0
+    geo = np.exp(-0.5 * (length / (distance * h)) ** 2)
+    # Directed, sorted by destination: every edge lends both ways.
+    dst, src = np.concatenate([i, j]), np.concatenate([j, i])
+    by_dst = np.argsort(dst, kind="stable")
+    dst, src, geo = dst[by_dst], src[by_dst], np.concatenate([geo, geo])[by_dst]
+    filt.edges = len(i)
+    d = t - tu
+    both = (var[i] > 0) & (var[j] > 0)
+    if both.any():
+        r = ((d[i[both]] - d[j[both]]) ** 2).sum(axis=1) / (var[i[both]] + var[j[both]])
+        filt.calibration = float(max(1.0, min(np.median(r) / CALIBRATION_MEDIAN, MAX_CALIBRATION)))
+        var *= filt.calibration
+    for _ in range(int(passes)):
+        changed = (var > 0) & ~keep
+        s2 = var[dst] + var[src]
+        diff2 = np.zeros(len(i))
+        for a in range(0, len(i), _EDGE_BLOCK):
+            sl = slice(a, a + _EDGE_BLOCK)
+            diff2[sl] = ((d[i[sl]] - d[j[sl]]) ** 2).sum(axis=1)
+        diff2 = np.concatenate([diff2, diff2])[by_dst]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(s2 > 0, geo * np.exp(-0.5 * diff2 / (strength * strength * s2)), 0.0)
+        w[~changed[dst]] = 0.0
+        den = 1.0 + np.bincount(dst, w, minlength=k)
+        new = (d + _neighbour_sums(d, dst, src, w, k)) / den[:, None]
+        new_var = (var + _neighbour_sums(var, dst, src, w * w, k)) / (den * den)
+        d = np.where(changed[:, None], new, d)
+        filt.reduction = np.where(changed, filt.reduction * np.divide(new_var, var, out=np.ones(k),
+                                                                       where=var > 0), filt.reduction)
+        var = np.where(changed, new_var, var)
+        filt.passes.append((dst, src, w, changed, den))
+    return tu + d, filt
+
+
+def apply(filt, values):
+    """The same linear passes as ``filt`` on other per-element values (K, ...)."""
+    x = np.asarray(values, dtype=np.float64)
+    for dst, src, w, changed, den in filt.passes:
+        new = (x + _neighbour_sums(x, dst, src, w, filt.count)) / (den if x.ndim == 1 else den[:, None])
+        x = np.where(changed if x.ndim == 1 else changed[:, None], new, x)
+    return x
