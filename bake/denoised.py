@@ -34,6 +34,10 @@ FRACTION = 2
 MIN_RAYS = 16
 #: Draws of simulated noise for the estimate's noise ratio.
 SIMULATED_DRAWS = 4
+#: Elements (whose rays disagreed) of the noise calibration's replicates.
+PILOT_VERTICES = 64
+#: Seeds of those replicates, apart from the bake's, the estimate's and the early stop's.
+PILOT_SALT = 0xDE_5EED
 
 
 def applies(job):
@@ -55,41 +59,81 @@ def transfer_pass(job, obj, target, res, span):
     if not applies(job):
         return (yield from shadowed.transfer_pass(job, obj, target, res, span))
     full = job.settings
-    job.settings = dataclasses.replace(full, rays=cast_rays(full), early_stop=False)
-    job.denoise_rays = cast_rays(full)          # the fingerprint's (bake/fingerprint.py)
+    rays = cast_rays(full)
+    job.settings = dataclasses.replace(full, rays=rays, early_stop=False)
+    job.denoise_rays = rays                     # the fingerprint's (bake/fingerprint.py)
     try:
         res = yield from shadowed.transfer_pass(job, obj, target, res, span)
+        if res.skipped:
+            return res
+        t0 = time.perf_counter()
+        reps, pilot_rays = replicates(job, target, res.transfer, rays, int(full.order))
+        calibration = core_denoise.measured_calibration(reps, rays, int(full.order))
+        filtered, filt, variance = filter_transfer(target, res.transfer, rays, int(full.order), calibration)
+        variance_full = core_denoise.transfer_variance(core_denoise.visible_fraction(res.transfer),
+                                                       int(full.rays), int(full.order))
+        ok, gate = core_denoise.gate(
+            res.transfer, filtered, filt, variance, variance_full, int(full.order), seed=full.seed,
+            band_calibration=core_denoise.measured_calibration(reps, rays, int(full.order), by_band=True))
     finally:
         job.settings, job.denoise_rays = full, None
-    if res.skipped:
+    summary = dict(filt.summary(), rays_cast_per_element=rays, rays_cap=int(full.rays),
+                   pilot_rays=int(pilot_rays), gate=gate, seconds=round(time.perf_counter() - t0, 6))
+    job.add_seconds("denoise", t0, obj)
+    if not ok:
+        # Predicted worse than the full budget under some test world (a coarse mesh
+        # whose neighbours truly differ): the plain bake of every ray, as without.
+        discarded = int(res.report.get("rays_cast", 0)) + int(pilot_rays)
+        res = yield from shadowed.transfer_pass(job, obj, target, None, span)
+        res.report["denoise"] = dict(summary, used=False, rays_discarded=discarded,
+                                     reason="the filter is predicted to leave more error than every ray")
         return res
-    t0 = time.perf_counter()
-    filtered, filt, variance = filter_transfer(target, res.transfer, cast_rays(full), int(full.order))
     albedo, _ = mesh_targets.element_albedo(obj, target)
     irradiance, clamped = core_relight.clamp_negative(
         core_relight.relight(filtered, job.lighting, 1.0).astype(np.float64))
     relit = irradiance * albedo
     est, detail = adjust_estimate(res.report["error_estimate"], res.report["error_estimate_detail"],
-                                  res.relit, relit, variance, filt, albedo, target, job.lighting, full.seed)
+                                  res.relit, relit, variance * filt.calibration, filt, albedo, target,
+                                  job.lighting, full.seed)
     res.report.update(error_estimate=est, error_estimate_detail=detail, clamped_values=int(clamped),
                       rays=int(full.rays))
-    res.report["denoise"] = dict(filt.summary(), rays_cast_per_element=cast_rays(full),
-                                 rays_cap=int(full.rays), seconds=round(time.perf_counter() - t0, 6))
+    res.report["denoise"] = dict(summary, used=True)
     res.transfer, res.relit, res.irradiance = filtered, relit, irradiance
-    job.add_seconds("denoise", t0, obj)
     return res
 
 
-def filter_transfer(target, coeffs, rays, order):
+def replicates(job, target, coeffs, rays, order):
+    """(replicates (3, S, order^2) or None, rays cast) for the noise calibration: the
+    bake's own estimator (shadowed.bake_estimator, the rays the bake casts) run
+    twice more, with other seeds, on up to ``PILOT_VERTICES`` elements whose rays
+    disagreed (evenly spaced), beside the bake's own result there."""
+    variance = core_denoise.transfer_variance(core_denoise.visible_fraction(coeffs), rays, order)
+    noisy = np.flatnonzero(variance > 0)
+    if not noisy.size:
+        return None, 0
+    ids = np.unique(noisy[np.linspace(0, noisy.size - 1, min(PILOT_VERTICES, noisy.size)).round().astype(np.int64)])
+    estimator = shadowed.bake_estimator(job, target, 0.0)
+    reps, cast = [np.asarray(coeffs, dtype=np.float64)[ids]], 0
+    for r in range(2):
+        t, _, c = estimator(ids, order, int(sampling.vertex_seeds(int(job.settings.seed) ^ PILOT_SALT,
+                                                                   np.array([r]))[0]))
+        reps.append(np.asarray(t, dtype=np.float64))
+        cast += int(c)
+    return np.stack(reps), cast
+
+
+def filter_transfer(target, coeffs, rays, order, calibration=None):
     """(filtered transfer, core.denoise.Filter, each element's transfer variance
-    before the filter) of a target's shadowed transfer cast with ``rays`` rays."""
+    before the filter, the model's) of a target's shadowed transfer cast with
+    ``rays`` rays."""
     unit, valid = sampling.normalize_normals(target.normals)
     tu = transfer.unshadowed_transfer(target.normals, order)
     variance = core_denoise.transfer_variance(core_denoise.visible_fraction(coeffs), rays, order)
     variance[~valid] = 0.0
     edges = core_denoise.element_edges(target.own_triangles(), target.vertex_count)
     filtered, filt = core_denoise.denoise(coeffs, tu, variance, edges, target.positions, unit,
-                                          keep=np.asarray(target.pressed, dtype=bool) | ~valid)
+                                          keep=np.asarray(target.pressed, dtype=bool) | ~valid,
+                                          calibration=calibration)
     return filtered, filt, variance
 
 

@@ -162,11 +162,12 @@ SETTINGS = (
             cli_help="cast --rays at every vertex the bound test leaves (no early stop: by default "
                      "a vertex stops once more rays would not change its error under any test world)"),
     # Fewer rays at equal error (issue 25; bake/denoised.py, core/denoise.py):
-    Setting("denoise", True, bool, "Denoise", "Cast a quarter of the rays and filter the transfer across "
-            "the surface, stopped at shadow edges, contact and creases (with Early Stop; Rays stays the cap)",
-            cli="--no-denoise", cli_negate=True,
-            cli_help="cast --rays at every vertex and do not filter the transfer (by default a shadowed "
-                     "bake casts a quarter of --rays and denoises the transfer across the surface)"),
+    Setting("denoise", False, bool, "Denoise", "Cast half the rays and filter the transfer across the "
+            "surface, stopped at shadow edges, contact and creases; where the filter is predicted to "
+            "leave more error than every ray, every ray is cast (with Early Stop; Rays stays the cap)",
+            cli="--denoise",
+            cli_help="cast half of --rays and denoise the transfer across the surface (SHADOWED, with the "
+                     "early stop); an object the filter would not help is baked with every ray"),
 )
 BY_NAME = {s.name: s for s in SETTINGS}
 #: The properties the panel copies from Scene.prt_lighting onto the prt.bake operator.
@@ -269,7 +270,7 @@ def argparse_options():
     for s in SETTINGS:
         if not s.cli:
             continue
-        if s.cli_negate:
+        if s.cli_negate or s.type is bool:
             kw = {"action": "store_true"}
         elif s.items and s.cli_type is None:
             kw = {"choices": tuple(i[0] for i in s.items), "default": s.default}
@@ -310,7 +311,7 @@ def cli_arguments(args):
         if not s.cli:
             continue
         value = getattr(args, s.dest)
-        if s.cli_negate:
+        if s.cli_negate or s.type is bool:
             if value:
                 out.append(s.cli)
         elif value is not None:

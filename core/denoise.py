@@ -14,13 +14,22 @@ by a weighted mean of itself (weight 1) and its graph neighbours ``j``:
            * exp(-|D_i - D_j|^2 / (2 RANGE^2 (s_i^2 + s_j^2)))   visibility edges
 
 with ``l_ij`` the edge's length, ``h`` the object's median edge length and
-``s_i^2`` the element's own expected squared transfer noise (``transfer_variance``,
-from its visible fraction and ray count alone).  The last factor is the edge stop:
-where two neighbours differ by more than their noise can explain (a shadow edge,
-a contact shadow), they do not mix.  Elements that were not traced or whose rays
-all agreed (``s_i = 0``) keep their value; elements marked ``keep`` (faces pressed
-on another surface) neither change nor lend their value.  ``PASSES`` passes, each
-with the variances carried through the previous one.
+``s_i^2`` the element's own expected squared transfer noise: ``transfer_variance``
+(from its visible fraction and ray count alone, by the addition theorem) times a
+calibration measured on the bake's own rays (``measured_calibration``: replicates
+of a few elements, in coefficient space).  The last factor is the edge stop: where
+two neighbours differ by more than their noise can explain (a shadow edge, a
+contact shadow), they do not mix.  Elements that were not traced or whose rays all
+agreed (``s_i = 0``) keep their value; elements marked ``keep`` (faces pressed on
+another surface) neither change nor lend their value.
+
+Whether it pays (``gate``): the filter trades noise for bias, and where the mesh is
+coarse for its shadows (neighbours that truly differ by about the noise) the bias
+wins.  ``gate`` predicts, band by band and for every test world of the early stop
+(core/reference_spectra.py) and a constant one, the filtered transfer's mean
+square error (the noise it keeps, from simulated noise pushed through its passes,
+plus the change it made beyond the noise it removed) against the noise of the full
+budget without it; the bake casts every ray where it fails.
 
 The filter acts on transfer vectors only, never on the world: its weights depend
 on the rays (visible fractions, ray counts) and the geometry, so the filtered
@@ -32,26 +41,30 @@ error estimate pushes simulated noise through it).  Pure numpy.
 import numpy as np
 
 from .adaptive import calibrated_std
+from .reference_spectra import SPECTRA
 
 __all__ = ["MIN_NORMAL_COS", "RANGE", "DISTANCE", "PASSES", "element_edges", "transfer_variance",
-           "visible_fraction", "Filter", "denoise", "apply"]
+           "visible_fraction", "Filter", "denoise", "apply", "gate"]
 
 #: Neighbours whose normals differ by more than about 25 degrees do not mix.
 MIN_NORMAL_COS = float(np.cos(np.radians(25.0)))
 #: The edge stop: neighbours mix fully when their difference is well within
-#: RANGE times the noise both carry, and hardly at all beyond about 2 RANGE.
-RANGE = 1.0
+#: RANGE times the noise both carry, and hardly at all beyond about 2 RANGE
+#: (measured against 4096-ray transfers, half the rays then the filter: 2 left the
+#: least error on Suzanne subdivided twice, its grounds and a 31k-vertex scan; 1
+#: stopped too much, 3 and 5 smeared).
+RANGE = 2.0
 #: Neighbours further apart than a few median edges of the object hardly mix.
 DISTANCE = 2.0
 #: Passes over the one-ring (a second one adds more bias than it removes noise: measured).
 PASSES = 1
-#: The noise model (``transfer_variance``) is checked against the data: the median
-#: over the one-ring of |D_i - D_j|^2 / (s_i^2 + s_j^2) over CALIBRATION_MEDIAN (what
-#: pure noise of that size gives) scales every variance, by at least 1, at most
-#: MAX_CALIBRATION (low-discrepancy rays converge more slowly across the shadows of
-#: real meshes than across the half-space occluders of the calibration).
-CALIBRATION_MEDIAN = 0.8
-MAX_CALIBRATION = 16.0
+#: Where no calibration is measured (``measured_calibration``), the noise of real
+#: shadows over the model (``transfer_variance``, whose low-discrepancy factor was
+#: measured on half-space occluders): against 4096-ray transfers of Suzanne over a
+#: ground, 1.3-1.4 on Suzanne and 2.0-2.8 on the ground at 32-256 rays.  (A median of
+#: neighbour differences, tried first, grew with the ray count, 2.6 to 16, as the
+#: true differences took over: more bias.)
+NOISE_FACTOR = 2.0
 #: Directed edges handled at once (memory: about 8 x order^2 bytes each).
 _EDGE_BLOCK = 200_000
 
@@ -129,14 +142,16 @@ def _neighbour_sums(values, dst, src, w, count):
 
 
 def denoise(transfer, unshadowed, variance, edges, positions, normals, keep=None, passes=None,
-            strength=None, distance=None, min_cos=None):
+            strength=None, distance=None, min_cos=None, calibration=None):
     """(filtered transfer (K, n), Filter) of the shadowed transfer (K, n).
 
     unshadowed (K, n): each element's analytic transfer; variance (K,): its
     ``transfer_variance`` (0: keep it as it is); edges (E, 2): the element graph
     (``element_edges``); positions, normals (K, 3); keep (K,) bool: elements that
     neither change nor lend their value (pressed faces).  passes, strength,
-    distance, min_cos: PASSES, RANGE, DISTANCE, MIN_NORMAL_COS by default."""
+    distance, min_cos: PASSES, RANGE, DISTANCE, MIN_NORMAL_COS by default;
+    calibration: the real noise over the model's (``measured_calibration``;
+    NOISE_FACTOR by default)."""
     passes = PASSES if passes is None else passes
     strength = RANGE if strength is None else strength
     distance = DISTANCE if distance is None else distance
@@ -168,11 +183,8 @@ def denoise(transfer, unshadowed, variance, edges, positions, normals, keep=None
     dst, src, geo = dst[by_dst], src[by_dst], np.concatenate([geo, geo])[by_dst]
     filt.edges = len(i)
     d = t - tu
-    both = (var[i] > 0) & (var[j] > 0)
-    if both.any():
-        r = ((d[i[both]] - d[j[both]]) ** 2).sum(axis=1) / (var[i[both]] + var[j[both]])
-        filt.calibration = float(max(1.0, min(np.median(r) / CALIBRATION_MEDIAN, MAX_CALIBRATION)))
-        var *= filt.calibration
+    filt.calibration = float(NOISE_FACTOR if calibration is None else calibration)
+    var *= filt.calibration
     for _ in range(int(passes)):
         changed = (var > 0) & ~keep
         s2 = var[dst] + var[src]
@@ -192,7 +204,10 @@ def denoise(transfer, unshadowed, variance, edges, positions, normals, keep=None
                                                                        where=var > 0), filt.reduction)
         var = np.where(changed, new_var, var)
         filt.passes.append((dst, src, w, changed, den))
-    return tu + d, filt
+    touched = np.zeros(k, dtype=bool)
+    for p in filt.passes:
+        touched |= p[3]
+    return np.where(touched[:, None], tu + d, t), filt
 
 
 def apply(filt, values):
@@ -202,3 +217,80 @@ def apply(filt, values):
         new = (x + _neighbour_sums(x, dst, src, w, filt.count)) / (den if x.ndim == 1 else den[:, None])
         x = np.where(changed if x.ndim == 1 else changed[:, None], new, x)
     return x
+
+
+def measured_calibration(replicates, rays, order, lo=0.5, hi=16.0, by_band=False):
+    """The real transfer noise over the model's (``transfer_variance``), from
+    independent randomisations (M, S, n) of the same S elements (M >= 2): the
+    unbiased spread of the replicates, against the model at their mean visible
+    fraction, clipped to [lo, hi]; ``by_band``: one figure per band l against the
+    band's share (2l + 1) / order^2 of the model (low-discrepancy rays do not
+    spread their noise over the bands as iid rays do).  In coefficient space: no
+    world enters.  None without two replicates or any noise in the model."""
+    r = np.asarray(replicates, dtype=np.float64)
+    if r.ndim != 3 or r.shape[0] < 2 or not r.shape[1]:
+        return None
+    dev = (r - r.mean(axis=0)) ** 2 / (r.shape[0] - 1)
+    model = transfer_variance(visible_fraction(r.mean(axis=0)), rays, order).sum()
+    if not model > 0:
+        return None
+    if not by_band:
+        return float(np.clip(dev.sum() / model, lo, hi))
+    share = (2.0 * np.arange(order) + 1.0) / float(order * order)
+    bands = np.array([dev[:, :, l * l:(l + 1) ** 2].sum() for l in range(order)])
+    return np.clip(bands / (model * share), lo, hi)
+
+
+def _band_sums(x, order):
+    """(order,) the mean over elements of sum_m x_lm^2, band by band."""
+    sq = np.asarray(x, dtype=np.float64) ** 2
+    return np.array([sq[:, l * l:(l + 1) ** 2].sum(axis=1).mean() if len(sq) else 0.0 for l in range(order)])
+
+
+def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, spectra=None,
+         band_calibration=None):
+    """Whether the filtered transfer of fewer rays is predicted to be at least as
+    good as the unfiltered transfer of the full budget under every test world
+    (core/reference_spectra.py, and a constant world), averaged over orientations.
+    (ok, detail).
+
+    before, after (K, n): the transfer before and after ``denoise``; variance (K,):
+    each element's transfer variance for the rays cast, variance_full for the full
+    budget (``transfer_variance``, both calibrated as ``filt.calibration``);
+    band_calibration (order,): ``measured_calibration(..., by_band=True)``.
+    Per band l (the addition theorem gives each its share (2l + 1) / order^2 of the
+    noise, times the band's measured calibration): noise kept = the filter's passes on simulated noise of each element's
+    own size (``draws`` draws); bias = the change the filter made less the noise it
+    removed.  Under world j, a rotation-averaged relit mean square is
+    sum_l P_jl / (2l + 1) E_l / pi^2, so the rule is
+    sum_l S_jl (kept N_l + bias_l) <= sum_l S_jl N_full_l for every j."""
+    var = np.asarray(variance, dtype=np.float64) * filt.calibration
+    var_full = np.asarray(variance_full, dtype=np.float64) * filt.calibration
+    share = (2.0 * np.arange(order) + 1.0) / float(order * order)
+    if band_calibration is not None:        # the measured split over the bands
+        share = share * np.asarray(band_calibration, dtype=np.float64) / filt.calibration
+    noise = var.mean() * share
+    noise_full = var_full.mean() * share
+    eps = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x6A7E]).standard_normal((len(var), draws))
+    eps *= np.sqrt(var)[:, None]
+    out = apply(filt, eps)
+    e2 = float((eps ** 2).sum())
+    kept = float((out ** 2).sum()) / e2 if e2 > 0 else 1.0
+    removed = float(((out - eps) ** 2).sum()) / e2 if e2 > 0 else 0.0
+    change = _band_sums(np.asarray(after) - np.asarray(before), order)
+    bias = np.maximum(change - removed * noise, 0.0)
+    worlds = dict(spectra if spectra is not None else SPECTRA)
+    worlds["constant"] = (1.0,) + (0.0,) * (order - 1)
+    ratios = {}
+    for name, p in worlds.items():
+        p = np.asarray(p, dtype=np.float64)[:order]
+        if len(p) < order:
+            continue
+        w = p / (2.0 * np.arange(order) + 1.0)
+        full = float((w * noise_full).sum())
+        ratios[name] = float((w * (kept * noise + bias)).sum()) / full if full > 0 else np.inf
+    worst = max(ratios, key=ratios.get) if ratios else None
+    ok = bool(ratios) and ratios[worst] <= 1.0
+    return ok, {"noise_kept": round(kept, 6), "worst_world": worst,
+                "worst_ratio": round(ratios[worst], 4) if worst else None,
+                "bias_share": round(float(bias.sum() / max((kept * noise + bias).sum(), 1e-300)), 4)}

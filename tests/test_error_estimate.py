@@ -160,6 +160,9 @@ SCENES = {
     "suzanne-constant-noise": ("constant", _suzanne_over_plane, 'SHADOWED', 3, 16),
     "suzanne-sunrise-shadowed-truncation": ("sunrise", _suzanne_over_plane, 'SHADOWED', 3, 64),
     "suzanne-forest": ("forest", _suzanne_over_plane, 'SHADOWED', 5, 256),
+    # Denoised (bake/denoised.py: 32 of the 64 rays, then the filter), pure ray noise:
+    # the estimate carries the noise through the filter.
+    "suzanne-constant-denoised": ("constant", _suzanne_over_plane, 'SHADOWED', 3, 64),
 }
 
 
