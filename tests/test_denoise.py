@@ -182,3 +182,63 @@ def test_gate_passes_where_the_filter_pays_and_fails_where_its_bias_wins():
     # A coarse grid under a steep slope (neighbours truly differ): it does not.
     ok, detail, filtered, full = _gate_case(11, 128, 256, 1.0)
     assert filtered > full and not ok, detail
+
+
+# --------------------------------------------------------------------------
+# the denoised bake (bake/denoised.py), in Blender
+
+
+@pytest.fixture
+def bake_scene(ext):
+    import bpy
+    from blender_helpers import module, select_only
+    demo = module(ext, "demo_scene")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    objs = list(demo.suzanne_over_plane(1, grid=48))
+    demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
+    select_only(bpy.context, objs)
+    return bpy.context, objs
+
+
+def test_denoised_bake_against_every_ray_under_other_worlds(ext, bake_scene):
+    """Each object is either filtered (half the rays; then, relit under other worlds
+    against a dense reference, within 10% of the error of every ray) or, where the
+    gate says the filter loses, baked with every ray exactly as without it.  (Here
+    the ground is filtered and Suzanne, coarse for its shadows, is not.)"""
+    import bpy
+    from blender_helpers import module
+    J, S, W, demo = (module(ext, n) for n in ("job", "settings", "world", "demo_scene"))
+    context, objs = bake_scene
+
+    def bake(**kw):
+        job = J.BakeJob(context, objs, S.BakeSettings(order=5, suns='OFF', skip_unchanged=False, **kw))
+        rep = job.run()
+        return {o.name: job.results[o.name] for o in objs}, {o["name"]: o for o in rep["objects"]}
+
+    ref, _ = bake(rays=1024, early_stop=False, seed=5)
+    plain, plain_rep = bake(rays=128)
+    dn, dn_rep = bake(rays=128, denoise=True)
+    every, every_rep = bake(rays=128, denoise=True, early_stop=False)      # --all-rays: no filter
+    for name in plain:
+        assert "denoise" not in every_rep[name]
+        assert np.array_equal(every[name].transfer, plain[name].transfer)
+        assert dn[name].fingerprint not in (every[name].fingerprint, plain[name].fingerprint)
+    used = {n: o["denoise"]["used"] for n, o in dn_rep.items()}
+    assert set(used) == set(plain)
+    for name, on in used.items():
+        if not on:
+            assert np.array_equal(dn[name].transfer, plain[name].transfer)
+            continue
+        d = dn_rep[name]["denoise"]
+        assert d["rays_cast_per_element"] == 64 and dn_rep[name]["rays_cast"] < plain_rep[name]["rays_cast"]
+        assert dn_rep[name]["rays"] == 128
+    for world in ("sunset", "studio"):
+        demo.make_world(bpy.context.scene, demo.bundled_hdri(world), rotation=(0.3, 0.0, 1.1))
+        lig = W.world_lighting(bpy.context.scene, 5, dering='NONE')[0]
+        for name in used:
+            r = ref[name].transfer @ lig
+            err = {k: np.sqrt(np.mean((t[name].transfer @ lig - r) ** 2) / np.mean(r ** 2))
+                   for k, t in (("plain", plain), ("denoised", dn))}
+            print(world, name, used[name], err)
+            assert err["denoised"] <= 1.1 * err["plain"] + 1e-4, (world, name, err)
+    assert any(used.values()), used

@@ -14,7 +14,7 @@ bpy = pytest.importorskip("bpy")
 NON_DEFAULT = ["--mode", "UNSHADOWED", "--order", "auto", "--rays", "17", "--dering", "NONE",
                "--seed", "3", "--bounces", "1", "--suns", "off", "--sun-rays", "3",
                "--tolerance", "0.1", "--noise-target", "0.004", "--first-rays", "8",
-               "--no-leave-out", "--force", "--ray-engine", "bvhtree", "--all-rays"]
+               "--no-leave-out", "--force", "--ray-engine", "bvhtree", "--all-rays", "--denoise"]
 
 
 @pytest.fixture(scope="module")
