@@ -10,7 +10,8 @@ cycles  Suzanne subdivided twice over a 60x60 ground, Blender's courtyard HDRI:
         counts, all against a high-sample Cycles reference
         (``--reference-samples``, default 1024). Cycles' time for PRT's error is
         interpolated in log-log between the two sample counts around it. Also
-        the same bake with the BVHTree engine, and without the early stop.
+        the same bake with the BVHTree engine, without the early stop, and with
+        ``--denoise`` (issue 25: half the rays and the filter, where its gate lets it).
 bunny   With ``--bunny-obj PATH``, the Stanford bunny (an OBJ file, not shipped
         here) resting on the stand-in's ground. Without it, a stand-in:
         Suzanne subdivided three times (31,658 vertices, 63k triangles) with a
@@ -141,11 +142,15 @@ def describe(rep):
     cast = sum(o["rays_cast"] for o in rep["objects"])
     stop = ", ".join(f"{o['name']} {o['rays_cast']:,}" for o in rep["objects"])
     stops = [(o["name"], o["early_stop"]) for o in rep["objects"] if o.get("early_stop")]
+    dn = [(o["name"], o["denoise"]) for o in rep["objects"] if o.get("denoise")]
+    filtered = "; denoise: " + ", ".join(
+        f"{n} {'filtered' if d['used'] else 'every ray'} (gate {d['gate']['worst_ratio']})" for n, d in dn) \
+        if dn else ""
     how = "; ".join(f"{n} {'on' if d.get('used', True) else 'off'} (pilot predicts "
                     f"{d.get('predicted_saving', 0):.0%} fewer rays)" for n, d in stops)
     if stops:
         how = f"; early stop set by '{stops[0][1].get('binding')}': {how}"
-    return f"{e.get('engine')} ({e.get('threads')} threads), {cast:,} rays ({stop}){how}"
+    return f"{e.get('engine')} ({e.get('threads')} threads), {cast:,} rays ({stop}){how}{filtered}"
 
 
 # --- the scenes ---------------------------------------------------------------------
@@ -252,10 +257,13 @@ def section_cycles(M, args):
         print(f"    PRT default: {t_prt:.2f} s, {err:.2%} ({describe(report)}); Cycles at {err:.2%}: "
               f"{t_cyc:.2f} s ({how}); PRT / Cycles = {t_prt / t_cyc:.2f}x (target: at most 0.5x)")
         for label, kw in (("BVHTree engine", dict(ray_engine='BVHTREE')),
-                          ("no early stop", dict(early_stop=False))):
+                          ("no early stop", dict(early_stop=False)),
+                          ("--denoise", dict(denoise=True))):
             t, irr2, rep2 = prt_bake(M, objs, **kw)
-            print(f"    PRT {label}: {t:.2f} s, {E.rel_rmse(irr2, ref):.2%} ({describe(rep2)}); "
-                  f"{t / t_cyc:.2f}x Cycles")
+            err2 = E.rel_rmse(irr2, ref)
+            t_cyc2, _ = time_at_error(curve, err2)
+            print(f"    PRT {label}: {t:.2f} s, {err2:.2%} ({describe(rep2)}); "
+                  f"{t / t_cyc:.2f}x Cycles at PRT default's error, {t / t_cyc2:.2f}x Cycles at its own")
     print(f"  PRT / Cycles at PRT's error over {args.repeat} runs: "
           f"{min(ratios):.2f}-{max(ratios):.2f}x (load at the end {load_average():.2f})")
     return ratios
@@ -273,6 +281,7 @@ def _against_loop(M, args, scene, objs, label, reference_samples):
         t_loop, us = bare_loop_seconds(M, objs, sample=args.loop_sample, seed=rep)
         t_prt, irr, report = prt_bake(M, objs)
         t_old, irr_old, rep_old = prt_bake(M, objs, ray_engine='BVHTREE', early_stop=False)
+        t_dn, irr_dn, rep_dn = prt_bake(M, objs, denoise=True)
         ratios.append(t_prt / t_loop)
         print(f"  run {rep + 1} (load {la:.2f}): bare BVHTree loop, 256 rays x {nv:,} vertices: "
               f"{t_loop:.1f} s ({us:.2f} us/ray)")
@@ -280,6 +289,8 @@ def _against_loop(M, args, scene, objs, label, reference_samples):
               f"against Cycles ({describe(report)})")
         print(f"    PRT BVHTree, every ray: {t_old:.2f} s = {t_old / t_loop:.3f}x the loop, "
               f"{E.rel_rmse(irr_old, ref):.2%} against Cycles ({describe(rep_old)})")
+        print(f"    PRT --denoise: {t_dn:.2f} s = {t_dn / t_loop:.3f}x the loop, "
+              f"{E.rel_rmse(irr_dn, ref):.2%} against Cycles ({describe(rep_dn)})")
     print(f"  default bake / bare loop over {args.repeat} runs: {min(ratios):.3f}-{max(ratios):.3f}x")
     return ratios
 
