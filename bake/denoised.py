@@ -26,6 +26,7 @@ from ..core import denoise as core_denoise
 from ..core import relight as core_relight
 from ..core import sampling, transfer
 from ..blender import targets as mesh_targets
+from . import fingerprint as bake_fingerprint
 from . import shadowed
 
 #: A denoised bake casts this fraction of ``--rays``.
@@ -38,6 +39,8 @@ SIMULATED_DRAWS = 4
 PILOT_VERTICES = 64
 #: Seeds of those replicates, apart from the bake's, the estimate's and the early stop's.
 PILOT_SALT = 0xDE_5EED
+#: Centres of the patch the gate is first tried on (each with its one-ring).
+PATCH_CENTRES = 48
 
 
 def applies(job):
@@ -63,10 +66,22 @@ def transfer_pass(job, obj, target, res, span):
     job.settings = dataclasses.replace(full, rays=rays, early_stop=False)
     job.denoise_rays = rays                     # the fingerprint's (bake/fingerprint.py)
     try:
+        t0 = time.perf_counter()
+        unchanged = bake_fingerprint.may_skip(job) and bake_fingerprint.matches(
+            obj, bake_fingerprint.bake_fingerprint(job, target))
+        first = None if unchanged else patch_gate(job, target, rays, int(full.rays), int(full.order))
+        if first is not None and not first[0]:
+            job.settings, job.denoise_rays = full, None
+            res = yield from shadowed.transfer_pass(job, obj, target, res, span)
+            res.report["denoise"] = {"used": False, "patch": first[1], "pilot_rays": int(first[2]),
+                                     "rays_cap": int(full.rays), "seconds": round(first[3], 6),
+                                     "reason": "a patch of the object predicts the filter to leave more "
+                                               "error than every ray"}
+            return res
         res = yield from shadowed.transfer_pass(job, obj, target, res, span)
         if res.skipped:
             return res
-        t0 = time.perf_counter()
+        t0 = time.perf_counter() - (first[3] if first else 0.0)
         reps, pilot_rays = replicates(job, target, res.transfer, rays, int(full.order))
         calibration = core_denoise.measured_calibration(reps, rays, int(full.order))
         filtered, filt, variance = filter_transfer(target, res.transfer, rays, int(full.order), calibration)
@@ -78,7 +93,8 @@ def transfer_pass(job, obj, target, res, span):
     finally:
         job.settings, job.denoise_rays = full, None
     summary = dict(filt.summary(), rays_cast_per_element=rays, rays_cap=int(full.rays),
-                   pilot_rays=int(pilot_rays), gate=gate, seconds=round(time.perf_counter() - t0, 6))
+                   pilot_rays=int(pilot_rays) + (int(first[2]) if first else 0), gate=gate,
+                   patch=first[1] if first else None, seconds=round(time.perf_counter() - t0, 6))
     job.add_seconds("denoise", t0, obj)
     if not ok:
         # Predicted worse than the full budget under some test world (a coarse mesh
@@ -100,6 +116,59 @@ def transfer_pass(job, obj, target, res, span):
     res.report["denoise"] = dict(summary, used=True)
     res.transfer, res.relit, res.irradiance = filtered, relit, irradiance
     return res
+
+
+def patch_gate(job, target, rays, full_rays, order):
+    """The gate tried first on a patch, before the object's rays: ``PATCH_CENTRES``
+    elements evenly spaced by index with their one-rings, cast three times with the
+    bake's estimator (its own seed and two others), filtered as the object would be,
+    and judged on the centres (core.denoise.gate).  (ok, detail, rays cast,
+    seconds), or None where no centre's rays disagreed (then the object's own gate
+    decides)."""
+    t0 = time.perf_counter()
+    unit, valid = sampling.normalize_normals(target.normals)
+    pressed = np.asarray(target.pressed, dtype=bool)
+    cand = np.flatnonzero(valid & ~pressed)
+    if not cand.size:
+        return None
+    centres = np.unique(cand[np.linspace(0, cand.size - 1, min(PATCH_CENTRES, cand.size)).round()
+                             .astype(np.int64)])
+    edges = core_denoise.element_edges(target.own_triangles(), target.vertex_count)
+    member = np.zeros(target.vertex_count, dtype=bool)
+    member[centres] = True
+    is_c = member.copy()
+    member[edges[is_c[edges[:, 0]], 1]] = True
+    member[edges[is_c[edges[:, 1]], 0]] = True
+    patch = np.flatnonzero(member)
+    local = np.full(target.vertex_count, -1, dtype=np.int64)
+    local[patch] = np.arange(patch.size)
+    inside = member[edges[:, 0]] & member[edges[:, 1]]
+    estimator = shadowed.bake_estimator(job, target, 0.0)
+    seeds = [int(job.settings.seed)] + [int(sampling.vertex_seeds(int(job.settings.seed) ^ PILOT_SALT,
+                                                                  np.array([r]))[0]) for r in range(2)]
+    reps, cast = [], 0
+    for seed in seeds:
+        t, _, c = estimator(patch, order, seed)
+        reps.append(np.asarray(t, dtype=np.float64))
+        cast += int(c)
+    reps = np.stack(reps)
+    variance = core_denoise.transfer_variance(core_denoise.visible_fraction(reps[0]), rays, order)
+    variance[~valid[patch]] = 0.0
+    rows = local[centres]
+    noisy = variance > 0
+    if not noisy[rows].any():
+        return None
+    cal = core_denoise.measured_calibration(reps[:, noisy], rays, order)
+    tu = transfer.unshadowed_transfer(target.normals[patch], order)
+    filtered, filt = core_denoise.denoise(reps[0], tu, variance, local[edges[inside]], target.positions[patch],
+                                          unit[patch], keep=pressed[patch] | ~valid[patch], calibration=cal)
+    full_var = core_denoise.transfer_variance(core_denoise.visible_fraction(reps[0]), int(full_rays), order)
+    ok, detail = core_denoise.gate(reps[0], filtered, filt, variance, full_var, order, seed=seeds[0],
+                                   band_calibration=core_denoise.measured_calibration(reps[:, noisy], rays, order,
+                                                                                      by_band=True),
+                                   rows=rows)
+    detail.update(centres=int(centres.size), elements=int(patch.size))
+    return ok, detail, cast, time.perf_counter() - t0
 
 
 def replicates(job, target, coeffs, rays, order):

@@ -248,7 +248,7 @@ def _band_sums(x, order):
 
 
 def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, spectra=None,
-         band_calibration=None):
+         band_calibration=None, rows=None):
     """Whether the filtered transfer of fewer rays is predicted to be at least as
     good as the unfiltered transfer of the full budget under every test world
     (core/reference_spectra.py, and a constant world), averaged over orientations.
@@ -257,10 +257,12 @@ def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, s
     before, after (K, n): the transfer before and after ``denoise``; variance (K,):
     each element's transfer variance for the rays cast, variance_full for the full
     budget (``transfer_variance``, both calibrated as ``filt.calibration``);
-    band_calibration (order,): ``measured_calibration(..., by_band=True)``.
+    band_calibration (order,): ``measured_calibration(..., by_band=True)``; rows:
+    judge only these elements (the centres of a patch whose rings were filtered
+    too), default all.
     Per band l (the addition theorem gives each its share (2l + 1) / order^2 of the
-    noise, times the band's measured calibration): noise kept = the filter's passes on simulated noise of each element's
-    own size (``draws`` draws); bias = the change the filter made less the noise it
+    noise, times the band's measured calibration): noise kept = the filter's passes
+    on simulated noise of each element's own size (``draws`` draws); bias = the change the filter made less the noise it
     removed.  Under world j, a rotation-averaged relit mean square is
     sum_l P_jl / (2l + 1) E_l / pi^2, so the rule is
     sum_l S_jl (kept N_l + bias_l) <= sum_l S_jl N_full_l for every j."""
@@ -269,15 +271,17 @@ def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, s
     share = (2.0 * np.arange(order) + 1.0) / float(order * order)
     if band_calibration is not None:        # the measured split over the bands
         share = share * np.asarray(band_calibration, dtype=np.float64) / filt.calibration
-    noise = var.mean() * share
-    noise_full = var_full.mean() * share
+    sel = np.arange(len(var)) if rows is None else np.asarray(rows, dtype=np.int64)
+    noise = var[sel].mean() * share
+    noise_full = var_full[sel].mean() * share
     eps = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x6A7E]).standard_normal((len(var), draws))
     eps *= np.sqrt(var)[:, None]
-    out = apply(filt, eps)
+    out = apply(filt, eps)[sel]
+    eps = eps[sel]
     e2 = float((eps ** 2).sum())
     kept = float((out ** 2).sum()) / e2 if e2 > 0 else 1.0
     removed = float(((out - eps) ** 2).sum()) / e2 if e2 > 0 else 0.0
-    change = _band_sums(np.asarray(after) - np.asarray(before), order)
+    change = _band_sums((np.asarray(after) - np.asarray(before))[sel], order)
     bias = np.maximum(change - removed * noise, 0.0)
     worlds = dict(spectra if spectra is not None else SPECTRA)
     worlds["constant"] = (1.0,) + (0.0,) * (order - 1)
