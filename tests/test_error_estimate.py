@@ -162,7 +162,7 @@ SCENES = {
     "suzanne-forest": ("forest", _suzanne_over_plane, 'SHADOWED', 5, 256),
     # Denoised (bake/denoised.py: 32 of the 64 rays, then the filter), pure ray noise:
     # the estimate carries the noise through the filter.
-    "suzanne-constant-denoised": ("constant", _suzanne_over_plane, 'SHADOWED', 3, 64),
+    "suzanne-constant-denoised": ("constant", _suzanne_over_plane, 'SHADOWED', 3, 64, {"denoise": True}),
 }
 
 
@@ -170,14 +170,14 @@ SCENES = {
 def test_estimate_within_a_factor_of_two_of_the_measured_error(ext, mods, scene_id):
     import bpy
     from blender_helpers import select_only
-    hdri, geometry, mode, order, rays = SCENES[scene_id]
+    hdri, geometry, mode, order, rays, *extra = SCENES[scene_id]
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     _world(scene, mods["demo"], hdri)
     objects = geometry(bpy, mods["demo"])
     exact = mods["refs"].exact_reference(scene, objects, resolution=RESOLUTION, with_color=True)
     select_only(bpy.context, objects)
-    settings = mods["settings"].BakeSettings(mode=mode, order=order, rays=rays)
+    settings = mods["settings"].BakeSettings(mode=mode, order=order, rays=rays, **(extra[0] if extra else {}))
     if hasattr(settings, "suns"):
         settings.suns = 'OFF'           # plain SH: the suns stay in the SH (sun-aware has its own estimate)
     job = mods["job"].BakeJob(bpy.context, objects, settings)
@@ -191,6 +191,8 @@ def test_estimate_within_a_factor_of_two_of_the_measured_error(ext, mods, scene_
         detail = o["error_estimate_detail"]
         assert detail["method"] == ("analytic" if mode == 'UNSHADOWED' else "replicates")
         assert o["seconds"]["error_estimate"] >= 0.0
+        if extra:
+            assert "denoise" in o
         ratios[o["name"]] = est["total"] / measured
         print(f"{scene_id} {o['name']}: measured {measured:.4f}, estimate {est['total']:.4f} "
               f"(noise {est['noise']:.4f}, truncation {est['truncation']:.4f}), "
