@@ -1,14 +1,18 @@
-"""The denoised transfer pass (issue 25): a quarter of the rays, then the
-transfer filtered across the surface (core/denoise.py), at the error of the
-full budget.
+"""The denoised transfer pass (issue 25, ``--denoise``, off by default): half
+the rays, then the transfer filtered across the surface (core/denoise.py), where
+a gate predicts that this is at least as good as every ray.
 
 ``transfer_pass`` takes the place of ``shadowed.transfer_pass`` in the job's
-object passes.  Where it applies (``applies``: SHADOWED, early stop and denoise
-on, no chunked share or merge) it runs the plain transfer pass with
-``cast_rays`` rays per element (``--rays`` / ``FRACTION``, at least
-``MIN_RAYS``; ``--rays`` stays the cap) and no early stop, then filters the
-object's transfer over its element graph (its own triangles) and relights it.
-Elsewhere it is the plain pass, unchanged: ``--all-rays`` (and ``--no-denoise``)
+object passes and calls it.  Where it applies (``applies``: SHADOWED, early stop
+and denoise on, no noise target, no chunked share or merge) it first tries the
+gate on a patch of the object (``patch_gate``); if the filter loses there, the
+object is baked with every ray as without the setting.  Else the plain transfer
+pass runs with ``cast_rays`` rays per element (``--rays`` / ``FRACTION``, at
+least ``MIN_RAYS``; ``--rays`` stays the cap) and no early stop, the noise model
+is calibrated on replicates of the bake's own rays (``replicates``), the object's
+transfer is filtered over its element graph (its own triangles) and the gate is
+judged on the whole object; if it fails there, every ray is cast after all.
+Elsewhere it is the plain pass, unchanged: ``--all-rays`` (or no ``--denoise``)
 is the exact old bake.
 
 The report's error estimate is carried through the filter (``adjust_estimate``):

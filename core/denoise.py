@@ -124,7 +124,8 @@ class Filter:
         for p in self.passes:
             changed |= p[3]
         red = self.reduction[changed]
-        return {"passes": len(self.passes), "edges": int(self.edges), "calibration": round(self.calibration, 4), "elements_changed": int(changed.sum()),
+        return {"passes": len(self.passes), "edges": int(self.edges), "calibration": round(self.calibration, 4),
+                "elements_changed": int(changed.sum()),
                 "mean_variance_ratio": float(red.mean()) if red.size else 1.0}
 
 
@@ -262,8 +263,8 @@ def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, s
     too), default all.
     Per band l (the addition theorem gives each its share (2l + 1) / order^2 of the
     noise, times the band's measured calibration): noise kept = the filter's passes
-    on simulated noise of each element's own size (``draws`` draws); bias = the change the filter made less the noise it
-    removed.  Under world j, a rotation-averaged relit mean square is
+    on simulated noise of each element's own size (``draws`` draws); bias = the
+    change the filter made less the noise it removed.  Under world j, a rotation-averaged relit mean square is
     sum_l P_jl / (2l + 1) E_l / pi^2, so the rule is
     sum_l S_jl (kept N_l + bias_l) <= sum_l S_jl N_full_l for every j."""
     var = np.asarray(variance, dtype=np.float64) * filt.calibration
