@@ -43,8 +43,11 @@ SIMULATED_DRAWS = 4
 PILOT_VERTICES = 64
 #: Seeds of those replicates, apart from the bake's, the estimate's and the early stop's.
 PILOT_SALT = 0xDE_5EED
-#: Centres of the patch the gate is first tried on (each with its one-ring).
+#: Centres of the patch the gate is first tried on (each with its one-ring), and
+#: the ratio it must pass there: a screen for objects the filter clearly loses on
+#: (the object's own gate, on every element, then asks core.denoise.GATE_LIMIT).
 PATCH_CENTRES = 48
+PATCH_LIMIT = 1.0
 
 
 def applies(job):
@@ -91,9 +94,11 @@ def transfer_pass(job, obj, target, res, span):
         filtered, filt, variance = filter_transfer(target, res.transfer, rays, int(full.order), calibration)
         variance_full = core_denoise.transfer_variance(core_denoise.visible_fraction(res.transfer),
                                                        int(full.rays), int(full.order))
+        kept = first[1].get("kept_measured") if first else None
         ok, gate = core_denoise.gate(
             res.transfer, filtered, filt, variance, variance_full, int(full.order), seed=full.seed,
-            band_calibration=core_denoise.measured_calibration(reps, rays, int(full.order), by_band=True))
+            band_calibration=core_denoise.measured_calibration(reps, rays, int(full.order), by_band=True),
+            kept_floor=kept)
     finally:
         job.settings, job.denoise_rays = full, None
     summary = dict(filt.summary(), rays_cast_per_element=rays, rays_cap=int(full.rays),
@@ -114,7 +119,7 @@ def transfer_pass(job, obj, target, res, span):
     relit = irradiance * albedo
     est, detail = adjust_estimate(res.report["error_estimate"], res.report["error_estimate_detail"],
                                   res.relit, relit, variance * filt.calibration, filt, albedo, target,
-                                  job.lighting, full.seed)
+                                  job.lighting, full.seed, kept_floor=kept)
     res.report.update(error_estimate=est, error_estimate_detail=detail, clamped_values=int(clamped),
                       rays=int(full.rays))
     res.report["denoise"] = dict(summary, used=True)
@@ -167,11 +172,13 @@ def patch_gate(job, target, rays, full_rays, order):
     filtered, filt = core_denoise.denoise(reps[0], tu, variance, local[edges[inside]], target.positions[patch],
                                           unit[patch], keep=pressed[patch] | ~valid[patch], calibration=cal)
     full_var = core_denoise.transfer_variance(core_denoise.visible_fraction(reps[0]), int(full_rays), order)
+    kept = core_denoise.kept_share(filt, reps, tu, rows)
     ok, detail = core_denoise.gate(reps[0], filtered, filt, variance, full_var, order, seed=seeds[0],
                                    band_calibration=core_denoise.measured_calibration(reps[:, noisy], rays, order,
                                                                                       by_band=True),
-                                   rows=rows)
-    detail.update(centres=int(centres.size), elements=int(patch.size))
+                                   rows=rows, kept_floor=kept, limit=PATCH_LIMIT)
+    detail.update(centres=int(centres.size), elements=int(patch.size),
+                  kept_measured=None if kept is None else round(kept, 6))
     return ok, detail, cast, time.perf_counter() - t0
 
 
@@ -211,7 +218,7 @@ def filter_transfer(target, coeffs, rays, order, calibration=None):
 
 
 def adjust_estimate(estimate, detail, relit_before, relit_after, variance, filt, albedo, target,
-                    lighting, seed):
+                    lighting, seed, kept_floor=None):
     """The error estimate of the unfiltered transfer carried through the filter:
     (estimate, detail).  Noise: times the share of simulated noise (each element's
     own size, ``variance`` relit under ``lighting`` with its albedo) the filter
@@ -229,6 +236,8 @@ def adjust_estimate(estimate, detail, relit_before, relit_after, variance, filt,
     after = core_denoise.apply(filt, eps)
     e2 = float((eps[valid] ** 2).sum())
     kept = float((after[valid] ** 2).sum()) / e2 if e2 > 0 else 1.0
+    if kept_floor is not None:          # the patch's replicates (patch_gate): the larger
+        kept = max(kept, float(kept_floor))
     removed = float(((after - eps)[valid] ** 2).sum()) / e2 if e2 > 0 else 0.0
     noise_ms = (float(estimate["noise"]) * level) ** 2
     trunc_ms = (float(estimate["truncation"]) * level) ** 2

@@ -44,7 +44,7 @@ from .adaptive import calibrated_std
 from .reference_spectra import SPECTRA
 
 __all__ = ["MIN_NORMAL_COS", "RANGE", "DISTANCE", "PASSES", "element_edges", "transfer_variance",
-           "visible_fraction", "Filter", "denoise", "apply", "gate"]
+           "visible_fraction", "Filter", "denoise", "apply", "kept_share", "gate"]
 
 #: Neighbours whose normals differ by more than about 25 degrees do not mix.
 MIN_NORMAL_COS = float(np.cos(np.radians(25.0)))
@@ -65,6 +65,11 @@ PASSES = 1
 #: neighbour differences, tried first, grew with the ray count, 2.6 to 16, as the
 #: true differences took over: more bias.)
 NOISE_FACTOR = 2.0
+#: The gate keeps the filter only where its predicted mean square error is at most
+#: this share of the full budget's noise under every test world: its bias estimate is
+#: itself noisy (the demo's 289-vertex ground under a constant world, 32 rays: 0.97
+#: predicted, 2.8x measured), and the filtered grounds that did pay came at 0.44-0.69.
+GATE_LIMIT = 0.75
 #: Directed edges handled at once (memory: about 8 x order^2 bytes each).
 _EDGE_BLOCK = 200_000
 
@@ -248,8 +253,23 @@ def _band_sums(x, order):
     return np.array([sq[:, l * l:(l + 1) ** 2].sum(axis=1).mean() if len(sq) else 0.0 for l in range(order)])
 
 
+def kept_share(filt, replicates, unshadowed, rows):
+    """The share of the noise the filter's passes keep, measured: the spread over
+    independent replicates (M, K, n) of the same elements, each pushed through the
+    same passes, at ``rows``, over their spread before.  None without two replicates
+    or any spread."""
+    r = np.asarray(replicates, dtype=np.float64)
+    if r.ndim != 3 or r.shape[0] < 2:
+        return None
+    d = r - np.asarray(unshadowed, dtype=np.float64)[None]
+    f = np.stack([apply(filt, x) for x in d])[:, rows]
+    d = d[:, rows]
+    before = float(((d - d.mean(axis=0)) ** 2).sum())
+    return float(((f - f.mean(axis=0)) ** 2).sum()) / before if before > 0 else None
+
+
 def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, spectra=None,
-         band_calibration=None, rows=None):
+         band_calibration=None, rows=None, kept_floor=None, limit=None):
     """Whether the filtered transfer of fewer rays is predicted to be at least as
     good as the unfiltered transfer of the full budget under every test world
     (core/reference_spectra.py, and a constant world), averaged over orientations.
@@ -260,13 +280,15 @@ def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, s
     budget (``transfer_variance``, both calibrated as ``filt.calibration``);
     band_calibration (order,): ``measured_calibration(..., by_band=True)``; rows:
     judge only these elements (the centres of a patch whose rings were filtered
-    too), default all.
+    too), default all; kept_floor: the noise share kept measured on replicates
+    (``kept_share``), used where it is larger than the simulated one; limit: the
+    largest ratio that passes (GATE_LIMIT by default).
     Per band l (the addition theorem gives each its share (2l + 1) / order^2 of the
     noise, times the band's measured calibration): noise kept = the filter's passes
     on simulated noise of each element's own size (``draws`` draws); bias = the
     change the filter made less the noise it removed.  Under world j, a rotation-averaged relit mean square is
     sum_l P_jl / (2l + 1) E_l / pi^2, so the rule is
-    sum_l S_jl (kept N_l + bias_l) <= sum_l S_jl N_full_l for every j."""
+    sum_l S_jl (kept N_l + bias_l) <= GATE_LIMIT sum_l S_jl N_full_l for every j."""
     var = np.asarray(variance, dtype=np.float64) * filt.calibration
     var_full = np.asarray(variance_full, dtype=np.float64) * filt.calibration
     share = (2.0 * np.arange(order) + 1.0) / float(order * order)
@@ -282,6 +304,8 @@ def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, s
     e2 = float((eps ** 2).sum())
     kept = float((out ** 2).sum()) / e2 if e2 > 0 else 1.0
     removed = float(((out - eps) ** 2).sum()) / e2 if e2 > 0 else 0.0
+    if kept_floor is not None:          # measured on replicates (``kept_share``): the larger
+        kept = max(kept, float(kept_floor))
     change = _band_sums((np.asarray(after) - np.asarray(before))[sel], order)
     bias = np.maximum(change - removed * noise, 0.0)
     worlds = dict(spectra if spectra is not None else SPECTRA)
@@ -295,7 +319,7 @@ def gate(before, after, filt, variance, variance_full, order, seed=0, draws=4, s
         full = float((w * noise_full).sum())
         ratios[name] = float((w * (kept * noise + bias)).sum()) / full if full > 0 else np.inf
     worst = max(ratios, key=ratios.get) if ratios else None
-    ok = bool(ratios) and ratios[worst] <= 1.0
+    ok = bool(ratios) and ratios[worst] <= (GATE_LIMIT if limit is None else limit)
     return ok, {"noise_kept": round(kept, 6), "worst_world": worst,
                 "worst_ratio": round(ratios[worst], 4) if worst else None,
                 "bias_share": round(float(bias.sum() / max((kept * noise + bias).sum(), 1e-300)), 4)}

@@ -194,8 +194,8 @@ def bake_scene(ext):
     from blender_helpers import module, select_only
     demo = module(ext, "demo_scene")
     bpy.ops.wm.read_homefile(use_empty=True)
-    objs = list(demo.suzanne_over_plane(1, grid=48))
-    demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
+    objs = list(demo.suzanne_over_plane(2, grid=60))    # bench_vs_cycles' courtyard scene
+    demo.make_world(bpy.context.scene, demo.bundled_hdri("courtyard"))
     select_only(bpy.context, objs)
     return bpy.context, objs
 
@@ -216,9 +216,9 @@ def test_denoised_bake_against_every_ray_under_other_worlds(ext, bake_scene):
         return {o.name: job.results[o.name] for o in objs}, {o["name"]: o for o in rep["objects"]}
 
     ref, _ = bake(rays=1024, early_stop=False, seed=5)
-    plain, plain_rep = bake(rays=128)
-    dn, dn_rep = bake(rays=128, denoise=True)
-    every, every_rep = bake(rays=128, denoise=True, early_stop=False)      # --all-rays: no filter
+    plain, plain_rep = bake(rays=256)
+    dn, dn_rep = bake(rays=256, denoise=True)
+    every, every_rep = bake(rays=256, denoise=True, early_stop=False)      # --all-rays: no filter
     for name in plain:
         assert "denoise" not in every_rep[name]
         assert np.array_equal(every[name].transfer, plain[name].transfer)
@@ -230,8 +230,8 @@ def test_denoised_bake_against_every_ray_under_other_worlds(ext, bake_scene):
             assert np.array_equal(dn[name].transfer, plain[name].transfer)
             continue
         d = dn_rep[name]["denoise"]
-        assert d["rays_cast_per_element"] == 64 and dn_rep[name]["rays_cast"] < plain_rep[name]["rays_cast"]
-        assert dn_rep[name]["rays"] == 128
+        assert d["rays_cast_per_element"] == 128 and dn_rep[name]["rays_cast"] < plain_rep[name]["rays_cast"]
+        assert dn_rep[name]["rays"] == 256
     for world in ("sunset", "studio"):
         demo.make_world(bpy.context.scene, demo.bundled_hdri(world), rotation=(0.3, 0.0, 1.1))
         lig = W.world_lighting(bpy.context.scene, 5, dering='NONE')[0]

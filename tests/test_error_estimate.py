@@ -149,6 +149,10 @@ def _suzanne_over_plane(bpy, demo):
     return list(demo.suzanne_over_plane())
 
 
+def _suzanne_over_fine_plane(bpy, demo):
+    return list(demo.suzanne_over_plane(1, grid=48))     # a ground the denoiser's gate lets it filter
+
+
 def _sphere(bpy, demo):
     from blender_helpers import uv_sphere
     return [uv_sphere(color=(0.9, 0.9, 0.9))]
@@ -162,7 +166,7 @@ SCENES = {
     "suzanne-forest": ("forest", _suzanne_over_plane, 'SHADOWED', 5, 256),
     # Denoised (bake/denoised.py: 32 of the 64 rays, then the filter), pure ray noise:
     # the estimate carries the noise through the filter.
-    "suzanne-constant-denoised": ("constant", _suzanne_over_plane, 'SHADOWED', 3, 64, {"denoise": True}),
+    "suzanne-constant-denoised": ("constant", _suzanne_over_fine_plane, 'SHADOWED', 3, 64, {"denoise": True}),
 }
 
 
@@ -193,6 +197,7 @@ def test_estimate_within_a_factor_of_two_of_the_measured_error(ext, mods, scene_
         assert o["seconds"]["error_estimate"] >= 0.0
         if extra:
             assert "denoise" in o
+            print(f"{scene_id} {o['name']}: denoise used {o['denoise']['used']}")
         ratios[o["name"]] = est["total"] / measured
         print(f"{scene_id} {o['name']}: measured {measured:.4f}, estimate {est['total']:.4f} "
               f"(noise {est['noise']:.4f}, truncation {est['truncation']:.4f}), "
