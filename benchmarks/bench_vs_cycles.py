@@ -144,7 +144,8 @@ def describe(rep):
     stops = [(o["name"], o["early_stop"]) for o in rep["objects"] if o.get("early_stop")]
     dn = [(o["name"], o["denoise"]) for o in rep["objects"] if o.get("denoise")]
     filtered = "; denoise: " + ", ".join(
-        f"{n} {'filtered' if d['used'] else 'every ray'} (gate {d['gate']['worst_ratio']})" for n, d in dn) \
+        f"{n} {'filtered' if d['used'] else 'every ray'} (gate {(d.get('gate') or d.get('patch') or {}).get('worst_ratio')}"
+        f"{'' if d.get('gate') else ' on the patch'})" for n, d in dn) \
         if dn else ""
     how = "; ".join(f"{n} {'on' if d.get('used', True) else 'off'} (pilot predicts "
                     f"{d.get('predicted_saving', 0):.0%} fewer rays)" for n, d in stops)
