@@ -16,6 +16,8 @@ fixed seeds), estimate / measured per object:
       (pure ray noise)
     Suzanne over plane, sunrise (sun)   order 3, 64 rays      1.05     1.33
     Suzanne over plane, forest          order 5, 256 rays     1.28     0.99
+    Suzanne (subdivided twice) over a   order 5, 256 rays,    1.02     1.14
+      60x60 plane, courtyard            --denoise (the ground filtered)
 
 Over six estimate seeds (the subset and the replicates' randomisation) on these
 scenes at orders 3-8 and 16-256 rays the ratio stayed within 0.65-1.30.
@@ -150,7 +152,7 @@ def _suzanne_over_plane(bpy, demo):
 
 
 def _suzanne_over_fine_plane(bpy, demo):
-    return list(demo.suzanne_over_plane(1, grid=48))     # a ground the denoiser's gate lets it filter
+    return list(demo.suzanne_over_plane(2, grid=60))     # a ground the denoiser's gate lets it filter
 
 
 def _sphere(bpy, demo):
@@ -164,9 +166,10 @@ SCENES = {
     "suzanne-constant-noise": ("constant", _suzanne_over_plane, 'SHADOWED', 3, 16),
     "suzanne-sunrise-shadowed-truncation": ("sunrise", _suzanne_over_plane, 'SHADOWED', 3, 64),
     "suzanne-forest": ("forest", _suzanne_over_plane, 'SHADOWED', 5, 256),
-    # Denoised (bake/denoised.py: 32 of the 64 rays, then the filter), pure ray noise:
-    # the estimate carries the noise through the filter.
-    "suzanne-constant-denoised": ("constant", _suzanne_over_fine_plane, 'SHADOWED', 3, 64, {"denoise": True}),
+    # Denoised (bake/denoised.py: 128 of the 256 rays, then the filter, on the ground
+    # the gate lets through; Suzanne casts every ray): the estimate carries the noise
+    # through the filter and adds its bias.
+    "suzanne-courtyard-denoised": ("courtyard", _suzanne_over_fine_plane, 'SHADOWED', 5, 256, {"denoise": True}),
 }
 
 
