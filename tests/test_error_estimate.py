@@ -16,6 +16,8 @@ fixed seeds), estimate / measured per object:
       (pure ray noise)
     Suzanne over plane, sunrise (sun)   order 3, 64 rays      1.05     1.33
     Suzanne over plane, forest          order 5, 256 rays     1.28     0.99
+    Suzanne (subdivided twice) over a   order 5, 256 rays,    1.02     1.14
+      60x60 plane, courtyard            --denoise (the ground filtered)
 
 Over six estimate seeds (the subset and the replicates' randomisation) on these
 scenes at orders 3-8 and 16-256 rays the ratio stayed within 0.65-1.30.
@@ -149,6 +151,10 @@ def _suzanne_over_plane(bpy, demo):
     return list(demo.suzanne_over_plane())
 
 
+def _suzanne_over_fine_plane(bpy, demo):
+    return list(demo.suzanne_over_plane(2, grid=60))     # a ground the denoiser's gate lets it filter
+
+
 def _sphere(bpy, demo):
     from blender_helpers import uv_sphere
     return [uv_sphere(color=(0.9, 0.9, 0.9))]
@@ -160,6 +166,10 @@ SCENES = {
     "suzanne-constant-noise": ("constant", _suzanne_over_plane, 'SHADOWED', 3, 16),
     "suzanne-sunrise-shadowed-truncation": ("sunrise", _suzanne_over_plane, 'SHADOWED', 3, 64),
     "suzanne-forest": ("forest", _suzanne_over_plane, 'SHADOWED', 5, 256),
+    # Denoised (bake/denoised.py: 128 of the 256 rays, then the filter, on the ground
+    # the gate lets through; Suzanne casts every ray): the estimate carries the noise
+    # through the filter and adds its bias.
+    "suzanne-courtyard-denoised": ("courtyard", _suzanne_over_fine_plane, 'SHADOWED', 5, 256, {"denoise": True}),
 }
 
 
@@ -167,14 +177,14 @@ SCENES = {
 def test_estimate_within_a_factor_of_two_of_the_measured_error(ext, mods, scene_id):
     import bpy
     from blender_helpers import select_only
-    hdri, geometry, mode, order, rays = SCENES[scene_id]
+    hdri, geometry, mode, order, rays, *extra = SCENES[scene_id]
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
     _world(scene, mods["demo"], hdri)
     objects = geometry(bpy, mods["demo"])
     exact = mods["refs"].exact_reference(scene, objects, resolution=RESOLUTION, with_color=True)
     select_only(bpy.context, objects)
-    settings = mods["settings"].BakeSettings(mode=mode, order=order, rays=rays)
+    settings = mods["settings"].BakeSettings(mode=mode, order=order, rays=rays, **(extra[0] if extra else {}))
     if hasattr(settings, "suns"):
         settings.suns = 'OFF'           # plain SH: the suns stay in the SH (sun-aware has its own estimate)
     job = mods["job"].BakeJob(bpy.context, objects, settings)
@@ -188,6 +198,9 @@ def test_estimate_within_a_factor_of_two_of_the_measured_error(ext, mods, scene_
         detail = o["error_estimate_detail"]
         assert detail["method"] == ("analytic" if mode == 'UNSHADOWED' else "replicates")
         assert o["seconds"]["error_estimate"] >= 0.0
+        if extra:
+            assert "denoise" in o
+            print(f"{scene_id} {o['name']}: denoise used {o['denoise']['used']}")
         ratios[o["name"]] = est["total"] / measured
         print(f"{scene_id} {o['name']}: measured {measured:.4f}, estimate {est['total']:.4f} "
               f"(noise {est['noise']:.4f}, truncation {est['truncation']:.4f}), "
