@@ -24,6 +24,9 @@ def bake_properties(operator=False):
         if s.type is bool:
             out[s.name] = BoolProperty(**kw)
             continue
+        if s.type is str:
+            out[s.name] = StringProperty(**kw)
+            continue
         low, high = s.accept if operator and s.accept else (s.min, s.max)
         for key, value in (("min", low), ("max", high), ("soft_min", s.soft_min),
                            ("soft_max", s.soft_max), ("precision", s.precision)):

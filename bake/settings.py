@@ -54,6 +54,12 @@ RAY_ENGINE_ITEMS = (
     ('BVHTREE', "BVHTree", "Blender's mathutils BVHTree: one Python call per ray"),
     ('EMBREE', "Embree", "Intel Embree (embreex): whole batches of rays in C, on every core"),
 )
+TARGET_ITEMS = (
+    ('VERTEX', "Vertex Colors", "One value per vertex (or face corner), in colour attributes"),
+    ('IMAGE', "Image", "One value per texel of a UV map: a relightable lightmap image per object"),
+)
+MIN_IMAGE_SIZE = 16
+MAX_IMAGE_SIZE = 16384
 DERING_ITEMS = (
     ('AUTO', "Auto", "Window the lighting only when its reconstruction goes negative"),
     ('NONE', "None", "Use the projected coefficients as they are"),
@@ -70,6 +76,14 @@ def parse_order(text):
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"order must be a whole number or 'auto', got '{text}'") from None
+
+
+def parse_target(text):
+    """--target: vertex or image (any case)."""
+    value = str(text).strip().upper()
+    if value not in ('VERTEX', 'IMAGE'):
+        raise argparse.ArgumentTypeError(f"must be vertex or image, got '{text}'")
+    return value
 
 
 @dataclass(frozen=True)
@@ -161,7 +175,20 @@ SETTINGS = (
             cli="--all-rays", cli_negate=True,
             cli_help="cast --rays at every vertex the bound test leaves (no early stop: by default "
                      "a vertex stops once more rays would not change its error under any test world)"),
-)
+
+    # Texel bakes (lightmaps, issue 23; docs/lightmaps.md):
+    Setting("target", 'VERTEX', str, "Bake to", "Where the transfer is baked", items=TARGET_ITEMS,
+            cli="--target", cli_type=parse_target, cli_metavar="vertex|image",
+            cli_help="bake to vertex colours (VERTEX, default) or to a lightmap image per object "
+                     "through a UV map (IMAGE)"),
+    Setting("image_size", 1024, int, "Image Size", "Lightmap pixels per side (Bake to Image)",
+            min=MIN_IMAGE_SIZE, max=MAX_IMAGE_SIZE, soft_min=64, soft_max=4096, accept=(0, 10 ** 6),
+            cli="--image-size", cli_help=f"lightmap pixels per side (--target image), default 1024, "
+                                         f"{MIN_IMAGE_SIZE} to {MAX_IMAGE_SIZE}"),
+    Setting("uv_map", "", str, "UV Map", "The UV map the lightmap uses (empty: the mesh's render UV "
+            "map; none, or overlapping UVs: a new 'PRT Lightmap' UV map made with Lightmap Pack)",
+            cli="--uv-map", cli_metavar="NAME",
+            cli_help="the UV map of the lightmap (--target image); default: each mesh's render UV map"),)
 BY_NAME = {s.name: s for s in SETTINGS}
 #: The properties the panel copies from Scene.prt_lighting onto the prt.bake operator.
 UI_NAMES = tuple(s.name for s in SETTINGS if s.ui)
@@ -221,6 +248,15 @@ class _Rules:
         if isinstance(self.sun_rays, bool) or not 1 <= int(self.sun_rays) <= MAX_SUN_RAYS:
             raise BakeInputError(f"Sun rays per vertex must be between 1 and {MAX_SUN_RAYS}, "
                                  f"got {self.sun_rays}")
+        if str(self.target).upper() not in ('VERTEX', 'IMAGE'):
+            raise BakeInputError(f"Unknown bake target '{self.target}'; use VERTEX or IMAGE")
+        if self.target == 'IMAGE':
+            if isinstance(self.image_size, bool) or not MIN_IMAGE_SIZE <= int(self.image_size) <= MAX_IMAGE_SIZE:
+                raise BakeInputError(f"The lightmap image size must be between {MIN_IMAGE_SIZE} and "
+                                     f"{MAX_IMAGE_SIZE} pixels per side, got {self.image_size}")
+            if self.mode == 'INTERREFLECTED':
+                raise BakeInputError("Bake to Image supports SHADOWED and UNSHADOWED: the bounces "
+                                     "(INTERREFLECTED) are baked per vertex only so far")
         if self.mode == 'INTERREFLECTED' and not 0 <= int(self.bounces) <= interreflection.MAX_BOUNCES:
             raise BakeInputError(f"Bounces must be between 0 and {interreflection.MAX_BOUNCES}, "
                                  f"got {self.bounces}")

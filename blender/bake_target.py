@@ -108,6 +108,15 @@ class BakeTarget:
         """This object's loop triangles as element ids (T, 3); global index = local + start."""
         return self._triangles
 
+    def owns(self, ids, local):
+        """(n,) bool: whether this object's triangle ``local[i]`` (local index) is one
+        of element ``ids[i]``'s own faces (rule 2; casting.py asks)."""
+        return (self._triangles[local] == np.asarray(ids)[:, None]).any(axis=1)
+
+    def triangle_corners(self, local):
+        """World corners (n, 3, 3) of this object's triangles ``local`` (local indices)."""
+        return self.positions[self._triangles[local]]
+
     def ray_origins(self, vertex_ids, shifted=True):
         ids = np.asarray(vertex_ids, dtype=np.int64)
         origins = self.positions[ids] + self.normals[ids] * self.offsets[ids, None]

@@ -172,7 +172,7 @@ def _own_hits(target, hits, ids):
     start, stop = target.triangle_range
     k, r = np.nonzero((hits >= start) & (hits < stop))
     if len(k):
-        own = (target.own_triangles()[hits[k, r] - start] == ids[k, None]).any(axis=1)
+        own = target.owns(ids[k], hits[k, r] - start)
         k, r = k[own], r[own]
     return k, r
 
@@ -208,7 +208,7 @@ def _past_own_hit(target, d, o, tri, step):
     hit distance from the triangle's plane, in float64."""
     local = tri - target.triangle_range[0]
     n = target.triangle_normals()[local]
-    corners = target.positions[target.own_triangles()[local]] - o[:, None]     # (n, 3, 3)
+    corners = target.triangle_corners(local) - o[:, None]     # (n, 3, 3)
     dn = (d * n).sum(axis=1)
     num = (corners[:, 0] * n).sum(axis=1)
     t = np.divide(num, dn, out=np.zeros_like(num), where=dn != 0)
@@ -247,7 +247,7 @@ def _past_own_faces(target, k, d, tri, origin_arr, ids, steps):
         out_t[live] = t[live] + np.where(hit != SENTINEL, dist, 0.0)
         mine = (hit >= start) & (hit < stop)
         rows = np.flatnonzero(mine)
-        mine[rows] = (target.own_triangles()[hit[rows] - start] == verts[live[rows], None]).any(axis=1)
+        mine[rows] = target.owns(verts[live[rows]], hit[rows] - start)
         rows = np.flatnonzero(mine)
         live = live[rows]
         t[live] += dist[rows] + step[live]

@@ -360,6 +360,14 @@ class SceneGeometry:
 
     def target(self, obj):
         """The ``BakeTarget`` of an original mesh object that is in the tree."""
+        rec = self.checked_record(obj)
+        original = getattr(obj, "original", None) or obj
+        return self._vertex_target(rec, original)
+
+    def checked_record(self, obj):
+        """What the tree holds of an original mesh object (its world vertices and
+        triangles, matrix, [start, stop) of its triangles, box), after the checks
+        every bake target of it needs (GeometryError for the user)."""
         name = obj.name
         if obj.type != 'MESH':
             raise GeometryError(f"'{name}' is a {obj.type.lower()} object; only mesh objects can be baked")
@@ -380,6 +388,10 @@ class SceneGeometry:
                                 f"or pick another mesh")
         if has_zero_scale(rec.matrix):
             raise GeometryError(f"'{name}' has a zero scale on some axis; give it a real size before baking")
+        return rec
+
+    def _vertex_target(self, rec, original):
+        """The per-vertex (or per-corner) BakeTarget of a checked record."""
         layout = targets.mesh_layout(rec.normals_local, rec.triangles, rec.corners)
         if _stored_on_mesh(original.data, rec, layout):
             return BakeTarget(self, rec, layout, targets.placement_for(layout))

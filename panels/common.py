@@ -45,6 +45,11 @@ def draw_settings(layout, settings):
     row.enabled = settings.mode != 'UNSHADOWED'
     row.prop(settings, "ray_engine")
     row.prop(settings, "early_stop", text="Early Stop")
+    col.prop(settings, "target")
+    if settings.target == 'IMAGE':
+        row = col.row(align=True)
+        row.prop(settings, "image_size", text="Size")
+        row.prop(settings, "uv_map", text="UV")
 
 
 def draw_actions(layout, context):

@@ -14,7 +14,8 @@ bpy = pytest.importorskip("bpy")
 NON_DEFAULT = ["--mode", "UNSHADOWED", "--order", "auto", "--rays", "17", "--dering", "NONE",
                "--seed", "3", "--bounces", "1", "--suns", "off", "--sun-rays", "3",
                "--tolerance", "0.1", "--noise-target", "0.004", "--first-rays", "8",
-               "--no-leave-out", "--force", "--ray-engine", "bvhtree", "--all-rays"]
+               "--no-leave-out", "--force", "--ray-engine", "bvhtree", "--all-rays",
+               "--target", "image", "--image-size", "256", "--uv-map", "Lights"]
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def test_scene_and_operator_properties_are_the_table(S):
     scene, op = scene_rna(), operator_rna()
     assert {p.identifier for p in scene} - {"rna_type", "name", "live"} == set(S.UI_NAMES)
     assert {p.identifier for p in op} - {"rna_type"} == set(S.UI_NAMES)
-    assert len(S.UI_NAMES) == 13       # with ray_engine and early_stop (issue 17)
+    assert len(S.UI_NAMES) == 16       # with ray_engine and early_stop (issue 17), the lightmap three (23)
     for name in S.UI_NAMES:
         s, a, b = S.BY_NAME[name], scene[name], op[name]
         assert a.type == b.type and a.name == b.name == s.label, name
@@ -58,7 +59,7 @@ def test_scene_and_operator_properties_are_the_table(S):
         assert close(a.default, s.default) and close(b.default, s.default), name
         if s.items:
             assert items(a) == items(b) == [tuple(i) for i in s.items], name
-        elif s.type is not bool:
+        elif s.type not in (bool, str):
             assert (a.hard_min, a.hard_max) == pytest.approx(
                 (s.min if s.min is not None else a.hard_min, s.max if s.max is not None else a.hard_max)), name
             low, high = s.accept or (a.hard_min, a.hard_max)

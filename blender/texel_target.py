@@ -1,0 +1,175 @@
+"""One object's texels as bake elements: a lightmap's ``TexelTarget``.
+
+It has the interface of bake_target.BakeTarget (``positions``, ``normals``,
+``offsets``, ``ray_origins``, ``occlusion``, ``hits``, the self-hit rule), so the
+bake's passes (shadowed, suns, the error estimate, early stop, leave-out) run on
+it unchanged; an element is a baked texel of a UV map (core.raster: every texel
+a UV triangle touches, at a point inside that triangle).
+
+* **Where**: the world position interpolated over the texel's triangle
+  (barycentrics from core.raster), as Cycles' image bake places its samples
+  (kernel/integrator/init_from_bake.h: a point on the primitive at the pixel's
+  barycentrics).
+* **Normal**: the normal the render shades with, the mesh's corner normals
+  interpolated over the triangle (smooth, flat and custom normals alike).
+* **Rays**: start at the point lifted by the scene's ray offset along that
+  normal; a hit on the texel's own triangle is stepped past (Cycles skips the
+  primitive it bakes), every other triangle blocks.  Rays can meet the own
+  triangle only where the shading normal is not the face's (smooth shading).
+* Contact rules 3-4 (pressed faces, origins moved out of a touching surface)
+  are not applied to texels: texel points lie strictly inside their faces.
+
+``texel_target(geometry, obj, uv_map, size)`` builds one from the scene's tree.
+"""
+import threading
+
+import numpy as np
+
+from ..core import raster
+from . import casting, lightmap_uv, topology
+from .geometry import GeometryError
+
+
+class TexelLayout:
+    """The texels as the albedo reads them: each texel interpolates the values of
+    its triangle's face corners (``mean_over_items`` of per-corner values)."""
+    domain = 'CORNER'
+    per_vertex = False
+
+    def __init__(self, corner_count, triangle_loops, triangles, bary):
+        self.items = int(corner_count)
+        self.elements = len(triangles)
+        self._loops = triangle_loops[triangles]         # (E, 3) corners of each texel's triangle
+        self._bary = bary
+
+    def mean_over_items(self, values):
+        values = np.asarray(values, dtype=np.float64)
+        return np.einsum("ek,ek...->e...", self._bary, values[self._loops])
+
+
+class TexelPlacement:
+    """Where a texel bake's results go: one value per baked texel (the lightmap
+    store, blender/lightmap_store.py), never on the mesh's attributes."""
+    domain = 'TEXEL'
+    evaluated = None
+    of_item = None
+    obj = None
+
+    def __init__(self, count):
+        self.items = self.elements = int(count)
+
+    def to_items(self, values):
+        return values
+
+
+class TexelTarget:
+    """The texels of one object's lightmap as bake elements (see the module doc).
+
+    ``pixels`` (E,) the texel of each element in the ``size`` x ``size`` image (row
+    major from v = 0), ``triangle`` (E,) its triangle (local index), ``bary`` (E, 3),
+    ``uv_map`` the UV map, ``raster`` the core.raster.Raster.
+    """
+
+    def __init__(self, scene, rec, found, uv_map, corner_normals, triangle_loops, corner_count):
+        self.scene = scene
+        self.object_name = rec.name
+        self.raster = found
+        self.size = found.size
+        self.uv_map = uv_map
+        self.pixels = found.pixels
+        self.triangle = found.triangles
+        self.bary = found.bary
+        self.vertex_count = len(found.pixels)
+        self.mesh_vertex_count = rec.vertex_count
+        self.triangle_range = (rec.start, rec.stop)
+        self.layout = TexelLayout(corner_count, triangle_loops, self.triangle, self.bary)
+        self.placement = TexelPlacement(self.vertex_count)
+        self.evaluated_mesh = lambda: None
+        self.cast_count = 0
+        self.culled_count = 0
+        self.contact_count = 0
+        self._lock = threading.Lock()
+        self._world_tris = rec.positions[rec.triangles]                     # (T, 3, 3)
+        corners = self._world_tris[self.triangle]
+        self.positions = np.einsum("ek,ekc->ec", self.bary, corners)
+        local_n = np.einsum("ek,ekc->ec", self.bary, corner_normals[triangle_loops[self.triangle]])
+        self.normals = world_normals(rec.matrix, local_n)
+        self.offsets = scene.ray_offset(self.positions, self.normals, rec.box)
+        self._tri_normals = np.cross(self._world_tris[:, 1] - self._world_tris[:, 0],
+                                     self._world_tris[:, 2] - self._world_tris[:, 0])
+        self.pressed = np.zeros(self.vertex_count, dtype=bool)
+        self.pressed_triangles = np.zeros(self.vertex_count, dtype=np.int64)
+        self.nudges = None
+
+    def count_rays(self, cast=0, culled=0):
+        with self._lock:
+            self.cast_count += int(cast)
+            self.culled_count += int(culled)
+
+    def ray_origins(self, ids, shifted=True):
+        ids = np.asarray(ids, dtype=np.int64)
+        return self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
+
+    def pressed_rows(self, ids):
+        return None
+
+    def owns(self, ids, local):
+        """(n,) bool: whether triangle ``local[i]`` is texel ``ids[i]``'s own."""
+        return self.triangle[np.asarray(ids)] == np.asarray(local)
+
+    def triangle_corners(self, local):
+        return self._world_tris[local]
+
+    def triangle_normals(self):
+        return self._tri_normals
+
+    def may_hit_own_faces(self):
+        """(E,) bool: rays can meet the own triangle only where the shading normal
+        leans from the face's (a ray in its hemisphere may then go below the face)."""
+        g = self._tri_normals[self.triangle]
+        length = np.sqrt((g * g).sum(axis=1))
+        cos = np.abs((g * self.normals).sum(axis=1)) / np.where(length > 0, length, 1.0)
+        return (length == 0) | (cos < 1.0 - 1e-9)
+
+    def occlusion(self, ids, cull=True):
+        return casting.occlusion(self, ids, cull)
+
+    def hits(self, ids, cull=True):
+        return casting.hits(self, ids, cull)
+
+
+def world_normals(matrix, local):
+    """Local normals (E, 3) to unit world normals (inverse transpose); zero stays zero."""
+    n = np.asarray(local, dtype=np.float64) @ np.linalg.inv(np.asarray(matrix)[:3, :3])
+    length = np.sqrt((n * n).sum(axis=1))
+    return np.divide(n, length[:, None], out=np.zeros_like(n), where=length[:, None] > 1e-12)
+
+
+def corner_normals(mesh):
+    """(C, 3) float64: the normal the render shades each face corner with."""
+    buf = np.empty(len(mesh.loops) * 3, dtype=np.float32)
+    if len(buf):
+        mesh.corner_normals.foreach_get("vector", buf)
+    return buf.reshape(-1, 3).astype(np.float64)
+
+
+def texel_target(geometry, obj, uv_map, size):
+    """The TexelTarget of ``obj`` on UV map ``uv_map`` at ``size`` x ``size`` texels,
+    read from the evaluated mesh (its modifiers' UVs)."""
+    rec = geometry.checked_record(obj)
+    original = getattr(obj, "original", None) or obj
+    mesh = original.evaluated_get(geometry.depsgraph).data
+    loops = lightmap_uv.loop_triangles(mesh)
+    corner_vert = topology.corner_vertices(mesh)
+    if len(loops) != len(rec.triangles) or not np.array_equal(corner_vert[loops], rec.triangles):
+        raise GeometryError(f"'{obj.name}': some faces have a NaN or infinite vertex, so its "
+                            f"lightmap cannot be baked; fix its mesh first")
+    uv = lightmap_uv.loop_uvs(mesh, uv_map)[loops]
+    found = raster.rasterize(uv, size)
+    if not len(found.pixels):
+        raise lightmap_uv.LightmapUVError(f"'{obj.name}': UV map '{uv_map}' covers no texel of the "
+                                          f"image (its UVs lie outside 0..1)")
+    target = TexelTarget(geometry, rec, found, uv_map, corner_normals(mesh), loops, len(mesh.loops))
+    if rec.signature is not None:           # modifiers: the albedo reads the evaluated mesh
+        target.evaluated_mesh = lambda: original.evaluated_get(geometry.depsgraph).data
+    return target
