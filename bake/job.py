@@ -20,7 +20,7 @@ import uuid
 from ..core import adaptive
 from ..blender import geometry, linked, progress, rays, storage
 from ..blender import targets as mesh_targets
-from . import blas_threads, bounces, lighting, parts as bake_parts, relight_job, shadowed
+from . import blas_threads, bounces, lighting, lightmap_job, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
 from .errors import BakeInputError
@@ -82,6 +82,9 @@ class BakeJob:
         # The engine that casts (blender/rays.py); a merge takes the parts' own.
         self.ray_engine = (parts[0][0].get("ray_engine") if parts else None) or rays.resolve(settings.ray_engine)
         self.objects = mesh_objects(objects)
+        self.texel_targets = None   # Bake to Image: object name -> TexelTarget (lightmap_job.py)
+        if lightmap_job.applies(settings):
+            lightmap_job.check_job(self)
         check_shared_meshes(self.scene, self.objects)
         for obj in self.objects:
             if len(obj.data.polygons) == 0:
@@ -116,9 +119,15 @@ class BakeJob:
         return self._occluders
 
     def _read_scene(self):
-        """The scene's geometry and the job's objects' targets in it."""
+        """The scene's geometry and the job's objects' targets in it (their texels
+        for Bake to Image: lightmap_job.py)."""
+        uvs = lightmap_job.choose_uvs(self) if lightmap_job.applies(self.settings) else None
         self.geometry = geometry.SceneGeometry.from_depsgraph(self.context.evaluated_depsgraph_get(),
                                                               self.ray_engine)
+        if uvs is not None:
+            found = lightmap_job.targets(self, uvs)
+            self.texel_targets = {t.object_name: t for t in found}
+            return found
         return [self.geometry.target(obj) for obj in self.objects]
 
     # -- the passes -------------------------------------------------------------
@@ -153,6 +162,8 @@ class BakeJob:
                     res = yield from run_pass(self, obj, target, res, span)
                 res.placement = target.placement        # per vertex, per corner or evaluated items
                 res.report.update(mesh_targets.report_entry(obj, target))
+                if self.texel_targets is not None:
+                    res.report["lightmap"] = lightmap_job.report_entry(target)
             self.results[obj.name] = res
             done += target.vertex_count
         for run_pass in SCENE_PASSES:
@@ -187,8 +198,10 @@ class BakeJob:
         """Write every object's bake; validates all of them before writing any."""
         if self.share is not None:
             raise BakeInputError("A share of a bake (--chunk) is written with write_part, not committed")
+        texels = [r for r in self.results.values() if lightmap_job.is_texel(r)]
+        results = [r for r in self.results.values() if not lightmap_job.is_texel(r)]
         colors = {}         # what prt_relit / prt_irradiance get: (relit, irradiance, domain)
-        for res in self.results.values():
+        for res in results:
             colors[res.name], res.report["albedo_warnings"] = mesh_targets.stored_colors(
                 res.object, res.placement, res.irradiance)
             storage.check_writable(res.object.data, res.transfer, colors[res.name][0], res.sun,
@@ -196,8 +209,10 @@ class BakeJob:
         # Every object's new attributes first, under staging names: a failure
         # there (memory, Ctrl-C) removes them all again, so no mesh changes.
         staged = {}
+        staged_maps = {}
         try:
-            for res in self.results.values():
+            staged_maps = lightmap_job.stage(self, texels, self.texel_targets or {})
+            for res in results:
                 if not res.skipped:
                     t0 = time.perf_counter()
                     staged[res.name] = storage.stage_bake(res.object.data, res.transfer, colors[res.name][0],
@@ -205,11 +220,14 @@ class BakeJob:
                                                           placement=res.placement)
                     self.add_seconds("attribute_writes", t0, res.object)
         except BaseException:
-            for res in self.results.values():
+            lightmap_job.discard(staged_maps)
+            for res in results:
                 if res.name in staged:
                     storage.discard_staged(res.object.data)
             raise
-        for res in self.results.values():
+        for res in texels:
+            lightmap_job.finish(self, res, staged_maps[res.name], self._meta(res))
+        for res in results:
             t0 = time.perf_counter()
             if res.skipped:
                 # Unchanged since the stored bake: only the relit colours are new.

@@ -21,12 +21,14 @@ a UV triangle touches, at a point inside that triangle).
 
 ``texel_target(geometry, obj, uv_map, size)`` builds one from the scene's tree.
 """
+import hashlib
 import threading
+from typing import NamedTuple
 
 import numpy as np
 
 from ..core import raster
-from . import casting, lightmap_uv, topology
+from . import casting, lightmap_uv, materials, topology
 from .geometry import GeometryError
 
 
@@ -153,23 +155,61 @@ def corner_normals(mesh):
     return buf.reshape(-1, 3).astype(np.float64)
 
 
+def uv_digest(uv, size):
+    """What identifies a lightmap's texels: the UV triangles (as float32) and the size."""
+    h = hashlib.sha1(str(int(size)).encode())
+    h.update(np.ascontiguousarray(uv, dtype=np.float32).tobytes())
+    return h.hexdigest()
+
+
+class Texels(NamedTuple):
+    """A mesh's texels on one UV map: ``raster`` (core.raster.Raster), ``loops``
+    (T, 3) the corners of each loop triangle, ``corner_count``, ``digest`` (uv_digest)."""
+    raster: object
+    loops: np.ndarray
+    corner_count: int
+    digest: str
+
+    def layout(self):
+        return TexelLayout(self.corner_count, self.loops, self.raster.triangles, self.raster.bary)
+
+
+def read_texels(mesh, uv_map, size):
+    """The Texels of ``mesh`` (an evaluated mesh: what renders) on UV map ``uv_map``."""
+    loops = lightmap_uv.loop_triangles(mesh)
+    uv = lightmap_uv.loop_uvs(mesh, uv_map)[loops]
+    return Texels(raster.rasterize(uv, size), loops, len(mesh.loops), uv_digest(uv, size))
+
+
+def evaluated_mesh(obj, depsgraph):
+    original = getattr(obj, "original", None) or obj
+    return original.evaluated_get(depsgraph).data
+
+
+def texel_albedo(obj, mesh, texels):
+    """(albedo per texel (E, 3), notes): the face corners' albedo (blender/materials.py)
+    interpolated over each texel's triangle."""
+    values, notes = materials.corner_albedo(obj, mesh)
+    values = np.broadcast_to(np.asarray(values, dtype=np.float64), (texels.corner_count, 3))
+    return texels.layout().mean_over_items(values), notes
+
+
 def texel_target(geometry, obj, uv_map, size):
     """The TexelTarget of ``obj`` on UV map ``uv_map`` at ``size`` x ``size`` texels,
     read from the evaluated mesh (its modifiers' UVs)."""
     rec = geometry.checked_record(obj)
-    original = getattr(obj, "original", None) or obj
-    mesh = original.evaluated_get(geometry.depsgraph).data
-    loops = lightmap_uv.loop_triangles(mesh)
+    mesh = evaluated_mesh(obj, geometry.depsgraph)
+    texels = read_texels(mesh, uv_map, size)
     corner_vert = topology.corner_vertices(mesh)
-    if len(loops) != len(rec.triangles) or not np.array_equal(corner_vert[loops], rec.triangles):
+    if len(texels.loops) != len(rec.triangles) or not np.array_equal(corner_vert[texels.loops], rec.triangles):
         raise GeometryError(f"'{obj.name}': some faces have a NaN or infinite vertex, so its "
                             f"lightmap cannot be baked; fix its mesh first")
-    uv = lightmap_uv.loop_uvs(mesh, uv_map)[loops]
-    found = raster.rasterize(uv, size)
-    if not len(found.pixels):
+    if not len(texels.raster.pixels):
         raise lightmap_uv.LightmapUVError(f"'{obj.name}': UV map '{uv_map}' covers no texel of the "
                                           f"image (its UVs lie outside 0..1)")
-    target = TexelTarget(geometry, rec, found, uv_map, corner_normals(mesh), loops, len(mesh.loops))
+    target = TexelTarget(geometry, rec, texels.raster, uv_map, corner_normals(mesh), texels.loops,
+                         texels.corner_count)
+    target.texels = texels
     if rec.signature is not None:           # modifiers: the albedo reads the evaluated mesh
-        target.evaluated_mesh = lambda: original.evaluated_get(geometry.depsgraph).data
+        target.evaluated_mesh = lambda: evaluated_mesh(obj, geometry.depsgraph)
     return target

@@ -2,11 +2,13 @@
 import bpy
 
 from ..core.errors import PRTError
-from ..blender import display, storage
+from ..blender import display, lightmap_store, storage
 
 
 def baked_objects(objects):
-    return [o for o in objects if o.type == 'MESH' and storage.is_baked(o.data)]
+    """Meshes with a PRT bake: vertex colours or a lightmap."""
+    return [o for o in objects if o.type == 'MESH'
+            and (storage.is_baked(o.data) or lightmap_store.is_baked(o.data))]
 
 
 class PRT_OT_toggle(bpy.types.Operator):
@@ -20,8 +22,7 @@ class PRT_OT_toggle(bpy.types.Operator):
         if not objs:
             self.report({'ERROR'}, "No baked mesh in the scene: bake first")
             return {'CANCELLED'}
-        showing = storage.read_meta(objs[0].data).get("display", 'RELIT')
-        target = 'ORIGINAL' if showing == 'RELIT' else 'RELIT'
+        target = 'ORIGINAL' if display.showing(objs[0]) == 'RELIT' else 'RELIT'
         try:
             display.show(context, objs, target)
         except PRTError as exc:

@@ -1,0 +1,171 @@
+"""Texel bakes (``target`` IMAGE) inside a BakeJob: each object's UV map (and the
+``PRT Lightmap`` UV map where it has none fit), its texels as bake elements
+(blender/texel_target.py), the memory a bake needs, and the staged commit of
+the lightmap store and images (blender/lightmap_store.py).
+
+The passes (shadowed, suns, the estimate, early stop) run on the texel targets
+unchanged; this module is only where they are made and where their results go.
+"""
+import os
+
+import numpy as np
+
+from ..core import dilate, raster
+from ..core import sun as core_sun
+from ..blender import lightmap_store, lightmap_uv, texel_target
+from . import suns as sun_shadows
+from .errors import BakeInputError
+from .settings import megabytes
+
+#: Texels of margin around each UV island (Cycles' bake margin default).
+MARGIN = 16
+#: Working bytes per baked texel beside its coefficients (positions, normals,
+#: noise, relit, albedo, estimate, images ...), measured on the 512 px floor.
+TEXEL_BYTES = 640
+#: Bytes per image pixel of the rasterisation and the margin.
+PIXEL_BYTES = 56
+#: A bake may use at most this fraction of the machine's memory.
+MEMORY_SHARE = 0.5
+NO_CHUNKS = ("Bake to Image does not split into chunks yet (--chunk, --workers, the farm): "
+             "bake lightmaps in one process")
+
+
+def applies(settings):
+    return str(settings.target).upper() == 'IMAGE'
+
+
+def is_texel(res):
+    return getattr(res.placement, "domain", None) == 'TEXEL'
+
+
+def check_job(job):
+    """What a texel bake refuses before any work."""
+    if job.share is not None or job.parts is not None:
+        raise BakeInputError(NO_CHUNKS)
+
+
+def physical_memory():
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 16 * 2 ** 30
+
+
+def needed_bytes(texels, pixels, order):
+    """Working memory of a texel bake: per texel its coefficients (float64, with
+    the round buffers) and the rest, per pixel the raster and margin."""
+    n = order * order
+    return int(texels * (n * 8 * 3 + TEXEL_BYTES) + pixels * PIXEL_BYTES)
+
+
+def check_memory(job, obj, mesh, uv_map):
+    """A clear error when the bake of ``obj`` would not fit in memory (how much it needs)."""
+    s = job.settings
+    size = int(s.image_size)
+    uv = lightmap_uv.triangle_uvs(mesh, uv_map)
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    area = float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() / 2.0)
+    texels = min(area, 1.0) * size * size
+    order = 16 if s.auto_order else int(s.order)
+    need = needed_bytes(texels, size * size, order)
+    have = physical_memory()
+    if need > MEMORY_SHARE * have:
+        raise BakeInputError(
+            f"'{obj.name}': a {size} x {size} lightmap at order {order} needs about {megabytes(need)} "
+            f"of memory ({int(texels):,} texels), more than half of this machine's {megabytes(have)}: "
+            f"choose a smaller Image Size")
+
+
+def choose_uvs(job):
+    """Before the scene is read: each object's UV map (notes where PRT Lightmap was
+    made), and the memory check.  Returns {object name: (uv map, note)}."""
+    s = job.settings
+    out = {}
+    try:
+        for obj in job.objects:
+            depsgraph = job.context.evaluated_depsgraph_get()
+            mesh = texel_target.evaluated_mesh(obj, depsgraph)
+            out[obj.name] = lightmap_uv.choose(obj, s.uv_map, int(s.image_size), evaluated=mesh)
+            mesh = texel_target.evaluated_mesh(obj, job.context.evaluated_depsgraph_get())
+            check_memory(job, obj, mesh, out[obj.name][0])
+    except lightmap_uv.LightmapUVError as exc:
+        raise BakeInputError(str(exc)) from exc
+    return out
+
+
+def targets(job, uvs):
+    """The TexelTarget of each object (overlaps left after Lightmap Pack refused)."""
+    out = []
+    for obj in job.objects:
+        uv_map, note = uvs[obj.name]
+        try:
+            target = texel_target.texel_target(job.geometry, obj, uv_map, int(job.settings.image_size))
+        except lightmap_uv.LightmapUVError as exc:
+            raise BakeInputError(str(exc)) from exc
+        if target.raster.overlap:
+            raise BakeInputError(f"'{obj.name}': UV map '{uv_map}' still overlaps as the modifiers "
+                                 f"give it ({target.raster.overlap} texels; a Mirror or Array "
+                                 f"modifier stacks UVs): apply the modifier or unwrap by hand")
+        target.note = note
+        out.append(target)
+    return out
+
+
+def report_entry(target):
+    """What the report says about a texel bake's image."""
+    r = target.raster
+    entry = {"uv_map": target.uv_map, "image_size": int(target.size), "texels": int(len(r.pixels)),
+             "coverage": round(len(r.pixels) / float(target.size * target.size), 6),
+             "zero_area_uv_triangles": int(r.degenerate), "triangles_outside_uv_range": int(r.outside),
+             "margin": MARGIN}
+    if getattr(target, "note", None):
+        entry["lightmap_warnings"] = [target.note]
+    return entry
+
+
+def sun_values(res, suns):
+    """The suns' weights (E, S) to store (core.sun.sun_weights), or (E, 0)."""
+    if res.sun is None or not suns:
+        return np.zeros((len(res.transfer), 0))
+    vis, normals = res.sun
+    return core_sun.sun_weights(normals, [s.direction for s in suns], vis).T
+
+
+def images(target, res):
+    """(relit, irradiance) (size, size, 3) float32 with the island margin."""
+    source = dilate.source_map(raster.image_mask(target.raster), MARGIN)
+    return (dilate.fill(res.relit, target.raster.pixels, source),
+            dilate.fill(res.irradiance, target.raster.pixels, source))
+
+
+def stage(job, results, targets_by_name):
+    """Stage every texel result's store and images; {name: staged}."""
+    staged = {}
+    try:
+        for res in results:
+            target = targets_by_name[res.name]
+            values = np.concatenate([res.transfer, sun_values(res, job.suns if res.sun else [])], axis=1)
+            relit, irradiance = images(target, res)
+            staged[res.name] = (lightmap_store.stage(res.object.data, values, relit, irradiance), values.shape[1])
+    except BaseException:
+        for made, _ in staged.values():
+            lightmap_store.discard(made)
+        raise
+    return staged
+
+
+def discard(staged):
+    for made, _ in staged.values():
+        lightmap_store.discard(made)
+
+
+def finish(job, res, staged, meta):
+    """Swap one staged texel bake in (meta: the job's metadata of the bake)."""
+    target = job.texel_targets[res.name]
+    made, values = staged
+    stored_suns = sun_shadows.stored_suns(res.meta) if res.sun is not None else None
+    meta = dict(meta, uv_map=target.uv_map, size=int(target.size), margin=MARGIN,
+                elements=int(target.vertex_count), values=int(values),
+                coefficients=int(res.transfer.shape[1]), sun_values=int(values - res.transfer.shape[1]),
+                uv_digest=target.texels.digest, stored_suns=len(stored_suns[2]) if stored_suns else 0)
+    lightmap_store.finish(res.object.data, made, meta)
