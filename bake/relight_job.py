@@ -11,6 +11,7 @@ from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sun as core_sun
 from ..blender import cache, geometry, rays, storage, targets, topology, world
+from . import lightmap_relight
 from . import suns as sun_shadows
 from .errors import BakeInputError
 from .results import jsonable, report_warnings
@@ -80,6 +81,8 @@ def relight_objects(scene, objects, dering='AUTO'):
 
     Validates every object before writing any. Returns a report dict.
     """
+    objects = list(objects)
+    maps = lightmap_relight.baked(objects)         # lightmaps (Bake to Image)
     baked = []
     hits = 0
     for obj in objects:
@@ -88,10 +91,10 @@ def relight_objects(scene, objects, dering='AUTO'):
         t, meta, hit = cached_transfer(obj.data, obj)
         hits += hit
         baked.append((obj, t, meta))
-    if not baked:
+    if not baked and not maps:
         raise BakeInputError("No baked mesh among the objects: bake first")
-    order = max(int(meta.get("order") or np.sqrt(t.shape[1] // stored_channels(meta)))
-                for _, t, meta in baked)
+    order = max([int(meta.get("order") or np.sqrt(t.shape[1] // stored_channels(meta)))
+                 for _, t, meta in baked] + lightmap_relight.orders(maps))
     t0 = time.perf_counter()
     sun_relight = SunRelight(scene, order, dering)
     # The plain lighting, unless every object is sun-aware (each uses its sun mode's).
@@ -113,6 +116,7 @@ def relight_objects(scene, objects, dering='AUTO'):
                     "seconds": {"world": t_world, "relight": time.perf_counter() - t0}})
         if sun_entry is not None:
             out[-1]["suns"] = sun_entry
+    out += lightmap_relight.relight(maps, None, sun_relight)
     for (obj, colors), entry in zip(writes, out):
         t0 = time.perf_counter()
         storage.write_relit(obj.data, *colors)

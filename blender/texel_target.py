@@ -181,7 +181,11 @@ def read_texels(mesh, uv_map, size):
     return Texels(raster.rasterize(uv, size), loops, len(mesh.loops), uv_digest(uv, size))
 
 
-def evaluated_mesh(obj, depsgraph):
+def evaluated_mesh(obj, depsgraph=None):
+    """The mesh ``obj`` renders (its modifiers applied); ``depsgraph`` None: the context's."""
+    if depsgraph is None:
+        import bpy
+        depsgraph = bpy.context.evaluated_depsgraph_get()
     original = getattr(obj, "original", None) or obj
     return original.evaluated_get(depsgraph).data
 
@@ -213,3 +217,11 @@ def texel_target(geometry, obj, uv_map, size):
     if rec.signature is not None:           # modifiers: the albedo reads the evaluated mesh
         target.evaluated_mesh = lambda: evaluated_mesh(obj, geometry.depsgraph)
     return target
+
+
+def scene_texel_target(obj, uv_map, size, engine='AUTO'):
+    """A TexelTarget in the current scene (a relight whose suns moved casts from it)."""
+    import bpy
+    from .geometry import SceneGeometry
+    geometry = SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get(), engine)
+    return texel_target(geometry, obj, uv_map, size)

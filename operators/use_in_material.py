@@ -39,7 +39,7 @@ light their surroundings.
 import bpy
 from bpy.props import BoolProperty
 
-from ..blender import linked, material_nodes, materials, storage
+from ..blender import lightmap_store, linked, material_nodes, materials, storage
 from ..blender.world_nodes import input_socket
 from ..blender.compat import ensure_node_tree
 
@@ -48,6 +48,7 @@ ATTRIBUTE_NODE = f"{PREFIX} Attribute"
 EMISSION_NODE = f"{PREFIX} Emission"
 MULTIPLY_NODE = f"{PREFIX} Multiply"
 MIX_NODE = materials.RELIT_MIX          # materials looks through it to the user shader
+UV_NODE = f"{PREFIX} UV"
 
 
 def _ours(node):
@@ -95,11 +96,33 @@ def _textured_source(material):
     return None if src is None else (src, found[2])
 
 
-def wire(material, attribute=storage.RELIT, textured=True):
+def _source_node(nodes, lightmap):
+    """The node the relit colour comes from: a Color Attribute, or for a lightmap
+    (relit image, irradiance image, UV map) an Image Texture (linear, EXTEND: the
+    border texels beyond the image) on the lightmap's UV map."""
+    kind = "ShaderNodeVertexColor" if lightmap is None else "ShaderNodeTexImage"
+    node = nodes.get(ATTRIBUTE_NODE)
+    if node is not None and node.bl_idname != kind:
+        nodes.remove(node)
+        node = None
+    node = node or nodes.new(kind)
+    node.name = node.label = ATTRIBUTE_NODE
+    if lightmap is not None:
+        node.interpolation, node.extension = 'Linear', 'EXTEND'
+        uv = nodes.get(UV_NODE) or nodes.new("ShaderNodeUVMap")
+        uv.name = uv.label = UV_NODE
+        uv.uv_map = lightmap[2]
+        uv.location = node.location.x - 200.0, node.location.y
+        nodes.id_data.links.new(uv.outputs["UV"], node.inputs["Vector"])
+    return node
+
+
+def wire(material, attribute=storage.RELIT, textured=True, lightmap=None):
     """Wire the relit colours into the material (see module doc): ``attribute``
     into the Emission, or, where a node chain drives the albedo (and
     ``textured``: its meshes have ``prt_irradiance``), ``prt_irradiance`` times
-    that chain; returns False if it already was."""
+    that chain; ``lightmap`` (relit image, irradiance image, UV map name): the
+    images instead of the attributes. Returns False if it already was."""
     if is_wired(material):
         return False
     tree = ensure_node_tree(material)
@@ -110,9 +133,11 @@ def wire(material, attribute=storage.RELIT, textured=True):
         out = nodes.new("ShaderNodeOutputMaterial")
         out.location = (300.0, 0.0)
         outs = [out]
-    attr = nodes.get(ATTRIBUTE_NODE) or nodes.new("ShaderNodeVertexColor")
-    attr.name = attr.label = ATTRIBUTE_NODE
-    attr.layer_name = attribute if textured is None else storage.IRRADIANCE
+    attr = _source_node(nodes, lightmap)
+    if lightmap is None:
+        attr.layer_name = attribute if textured is None else storage.IRRADIANCE
+    else:
+        attr.image = lightmap[0] if textured is None else lightmap[1]
     emit = nodes.get(EMISSION_NODE) or nodes.new("ShaderNodeEmission")
     emit.name = emit.label = EMISSION_NODE
     emit.inputs["Strength"].default_value = 1.0 if textured is None else float(textured[1])
@@ -129,6 +154,8 @@ def wire(material, attribute=storage.RELIT, textured=True):
         links.new(next(o for o in mul.outputs if o.identifier == "Result_Color"), emit.inputs["Color"])
         mul.location = (x - 560.0, y - 120.0)
     attr.location, emit.location = (x - 760.0, y - 260.0), (x - 360.0, y - 220.0)
+    if lightmap is not None:
+        nodes[UV_NODE].location = (x - 1000.0, y - 260.0)
     for out in outs:
         src = _surface_source(out)
         if src is not None and _ours(src.node):
@@ -174,6 +201,19 @@ def unwire(material):
     return True
 
 
+def _baked(obj):
+    return storage.is_baked(obj.data) or lightmap_store.is_baked(obj.data)
+
+
+def _lightmap(obj):
+    """(relit image, irradiance image, UV map) of a lightmap-baked object, else None."""
+    if not lightmap_store.is_baked(obj.data):
+        return None
+    meta = lightmap_store.read_meta(obj.data)
+    relit, irradiance = lightmap_store.images(obj.data, meta)
+    return (relit, irradiance, meta["uv_map"]) if relit is not None else None
+
+
 def _material_users(material):
     return [o for o in bpy.data.objects if o.type == 'MESH'
             and any(s.material is material for s in o.material_slots)]
@@ -200,13 +240,12 @@ class PRT_OT_use_in_material(bpy.types.Operator):
                          description="Take the PRT nodes out again and restore the old links")
 
     def execute(self, context):
-        objs = [o for o in context.selected_objects if o.type == 'MESH' and storage.is_baked(o.data)]
+        objs = [o for o in context.selected_objects if o.type == 'MESH' and _baked(o)]
         if not objs:
             self.report({'ERROR'}, "No baked mesh is selected: bake first, then select it")
             return {'CANCELLED'}
         changed, skipped, not_saved = [], [], []
-        baked_ids = {o.as_pointer() for o in bpy.data.objects
-                     if o.type == 'MESH' and storage.is_baked(o.data)}
+        baked_ids = {o.as_pointer() for o in bpy.data.objects if o.type == 'MESH' and _baked(o)}
         for obj in objs:
             if linked.not_saved(obj.data):      # its slots and materials cannot be changed here
                 not_saved.append(f"'{obj.name}' ({linked.not_saved(obj.data)})")
@@ -227,6 +266,17 @@ class PRT_OT_use_in_material(bpy.types.Operator):
                 others = [o.name for o in _material_users(mat) if o.as_pointer() not in baked_ids]
                 if others:
                     skipped.append(f"'{mat.name}' (also used by unbaked {', '.join(sorted(others))})")
+                    continue
+                lightmap = _lightmap(obj)
+                if lightmap is not None or any(_lightmap(o) for o in _material_users(mat)):
+                    sharing = [o.name for o in _material_users(mat) if o is not obj]
+                    if sharing:     # each lightmap is its object's own image
+                        skipped.append(f"'{mat.name}' (its lightmap is '{obj.name}''s own image, and "
+                                       f"{', '.join(sorted(sharing))} use the material too)")
+                        continue
+                if lightmap is not None:
+                    if wire(mat, lightmap=lightmap):
+                        changed.append(mat.name)
                     continue
                 # a bake from before prt_irradiance existed renders prt_relit until relit
                 lit = all(storage.IRRADIANCE in o.data.color_attributes for o in _material_users(mat))

@@ -1,0 +1,131 @@
+"""Relighting lightmaps (texel bakes) from their stored transfer: prt.relight and
+live relighting write each object's relit and irradiance images.
+
+Per object, kept in memory between relights (keyed by the mesh, checked against
+its bake id and its UVs' digest): the transfer (E, n) float32, the suns'
+weights, the albedo per texel and the pixel -> texel map with the island margin
+(core.dilate).  A relight is then one (E, n) x (n, 3) product, the suns' part, a
+gather into the image and one image write.  Suns that moved since the bake are
+cast again from the texels (blender/texel_target.py), kept in memory.
+"""
+import time
+
+import numpy as np
+
+from ..core import dilate, raster
+from ..core import relight as core_relight
+from ..core import sun as core_sun
+from ..blender import cache, lightmap_store, texel_target
+from . import suns as sun_shadows
+from .errors import BakeInputError
+
+_ENTRIES = cache.Cache("lightmap relights", max_bytes=1 << 30)
+
+
+class Entry:
+    """What a relight of one lightmap needs (see the module doc)."""
+
+    def __init__(self, meta, values, texels, albedo, elements):
+        self.meta = meta
+        self.bake_id = meta.get("bake_id")
+        n = int(meta["coefficients"])
+        self.transfer = np.ascontiguousarray(values[:, :n], dtype=np.float32)
+        self.weights = np.ascontiguousarray(values[:, n:].T, dtype=np.float32)    # (S, E)
+        self.texels = texels
+        self.albedo = albedo.astype(np.float32)
+        self.elements = elements            # (P,) the texel each pixel shows, -1: none
+        self.recast = None                  # (sun key, weights) cast again for moved suns
+        self.nbytes = self.transfer.nbytes + self.weights.nbytes + self.albedo.nbytes + elements.nbytes
+
+
+def baked(objects):
+    return [o for o in objects if o.type == 'MESH' and lightmap_store.is_baked(o.data)]
+
+
+def orders(objects):
+    """The SH orders the lightmaps of ``objects`` were baked at."""
+    return [int(lightmap_store.read_meta(o.data)["order"]) for o in objects]
+
+
+def entry(obj, depsgraph, fresh_albedo=False):
+    """The Entry of a lightmap-baked object (BakeInputError when its UVs changed)."""
+    meta = lightmap_store.read_meta(obj.data)
+    mesh = texel_target.evaluated_mesh(obj, depsgraph)
+    texels = texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]))
+    if texels.digest != meta.get("uv_digest") or len(texels.raster.pixels) != int(meta["elements"]):
+        raise BakeInputError(f"'{obj.name}': its UV map '{meta['uv_map']}' or its faces changed since "
+                             f"its lightmap was baked; bake it again")
+    found = _ENTRIES.get(obj.data.as_pointer())
+    if found is not None and found.bake_id == meta.get("bake_id") and found.bake_id is not None:
+        if fresh_albedo:
+            found.albedo = texel_target.texel_albedo(obj, mesh, texels)[0].astype(np.float32)
+        return found
+    values = lightmap_store.read_values(obj.data, meta)
+    source = dilate.source_map(raster.image_mask(texels.raster), int(meta.get("margin", 0)))
+    made = Entry(meta, values, texels, texel_target.texel_albedo(obj, mesh, texels)[0],
+                 dilate.pixel_elements(texels.raster.pixels, source))
+    return _ENTRIES.put(obj.data.as_pointer(), made, size=made.nbytes)
+
+
+def sun_part(obj, found, current, sun_relight):
+    """(E, 3) the suns' irradiance of the current suns (0.0 without), and how."""
+    stored = sun_shadows.stored_suns(found.meta)
+    if stored is None or not current:
+        return 0.0, "none"
+    mode, rays, old = stored
+    powers = [s.power for s in current]
+    if found.weights.shape[0] == len(current) and sun_shadows.same_suns(old, current):
+        return core_sun.sun_colour(found.weights, powers, 1.0), "stored"
+    key = tuple((tuple(s.direction), float(s.radius)) for s in current)
+    if found.recast is None or found.recast[0] != key:
+        meta = found.meta
+        target = texel_target.scene_texel_target(obj, meta["uv_map"], int(meta["size"]))
+        if meta.get("mode") == 'UNSHADOWED':
+            vis = sun_shadows.unshadowed_visibility(target, current)
+        else:
+            gen = sun_shadows.cast_visibility(target, current, rays, int(meta.get("seed", 0)))
+            while True:
+                try:
+                    next(gen)
+                except StopIteration as stop:
+                    vis = stop.value[0]
+                    break
+        found.recast = (key, core_sun.sun_weights(target.normals, [s.direction for s in current], vis,
+                                                  np.float32))
+    return core_sun.sun_colour(found.recast[1], powers, 1.0), "re-cast"
+
+
+def images(found, irradiance):
+    """(relit, irradiance) (size, size, 3) float32 images of per-texel irradiance."""
+    size = int(found.meta["size"])
+    relit = irradiance * found.albedo
+    return (dilate.gather(relit, found.elements).reshape(size, size, 3),
+            dilate.gather(irradiance, found.elements).reshape(size, size, 3))
+
+
+def relight(objects, depsgraph, sun_relight, fresh_albedo=True):
+    """Relight the lightmaps of ``objects`` (every one checked before any image is
+    written); ``sun_relight``: the relight's relight_job.SunRelight (the world per
+    sun mode, read once).  Returns the report entries."""
+    pending, out = [], []
+    for obj in objects:
+        t0 = time.perf_counter()
+        found = entry(obj, depsgraph, fresh_albedo)
+        lighting, info = sun_relight.world(sun_relight.lighting_mode(found.meta))
+        current = sun_shadows.world_suns(info)
+        suns, how = sun_part(obj, found, current, sun_relight)
+        irradiance = core_relight.relight(found.transfer, lighting.astype(np.float32), 1.0)
+        irradiance, clamped = core_relight.clamp_negative(irradiance + suns)
+        relit, irr = images(found, irradiance.astype(np.float32))
+        lightmap_store.check(obj.data, np.zeros((0, 3)), (relit, irr))
+        pending.append((obj, relit, irr))
+        out.append({"name": obj.name, "target": "IMAGE", "texels": int(len(found.transfer)),
+                    "image_size": int(found.meta["size"]), "order": found.meta.get("order"),
+                    "mode": found.meta.get("mode"), "clamped_values": int(clamped),
+                    "suns": {"visibility": how},
+                    "seconds": {"relight": time.perf_counter() - t0}})
+    for (obj, relit, irr), rep in zip(pending, out):
+        t0 = time.perf_counter()
+        lightmap_store.write_images(obj.data, relit, irr)
+        rep["seconds"]["image_writes"] = time.perf_counter() - t0
+    return out
