@@ -57,7 +57,7 @@ import numpy as np
 
 from .core import relight as core_relight
 from .core.errors import PRTError
-from .bake import relight_job
+from .bake import lightmap_relight, relight_job
 from .blender import cache, materials, storage, targets, world, world_nodes, world_render, world_tree
 
 _log = logging.getLogger(__name__)
@@ -167,7 +167,8 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
     full render follows on a timer (``schedule_full_render``).
     Returns the event dict (also ``last_event()``), or None when nothing was to do."""
     objs = baked_objects(scene)
-    if not objs:
+    maps = lightmap_relight.baked(scene.objects)       # lightmaps: their images follow too
+    if not objs and not maps:
         return None
     t_start = time.perf_counter()
     entries, skipped = [], []
@@ -176,11 +177,11 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
             entries.append((obj, baked(obj)))
         except storage.StorageError as exc:
             skipped.append(f"{obj.name}: {exc}")
-    if not entries:
+    if not entries and not maps:
         return _event(reason, skipped=skipped, error="no valid bake")
     settings = getattr(scene, "prt_lighting", None)
     dering = settings.dering if settings is not None else 'AUTO'
-    order = max(e.order for _, e in entries)
+    order = max([e.order for _, e in entries] + lightmap_relight.orders(maps))
     src = source if source is not None else scene
     env = world.read_environment(src, load_image=False, order=order)
     sig = _signature(env, order, dering)
@@ -211,6 +212,16 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
         suns.write(obj)
         t_write += time.perf_counter() - t2
         t_relight += t2 - t1
+    if maps:
+        t1 = time.perf_counter()
+        try:
+            done = lightmap_relight.relight(maps, None, suns, fresh_albedo=False)
+        except PRTError as exc:
+            skipped.append(str(exc))
+            done = []
+        t_relight += sum(d["seconds"]["relight"] for d in done)
+        t_write += time.perf_counter() - t1 - sum(d["seconds"]["relight"] for d in done)
+        entries += [(o, None) for o in maps if o.name in {d["name"] for d in done}]
     _APPLIED.put(key, sig)
     _STATE["relights"] += 1
     render = info.get("render") or {}

@@ -59,13 +59,16 @@ def needed_bytes(texels, pixels, order):
 
 
 def check_memory(job, obj, mesh, uv_map):
-    """A clear error when the bake of ``obj`` would not fit in memory (how much it needs)."""
+    """A clear error when the bake of ``obj`` would not fit in memory (how much it
+    needs); ``uv_map`` None: the whole image counted as covered."""
     s = job.settings
     size = int(s.image_size)
-    uv = lightmap_uv.triangle_uvs(mesh, uv_map)
-    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
-    area = float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() / 2.0)
-    texels = min(area, 1.0) * size * size
+    area = 1.0
+    if uv_map is not None and mesh.uv_layers.get(uv_map) is not None:
+        uv = lightmap_uv.triangle_uvs(mesh, uv_map)
+        e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+        area = min(float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() / 2.0), 1.0)
+    texels = area * size * size
     order = 16 if s.auto_order else int(s.order)
     need = needed_bytes(texels, size * size, order)
     have = physical_memory()
@@ -83,8 +86,8 @@ def choose_uvs(job):
     out = {}
     try:
         for obj in job.objects:
-            depsgraph = job.context.evaluated_depsgraph_get()
-            mesh = texel_target.evaluated_mesh(obj, depsgraph)
+            mesh = texel_target.evaluated_mesh(obj, job.context.evaluated_depsgraph_get())
+            check_memory(job, obj, mesh, s.uv_map or lightmap_uv.render_uv(mesh))
             out[obj.name] = lightmap_uv.choose(obj, s.uv_map, int(s.image_size), evaluated=mesh)
             mesh = texel_target.evaluated_mesh(obj, job.context.evaluated_depsgraph_get())
             check_memory(job, obj, mesh, out[obj.name][0])

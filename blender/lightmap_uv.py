@@ -50,9 +50,15 @@ def triangle_uvs(mesh, name):
     return loop_uvs(mesh, name)[loop_triangles(mesh)]
 
 
+#: Overlaps are looked for at most at this size (they are geometric: a finer
+#: image only finds more texels of the same overlaps).
+OVERLAP_SIZE = 1024
+
+
 def overlap(mesh, name, size):
-    """How many texels of a ``size`` image two faces of UV map ``name`` cover."""
-    return raster.rasterize(triangle_uvs(mesh, name), size).overlap
+    """How many texels of a ``size`` image (at most OVERLAP_SIZE) two faces of UV
+    map ``name`` cover."""
+    return raster.rasterize(triangle_uvs(mesh, name), min(int(size), OVERLAP_SIZE)).overlap
 
 
 def render_uv(mesh):
