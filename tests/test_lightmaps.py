@@ -75,46 +75,53 @@ def test_the_cube_on_the_floor_shows_no_seam(ext, M):
     mesh = cube.data
     img = image_pixels(M.lightmap_store.images(mesh)[0])
     uv = M.lightmap_uv.loop_uvs(mesh, "UVMap")
-    co = np.array([v.co[:] for v in mesh.vertices])
-    # corners of each edge on both sides: faces sharing an edge with different UVs
+    # both sides of each edge: (corner a, corner b, the face's UV centre)
     sides = {}
     for poly in mesh.polygons:
         loops = list(poly.loop_indices)
+        centre = uv[loops].mean(axis=0)
         for a, b in zip(loops, loops[1:] + loops[:1]):
             va, vb = mesh.loops[a].vertex_index, mesh.loops[b].vertex_index
-            key = (min(va, vb), max(va, vb))
-            sides.setdefault(key, []).append((a, b) if va < vb else (b, a))
+            sides.setdefault((min(va, vb), max(va, vb)), []).append(
+                ((a, b) if va < vb else (b, a)) + (centre,))
     seams = 0
     level = float(np.sqrt((img ** 2).mean()))
     t = np.linspace(0.1, 0.9, 9)[:, None]
-    for (va, vb), pair in sides.items():
-        if len(pair) != 2:
-            continue
-        (a1, b1), (a2, b2) = pair
+    inward = 3.0 / 128                       # three texels into the face
+    for pair in sides.values():
+        (a1, b1, c1), (a2, b2, c2) = pair
         if np.allclose(uv[a1], uv[a2]) and np.allclose(uv[b1], uv[b2]):
             continue
         seams += 1
-        s1 = bilinear(img, uv[a1] + t * (uv[b1] - uv[a1]))
-        s2 = bilinear(img, uv[a2] + t * (uv[b2] - uv[a2]))
-        # corners of a cube: the two faces' normals differ, so compare each side's
-        # value with its own face interior just inside the edge instead
-        assert np.isfinite(s1).all() and np.isfinite(s2).all()
-        assert (s1 > 0.02 * level).all() and (s2 > 0.02 * level).all()
+        for a, b, c in pair:
+            on = uv[a] + t * (uv[b] - uv[a])
+            step = (c - on) / np.linalg.norm(c - on, axis=1)[:, None] * inward
+            edge, inside = bilinear(img, on), bilinear(img, on + step)
+            # what a render reads at the seam is its own face's light, not another
+            # island's or an unbaked texel: within the noise of the face inside
+            assert np.abs(edge - inside).max() < 0.04 * level, (edge, inside)
     assert seams >= 7
     lm.angle_camera(scene)
-    ref = lm.render_passes(scene, 96, 64, [floor], passes=("Diffuse Direct",))["Diffuse Direct"]
+    ref = lm.render_passes(scene, 96, 128, [floor], passes=("Diffuse Direct",))["Diffuse Direct"]
     assert bpy.ops.prt.use_in_material() == {'FINISHED'}
-    prt = lm.render_passes(scene, 96, 1, [floor], passes=("Emit",))["Emit"]
-    on_cube = ref.mean(axis=2) > 0
+    # 16 samples: the same antialiased silhouette as the reference's
+    prt = lm.render_passes(scene, 96, 16, [floor], passes=("Emit",))["Emit"]
+    from scipy.ndimage import binary_erosion
+    # not the silhouette (the pixel filter's 1.5 px)
+    on_cube = binary_erosion((ref.mean(axis=2) > 0) & (prt.mean(axis=2) > 0), iterations=2)
     from core.error import rel_rmse
     err = rel_rmse(prt[on_cube], ref[on_cube])
-    assert on_cube.sum() > 1000 and err < 0.06, err
-    # edge pixels (the seams in view) are no worse than the faces' interiors
-    lum = prt.mean(axis=2) - ref.mean(axis=2)
-    grad = np.abs(np.diff(ref.mean(axis=2), axis=0))[:, :-1] + np.abs(np.diff(ref.mean(axis=2), axis=1))[:-1]
-    edge = on_cube[:-1, :-1] & (grad > 0.1 * ref.mean())
+    # measured 3.2% against 256 spp (the lower side faces 4-5% darker: order 5's
+    # band limit of the floor's sharp horizon under the sunset's bright horizon)
+    assert on_cube.sum() > 1000 and err < 0.05, err
+    # the cube's edges in view (where its UV seams are) are no worse than its faces
+    lum = (prt - ref).mean(axis=2)[:-1, :-1]
+    r = ref.mean(axis=2)
+    grad = np.abs(np.diff(r, axis=0))[:, :-1] + np.abs(np.diff(r, axis=1))[:-1]
+    edge = on_cube[:-1, :-1] & (grad > 0.1 * r[r > 0].mean())
     inner = on_cube[:-1, :-1] & ~edge
-    assert np.sqrt((lum[:-1, :-1][edge] ** 2).mean()) < 2.5 * np.sqrt((lum[:-1, :-1][inner] ** 2).mean()) + 0.01
+    assert edge.sum() > 20
+    assert np.sqrt((lum[edge] ** 2).mean()) < 2.0 * np.sqrt((lum[inner] ** 2).mean())
 
 
 # --- storage, relight, Use in Material, Toggle, Clear ------------------------------
