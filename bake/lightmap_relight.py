@@ -51,15 +51,18 @@ def entry(obj, depsgraph, fresh_albedo=False):
     """The Entry of a lightmap-baked object (BakeInputError when its UVs changed)."""
     meta = lightmap_store.read_meta(obj.data)
     mesh = texel_target.evaluated_mesh(obj, depsgraph)
-    texels = texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]))
-    if texels.digest != meta.get("uv_digest") or len(texels.raster.pixels) != int(meta["elements"]):
-        raise BakeInputError(f"'{obj.name}': its UV map '{meta['uv_map']}' or its faces changed since "
-                             f"its lightmap was baked; bake it again")
+    stale = BakeInputError(f"'{obj.name}': its UV map '{meta['uv_map']}' or its faces changed since "
+                           f"its lightmap was baked; bake it again")
+    if texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]), True) != meta.get("uv_digest"):
+        raise stale
     found = _ENTRIES.get(obj.data.as_pointer())
     if found is not None and found.bake_id == meta.get("bake_id") and found.bake_id is not None:
         if fresh_albedo:
-            found.albedo = texel_target.texel_albedo(obj, mesh, texels)[0].astype(np.float32)
+            found.albedo = texel_target.texel_albedo(obj, mesh, found.texels)[0].astype(np.float32)
         return found
+    texels = texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]))
+    if len(texels.raster.pixels) != int(meta["elements"]):
+        raise stale
     values = lightmap_store.read_values(obj.data, meta)
     source = dilate.source_map(raster.image_mask(texels.raster), int(meta.get("margin", 0)))
     made = Entry(meta, values, texels, texel_target.texel_albedo(obj, mesh, texels)[0],
@@ -116,8 +119,9 @@ def relight(objects, depsgraph, sun_relight, fresh_albedo=True):
         suns, how = sun_part(obj, found, current, sun_relight)
         irradiance = core_relight.relight(found.transfer, lighting.astype(np.float32), 1.0)
         irradiance, clamped = core_relight.clamp_negative(irradiance + suns)
-        relit, irr = images(found, irradiance.astype(np.float32))
-        lightmap_store.check(obj.data, np.zeros((0, 3)), (relit, irr))
+        irradiance = irradiance.astype(np.float32, copy=False)
+        lightmap_store.check(obj.data, np.zeros((0, 3)), (irradiance, found.albedo))
+        relit, irr = images(found, irradiance)
         pending.append((obj, relit, irr))
         out.append({"name": obj.name, "target": "IMAGE", "texels": int(len(found.transfer)),
                     "image_size": int(found.meta["size"]), "order": found.meta.get("order"),

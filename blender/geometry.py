@@ -362,7 +362,7 @@ class SceneGeometry:
         """The ``BakeTarget`` of an original mesh object that is in the tree."""
         rec = self.checked_record(obj)
         original = getattr(obj, "original", None) or obj
-        return self._vertex_target(rec, original)
+        return _vertex_target(self, rec, original)
 
     def checked_record(self, obj):
         """What the tree holds of an original mesh object (its world vertices and
@@ -390,20 +390,20 @@ class SceneGeometry:
             raise GeometryError(f"'{name}' has a zero scale on some axis; give it a real size before baking")
         return rec
 
-    def _vertex_target(self, rec, original):
-        """The per-vertex (or per-corner) BakeTarget of a checked record."""
-        layout = targets.mesh_layout(rec.normals_local, rec.triangles, rec.corners)
-        if _stored_on_mesh(original.data, rec, layout):
-            return BakeTarget(self, rec, layout, targets.placement_for(layout))
-        # The modifiers change the topology: bake the evaluated mesh and store it per
-        # evaluated item (targets.py, evaluated.py), with a base map for the mesh itself.
-        items_of_vertex = np.zeros(rec.vertex_count, dtype=np.int64)
-        items_of_vertex[layout.vertex[::-1]] = layout.first_item[::-1]
-        base = targets.base_map(_local_positions(original.data), rec.local, items_of_vertex)
-        evaluated = {"signature": list(rec.signature), "base_map": base}
-        target = BakeTarget(self, rec, layout, targets.placement_for(layout, original, evaluated))
-        target.evaluated_mesh = lambda: original.evaluated_get(self.depsgraph).data
-        return target
+def _vertex_target(geometry, rec, original):
+    """The per-vertex (or per-corner) BakeTarget of a checked record."""
+    layout = targets.mesh_layout(rec.normals_local, rec.triangles, rec.corners)
+    if _stored_on_mesh(original.data, rec, layout):
+        return BakeTarget(geometry, rec, layout, targets.placement_for(layout))
+    # The modifiers change the topology: bake the evaluated mesh and store it per
+    # evaluated item (targets.py, evaluated.py), with a base map for the mesh itself.
+    items_of_vertex = np.zeros(rec.vertex_count, dtype=np.int64)
+    items_of_vertex[layout.vertex[::-1]] = layout.first_item[::-1]
+    base = targets.base_map(_local_positions(original.data), rec.local, items_of_vertex)
+    evaluated = {"signature": list(rec.signature), "base_map": base}
+    target = BakeTarget(geometry, rec, layout, targets.placement_for(layout, original, evaluated))
+    target.evaluated_mesh = lambda: original.evaluated_get(geometry.depsgraph).data
+    return target
 
 
 def _relative_length(diagonal, lows, highs, count, box):

@@ -153,8 +153,8 @@ def images(mesh, meta=None):
 
 
 def write_images(mesh, relit, irradiance):
-    """A relight's images (H, W, 3): into the stored images (made again if gone)."""
-    check(mesh, np.zeros((0, 3)), (relit, irradiance))
+    """A relight's images (H, W, 3), made of checked texels (``check``): into the
+    stored images (made again if gone)."""
     meta = read_meta(mesh)
     names = image_names(mesh)
     found = images(mesh, meta)

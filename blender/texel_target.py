@@ -174,10 +174,13 @@ class Texels(NamedTuple):
         return TexelLayout(self.corner_count, self.loops, self.raster.triangles, self.raster.bary)
 
 
-def read_texels(mesh, uv_map, size):
-    """The Texels of ``mesh`` (an evaluated mesh: what renders) on UV map ``uv_map``."""
+def read_texels(mesh, uv_map, size, digest_only=False):
+    """The Texels of ``mesh`` (an evaluated mesh: what renders) on UV map ``uv_map``
+    (``digest_only``: just its uv_digest, without rasterising)."""
     loops = lightmap_uv.loop_triangles(mesh)
     uv = lightmap_uv.loop_uvs(mesh, uv_map)[loops]
+    if digest_only:
+        return uv_digest(uv, size)
     return Texels(raster.rasterize(uv, size), loops, len(mesh.loops), uv_digest(uv, size))
 
 

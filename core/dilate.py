@@ -54,10 +54,10 @@ def fill(values, pixels, source, background=0.0):
 def gather(values, element, background=0.0):
     """(P, C) float32: ``values[element]``, ``background`` where element < 0."""
     values = np.asarray(values, dtype=np.float32).reshape(len(values), -1)
-    out = np.full((len(element), values.shape[1]), background, dtype=np.float32)
-    ok = element >= 0
-    out[ok] = values[element[ok]]
-    return out
+    padded = np.empty((len(values) + 1, values.shape[1]), dtype=np.float32)
+    padded[:-1] = values
+    padded[-1] = background
+    return padded.take(np.where(element >= 0, element, len(values)), axis=0)
 
 
 def pixel_elements(pixels, source):
