@@ -124,3 +124,34 @@ def compare(prt, cycles, shadow_fraction=0.85):
     floor = lum > 0
     shadow = floor & (lum < shadow_fraction * np.median(lum[floor]))
     return rel_rmse(prt[floor], cycles[floor]), rel_rmse(prt[shadow], cycles[shadow]), int(shadow.sum())
+
+
+def cycles_image_bake(obj, size, samples, uv_map=None, margin=16):
+    """Cycles' own image bake of ``obj`` (DIFFUSE, DIRECT: the light without the
+    colour, what the irradiance image holds): (size, size, 3) float64, rows from
+    v = 0.  The object's first material gets a temporary active Image Texture node."""
+    scene = bpy.context.scene
+    image = bpy.data.images.new("PRT Cycles Bake", size, size, alpha=False, float_buffer=True)
+    mat = obj.material_slots[0].material
+    nodes = mat.node_tree.nodes
+    node = nodes.new("ShaderNodeTexImage")
+    node.image = image
+    nodes.active = node
+    if uv_map is not None:
+        obj.data.uv_layers.active = obj.data.uv_layers[uv_map]
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o is obj)
+    bpy.context.view_layer.objects.active = obj
+    scene.render.engine = 'CYCLES'
+    scene.cycles.device = 'CPU'
+    scene.cycles.samples = int(samples)
+    scene.cycles.use_denoising = False
+    scene.render.bake.margin = margin
+    try:
+        bpy.ops.object.bake(type='DIFFUSE', pass_filter={'DIRECT'}, target='IMAGE_TEXTURES')
+        px = np.empty(size * size * 4, dtype=np.float32)
+        image.pixels.foreach_get(px)
+        return px.reshape(size, size, 4)[..., :3].astype(np.float64)
+    finally:
+        nodes.remove(node)
+        bpy.data.images.remove(image)

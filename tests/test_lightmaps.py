@@ -124,6 +124,33 @@ def test_the_cube_on_the_floor_shows_no_seam(ext, M):
     assert np.sqrt((lum[edge] ** 2).mean()) < 2.0 * np.sqrt((lum[inner] ** 2).mean())
 
 
+@pytest.mark.slow
+def test_texels_match_a_cycles_image_bake_of_a_sphere(ext, M):
+    """A smooth UV sphere under the forest HDRI, order 5, 64 px: the irradiance
+    image against Cycles' own DIFFUSE/DIRECT image bake of the same UV map, texel
+    for texel inside the islands (texel placement, interpolated positions and
+    normals).  Measured: 1.9% against 1024 spp (order 5's truncation and the
+    bake's noise), 3.2% against 128 spp, whose own noise is 3.2%."""
+    import bpy
+    from blender_helpers import uv_sphere
+    from core.error import rel_rmse
+    from scipy.ndimage import binary_erosion
+    lm = M.lightmaps
+    bpy.ops.wm.read_homefile(use_empty=True)
+    demo = module(ext, "evaluation.demo_scene")
+    demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
+    sphere = uv_sphere(segments=24, rings=12, color=(1.0, 1.0, 1.0))
+    assert bake_image([sphere], image_size=64, rays=128, suns='OFF') == {'FINISHED'}
+    ours = image_pixels(M.lightmap_store.images(sphere.data)[1]).astype(np.float64)
+    cycles = lm.cycles_image_bake(sphere, 64, 512)
+    meta = M.lightmap_store.read_meta(sphere.data)
+    texels = M.texel_target.read_texels(sphere.data, meta["uv_map"], 64)
+    inside = binary_erosion(M.raster.image_mask(texels.raster), iterations=2)
+    assert inside.sum() > 1000
+    err = rel_rmse(ours[inside], cycles[inside])
+    assert err < 0.035, err
+
+
 # --- storage, relight, Use in Material, Toggle, Clear ------------------------------
 
 def plane_under_box(scene):
@@ -163,6 +190,24 @@ def test_storage_survives_save_and_reload_and_relight_agrees(clean_scene, M, tmp
     bg.inputs["Strength"].default_value = 2.0
     assert bpy.ops.prt.relight() == {'FINISHED'}
     np.testing.assert_allclose(image_pixels(store.images(plane.data)[0]), 2.0 * after, rtol=1e-4, atol=1e-6)
+
+
+def test_live_relighting_updates_the_lightmap(clean_scene, ext, M):
+    import bpy
+    plane, box = plane_under_box(clean_scene)
+    assert bake_image([plane], image_size=32, mode='UNSHADOWED', suns='OFF') == {'FINISHED'}
+    first = image_pixels(M.lightmap_store.images(plane.data)[0]).copy()
+    live = module(ext, "live")
+    clean_scene.prt_lighting.live = True
+    try:
+        bg = next(n for n in clean_scene.world.node_tree.nodes if n.type == 'BACKGROUND')
+        bg.inputs["Strength"].default_value = 3.0
+        event = live.relight_scene(clean_scene, force=True)
+        assert "Plane" in event["objects"]
+    finally:
+        clean_scene.prt_lighting.live = False
+    np.testing.assert_allclose(image_pixels(M.lightmap_store.images(plane.data)[0]), 3.0 * first,
+                               rtol=1e-4, atol=1e-6)
 
 
 def test_half_floats_cost_under_a_thousandth(M):
