@@ -105,7 +105,10 @@ def _summary(report):
     for o in report["objects"]:
         est = o["error_estimate"]["total"]
         est = "unknown" if est is None else f"{est:.1%}"
-        print(f"  {o['name']}: {o['vertices']} vertices, {o['mode'].lower()} order {o['order']}, "
+        lightmap = o.get("lightmap")
+        what = (f"{lightmap['texels']} texels of a {lightmap['image_size']} px lightmap on UV map "
+                f"'{lightmap['uv_map']}'" if lightmap else f"{o['vertices']} vertices")
+        print(f"  {o['name']}: {what}, {o['mode'].lower()} order {o['order']}, "
               f"{o['rays_cast']} rays, {sum(o['seconds'].values()):.2f} s, estimated error {est}")
     _print_warnings(report)
 

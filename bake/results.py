@@ -106,6 +106,7 @@ def report_warnings(report):
             out.append(f"'{o['name']}': {o['clamped_values']} negative relit value(s) (SH ringing) "
                        f"clamped to 0")
         out.extend(o.get("mesh_warnings") or ())      # blender/targets.py: modifiers
+        out.extend((o.get("lightmap") or {}).get("lightmap_warnings") or ())   # PRT Lightmap made
         out.extend(f"'{o['name']}': {w}" for w in o.get("albedo_warnings") or ())
         invalid = int((o.get("leave_out") or {}).get("vertices_invalid") or 0)
         invalid -= (left_out.get(o["name"]) or {}).get("vertices", 0)   # told above

@@ -55,10 +55,25 @@ def triangle_uvs(mesh, name):
 OVERLAP_SIZE = 1024
 
 
+#: A UV map with more than this fraction of its triangles of zero area is collapsed.
+COLLAPSED = 0.5
+
+
 def overlap(mesh, name, size):
     """How many texels of a ``size`` image (at most OVERLAP_SIZE) two faces of UV
     map ``name`` cover."""
     return raster.rasterize(triangle_uvs(mesh, name), min(int(size), OVERLAP_SIZE)).overlap
+
+
+def unfit(mesh, name, size):
+    """Why UV map ``name`` cannot hold a lightmap (overlaps, or collapsed), or None."""
+    found = raster.rasterize(triangle_uvs(mesh, name), min(int(size), OVERLAP_SIZE))
+    tris = max(len(mesh.loop_triangles), 1)
+    if found.degenerate > COLLAPSED * tris:
+        return f"UV map '{name}' is collapsed ({found.degenerate} of {tris} triangles have no area)"
+    if found.overlap:
+        return f"UV map '{name}' overlaps ({found.overlap} texels are covered by two faces)"
+    return None
 
 
 def render_uv(mesh):
@@ -86,16 +101,15 @@ def choose(obj, name, size, evaluated=None):
     else:
         chosen = render_uv(mesh)
     if chosen is not None:
-        found = overlap(evaluated if evaluated is not None else mesh, chosen, size)
-        if not found:
+        why = unfit(evaluated if evaluated is not None else mesh, chosen, size)
+        if why is None:
             return chosen, None
-        why = f"UV map '{chosen}' overlaps ({found} texels are covered by two faces)"
     else:
         why = "it has no UV map"
     pack(obj)
-    found = overlap(mesh, LIGHTMAP_UV, size)
+    found = unfit(obj.data, LIGHTMAP_UV, size)
     if found:
-        raise LightmapUVError(f"'{obj.name}': Lightmap Pack gave overlapping UVs ({found} texels); "
+        raise LightmapUVError(f"'{obj.name}': Lightmap Pack could not unwrap it ({found}); "
                               f"unwrap it by hand into a UV map without overlaps")
     return LIGHTMAP_UV, (f"'{obj.name}': {why}, so its lightmap uses the new UV map "
                          f"'{LIGHTMAP_UV}' (Lightmap Pack); your UV maps are unchanged")

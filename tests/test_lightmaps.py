@@ -261,7 +261,10 @@ def test_no_uv_map_or_overlaps_get_a_prt_lightmap_uv_map(clean_scene, M):
         for k, li in enumerate(poly.loop_indices):
             uv.data[li].uv = [(0.1, 0.1), (0.9, 0.1), (0.9, 0.9), (0.1, 0.9)][k]
     uv.data.foreach_get("uv", user_uv)
-    assert bake_image([box, grid], image_size=32, mode='UNSHADOWED', suns='OFF') == {'FINISHED'}
+    job = M.job.BakeJob(bpy.context, [box, grid], M.settings.BakeSettings(
+        target='IMAGE', image_size=32, mode='UNSHADOWED', suns='OFF'))
+    report = job.run()
+    assert sum("Lightmap Pack" in w for w in report["warnings"]) == 2
     for obj in (box, grid):
         meta = M.lightmap_store.read_meta(obj.data)
         assert meta["uv_map"] == "PRT Lightmap"
@@ -290,6 +293,23 @@ def test_bad_input_is_one_clear_error_and_changes_nothing(clean_scene, M, kw, me
         bake_image([plane], **{"mode": 'UNSHADOWED', **kw})
     assert (snapshot(plane.data), len(bpy.data.images), len(bpy.data.meshes),
             len(plane.data.uv_layers)) == before
+
+
+def test_lightmap_pack_that_cannot_add_a_uv_map_is_a_clear_error(clean_scene, M):
+    """Eight collapsed UV maps (Blender's limit): no UV map can hold a lightmap and
+    PRT Lightmap cannot be added: one clear error, the mesh unchanged."""
+    import bpy
+    from blender_helpers import snapshot
+    plane, _ = plane_under_box(clean_scene)
+    mesh = plane.data
+    while len(mesh.uv_layers) < 8:
+        mesh.uv_layers.new()
+    for layer in mesh.uv_layers:
+        layer.data.foreach_set("uv", np.zeros(len(mesh.loops) * 2, dtype=np.float32))
+    before = snapshot(mesh), [u.name for u in mesh.uv_layers]
+    with pytest.raises(RuntimeError, match="Blender allows 8"):
+        bake_image([plane], image_size=32, mode='UNSHADOWED')
+    assert (snapshot(mesh), [u.name for u in mesh.uv_layers]) == before
 
 
 def test_chunks_are_refused_for_image_bakes(clean_scene, M):
