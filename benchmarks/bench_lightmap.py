@@ -14,6 +14,11 @@
    (E x 25) @ (25 x 3) matmul plus one image write (foreach_set and pack) of
    the same size, in the same run.
 5. Storage: the .blend size with the lightmap against without it.
+6. Against Cycles' image bake (--skip it: the slowest): the floor's lightmap
+   (--bake-size, default 256) against a Cycles DIFFUSE/DIRECT image bake at
+   --ref-spp (default 1024) as the reference; then Cycles image bakes at 8, 16,
+   32, ... samples until one is as close to the reference as PRT is, and the
+   time of each against PRT's bake time, in the same run.
 
 Run: .venv/bin/python benchmarks/bench_lightmap.py [--size 512] [--spp 512] [--render 512]
 """
@@ -124,6 +129,43 @@ def ray_cost(ext, size):
     return out
 
 
+def cycles_bake_case(ext, size, ref_spp):
+    import bpy
+    from scipy.ndimage import binary_erosion
+    lm = mod(ext, "evaluation.lightmaps")
+    store, tt = mod(ext, "blender.lightmap_store"), mod(ext, "blender.texel_target")
+    raster, rel_rmse = mod(ext, "core.raster"), mod(ext, "core.error").rel_rmse
+    scene, occ, floor = lm.floor_scene(subdivisions=2)
+    t0 = time.perf_counter()
+    ref = lm.cycles_image_bake(floor, size, ref_spp)
+    out = {"reference_spp": ref_spp, "reference_seconds": time.perf_counter() - t0}
+    select([floor])
+    t0 = time.perf_counter()
+    bpy.ops.prt.bake(mode='SHADOWED', order=5, target='IMAGE', image_size=size)
+    out["prt_seconds"] = time.perf_counter() - t0
+    img = store.images(floor.data)[1]
+    px = np.empty(size * size * 4, dtype=np.float32)
+    img.pixels.foreach_get(px)
+    ours = px.reshape(size, size, 4)[..., :3]
+    inside = binary_erosion(raster.image_mask(tt.read_texels(floor.data, "UVMap", size).raster),
+                            iterations=2)
+    out["prt_error"] = rel_rmse(ours[inside], ref[inside])
+    runs = []
+    spp = 8
+    while spp <= ref_spp // 2:
+        t0 = time.perf_counter()
+        c = lm.cycles_image_bake(floor, size, spp)
+        runs.append({"spp": spp, "seconds": time.perf_counter() - t0,
+                     "error": rel_rmse(c[inside], ref[inside])})
+        if runs[-1]["error"] <= out["prt_error"]:
+            break
+        spp *= 2
+    out["cycles"] = runs
+    reach = [r for r in runs if r["error"] <= out["prt_error"]]
+    out["prt_over_cycles_at_equal_error"] = out["prt_seconds"] / reach[0]["seconds"] if reach else None
+    return out
+
+
 def relight_cost(ext, size, repeat):
     import bpy
     lm = mod(ext, "evaluation.lightmaps")
@@ -158,7 +200,10 @@ def main():
     parser.add_argument("--spp", type=int, default=512)
     parser.add_argument("--relight-size", type=int, default=1024)
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--skip", nargs="*", default=(), choices=("floor", "cube", "rays", "relight"))
+    parser.add_argument("--bake-size", type=int, default=256)
+    parser.add_argument("--ref-spp", type=int, default=1024)
+    parser.add_argument("--skip", nargs="*", default=(),
+                        choices=("floor", "cube", "rays", "relight", "cycles_bake"))
     args = parser.parse_args()
     import cli
     ext = cli.load_checkout_as_extension()
@@ -171,6 +216,8 @@ def main():
         out["rays"] = ray_cost(ext, 256)
     if "relight" not in args.skip:
         out["relight"] = relight_cost(ext, args.relight_size, args.repeat)
+    if "cycles_bake" not in args.skip:
+        out["cycles_bake"] = cycles_bake_case(ext, args.bake_size, args.ref_spp)
     out["load_after"] = os.getloadavg()
     print(json.dumps(out, indent=1, default=float))
 

@@ -29,6 +29,11 @@ that Cycles or Eevee would render is wired.  Running it again changes nothing;
 ``remove=True`` (or Ctrl-Z: the operator is one undo step) puts the old link
 back and deletes exactly the nodes it added (named "PRT Relit ...").
 
+A lightmap-baked object (Bake to Image, docs/lightmaps.md) is wired the same
+way, an Image Texture of its relit (or irradiance) image on the lightmap's UV
+map (Linear, EXTEND) in place of the Color Attribute; a material it shares with
+another object is left alone with a warning (it cannot show two images).
+
 A material also used by an unbaked object is left alone with a warning (that
 object has no ``prt_relit`` and would render black); an empty slot gets a new
 material with Blender's default Principled BSDF under the mix (the albedo PRT
