@@ -210,6 +210,31 @@ def test_live_relighting_updates_the_lightmap(clean_scene, ext, M):
                                rtol=1e-4, atol=1e-6)
 
 
+def test_relight_after_the_sun_moved_equals_a_new_bake(ext, M):
+    """Sunset (a sun taken out of the SH): the world turned after the bake, Relight
+    casts the texels' sun rays again; the image equals a new bake under the turned
+    world (same seed) to the half floats' rounding."""
+    import bpy
+    from core.error import rel_rmse
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    demo = module(ext, "evaluation.demo_scene")
+    world = demo.make_world(scene, demo.bundled_hdri("sunset"))
+    bpy.ops.mesh.primitive_plane_add(size=2.0)
+    plane = bpy.context.object
+    bpy.ops.mesh.primitive_cube_add(size=0.5, location=(0.0, 0.0, 0.5))
+    assert bake_image([plane], image_size=32, rays=32) == {'FINISHED'}
+    assert M.lightmap_store.read_meta(plane.data)["stored_suns"] == 1
+    mapping = next(n for n in world.node_tree.nodes if n.type == 'MAPPING')
+    mapping.inputs["Rotation"].default_value[2] = 1.2
+    report = M.lightmap_relight.relight([plane], None, module(ext, "bake.relight_job").SunRelight(scene, 5, 'AUTO'))
+    assert report[0]["suns"]["visibility"] == "re-cast"
+    relit = image_pixels(M.lightmap_store.images(plane.data)[0]).copy()
+    assert bake_image([plane], image_size=32, rays=32) == {'FINISHED'}
+    fresh = image_pixels(M.lightmap_store.images(plane.data)[0])
+    assert rel_rmse(relit, fresh) < 1e-3
+
+
 def test_half_floats_cost_under_a_thousandth(M):
     rng = np.random.default_rng(0)
     t = rng.normal(0, 0.3, (5000, 25))
