@@ -58,11 +58,29 @@ def needed_bytes(texels, pixels, order):
     return int(texels * (n * 8 * 3 + TEXEL_BYTES) + pixels * PIXEL_BYTES)
 
 
-def check_memory(job, obj, mesh, uv_map):
+def image_size(settings, obj, mesh, uv_map):
+    """The lightmap side of ``obj``: ``image_size``, or with ``texel_density`` (texels
+    per metre) the power of two that gives its surface that density on UV map
+    ``uv_map`` (the UV area it covers), between 16 and ``image_size``."""
+    density = float(settings.texel_density)
+    if density <= 0 or uv_map is None or mesh.uv_layers.get(uv_map) is None:
+        return int(settings.image_size)
+    uv = lightmap_uv.triangle_uvs(mesh, uv_map)
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    uv_area = float(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() / 2.0)
+    world_area = texel_target.world_area(obj, mesh)
+    if uv_area <= 0 or world_area <= 0:
+        return int(settings.image_size)
+    want = density * np.sqrt(world_area / uv_area)
+    size = 1 << int(np.ceil(np.log2(max(want, 16.0))))
+    return int(min(size, int(settings.image_size)))
+
+
+def check_memory(job, obj, mesh, uv_map, size=None):
     """A clear error when the bake of ``obj`` would not fit in memory (how much it
     needs); ``uv_map`` None: the whole image counted as covered."""
     s = job.settings
-    size = int(s.image_size)
+    size = int(s.image_size) if size is None else int(size)
     area = 1.0
     if uv_map is not None and mesh.uv_layers.get(uv_map) is not None:
         uv = lightmap_uv.triangle_uvs(mesh, uv_map)
@@ -88,9 +106,11 @@ def choose_uvs(job):
         for obj in job.objects:
             mesh = texel_target.evaluated_mesh(obj, job.context.evaluated_depsgraph_get())
             check_memory(job, obj, mesh, s.uv_map or lightmap_uv.render_uv(mesh))
-            out[obj.name] = lightmap_uv.choose(obj, s.uv_map, int(s.image_size), evaluated=mesh)
+            uv_map, note = lightmap_uv.choose(obj, s.uv_map, int(s.image_size), evaluated=mesh)
             mesh = texel_target.evaluated_mesh(obj, job.context.evaluated_depsgraph_get())
-            check_memory(job, obj, mesh, out[obj.name][0])
+            size = image_size(s, obj, mesh, uv_map)
+            check_memory(job, obj, mesh, uv_map, size)
+            out[obj.name] = (uv_map, note, size)
     except lightmap_uv.LightmapUVError as exc:
         raise BakeInputError(str(exc)) from exc
     return out
@@ -100,9 +120,9 @@ def targets(job, uvs):
     """The TexelTarget of each object (overlaps left after Lightmap Pack refused)."""
     out = []
     for obj in job.objects:
-        uv_map, note = uvs[obj.name]
+        uv_map, note, size = uvs[obj.name]
         try:
-            target = texel_target.texel_target(job.geometry, obj, uv_map, int(job.settings.image_size))
+            target = texel_target.texel_target(job.geometry, obj, uv_map, size)
         except lightmap_uv.LightmapUVError as exc:
             raise BakeInputError(str(exc)) from exc
         if target.raster.overlap:

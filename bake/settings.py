@@ -185,6 +185,12 @@ SETTINGS = (
             min=MIN_IMAGE_SIZE, max=MAX_IMAGE_SIZE, soft_min=64, soft_max=4096, accept=(0, 10 ** 6),
             cli="--image-size", cli_help=f"lightmap pixels per side (--target image), default 1024, "
                                          f"{MIN_IMAGE_SIZE} to {MAX_IMAGE_SIZE}"),
+    Setting("texel_density", 0.0, float, "Texel Density", "Lightmap texels per metre, the same "
+            "for every object: each image is the power of two that gives its surface this density, at "
+            "most Image Size (0: every image is Image Size)", min=0.0, max=100000.0, soft_max=1024.0,
+            precision=1, accept=(0.0, 1e9), cli="--texel-density",
+            cli_help="lightmap texels per metre for every object (--target image): each image the "
+                     "power of two that gives it, at most --image-size; default 0 (off)"),
     Setting("uv_map", "", str, "UV Map", "The UV map the lightmap uses (empty: the mesh's render UV "
             "map; none, or overlapping UVs: a new 'PRT Lightmap' UV map made with Lightmap Pack)",
             cli="--uv-map", cli_metavar="NAME",
@@ -254,6 +260,9 @@ class _Rules:
             if isinstance(self.image_size, bool) or not MIN_IMAGE_SIZE <= int(self.image_size) <= MAX_IMAGE_SIZE:
                 raise BakeInputError(f"The lightmap image size must be between {MIN_IMAGE_SIZE} and "
                                      f"{MAX_IMAGE_SIZE} pixels per side, got {self.image_size}")
+            if not 0.0 <= float(self.texel_density) < float("inf"):
+                raise BakeInputError(f"The texel density must be 0 (off) or texels per metre, "
+                                     f"got {self.texel_density}")
             if self.mode == 'INTERREFLECTED':
                 raise BakeInputError("Bake to Image supports SHADOWED and UNSHADOWED: the bounces "
                                      "(INTERREFLECTED) are baked per vertex only so far")

@@ -193,6 +193,17 @@ def evaluated_mesh(obj, depsgraph=None):
     return original.evaluated_get(depsgraph).data
 
 
+def world_area(obj, mesh):
+    """The world surface area of ``mesh`` (``obj``'s evaluated mesh) in square metres."""
+    loops = lightmap_uv.loop_triangles(mesh)
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float64)
+    mesh.vertices.foreach_get("co", co)
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    world = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+    p = world[topology.corner_vertices(mesh)[loops]]
+    return float(np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum() / 2.0)
+
+
 def texel_albedo(obj, mesh, texels):
     """(albedo per texel (E, 3), notes): the face corners' albedo (blender/materials.py)
     interpolated over each texel's triangle."""

@@ -50,6 +50,7 @@ def draw_settings(layout, settings):
         row = col.row(align=True)
         row.prop(settings, "image_size", text="Size")
         row.prop(settings, "uv_map", text="UV")
+        col.prop(settings, "texel_density", text="Texels per Metre")
 
 
 def draw_actions(layout, context):

@@ -337,6 +337,22 @@ def test_lightmap_pack_that_cannot_add_a_uv_map_is_a_clear_error(clean_scene, M)
     assert (snapshot(mesh), [u.name for u in mesh.uv_layers]) == before
 
 
+def test_texel_density_sizes_each_image_by_its_surface(clean_scene, M):
+    """16 texels per metre: a 2 m plane gets 32 px, a 6 m one would get 128 (96
+    rounded up to a power of two) but Image Size 64 caps it, a tiny one gets the
+    16 px floor."""
+    import bpy
+    objs = []
+    for size, x in ((2.0, 0.0), (6.0, 10.0), (0.1, -5.0)):
+        bpy.ops.mesh.primitive_plane_add(size=size, location=(x, 0, 0))
+        objs.append(bpy.context.object)
+    constant_world(clean_scene)
+    assert bake_image(objs, image_size=64, texel_density=16.0, mode='UNSHADOWED', suns='OFF') == {'FINISHED'}
+    sizes = [M.lightmap_store.read_meta(o.data)["size"] for o in objs]
+    assert sizes == [32, 64, 16]
+    assert [M.lightmap_store.images(o.data)[0].size[0] for o in objs] == sizes
+
+
 def test_chunks_are_refused_for_image_bakes(clean_scene, M):
     import bpy
     plane, _ = plane_under_box(clean_scene)

@@ -15,7 +15,7 @@ NON_DEFAULT = ["--mode", "UNSHADOWED", "--order", "auto", "--rays", "17", "--der
                "--seed", "3", "--bounces", "1", "--suns", "off", "--sun-rays", "3",
                "--tolerance", "0.1", "--noise-target", "0.004", "--first-rays", "8",
                "--no-leave-out", "--force", "--ray-engine", "bvhtree", "--all-rays",
-               "--target", "image", "--image-size", "256", "--uv-map", "Lights"]
+               "--target", "image", "--image-size", "256", "--uv-map", "Lights", "--texel-density", "64"]
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_scene_and_operator_properties_are_the_table(S):
     scene, op = scene_rna(), operator_rna()
     assert {p.identifier for p in scene} - {"rna_type", "name", "live"} == set(S.UI_NAMES)
     assert {p.identifier for p in op} - {"rna_type"} == set(S.UI_NAMES)
-    assert len(S.UI_NAMES) == 16       # with ray_engine and early_stop (issue 17), the lightmap three (23)
+    assert len(S.UI_NAMES) == 17       # with ray_engine and early_stop (issue 17), the lightmap four (23)
     for name in S.UI_NAMES:
         s, a, b = S.BY_NAME[name], scene[name], op[name]
         assert a.type == b.type and a.name == b.name == s.label, name
