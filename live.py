@@ -58,7 +58,8 @@ import numpy as np
 from .core import relight as core_relight
 from .core.errors import PRTError
 from .bake import lightmap_relight, relight_job
-from .blender import cache, materials, storage, targets, world, world_nodes, world_render, world_tree
+from .blender import (cache, lightmap_store, materials, storage, targets, world, world_nodes, world_render,
+                      world_tree)
 
 _log = logging.getLogger(__name__)
 
@@ -215,7 +216,7 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
     if maps:
         t1 = time.perf_counter()
         try:
-            done = lightmap_relight.relight(maps, None, suns, fresh_albedo=False)
+            done = lightmap_relight.relight(maps, None, suns, fresh_albedo=False, pack=False)
         except PRTError as exc:
             skipped.append(str(exc))
             done = []
@@ -301,9 +302,15 @@ def on_load(*_args):
     cache.clear_all()       # a new file: every cache of the extension (blender/cache.py)
 
 
+@bpy.app.handlers.persistent
+def on_save_pre(*_args):
+    lightmap_store.pack_images(bpy.data.meshes)     # live relights write lightmaps unpacked
+
+
 _HANDLERS = (("depsgraph_update_post", on_depsgraph_update),
              ("frame_change_post", on_frame_change),
-             ("load_post", on_load))
+             ("load_post", on_load),
+             ("save_pre", on_save_pre))
 
 
 def _ours(fn, name):

@@ -106,10 +106,11 @@ def images(found, irradiance):
             dilate.gather(irradiance, found.elements).reshape(size, size, 3))
 
 
-def relight(objects, depsgraph, sun_relight, fresh_albedo=True):
+def relight(objects, depsgraph, sun_relight, fresh_albedo=True, pack=True):
     """Relight the lightmaps of ``objects`` (every one checked before any image is
     written); ``sun_relight``: the relight's relight_job.SunRelight (the world per
-    sun mode, read once).  Returns the report entries."""
+    sun mode, read once); ``pack`` False: the images are packed when the file is
+    saved (live relighting).  Returns the report entries."""
     pending, out = [], []
     for obj in objects:
         t0 = time.perf_counter()
@@ -130,6 +131,6 @@ def relight(objects, depsgraph, sun_relight, fresh_albedo=True):
                     "seconds": {"relight": time.perf_counter() - t0}})
     for (obj, relit, irr), rep in zip(pending, out):
         t0 = time.perf_counter()
-        lightmap_store.write_images(obj.data, relit, irr)
+        lightmap_store.write_images(obj.data, relit, irr, pack)
         rep["seconds"]["image_writes"] = time.perf_counter() - t0
     return out

@@ -138,11 +138,23 @@ def new_image(name, pixels):
     return image
 
 
-def set_pixels(image, pixels):
-    """Write (H, W, 3) linear pixels into ``image`` and pack it."""
+def set_pixels(image, pixels, pack=True):
+    """Write (H, W, 3) linear pixels into ``image`` and pack it (``pack`` False:
+    live relighting, whose images ``pack_images`` packs when the file is saved)."""
     image.pixels.foreach_set(_rgba(pixels).ravel())
     image.update()
-    image.pack()
+    if pack:
+        image.pack()
+
+
+def pack_images(meshes):
+    """Pack the lightmap images of every lightmap-baked mesh (before a save: live
+    relighting writes their pixels without packing)."""
+    for mesh in meshes:
+        if is_baked(mesh):
+            for image in images(mesh):
+                if image is not None and (image.is_dirty or image.packed_file is None):
+                    image.pack()
 
 
 def images(mesh, meta=None):
@@ -152,7 +164,7 @@ def images(mesh, meta=None):
     return tuple(bpy.data.images.get(meta.get(k, "")) for k in ("relit_image", "irradiance_image"))
 
 
-def write_images(mesh, relit, irradiance):
+def write_images(mesh, relit, irradiance, pack=True):
     """A relight's images (H, W, 3), made of checked texels (``check``): into the
     stored images (made again if gone)."""
     meta = read_meta(mesh)
@@ -163,7 +175,7 @@ def write_images(mesh, relit, irradiance):
         if image is None or tuple(image.size) != (pixels.shape[1], pixels.shape[0]):
             meta[key] = new_image(name, pixels).name
         else:
-            set_pixels(image, pixels)
+            set_pixels(image, pixels, pack)
     write_meta(mesh, meta)
 
 

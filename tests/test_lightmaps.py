@@ -192,7 +192,7 @@ def test_storage_survives_save_and_reload_and_relight_agrees(clean_scene, M, tmp
     np.testing.assert_allclose(image_pixels(store.images(plane.data)[0]), 2.0 * after, rtol=1e-4, atol=1e-6)
 
 
-def test_live_relighting_updates_the_lightmap(clean_scene, ext, M):
+def test_live_relighting_updates_the_lightmap(clean_scene, ext, M, tmp_path):
     import bpy
     plane, box = plane_under_box(clean_scene)
     assert bake_image([plane], image_size=32, mode='UNSHADOWED', suns='OFF') == {'FINISHED'}
@@ -208,6 +208,12 @@ def test_live_relighting_updates_the_lightmap(clean_scene, ext, M):
         clean_scene.prt_lighting.live = False
     np.testing.assert_allclose(image_pixels(M.lightmap_store.images(plane.data)[0]), 3.0 * first,
                                rtol=1e-4, atol=1e-6)
+    # live relights write without packing; saving packs them (live.py's save_pre)
+    path = os.path.join(str(tmp_path), "live.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    mesh = bpy.data.objects["Plane"].data
+    np.testing.assert_allclose(image_pixels(M.lightmap_store.images(mesh)[0]), 3.0 * first, rtol=1e-4, atol=1e-6)
 
 
 def test_relight_after_the_sun_moved_equals_a_new_bake(ext, M):

@@ -207,12 +207,13 @@ def test_animated_rotation_three_frames(ext, mods, live_scene):
 
 def test_handlers_register_and_unregister_cleanly(ext, mods):
     live = mods["live"]
-    assert live.handlers_installed() == {"depsgraph_update_post": 1, "frame_change_post": 1, "load_post": 1}
+    assert live.handlers_installed() == {"depsgraph_update_post": 1, "frame_change_post": 1, "load_post": 1,
+                                         "save_pre": 1}
     ext.register()                           # again: still one of each
     assert set(live.handlers_installed().values()) == {1}
     ext.unregister()
     assert set(live.handlers_installed().values()) == {0}
-    for name in ("depsgraph_update_post", "frame_change_post", "load_post"):
+    for name in ("depsgraph_update_post", "frame_change_post", "load_post", "save_pre"):
         assert not [f for f in getattr(bpy.app.handlers, name)
                     if getattr(f, "__module__", "").startswith(ext.__name__)]
     ext.register()
