@@ -83,8 +83,6 @@ class BakeJob:
         self.ray_engine = (parts[0][0].get("ray_engine") if parts else None) or rays.resolve(settings.ray_engine)
         self.objects = mesh_objects(objects)
         self.texel_targets = None   # Bake to Image: object name -> TexelTarget (lightmap_job.py)
-        if lightmap_job.applies(settings):
-            lightmap_job.check_job(self)
         check_shared_meshes(self.scene, self.objects)
         for obj in self.objects:
             if len(obj.data.polygons) == 0:

@@ -26,8 +26,6 @@ TEXEL_BYTES = 640
 PIXEL_BYTES = 56
 #: A bake may use at most this fraction of the machine's memory.
 MEMORY_SHARE = 0.5
-NO_CHUNKS = ("Bake to Image does not split into chunks yet (--chunk, --workers, the farm): "
-             "bake lightmaps in one process")
 
 
 def applies(settings):
@@ -36,12 +34,6 @@ def applies(settings):
 
 def is_texel(res):
     return getattr(res.placement, "domain", None) == 'TEXEL'
-
-
-def check_job(job):
-    """What a texel bake refuses before any work."""
-    if job.share is not None or job.parts is not None:
-        raise BakeInputError(NO_CHUNKS)
 
 
 def physical_memory():

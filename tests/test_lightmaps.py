@@ -359,12 +359,27 @@ def test_texel_density_sizes_each_image_by_its_surface(clean_scene, M):
     assert [M.lightmap_store.images(o.data)[0].size[0] for o in objs] == sizes
 
 
-def test_chunks_are_refused_for_image_bakes(clean_scene, M):
+def test_chunks_merge_byte_identical_to_one_process(clean_scene, ext, M, tmp_path):
+    """A lightmap baked in two shares (texel ranges, bake --chunk) and merged is
+    the very same store and image as one process's."""
     import bpy
-    plane, _ = plane_under_box(clean_scene)
-    s = M.settings.BakeSettings(target='IMAGE', image_size=32)
-    with pytest.raises(M.job.BakeInputError, match="chunks"):
-        M.job.BakeJob(bpy.context, [plane], s, share=(0, 2))
+    plane, box = plane_under_box(clean_scene)
+    s = M.settings.BakeSettings(target='IMAGE', image_size=32, rays=16, suns='OFF', skip_unchanged=False)
+    parts = module(ext, "bake.parts")
+    paths = []
+    for i in range(2):
+        path = str(tmp_path / f"part{i}.npz")
+        job = M.job.BakeJob(bpy.context, [plane], s, share=(i, 2))
+        for _ in job.steps():
+            pass
+        job.write_part(path)
+        paths.append(path)
+    M.job.BakeJob(bpy.context, [plane], s, parts=[parts.read_part(p) for p in paths]).run()
+    merged = M.lightmap_store.read_values(plane.data).copy()
+    merged_img = image_pixels(M.lightmap_store.images(plane.data)[0]).copy()
+    M.job.BakeJob(bpy.context, [plane], s).run()
+    np.testing.assert_array_equal(M.lightmap_store.read_values(plane.data), merged)
+    np.testing.assert_array_equal(image_pixels(M.lightmap_store.images(plane.data)[0]), merged_img)
 
 
 def test_zero_area_and_outside_uvs_never_show_an_unbaked_texel(clean_scene, M):
