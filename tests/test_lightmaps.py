@@ -412,6 +412,28 @@ def test_zero_area_and_outside_uvs_never_show_an_unbaked_texel(clean_scene, M):
             assert entry["zero_area_uv_triangles"] == 1
 
 
+def test_live_modifiers_bake_the_evaluated_uvs(clean_scene, M):
+    """A box under a live Subdivision Surface modifier (its UVs smoothed by it):
+    the texels are the evaluated mesh's (its digest), the image is finite and
+    Relight reads the same texels again."""
+    import bpy
+    plane, box = plane_under_box(clean_scene)
+    mod = box.modifiers.new("Subdivision", 'SUBSURF')
+    mod.levels = 2
+    bpy.ops.object.shade_smooth()
+    assert bake_image([box], image_size=64, mode='UNSHADOWED', suns='OFF') == {'FINISHED'}
+    meta = M.lightmap_store.read_meta(box.data)
+    evaluated = M.texel_target.evaluated_mesh(box)
+    assert len(evaluated.polygons) == 16 * len(box.data.polygons)
+    assert M.texel_target.read_texels(evaluated, meta["uv_map"], 64).digest == meta["uv_digest"]
+    assert M.texel_target.read_texels(box.data, meta["uv_map"], 64).digest != meta["uv_digest"]
+    before = image_pixels(M.lightmap_store.images(box.data)[0]).copy()
+    assert np.isfinite(before).all() and before.max() > 0.1
+    select_only(bpy.context, [box])
+    assert bpy.ops.prt.relight() == {'FINISHED'}
+    np.testing.assert_allclose(image_pixels(M.lightmap_store.images(box.data)[0]), before, atol=2e-3)
+
+
 def test_two_objects_get_their_own_images(clean_scene, M):
     """Two lightmap-baked objects never share an image; a material they share is
     left alone by Use in Material with a warning (it cannot show two images)."""
