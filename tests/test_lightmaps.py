@@ -434,6 +434,33 @@ def test_live_modifiers_bake_the_evaluated_uvs(clean_scene, M):
     np.testing.assert_allclose(image_pixels(M.lightmap_store.images(box.data)[0]), before, atol=2e-3)
 
 
+def test_a_failed_write_changes_nothing(clean_scene, M, monkeypatch):
+    """The second object's image fails to be made (as out of memory would): the bake
+    raises and neither object, nor bpy.data, changes (staged writes)."""
+    import bpy
+    from blender_helpers import snapshot
+    plane, box = plane_under_box(clean_scene)
+    assert bake_image([plane], image_size=16, mode='UNSHADOWED', suns='OFF') == {'FINISHED'}
+    before = ([snapshot(o.data) for o in (plane, box)], sorted(i.name for i in bpy.data.images),
+              sorted(m.name for m in bpy.data.meshes))
+    made = M.lightmap_store.new_image
+    calls = []
+
+    def failing(name, pixels):
+        calls.append(name)
+        if len(calls) == 3:
+            raise MemoryError("out of memory")
+        return made(name, pixels)
+    monkeypatch.setattr(M.lightmap_store, "new_image", failing)
+    job = M.job.BakeJob(bpy.context, [plane, box], M.settings.BakeSettings(
+        target='IMAGE', image_size=32, mode='UNSHADOWED', suns='OFF'))
+    with pytest.raises(MemoryError):
+        job.run()
+    assert len(calls) == 3
+    assert ([snapshot(o.data) for o in (plane, box)], sorted(i.name for i in bpy.data.images),
+            sorted(m.name for m in bpy.data.meshes)) == before
+
+
 def test_two_objects_get_their_own_images(clean_scene, M):
     """Two lightmap-baked objects never share an image; a material they share is
     left alone by Use in Material with a warning (it cannot show two images)."""
