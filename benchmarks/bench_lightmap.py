@@ -137,7 +137,7 @@ def cycles_bake_case(ext, size, ref_spp):
     raster, rel_rmse = mod(ext, "core.raster"), mod(ext, "core.error").rel_rmse
     scene, occ, floor = lm.floor_scene(subdivisions=2)
     t0 = time.perf_counter()
-    ref = lm.cycles_image_bake(floor, size, ref_spp)
+    ref = lm.cycles_image_bake(floor, size, ref_spp, seed=1)     # its own seed
     out = {"reference_spp": ref_spp, "reference_seconds": time.perf_counter() - t0}
     select([floor])
     t0 = time.perf_counter()

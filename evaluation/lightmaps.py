@@ -126,7 +126,7 @@ def compare(prt, cycles, shadow_fraction=0.85):
     return rel_rmse(prt[floor], cycles[floor]), rel_rmse(prt[shadow], cycles[shadow]), int(shadow.sum())
 
 
-def cycles_image_bake(obj, size, samples, uv_map=None, margin=16):
+def cycles_image_bake(obj, size, samples, uv_map=None, margin=16, seed=0):
     """Cycles' own image bake of ``obj`` (DIFFUSE, DIRECT: the light without the
     colour, what the irradiance image holds): (size, size, 3) float64, rows from
     v = 0.  The object's first material gets a temporary active Image Texture node."""
@@ -146,6 +146,8 @@ def cycles_image_bake(obj, size, samples, uv_map=None, margin=16):
     scene.cycles.device = 'CPU'
     scene.cycles.samples = int(samples)
     scene.cycles.use_denoising = False
+    scene.cycles.use_adaptive_sampling = False     # every texel its samples
+    scene.cycles.seed = int(seed)
     scene.render.bake.margin = margin
     try:
         bpy.ops.object.bake(type='DIFFUSE', pass_filter={'DIRECT'}, target='IMAGE_TEXTURES')
