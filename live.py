@@ -61,8 +61,9 @@ import bpy
 import numpy as np
 
 from .core.errors import PRTError
-from .bake import relight_job, stale
-from .blender import cache, materials, storage, targets, world, world_nodes, world_render, world_tree
+from .bake import lightmap_relight, relight_job, stale
+from .blender import (cache, lightmap_store, materials, storage, targets, world, world_nodes, world_render,
+                      world_tree)
 
 _log = logging.getLogger(__name__)
 
@@ -155,17 +156,18 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
     full render follows on a timer (``schedule_full_render``).
     Returns the event dict (also ``last_event()``), or None when nothing was to do."""
     objs = baked_objects(scene)
-    if not objs:
+    maps = lightmap_relight.baked(scene.objects)       # lightmaps: their images follow too
+    if not objs and not maps:
         return None
     t_start = time.perf_counter()
-    loaded = relight_job.load_objects(objs)
+    loaded = relight_job.load_objects(objs, maps=False)     # the lightmaps once the world changed
     skipped = [f"{name}: needs a re-bake: {why}" for name, why in loaded.stale]
-    if not loaded.entries:
+    if not loaded.entries and not maps:
         return _event(reason, skipped=skipped, stale=list(loaded.stale), error="no valid bake",
                       warning=stale.warning(loaded.stale))
     settings = getattr(scene, "prt_lighting", None)
     dering = settings.dering if settings is not None else 'AUTO'
-    order = loaded.order
+    order = max(([loaded.order] if loaded.entries else []) + lightmap_relight.orders(maps))
     src = source if source is not None else scene
     env = world.read_environment(src, load_image=False, order=order)
     sig = _signature(env, order, dering)
@@ -179,8 +181,14 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
         sig = _signature(world.read_environment(src, load_image=False, order=order), order, dering)
         schedule_full_render(scene.name)
     # One pass over the scene (relight_job.relight_loaded): the world and the suns
-    # read once, the small objects' products as one, one write per object.
-    rep, info = relight_job.relight_loaded(src, loaded, dering, albedo_of=albedo)
+    # read once, the small objects' products as one, one write per object; the
+    # lightmaps' images written unpacked (packed when the file is saved: save_pre).
+    relight_job.load_maps(loaded, maps, fresh_albedo=False)
+    if not loaded.entries and not loaded.maps:
+        return _event(reason, skipped=[f"{n}: needs a re-bake: {why}" for n, why in loaded.stale],
+                      stale=list(loaded.stale), error="no valid bake", warning=stale.warning(loaded.stale))
+    rep, info = relight_job.relight_loaded(src, loaded, dering, albedo_of=albedo, fresh_albedo=False,
+                                            pack=False)
     _APPLIED.put(key, sig)
     _STATE["relights"] += 1
     render = info.get("render") or {}
@@ -288,9 +296,15 @@ def on_load(*_args):
     cache.clear_all()       # a new file: every cache of the extension (blender/cache.py)
 
 
+@bpy.app.handlers.persistent
+def on_save_pre(*_args):
+    lightmap_store.pack_images(bpy.data.meshes)     # live relights write lightmaps unpacked
+
+
 _HANDLERS = (("depsgraph_update_post", on_depsgraph_update),
              ("frame_change_post", on_frame_change),
-             ("load_post", on_load))
+             ("load_post", on_load),
+             ("save_pre", on_save_pre))
 
 
 def _ours(fn, name):

@@ -51,11 +51,12 @@ PATCH_LIMIT = 1.0
 
 
 def applies(job):
-    """Whether this job's transfer pass denoises."""
+    """Whether this job's transfer pass denoises (vertex bakes only: a lightmap's texels
+    have no element graph here yet)."""
     s = job.settings
     return (bool(getattr(s, "denoise", False)) and bool(s.early_stop) and s.mode == 'SHADOWED'
             and float(s.noise_target) == 0.0 and job.share is None and job.parts is None
-            and int(s.rays) >= 2 * MIN_RAYS)
+            and int(s.rays) >= 2 * MIN_RAYS and getattr(s, "target", 'VERTEX') == 'VERTEX')
 
 
 def cast_rays(settings):

@@ -16,7 +16,7 @@ from ..core import interreflection
 from ..core import relight as core_relight
 from ..core import sun as core_sun
 from ..blender import cache, geometry, materials, rays, storage, stored_meta, targets, topology, world
-from . import blas_threads
+from . import blas_threads, lightmap_relight
 from . import stale as stale_bakes
 from . import suns as sun_shadows
 from .errors import BakeInputError
@@ -120,14 +120,16 @@ class _MeshOnly:
 
 class Loaded:
     """The baked objects a relight works on: ``entries`` [(obj, Baked, meta)], the
-    ``stale`` ones [(name, reason)] it skips, and the transfer cache ``hits``."""
+    lightmaps ``maps`` [(obj, lightmap_relight.Entry)], the ``stale`` ones
+    [(name, reason)] it skips, and the transfer cache ``hits``."""
 
     def __init__(self):
-        self.entries, self.stale, self.hits = [], [], 0
+        self.entries, self.maps, self.stale, self.hits = [], [], [], 0
 
     @property
     def order(self):
-        return max(_order(meta, b.transfer) for _, b, meta in self.entries)
+        return max([_order(meta, b.transfer) for _, b, meta in self.entries] +
+                   [int(found.meta["order"]) for _, found in self.maps])
 
     def skip(self, obj, meta, exc):
         reason = exc.reason if isinstance(exc, stale_bakes.NeedsRebake) else str(exc)
@@ -135,8 +137,9 @@ class Loaded:
         stale_bakes.flag(obj, meta, reason)
 
 
-def load_objects(objects, depsgraph=None):
-    """Loaded: every baked mesh object of ``objects``, each loaded once (load)."""
+def load_objects(objects, depsgraph=None, fresh_albedo=True, maps=True):
+    """Loaded: every baked mesh object of ``objects``, each loaded once (load), and
+    with ``maps`` every lightmap-baked one (load_maps)."""
     out = Loaded()
     for obj in objects:
         if obj.type != 'MESH' or not storage.is_baked(obj.data):
@@ -152,7 +155,19 @@ def load_objects(objects, depsgraph=None):
             continue
         out.hits += hit
         out.entries.append((obj, entry, meta))
+    if maps:
+        load_maps(out, objects, depsgraph, fresh_albedo)
     return out
+
+
+def load_maps(loaded, objects, depsgraph=None, fresh_albedo=True):
+    """Add the lightmap-baked objects of ``objects`` to ``loaded`` (a Loaded); one
+    whose UVs or faces changed is skipped as stale."""
+    for obj in lightmap_relight.baked(objects):
+        try:
+            loaded.maps.append((obj, lightmap_relight.entry(obj, depsgraph, fresh_albedo)))
+        except BakeInputError as exc:
+            loaded.skip(obj, None, exc)
 
 
 # --- relighting ---------------------------------------------------------------------
@@ -362,12 +377,13 @@ def relight_objects(scene, objects, dering='AUTO', albedo_of=None):
     return relight_loaded(scene, load_objects(objects), dering, albedo_of)[0]
 
 
-def relight_loaded(source, loaded, dering='AUTO', albedo_of=None):
+def relight_loaded(source, loaded, dering='AUTO', albedo_of=None, fresh_albedo=True, pack=True):
     """(report, world info) of relighting ``loaded`` (load_objects) with the world
     of ``source`` (a scene, or live's stand-in for an evaluated world);
     ``albedo_of(obj, meta)``: the materials.Albedo of an object (default: read now,
-    once per set of material slots with one colour)."""
-    if not loaded.entries:
+    once per set of material slots with one colour); ``fresh_albedo`` and ``pack``: the
+    lightmaps' (lightmap_relight.relight; live relighting passes False for both)."""
+    if not loaded.entries and not loaded.maps:
         if loaded.stale:
             raise BakeInputError("Nothing was relit: " + stale_bakes.warning(loaded.stale))
         raise BakeInputError("No baked mesh among the objects: bake first")
@@ -388,7 +404,7 @@ def relight_loaded(source, loaded, dering='AUTO', albedo_of=None):
             loaded.skip(obj, meta, exc)
             continue
         works.append(w)
-    if not works:
+    if not works and not loaded.maps:
         raise BakeInputError("Nothing was relit: " + stale_bakes.warning(loaded.stale))
     with blas_threads.one_thread():     # a 2-thread product waits on a busy core (blas_threads)
         stacks = _products(works)
@@ -417,6 +433,10 @@ def relight_loaded(source, loaded, dering='AUTO', albedo_of=None):
             entry["suns"] = w.sun_entry
         out.append(entry)
     t_relight = time.perf_counter() - t0
+    # Lightmaps (Bake to Image): every one checked, then their images written, before
+    # the colour attributes below (whose checks are done).
+    out += lightmap_relight.relight([o for o, _ in loaded.maps], None, sun_relight, fresh_albedo=fresh_albedo,
+                                    pack=pack, found={o.name: e for o, e in loaded.maps})
     t0 = time.perf_counter()
     for w, (obj, colors, meta) in zip(works, writes):      # every object checked: now write them
         if colors is None:
@@ -428,7 +448,8 @@ def relight_loaded(source, loaded, dering='AUTO', albedo_of=None):
     t_write = time.perf_counter() - t0
     seconds = {"world": t_world, "relight": t_relight, "attribute_writes": t_write}
     for entry in out:
-        entry["seconds"] = seconds          # one pass: the stages are the scene's
+        if entry.get("target") != "IMAGE":
+            entry["seconds"] = seconds      # one pass: the stages are the scene's
     rep = {"objects": out, "world": jsonable(info), "seconds": seconds,
            "stale": [{"name": n, "reason": r} for n, r in loaded.stale],
            "cache_hits": {"transfer": loaded.hits, "world_projection": int(bool(info.get("cache_hit")))}}

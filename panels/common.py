@@ -49,6 +49,12 @@ def draw_settings(layout, settings):
     sub = row.row()
     sub.enabled = settings.early_stop and settings.mode == 'SHADOWED'
     sub.prop(settings, "denoise", text="Denoise")
+    col.prop(settings, "target")
+    if settings.target == 'IMAGE':
+        row = col.row(align=True)
+        row.prop(settings, "image_size", text="Size")
+        row.prop(settings, "uv_map", text="UV")
+        col.prop(settings, "texel_density", text="Texels per Metre")
 
 
 def draw_actions(layout, context):
