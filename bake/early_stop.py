@@ -41,19 +41,9 @@ def applies(settings):
                                     stopping.first_round(settings.rays, settings.first_rays))) > 1)
 
 
-def threshold(target, settings, cells=None):
-    """(tau, detail) of ``target`` (a geometry.BakeTarget) for these settings;
-    cells: the job's OccluderCells (the exact open test), or None."""
-    t0 = time.perf_counter()
-    order = int(settings.order)
-    high = truncation_order(order)
-    unit, valid = sampling.normalize_normals(target.normals)
-    cand = np.flatnonzero(valid)
-    detail = {"kappa": stopping.KAPPA, "pilot_vertices": 0, "pilot_rays": 0}
-    if not cand.size:
-        return 0.0, dict(detail, tau=0.0)
-    pick = np.unique(cand[np.linspace(0, cand.size - 1, min(PILOT_VERTICES, cand.size)).round()
-                          .astype(np.int64)])
+def _pilot(target, pick, settings, cells, high):
+    """(band energy (len(pick), high), visible fraction of the traced ones, rays cast)
+    of the pilot vertices ``pick`` of ``target``."""
     open_ = np.zeros(pick.size, dtype=bool)
     if cells is not None:
         open_ = cells.open_hemisphere(target.positions[pick], target.normals[pick], target.offsets[pick])
@@ -75,12 +65,48 @@ def threshold(target, settings, cells=None):
                 visible = 1.0 - res.occluded_fraction
         prod = reps[0] * reps[1]
         energy[~open_] = np.stack([prod[:, l * l:(l + 1) ** 2].sum(axis=1) for l in range(high)], axis=1)
+    return energy, visible, cast
+
+
+def threshold(targets, settings, cells=None):
+    """(tau, detail) of ``targets`` (a geometry.BakeTarget, or the list of a batch
+    of small objects, bake/batches.py: one pilot and threshold for all of them)
+    for these settings; cells: the job's OccluderCells (the exact open test), or None.
+    The pilot vertices are evenly spaced over the valid vertices of the targets
+    taken in order (one target: over its own, as ever)."""
+    t0 = time.perf_counter()
+    targets = list(targets) if isinstance(targets, (list, tuple)) else [targets]
+    order = int(settings.order)
+    high = truncation_order(order)
+    cands = [np.flatnonzero(sampling.normalize_normals(t.normals)[1]) for t in targets]
+    sizes = np.array([c.size for c in cands], dtype=np.int64)
+    total = int(sizes.sum())
+    detail = {"kappa": stopping.KAPPA, "pilot_vertices": 0, "pilot_rays": 0}
+    if len(targets) > 1:
+        detail["batch_objects"] = len(targets)
+    if not total:
+        return 0.0, dict(detail, tau=0.0)
+    flat = np.unique(np.linspace(0, total - 1, min(PILOT_VERTICES, total)).round().astype(np.int64))
+    ends = np.cumsum(sizes)
+    energies, visibles, cast, picked = [], [], 0, 0
+    for k, (t, cand) in enumerate(zip(targets, cands)):
+        mine = flat[(flat >= ends[k] - sizes[k]) & (flat < ends[k])] - (ends[k] - sizes[k])
+        if not mine.size:
+            continue
+        pick = np.unique(cand[mine])
+        e, v, c = _pilot(t, pick, settings, cells, high)
+        energies.append(e)
+        visibles.append(v)
+        cast += c
+        picked += pick.size
+    energy = np.concatenate(energies)
+    visible = np.concatenate(visibles)
     tau, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
     first = stopping.first_round(settings.rays, settings.first_rays)
     saving = 0.0
     if visible.size:
         saving = 1.0 - float(stopping.predicted_rays(visible, settings.rays, first, tau).mean()) / settings.rays
-    detail.update({k: v for k, v in found.items() if k != "worlds"}, pilot_vertices=int(pick.size),
+    detail.update({k: v for k, v in found.items() if k != "worlds"}, pilot_vertices=int(picked),
                   pilot_rays=int(cast), predicted_saving=round(saving, 4),
                   seconds=round(time.perf_counter() - t0, 6))
     if saving < MIN_SAVING:

@@ -20,7 +20,7 @@ import uuid
 from ..core import adaptive
 from ..blender import geometry, linked, progress, rays, storage
 from ..blender import targets as mesh_targets
-from . import blas_threads, bounces, lighting, parts as bake_parts, relight_job, shadowed
+from . import batches, blas_threads, bounces, held, lighting, parts as bake_parts, relight_job, shadowed
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
 from .errors import BakeInputError
@@ -100,6 +100,7 @@ class BakeJob:
         self.object_seconds = {}    # per-object stages (rays, relight, attribute_writes)
         self.culled = {}            # per-object rays the box test answered (core.culling), not cast
         self.stops = {}             # per-object early-stop threshold and its detail (early_stop.py)
+        self.batches = None         # batches.Batches of the targets: small objects' shared work
         self.committed = False
 
     def add_seconds(self, stage, t0, obj=None):
@@ -136,6 +137,7 @@ class BakeJob:
             lighting.read_world(self, s.order)
         t0 = time.perf_counter()
         targets = self._read_scene()
+        self.batches = batches.Batches(targets)
         if s.mode in RAY_MODES:
             self.geometry.rays  # built here, so "bvh_build" times it (UNSHADOWED needs none)
         self.add_seconds("bvh_build", t0)
@@ -153,7 +155,7 @@ class BakeJob:
                     res = yield from run_pass(self, obj, target, res, span)
                 res.placement = target.placement        # per vertex, per corner or evaluated items
                 res.report.update(mesh_targets.report_entry(obj, target))
-            self.results[obj.name] = res
+            self.results[obj.name] = held.keep_for_commit(self, res)   # float32 until the commit
             done += target.vertex_count
         for run_pass in SCENE_PASSES:
             yield from run_pass(self, targets)

@@ -8,13 +8,14 @@ import time
 
 import numpy as np
 
-from ..core import adaptive, parallel, sampling, stopping, transfer
+from ..core import adaptive, sampling, stopping, transfer
 from ..core import relight as core_relight
 from ..blender import targets as mesh_targets
 from . import early_stop
 from . import estimate as error_estimate
 from . import fingerprint as bake_fingerprint
 from . import parts as bake_parts
+from . import shared_chunks
 from .lighting import estimate_lighting
 from .results import ObjectResult, ShareArrays
 from .settings import AUTO, RAY_MODES
@@ -66,8 +67,23 @@ def stop_threshold(job, target):
     found = job.stops.get(target.object_name)
     if found is None:
         cells = job.occluder_cells() if job.settings.leave_out else None
-        found = job.stops[target.object_name] = early_stop.threshold(target, job.settings, cells)
+        members = job.batches.members(target.object_name) if job.batches is not None else [target]
+        found = early_stop.threshold(members, job.settings, cells)
+        for k, t in enumerate(members):         # a batch's pilot: its rays counted on the first
+            job.stops[t.object_name] = found if k == 0 else (found[0], dict(found[1], pilot_rays=0))
+        found = job.stops[target.object_name]
     return found[0]
+
+
+def estimate_vertices(job, target):
+    """The error estimate's vertices of ``target``: its share of its batch's
+    (bake/batches.py; an object alone: estimate.ESTIMATE_VERTICES, as ever)."""
+    if job.batches is None:
+        return error_estimate.ESTIMATE_VERTICES
+    return job.batches.estimate_vertices(
+        target.object_name,
+        lambda n: int(np.count_nonzero(sampling.normalize_normals(job.batches.by_name[n].normals)[1])),
+        error_estimate.ESTIMATE_VERTICES)
 
 
 def engine_threads(job):
@@ -100,6 +116,12 @@ def bake_estimator(job, target, tol):
         noise = res.noise if miss is None else np.sqrt(res.noise * res.noise + miss * miss)
         return res.transfer, noise, res.rays_cast
     return estimator
+
+
+def _prepared_ids(job, obj, target):
+    """``obj``'s vertex ids of this job's share, what its chunks build first built."""
+    chunk_threads(job, target)
+    return share_ids(job, obj, target.vertex_count)
 
 
 def share_ids(job, obj, nv):
@@ -169,16 +191,18 @@ def transfer_pass(job, obj, target, res, span):
         valid[ids_all] = sampling.normalize_normals(normals[ids_all])[1]
     else:
         t_bound = 0.0
-        culled0 = target.culled_count
+        culled0 = shared_chunks.culled_before(job, target)
         # At most about STEP_RAYS rays between two yields, so the modal bake keeps
         # the UI responsive at any ray count (results do not depend on the step).
         step = max(1, min(int(s.chunk), STEP_RAYS // max(1, int(s.rays))))
         starts = range(0, len(ids_all), step)
         # Chunks in threads where the engine lets go of the GIL (Embree); the
-        # results are one thread's, in order (core.parallel).
-        chunks = parallel.ordered_map(
-            lambda a: adaptive_chunk(job, target, ids_all[a:a + step], s.order, s.seed, tol),
-            starts, chunk_threads(job, target))
+        # results are one thread's, in order (core.parallel); a small object's
+        # together with its batch's next objects' (shared_chunks.py).
+        chunks = shared_chunks.chunks(
+            job, target, ids_all, step, tol,
+            lambda t, ids, tol_t: adaptive_chunk(job, t, ids, s.order, s.seed, tol_t),
+            chunk_threads(job, target), lambda o, t: _prepared_ids(job, o, t))
         for start, (r, tb) in zip(starts, chunks):
             ids = ids_all[start:start + step]
             t_bound += tb
@@ -218,7 +242,7 @@ def transfer_pass(job, obj, target, res, span):
     estimate, estimate_detail = error_estimate.estimate_error(
         bake_estimator(job, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
         relit, job.lighting, estimate_lighting(job, s.order), noise_std, seed=s.seed,
-        noisy=noise.max(axis=1) > 0,
+        noisy=noise.max(axis=1) > 0, vertices=estimate_vertices(job, target),
         draws=None if job.parts is None else bake_parts.estimate_draws(job.parts, obj.name),
         workers=engine_threads(job) if s.mode in RAY_MODES and job.parts is None else 1)
     if s.mode == 'INTERREFLECTED':
@@ -254,7 +278,7 @@ def _share_draw(job, obj, target, albedo, noise, noise_std, ids_all, tol):
     draw = error_estimate.draw_replicates(
         bake_estimator(job, target, tol), target.normals, albedo, noise_std,
         noise.max(axis=1) > 0, s.seed, rng, ids_all[all_valid[ids_all]],
-        error_estimate.share_count(all_valid, ids_all), int(round(np.sqrt(len(lighting_full)))),
+        error_estimate.share_count(all_valid, ids_all, estimate_vertices(job, target)), int(round(np.sqrt(len(lighting_full)))),
         workers=engine_threads(job))
     job.add_seconds("error_estimate", t0, obj)
     return draw

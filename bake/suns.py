@@ -180,6 +180,31 @@ def rms(x):
     return float(np.sqrt(np.mean(np.square(np.asarray(x, dtype=np.float64))))) if np.size(x) else 0.0
 
 
+#: Vertices per block of truncation_rms (its order-H transfer is H^2 float64 a vertex).
+TRUNCATION_BLOCK = 16384
+
+
+def truncation_rms(normals, albedo, order, lighting, lighting_high, block=TRUNCATION_BLOCK):
+    """RMS over vertices and channels of the unshadowed relit colours at the
+    reference order (core.error.truncation_order) minus those at ``order``: plain
+    SH's truncation.  Done ``block`` vertices at a time, so the order-H transfer
+    (100 float64 per vertex at order 5) never exists for the whole object at once."""
+    normals = np.asarray(normals)
+    nv = normals.shape[0]
+    if nv == 0:
+        return 0.0
+    high = truncation_order(order)
+    per_vertex = np.ndim(albedo) == 2 and np.shape(albedo)[0] == nv
+    total = 0.0
+    for a in range(0, nv, block):
+        nb = normals[a:a + block]
+        alb = albedo[a:a + block] if per_vertex else albedo
+        full = core_relight.relight(transfer.unshadowed_transfer(nb, high), lighting_high, alb)
+        cut = core_relight.relight(transfer.unshadowed_transfer(nb, order), lighting, alb)
+        total += float(np.square(np.asarray(full - cut, dtype=np.float64)).sum())
+    return float(np.sqrt(total / (nv * 3)))
+
+
 # --- the sun pass of a bake ------------------------------------------------------------
 
 def sun_pass(job, obj, target, res, span):
@@ -231,12 +256,9 @@ def sun_pass(job, obj, target, res, span):
     old_level = (rep.get("error_estimate_detail") or {}).get("level") or rms(res.relit)
     sh_only = rescale_estimate(rep.get("error_estimate"), old_level, level, 0.0)
     plain = np.maximum(core_relight.relight(res.transfer, job.plain_lighting, albedo), 0.0)
-    high = truncation_order(s.order)
-    full = core_relight.relight(transfer.unshadowed_transfer(normals, high), job.plain_high, albedo)
-    cut = core_relight.relight(transfer.unshadowed_transfer(normals, s.order), job.plain_lighting, albedo)
     scale = level if level > 0 else 1.0
     band = rms(plain - relit) / scale
-    trunc = rms(full - cut) / scale
+    trunc = truncation_rms(normals, albedo, s.order, job.plain_lighting, job.plain_high) / scale
     sh_noise = sh_only.get("noise") if isinstance(sh_only, dict) else None
     rep["error_estimate_without_suns"] = {
         "noise": sh_noise, "truncation": float(np.hypot(trunc, band)), "sun_band_limit": band,

@@ -147,7 +147,9 @@ def test_shares_give_the_one_process_bake(ext, scene, always):
             pass
         for o in objs:
             r = share.results[o.name]
-            assert np.array_equal(r.transfer, full.results[o.name].transfer[r.share.ids])
+            # a share holds the float64 transfer (its part file's), the job what it
+            # stores (float32, bake/held.py): the same values, bit for bit
+            assert np.array_equal(r.transfer.astype(np.float32), full.results[o.name].transfer[r.share.ids])
             same = {k: v for k, v in r.report["early_stop"].items() if k != "seconds"}
             assert same == {k: v for k, v in full.results[o.name].report["early_stop"].items()
                             if k != "seconds"}

@@ -1,0 +1,51 @@
+"""What a finished object's bake keeps in memory until the commit (issue 24).
+
+A bake holds every object's results until ``BakeJob.commit`` writes them all in
+one transaction (blender/storage.py stages and swaps them in, so Esc or an error
+leaves every mesh as it was).  Held in float64, a scene's transfer alone is
+200 bytes per vertex at order 5 while the next objects are baked.  So as soon as
+an object's passes end its arrays are cut to what storage keeps of them: the
+transfer and the sun visibility in float32 (storage writes them as float32 RGBA,
+converting the same values the same way, so the stored bake is bit for bit the
+one it was) and the relit colours in float32 (only reports and tools read them;
+the stored colours are made from the irradiance, kept in float64 so that they
+too are unchanged).
+
+Kept as they are: a share of a chunked bake (its part file holds the float64
+transfer that the merge relights), an INTERREFLECTED bake (the bounce pass works
+on every object's float64 transfer), an unchanged object (only relit), and a
+transfer storage would refuse (non-finite, beyond float32), so that the commit
+still names the problem in its own words.
+"""
+import numpy as np
+
+_BIG = float(np.finfo(np.float32).max)
+
+
+def storable(values):
+    """True when ``values`` convert to float32 unchanged in kind: finite and within range."""
+    if values.size == 0:
+        return True
+    top = float(np.abs(values).max())
+    return np.isfinite(top) and top <= _BIG
+
+
+def _as_float32(values):
+    values = np.asarray(values)
+    return values if values.dtype == np.float32 else values.astype(np.float32)
+
+
+def keep_for_commit(job, res):
+    """Cut ``res`` (a finished results.ObjectResult) to what the commit needs, in place."""
+    if res.share is not None or res.skipped or job.settings.mode == 'INTERREFLECTED':
+        return res
+    if res.transfer is not None and storable(res.transfer):
+        res.transfer = _as_float32(res.transfer)
+    if res.relit is not None and storable(res.relit):
+        res.relit = _as_float32(res.relit)
+    if res.sun is not None:
+        vis, normals = res.sun
+        vis = np.asarray(vis)
+        if storable(vis):
+            res.sun = (_as_float32(vis), normals)
+    return res
