@@ -31,9 +31,12 @@ BATCH_VERTICES = 16384
 MIN_ESTIMATE_VERTICES = 2
 
 
-def group(names, counts, small=SMALL_OBJECT, limit=BATCH_VERTICES):
+def group(names, counts, small=None, limit=None):
     """Batches of object names (lists, in order): runs of consecutive small
-    objects cut before they would pass ``limit`` vertices; every other object alone."""
+    objects (fewer than ``small`` vertices, default SMALL_OBJECT) cut before they
+    would pass ``limit`` vertices (BATCH_VERTICES); every other object alone."""
+    small = SMALL_OBJECT if small is None else small
+    limit = BATCH_VERTICES if limit is None else limit
     out, run, total = [], [], 0
     for name, n in zip(names, counts):
         n = int(n)
@@ -75,7 +78,7 @@ def estimate_vertices(counts, vertices, least=MIN_ESTIMATE_VERTICES):
 class Batches:
     """The batches of a job's targets (geometry.BakeTarget, in the job's order)."""
 
-    def __init__(self, targets, small=SMALL_OBJECT, limit=BATCH_VERTICES):
+    def __init__(self, targets, small=None, limit=None):
         self.by_name = {t.object_name: t for t in targets}
         names = [t.object_name for t in targets]
         self.groups = group(names, [t.vertex_count for t in targets], small, limit)

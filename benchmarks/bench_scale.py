@@ -11,8 +11,11 @@ relight  The 400-prop scene: ``--props`` icospheres (subdivisions 3, 162 vertice
          (live.relight_scene with force) the same way.
 relight_cost  One grid of 250k vertices (issue 26): relight_objects against one matmul
          plus one RGBA fill and one foreach_set, interleaved, best of 15.
-bake     The same two scenes baked (default settings: shadowed, suns Auto, early
-         stop, Embree), wall time of BakeJob.run, props against joined, interleaved.
+bake     The props scene for each count of ``--bake-props`` (default 100,400) baked
+         (default settings: shadowed, suns Auto, early stop, Embree) in batches
+         (bake/batches.py), the same with every object alone (no batches: the bake
+         before them) and the same triangles joined; wall time of BakeJob.run,
+         against the joined object, interleaved.
 memory   (not in the default) A smooth UV sphere over a grid (default 961k vertices in
          all: ``--sphere 700``, ``--grid 693``), default settings, order 5: bake time,
          peak RSS above the process with the meshes built, per vertex and per stage;
@@ -40,7 +43,7 @@ def load():
     import cli
     ext = cli.load_checkout_as_extension()
     names = {"job": "bake", "settings": "bake", "relight_job": "bake", "demo_scene": "evaluation",
-             "storage": "blender", "rays": "blender"}
+             "storage": "blender", "rays": "blender", "batches": "bake"}
     M = {n: importlib.import_module(f"{ext.__name__}.{pkg}.{n}") for n, pkg in names.items()}
     M["live"] = importlib.import_module(f"{ext.__name__}.live")
     return M
@@ -258,17 +261,33 @@ def section_memory(M, grid, sphere):
 
 
 def section_bake(M, props, repeat):
+    """``props`` (a list of counts): each count's props bake in batches (bake/batches.py),
+    the same without batches (every object alone: the bake before issue 24's
+    batches) and the same triangles joined, in one run."""
     import bpy
-    print(f"\n== bake: {props} props of 162 vertices against them joined, default settings, order 5 ==")
-    best = {}
-    for _ in range(repeat):
-        for joined in (False, True):
-            objs = props_scene(M, props, joined)
-            t, job = timed(lambda: M["job"].BakeJob(bpy.context, objs, settings(M)).run())
-            best[joined] = min(best.get(joined, 1e9), t)
-            print(f"  {'joined' if joined else 'props '}: {t:.1f} s")
-    print(f"  props {best[False]:.1f} s, joined {best[True]:.1f} s: {best[False] / best[True]:.2f}x (target 1.3x)")
-    return best
+    batches = M["batches"]
+    out = {}
+    M["job"].BakeJob(bpy.context, props_scene(M, 4, False), settings(M)).run()    # warm-up: world, imports
+    for count in props:
+        print(f"\n== bake: {count} props of 162 vertices against them joined, default settings, order 5 ==")
+        best = {}
+        for _ in range(repeat):
+            for case in ("batched", "unbatched", "joined"):
+                objs = props_scene(M, count, case == "joined")
+                small = batches.SMALL_OBJECT
+                if case == "unbatched":
+                    batches.SMALL_OBJECT = 0          # every object alone
+                try:
+                    t, job = timed(lambda: M["job"].BakeJob(bpy.context, objs, settings(M)).run())
+                finally:
+                    batches.SMALL_OBJECT = small
+                best[case] = min(best.get(case, 1e9), t)
+                print(f"  {case:<9}: {t:.1f} s")
+        print(f"  {count} props: batched {best['batched']:.1f} s = {best['batched'] / best['joined']:.2f}x, "
+              f"unbatched {best['unbatched']:.1f} s = {best['unbatched'] / best['joined']:.2f}x the joined "
+              f"object's {best['joined']:.1f} s (target 1.3x)")
+        out[count] = best
+    return out
 
 
 def main():
@@ -276,6 +295,7 @@ def main():
     ap.add_argument("--sections", default="relight,relight_cost,bake")
     ap.add_argument("--props", type=int, default=400)
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--bake-props", default="100,400", help="bake: the prop counts, comma-separated")
     ap.add_argument("--relight-rays", type=int, default=32,
                     help="rays of the bakes the relight section relights (the relight does not depend on them)")
     ap.add_argument("--grid", type=int, default=693, help="memory: the ground's vertices per side")
@@ -292,7 +312,7 @@ def main():
     if "relight_cost" in sections:
         section_relight_cost(M)
     if "bake" in sections:
-        section_bake(M, args.props, args.repeat)
+        section_bake(M, [int(p) for p in args.bake_props.split(",")], args.repeat)
     if "memory" in sections:
         section_memory(M, args.grid, args.sphere)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
