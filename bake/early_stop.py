@@ -1,10 +1,11 @@
-"""The early-stop threshold of one object (core.stopping): the object's band
+"""The early-stop threshold of one object, or of a batch of small objects
+(bake/batches.py: one pilot and threshold for the batch) (core.stopping): the band
 energy beyond the order from a pilot of its own rays on fixed vertices, against
 the test worlds (core/reference_spectra.py).
 
 The pilot: ``PILOT_VERTICES`` vertices evenly spaced by index over the object's
-vertices with a normal (so every share of a chunked bake picks the same ones and
-finds the same threshold), each estimated twice at the truncation reference
+vertices with a normal (a batch's: over its objects' taken in order; so every
+share of a chunked bake picks the same ones and finds the same threshold), each estimated twice at the truncation reference
 order H with the budget's rays and two independent randomisations; the mean of
 the products of the two is an unbiased estimate of the band energy. Vertices the
 exact bound test finds open have the analytic energy and cast nothing. The
