@@ -21,7 +21,8 @@ import uuid
 from ..core import adaptive
 from ..blender import geometry, linked, progress, rays, storage
 from ..blender import targets as mesh_targets
-from . import blas_threads, bounces, denoised, lighting, lightmap_job, parts as bake_parts, relight_job
+from . import (batches, blas_threads, bounces, denoised, held, lighting, lightmap_job, parts as bake_parts,
+               relight_job)
 from . import fingerprint as bake_fingerprint
 from . import suns as sun_shadows
 from .errors import BakeInputError
@@ -102,6 +103,7 @@ class BakeJob:
         self.object_seconds = {}    # per-object stages (rays, relight, attribute_writes)
         self.culled = {}            # per-object rays the box test answered (core.culling), not cast
         self.stops = {}             # per-object early-stop threshold and its detail (early_stop.py)
+        self.batches = None         # batches.Batches of the targets: small objects' shared work
         self.committed = False
 
     def add_seconds(self, stage, t0, obj=None):
@@ -144,6 +146,7 @@ class BakeJob:
             lighting.read_world(self, s.order)
         t0 = time.perf_counter()
         targets = self._read_scene()
+        self.batches = batches.Batches(targets)
         if s.mode in RAY_MODES:
             self.geometry.rays  # built here, so "bvh_build" times it (UNSHADOWED needs none)
         self.add_seconds("bvh_build", t0)
@@ -163,7 +166,7 @@ class BakeJob:
                 res.report.update(mesh_targets.report_entry(obj, target))
                 if self.texel_targets is not None:
                     res.report["lightmap"] = lightmap_job.report_entry(target)
-            self.results[obj.name] = res
+            self.results[obj.name] = held.keep_for_commit(self, res)   # float32 until the commit
             done += target.vertex_count
         for run_pass in SCENE_PASSES:
             yield from run_pass(self, targets)
