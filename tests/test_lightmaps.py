@@ -474,4 +474,6 @@ def test_two_objects_get_their_own_images(clean_scene, M):
     assert a is not None and b is not None and a != b
     select_only(bpy.context, [plane, box])
     assert bpy.ops.prt.use_in_material() == {'FINISHED'}
-    assert "PRT Relit Attribute" not in mat.node_tree.nodes
+    # Left alone: no node tree at all on 4.x (a new material has none there), else none of PRT's nodes.
+    assert mat.node_tree is None or not any(n.name.startswith("PRT") for n in mat.node_tree.nodes), \
+        [n.name for n in mat.node_tree.nodes]
