@@ -54,6 +54,30 @@ def bm_mesh(name, build, smooth=True):
     return me
 
 
+def delete_first_vertex(obj):
+    """A topology edit after a bake: the mesh's first vertex deleted (bmesh)."""
+    import bmesh
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    bm.verts.ensure_lookup_table()
+    bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')
+    bm.to_mesh(obj.data)
+    bm.free()
+    obj.data.update()
+
+
+def suzanne_scene(ext, grid, hdri="forest"):
+    """The demo's Suzanne over a ground of ``grid`` x ``grid`` under a bundled HDRI,
+    both selected, in an empty home file: (context, [suzanne, ground])."""
+    import bpy
+    demo = module(ext, "demo_scene")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    suzanne, ground = demo.suzanne_over_plane(0, grid=grid)
+    demo.make_world(bpy.context.scene, demo.bundled_hdri(hdri))
+    select_only(bpy.context, [suzanne, ground])
+    return bpy.context, [suzanne, ground]
+
+
 def link_object(name, mesh, location=(0, 0, 0), scale=(1, 1, 1), collection=None):
     """A new object of ``mesh`` linked into ``collection`` (the scene's by default)."""
     import bpy

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from blender_helpers import constant_world, relit_colors, select_only, snapshot, uv_sphere
+from blender_helpers import constant_world, delete_first_vertex, relit_colors, select_only, snapshot, uv_sphere
 
 
 @pytest.fixture
@@ -134,13 +134,7 @@ def test_relight_refuses_stale_topology(bpy_mod):
     obj = uv_sphere()
     select_only(bpy.context, [obj])
     bpy.ops.prt.bake(mode='UNSHADOWED', order=2)
-    import bmesh
-    bm = bmesh.new()
-    bm.from_mesh(obj.data)
-    bm.verts.ensure_lookup_table()
-    bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')
-    bm.to_mesh(obj.data)
-    bm.free()
+    delete_first_vertex(obj)
     with pytest.raises(RuntimeError, match="re-bake"):
         bpy.ops.prt.relight()
 

@@ -4,18 +4,12 @@ the float64 results give; kept as they are where the commit must see them whole.
 import numpy as np
 import pytest
 
-from blender_helpers import module, select_only, uv_sphere
+from blender_helpers import module, suzanne_scene
 
 
 @pytest.fixture
 def scene(ext):
-    import bpy
-    demo = module(ext, "demo_scene")
-    bpy.ops.wm.read_homefile(use_empty=True)
-    ball, ground = demo.suzanne_over_plane(0, grid=12)
-    demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
-    select_only(bpy.context, [ball, ground])
-    return bpy.context, [ball, ground]
+    return suzanne_scene(ext, grid=12)
 
 
 def test_held_results_are_float32_and_the_stored_bake_is_the_float64_one(ext, scene):

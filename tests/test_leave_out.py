@@ -196,7 +196,7 @@ def test_choose_order_is_the_smallest_meeting_the_tolerance():
 # --- the bake pipeline (Blender) ------------------------------------------------------------
 
 bpy = pytest.importorskip("bpy")
-from blender_helpers import module, constant_world, relit_colors, select_only, uv_sphere  # noqa: E402
+from blender_helpers import module, constant_world, delete_first_vertex, relit_colors, select_only, uv_sphere  # noqa: E402
 
 
 @pytest.fixture
@@ -399,13 +399,7 @@ def test_relight_keeps_the_transfer_in_memory(mods):
     assert t.shape[1] == 16
     np.testing.assert_allclose(relit_colors(ball.data).mean(), 2 * before.mean(), rtol=0.02)
     # a topology edit is refused, cache or not
-    import bmesh
-    bm = bmesh.new()
-    bm.from_mesh(ball.data)
-    bm.verts.ensure_lookup_table()
-    bmesh.ops.delete(bm, geom=[bm.verts[0]], context="VERTS")
-    bm.to_mesh(ball.data)
-    bm.free()
+    delete_first_vertex(ball)
     with pytest.raises(mods["PRTError"], match="topology|re-bake|changed"):
         R.relight_objects(scene, [ball])
 

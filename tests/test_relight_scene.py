@@ -16,10 +16,9 @@
 import numpy as np
 import pytest
 
-from blender_helpers import diffuse_material, module, relit_colors, select_only, snapshot, uv_sphere
+from blender_helpers import delete_first_vertex, diffuse_material, module, relit_colors, select_only, snapshot, uv_sphere
 
 bpy = pytest.importorskip("bpy")
-import bmesh  # noqa: E402
 
 
 @pytest.fixture
@@ -116,19 +115,9 @@ def add_mirror(obj):
     obj.modifiers.new("Mirror", 'MIRROR')
 
 
-def delete_a_vertex(obj):
-    bm = bmesh.new()
-    bm.from_mesh(obj.data)
-    bm.verts.ensure_lookup_table()
-    bmesh.ops.delete(bm, geom=[bm.verts[0]], context='VERTS')
-    bm.to_mesh(obj.data)
-    bm.free()
-    obj.data.update()
-
-
 EDITS = {"Subdivision": (add_subdivision, "modifier 'Subdivision' now changes its mesh, which was baked without it"),
          "Mirror": (add_mirror, "modifier 'Mirror' now changes its mesh, which was baked without it"),
-         "delete a vertex": (delete_a_vertex, "its mesh was edited since the bake")}
+         "delete a vertex": (delete_first_vertex, "its mesh was edited since the bake")}
 
 
 @pytest.mark.parametrize("edit", list(EDITS))

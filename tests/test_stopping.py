@@ -5,7 +5,7 @@ is the one-process bake, and the early stop keeps the error under other worlds."
 import numpy as np
 import pytest
 
-from blender_helpers import module, select_only
+from blender_helpers import module, suzanne_scene
 from test_core_transfer import ref_halfspace
 
 from core import sampling, stopping, transfer
@@ -104,13 +104,7 @@ def test_budget_vertices_are_the_fixed_bake_bit_for_bit():
 
 @pytest.fixture
 def scene(ext):
-    import bpy
-    demo = module(ext, "demo_scene")
-    bpy.ops.wm.read_homefile(use_empty=True)
-    suzanne, ground = demo.suzanne_over_plane(0, grid=16)
-    demo.make_world(bpy.context.scene, demo.bundled_hdri("forest"))
-    select_only(bpy.context, [suzanne, ground])
-    return bpy.context, [suzanne, ground]
+    return suzanne_scene(ext, grid=16)
 
 
 @pytest.fixture
