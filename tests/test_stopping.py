@@ -131,21 +131,35 @@ def test_the_shipped_gate_opens_and_its_saving_is_achieved(ext, scene):
     """The gate as shipped (MIN_SAVING, not forced open): at order 3 with 256 rays the
     pilot predicts more than MIN_SAVING fewer rays, the early stop runs, and the
     saving the bake achieves (rays cast against the fixed bake's, the pilot's own
-    rays apart and then counted in) is the predicted one within 0.1 (measured:
-    predicted 0.54 and 0.61, achieved 0.57 and 0.55)."""
+    rays apart and then counted in) is the predicted one within 0.1 (measured per
+    object: predicted 0.54 and 0.61, achieved 0.57 and 0.55; with both objects in one
+    batch: predicted 0.602, achieved 0.549 and 0.708, over the batch about 0.61)."""
     J, S, E = module(ext, "job"), module(ext, "settings"), module(ext, "early_stop")
     context, objs = scene
     assert E.MIN_SAVING == 0.25
     reps = {early: J.BakeJob(context, objs, S.BakeSettings(order=3, rays=256, suns='OFF', skip_unchanged=False,
                                                           early_stop=early)).run()
             for early in (True, False)}
-    for got, fixed in zip(reps[True]["objects"], reps[False]["objects"]):
-        stop = got["early_stop"]
-        assert stop["used"] and stop["predicted_saving"] > E.MIN_SAVING, (got["name"], stop)
-        achieved = 1.0 - got["rays_cast"] / fixed["rays_cast"]
-        print(f"\n{got['name']}: predicted {stop['predicted_saving']:.3f}, achieved {achieved:.3f}")
-        assert abs(achieved - stop["predicted_saving"]) < 0.1, (got["name"], achieved, stop)
-        assert got["rays_cast"] + stop["pilot_rays"] < fixed["rays_cast"]
+    got, fixed = reps[True]["objects"], reps[False]["objects"]
+    stops = [g["early_stop"] for g in got]
+    for g, stop in zip(got, stops):
+        assert stop["used"] and stop["predicted_saving"] > E.MIN_SAVING, (g["name"], stop)
+    # Small objects share one pilot (bake/batches.py), so its prediction is the
+    # batch's: compare it with the saving over the batch (here both objects).
+    if all(stop.get("batch_objects", 1) == len(got) for stop in stops):
+        groups = [list(range(len(got)))]
+    else:
+        assert all(stop.get("batch_objects", 1) == 1 for stop in stops), stops
+        groups = [[i] for i in range(len(got))]
+    for group in groups:
+        cast = sum(got[i]["rays_cast"] for i in group)
+        full = sum(fixed[i]["rays_cast"] for i in group)
+        predicted = stops[group[0]]["predicted_saving"]
+        achieved = 1.0 - cast / full
+        names = [got[i]["name"] for i in group]
+        print(f"\n{names}: predicted {predicted:.3f}, achieved {achieved:.3f}")
+        assert abs(achieved - predicted) < 0.1, (names, achieved, stops)
+        assert cast + sum(stops[i]["pilot_rays"] for i in group) < full
 
 
 def test_shares_give_the_one_process_bake(ext, scene, always):
