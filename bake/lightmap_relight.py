@@ -53,15 +53,16 @@ def entry(obj, depsgraph, fresh_albedo=False):
     mesh = texel_target.evaluated_mesh(obj, depsgraph)
     stale = BakeInputError(f"'{obj.name}': its UV map '{meta['uv_map']}' or its faces changed since "
                            f"its lightmap was baked; bake it again")
-    if texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]), True) != meta.get("uv_digest"):
-        raise stale
     found = _ENTRIES.get(obj.data.as_pointer())
     if found is not None and found.bake_id == meta.get("bake_id") and found.bake_id is not None:
+        if texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]), True) != meta.get("uv_digest"):
+            raise stale
         if fresh_albedo:
             found.albedo = texel_target.texel_albedo(obj, mesh, found.texels)[0].astype(np.float32)
         return found
+    # Not in memory: the UVs read once, for the digest and the raster both.
     texels = texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]))
-    if len(texels.raster.pixels) != int(meta["elements"]):
+    if texels.digest != meta.get("uv_digest") or len(texels.raster.pixels) != int(meta["elements"]):
         raise stale
     values = lightmap_store.read_values(obj.data, meta)
     source = dilate.source_map(raster.image_mask(texels.raster), int(meta.get("margin", 0)))
