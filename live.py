@@ -161,10 +161,8 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
         return None
     t_start = time.perf_counter()
     loaded = relight_job.load_objects(objs, maps=False)     # the lightmaps once the world changed
-    skipped = [f"{name}: needs a re-bake: {why}" for name, why in loaded.stale]
     if not loaded.entries and not maps:
-        return _event(reason, skipped=skipped, stale=list(loaded.stale), error="no valid bake",
-                      warning=stale.warning(loaded.stale))
+        return _no_valid_bake(reason, loaded)
     settings = getattr(scene, "prt_lighting", None)
     dering = settings.dering if settings is not None else 'AUTO'
     order = max(([loaded.order] if loaded.entries else []) + lightmap_relight.orders(maps))
@@ -185,16 +183,14 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
     # lightmaps' images written unpacked (packed when the file is saved: save_pre).
     relight_job.load_maps(loaded, maps, fresh_albedo=False)
     if not loaded.entries and not loaded.maps:
-        return _event(reason, skipped=[f"{n}: needs a re-bake: {why}" for n, why in loaded.stale],
-                      stale=list(loaded.stale), error="no valid bake", warning=stale.warning(loaded.stale))
+        return _no_valid_bake(reason, loaded)
     rep, info = relight_job.relight_loaded(src, loaded, dering, albedo_of=albedo, fresh_albedo=False,
                                             pack=False)
     _APPLIED.put(key, sig)
     _STATE["relights"] += 1
     render = info.get("render") or {}
     seconds = dict(rep["seconds"], total=time.perf_counter() - t_start)
-    skipped = [f"{name}: needs a re-bake: {why}" for name, why in loaded.stale]
-    return _event(reason, objects=[o["name"] for o in rep["objects"]], skipped=skipped,
+    return _event(reason, objects=[o["name"] for o in rep["objects"]], skipped=_skipped(loaded),
                   stale=list(loaded.stale), warning=stale.warning(loaded.stale),
                   clamped=sum(o["clamped_values"] for o in rep["objects"]),
                   cache_hit=bool(info.get("cache_hit")), kind=info.get("kind"), path=info.get("path"),
@@ -202,6 +198,16 @@ def relight_scene(scene, force=False, source=None, reason="manual", preview=True
                   if render else None,
                   rotation_matrix=info.get("rotation_matrix"), strength=info.get("strength"),
                   seconds=seconds)
+
+
+def _skipped(loaded):
+    """The event's ``skipped`` lines: each stale object of ``loaded`` and why."""
+    return [f"{name}: needs a re-bake: {why}" for name, why in loaded.stale]
+
+
+def _no_valid_bake(reason, loaded):
+    return _event(reason, skipped=_skipped(loaded), stale=list(loaded.stale), error="no valid bake",
+                  warning=stale.warning(loaded.stale))
 
 
 def _event(reason, **fields):
