@@ -56,7 +56,7 @@ def applies(job):
     s = job.settings
     return (bool(getattr(s, "denoise", False)) and bool(s.early_stop) and s.mode == 'SHADOWED'
             and float(s.noise_target) == 0.0 and job.share is None and job.parts is None
-            and int(s.rays) >= 2 * MIN_RAYS and getattr(s, "target", 'VERTEX') == 'VERTEX')
+            and int(s.rays) >= 2 * MIN_RAYS and s.target == 'VERTEX')
 
 
 def cast_rays(settings):
