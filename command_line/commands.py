@@ -295,15 +295,33 @@ def cmd_demo(args):
     files.check_output_folder(args.out, "--out")
     out = os.path.abspath(args.out)
     os.makedirs(out, exist_ok=True)
-    scene, objects = demo_scene.build(hdri=args.hdri)
-    report = _bake(bpy.context, objects, args)
+    scene, (suzanne, ground) = demo_scene.build(hdri=args.hdri, ground_grid=1)
+    report = _bake_demo(bpy.context, suzanne, ground, _settings(args))
     _summary(report)
+    for obj in scene.objects:
+        obj.select_set(obj.type == 'MESH')
+    bpy.ops.prt.use_in_material()           # the render (and demo.blend) show the bake
     blend = _save(os.path.join(out, "demo.blend"))
     png = demo_scene.render_relit_png(scene, os.path.join(out, "demo.png"))
     report["outputs"] = {"blend": blend, "png": png}
     _write_report(os.path.join(out, "report.json"), report)
     print(f"demo: wrote {blend}, {png} and {os.path.join(out, 'report.json')}")
     return 0
+
+
+def _bake_demo(context, suzanne, ground, settings):
+    """The demo's two bakes: Suzanne as the options say (per vertex by default),
+    the one-quad floor to an image lightmap (--image-size, the demo's default
+    DEMO_IMAGE_SIZE); each casts against the whole scene.  One report of both."""
+    from dataclasses import replace
+    from ..bake.job import BakeJob
+    from ..blender.progress import Progress
+    reports = [BakeJob(context, [obj], s).run(Progress(context, f"PRT bake {obj.name}"))
+               for obj, s in ((suzanne, settings), (ground, replace(settings, target='IMAGE')))]
+    report = dict(reports[0])
+    report["objects"] = [o for r in reports for o in r["objects"]]
+    report["warnings"] = list(dict.fromkeys(w for r in reports for w in r.get("warnings", ())))
+    return report
 
 
 def _check_hdri(name):

@@ -82,6 +82,7 @@ def build_parser():
     sp.add_argument("--out", default="out", help="output folder (default: ./out)")
     sp.add_argument("--hdri", default="forest", help="bundled HDRI name (default: forest)")
     bake_options(sp)
+    sp.set_defaults(image_size=256)     # the floor's lightmap (evaluation/demo_scene.DEMO_IMAGE_SIZE)
 
     sp = sub.add_parser("build", help="build the extension zips (one per platform, OpenEXR bundled); "
                                       "from a source checkout only")

@@ -1,10 +1,20 @@
 """The built-in demo scene: Suzanne over a plane under one of Blender's HDRIs,
-and a preview render of the relit colours."""
+and a preview render of the relit colours.
+
+`prt demo` (command_line/commands.py) builds it with a floor of one quad
+(``build(ground_grid=1)``) and bakes that floor to a lightmap of
+``DEMO_IMAGE_SIZE`` px (Suzanne per vertex): four vertex colours cannot hold the
+shadow Suzanne casts, an image can (docs/lightmaps.md)."""
 import os
 
 import bpy
 
 from ..blender.compat import ensure_node_tree
+
+#: The side of the demo floor's lightmap: 4 m in 256 texels (1.6 cm each) holds
+#: Suzanne's soft shadow, and its bake costs about what the demo's old vertex
+#: floor of 48 x 48 quads and its render did (docs/cli.md#demo).
+DEMO_IMAGE_SIZE = 256
 
 HDRIS = ("city", "courtyard", "forest", "interior", "night", "studio", "sunrise", "sunset")
 
@@ -72,17 +82,25 @@ def suzanne_over_plane(subdivisions=0, grid=16, suzanne_color=(0.8, 0.8, 0.8),
     return suzanne, plane
 
 
-def build(hdri="forest", subdivisions=1):
-    """Build the demo scene in an empty file; returns (scene, [suzanne, plane])."""
+def build(hdri="forest", subdivisions=1, ground_grid=48):
+    """Build the demo scene in an empty file; returns (scene, [suzanne, plane]).
+    ``ground_grid``: quads per side of the 4 m ground (1: one quad, the demo's
+    lightmapped floor; its mesh is named "Ground", so are its images)."""
     bpy.ops.wm.read_homefile(use_empty=True)
     scene = bpy.context.scene
-    suzanne, plane = suzanne_over_plane(subdivisions, grid=48)
+    suzanne, plane = suzanne_over_plane(subdivisions, grid=ground_grid)
+    if ground_grid == 1:
+        plane.data.name = "Ground"
     make_world(scene, bundled_hdri(hdri), rotation=(0.0, 0.0, 0.6))
     cam_data = bpy.data.cameras.new("Camera")
     cam = bpy.data.objects.new("Camera", cam_data)
     scene.collection.objects.link(cam)
-    cam.location = (2.6, -3.4, 2.1)
-    cam.rotation_euler = (1.13, 0.0, 0.65)
+    if ground_grid == 1:    # the lightmapped floor: from higher up, the shadow under Suzanne shows
+        cam.location = (2.6, -3.4, 3.4)
+        cam.rotation_euler = (0.936, 0.0, 0.653)       # towards (0, 0, 0.25)
+    else:
+        cam.location = (2.6, -3.4, 2.1)
+        cam.rotation_euler = (1.13, 0.0, 0.65)
     scene.camera = cam
     for obj in scene.objects:
         obj.select_set(obj.type == 'MESH')
@@ -91,34 +109,37 @@ def build(hdri="forest", subdivisions=1):
 
 
 def render_relit_png(scene, path, resolution=(640, 400), samples=16):
-    """Render the relit colours (emission from prt_relit) to a PNG; the scene is
-    left as it was (the preview material is a view-layer override)."""
-    from ..blender import storage
-    mat = bpy.data.materials.new("PRT Preview")
-    ensure_node_tree(mat)
-    nt = mat.node_tree
-    nt.nodes.clear()
-    attr = nt.nodes.new("ShaderNodeVertexColor")
-    attr.layer_name = storage.RELIT
-    emit = nt.nodes.new("ShaderNodeEmission")
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    nt.links.new(attr.outputs["Color"], emit.inputs["Color"])
-    nt.links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    """Render the scene through its own materials, as Use in Material wired them
+    (the relit colours, or a lightmap image, as emission), to a PNG.  Only the
+    camera's view of that emission is needed, so the render bounces no light,
+    does not importance-sample the world, estimates no emission for light
+    sampling and does not denoise (an emission-only frame has no path noise):
+    the same picture, 5-10x sooner.  The scene's settings are put back."""
     r = scene.render
-    saved = (r.engine, r.resolution_x, r.resolution_y, r.filepath, r.image_settings.file_format)
-    layer = bpy.context.view_layer
+    cyc = scene.cycles
+    world = scene.world.cycles if scene.world is not None else None
+    mats = [m for m in bpy.data.materials if hasattr(m, "cycles")]
+    saved = (r.engine, r.resolution_x, r.resolution_y, r.resolution_percentage, r.filepath,
+             r.image_settings.file_format, cyc.samples, cyc.device, cyc.max_bounces, cyc.use_denoising)
+    saved_world = world.sampling_method if world is not None else None
+    saved_mats = [m.cycles.emission_sampling for m in mats]
     try:
         r.engine = 'CYCLES'
-        scene.cycles.samples = samples
-        scene.cycles.device = 'CPU'
+        cyc.samples, cyc.device, cyc.max_bounces, cyc.use_denoising = samples, 'CPU', 0, False
+        if world is not None:
+            world.sampling_method = 'NONE'
+        for m in mats:
+            m.cycles.emission_sampling = 'NONE'
         r.resolution_x, r.resolution_y = resolution
         r.resolution_percentage = 100
         r.image_settings.file_format = 'PNG'
         r.filepath = path
-        layer.material_override = mat
         bpy.ops.render.render(write_still=True)
     finally:
-        layer.material_override = None
-        r.engine, r.resolution_x, r.resolution_y, r.filepath, r.image_settings.file_format = saved
-        bpy.data.materials.remove(mat)
+        (r.engine, r.resolution_x, r.resolution_y, r.resolution_percentage, r.filepath,
+         r.image_settings.file_format, cyc.samples, cyc.device, cyc.max_bounces, cyc.use_denoising) = saved
+        if world is not None:
+            world.sampling_method = saved_world
+        for m, value in zip(mats, saved_mats):
+            m.cycles.emission_sampling = value
     return path

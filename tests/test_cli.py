@@ -85,8 +85,8 @@ def test_demo_writes_blend_png_and_report(tmp_path):
     out = tmp_path / "out"
     proc = run_cli(["demo", "--out", str(out)], tmp_path)
     check_ok(proc)
-    # Measured about 10 s here (two shadowed bakes of ~2k vertices at 256 rays, then
-    # the 640x400 preview render);
+    # Measured about 25 s on a quiet machine (Suzanne's vertex bake, the floor's
+    # 256 px lightmap of 18M rays, the 640x400 preview render without denoising);
     # a demo slower than a minute is worth a look.
     print(f"demo: {proc.seconds:.1f} s")
     assert "demo: wrote" in proc.stdout
@@ -102,7 +102,7 @@ def test_demo_writes_blend_png_and_report(tmp_path):
         w, h = img.size
         px = np.empty(w * h * img.channels, dtype=np.float32)
         img.pixels.foreach_get(px)
-        rgb = px.reshape(h, w, img.channels)[..., :3]
+        rgb = px.reshape(h, w, img.channels)[..., :3].astype(np.float64)    # rows bottom-up
         assert (w, h) == (640, 400)
         assert rgb.var() > 1e-4, "the preview is a flat image"
         assert rgb.reshape(-1, 3).max(axis=0).min() > 0.05, "the preview is black"
@@ -113,27 +113,82 @@ def test_demo_writes_blend_png_and_report(tmp_path):
     assert set(rep) >= {"objects", "world"}
     assert isinstance(rep["world"], dict) and rep["world"]["kind"] == "IMAGE"
     assert os.path.basename(rep["world"]["filepath"]) == "forest.exr"
-    names = [o["name"] for o in rep["objects"]]
-    assert sorted(names) == ["Ground", "Suzanne"]
+    objects = {o["name"]: o for o in rep["objects"]}
+    assert sorted(objects) == ["Ground", "Suzanne"]
+    # Suzanne per vertex, the one-quad floor a 256 px lightmap (the whole image its UVs)
+    assert "lightmap" not in objects["Suzanne"] and objects["Suzanne"]["vertices"] > 100
+    assert objects["Ground"]["vertices"] == 4
+    assert objects["Ground"]["lightmap"]["image_size"] == 256
+    assert objects["Ground"]["lightmap"]["texels"] == 256 * 256
     for o in rep["objects"]:
         assert set(o) >= {"name", "vertices", "order", "mode", "rays_cast", "rays_skipped",
                           "seconds", "error_estimate"}
         assert (o["order"], o["mode"]) == (5, "SHADOWED")
-        assert o["vertices"] > 100
+        elements = o["lightmap"]["texels"] if "lightmap" in o else o["vertices"]
         assert o["rays_cast"] > 0 and o["rays_skipped"] >= 0
-        assert o["rays_cast"] + o["rays_skipped"] >= o["vertices"] * 256 * 0.99
+        assert o["rays_cast"] + o["rays_skipped"] >= elements * 256 * 0.99
         assert isinstance(o["seconds"], dict) and o["seconds"]
         assert all(isinstance(v, (int, float)) and v >= 0 for v in o["seconds"].values())
         assert set(o["error_estimate"]) == {"noise", "truncation", "total"}
         assert 0.0 < o["error_estimate"]["total"] < 0.5
 
     scene = open_blend(blend)
-    vertices = {o["name"]: o["vertices"] for o in rep["objects"]}
-    for name in ("Suzanne", "Ground"):
-        obj = scene.objects[name]
-        assert len(obj.data.vertices) == vertices[name]
-        relit = relit_colors(obj.data)
-        assert np.all(np.isfinite(relit)) and relit.mean() > 0.05
+    suzanne, ground = scene.objects["Suzanne"], scene.objects["Ground"]
+    assert len(suzanne.data.vertices) == objects["Suzanne"]["vertices"]
+    relit = relit_colors(suzanne.data)
+    assert np.all(np.isfinite(relit)) and relit.mean() > 0.05
+    image = bpy.data.images["PRT Lightmap Ground"]
+    assert tuple(image.size) == (256, 256)
+    lightmap = np.empty(256 * 256 * 4, dtype=np.float32)
+    image.pixels.foreach_get(lightmap)
+    lightmap = lightmap.reshape(256, 256, 4)[..., :3].mean(axis=2)       # rows from v = 0
+    assert np.all(np.isfinite(lightmap)) and lightmap.mean() > 0.05
+    _check_the_render_shows_the_floor_lightmap(scene, ground, lightmap, rgb.mean(axis=2))
+
+
+def _check_the_render_shows_the_floor_lightmap(scene, ground, lightmap, picture):
+    """The shadow under Suzanne is in the lightmap, and demo.png shows it: over the
+    floor points the camera sees, the picture's brightness follows the lightmap's
+    (rank correlation), and the lightmap's shadowed points are darker in the
+    picture too.  A floor lit by its 4 vertex colours fails both."""
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+    from scipy.stats import spearmanr
+    mesh = ground.data
+    corners = np.array([tuple(ground.matrix_world @ mesh.vertices[lp.vertex_index].co)
+                        for lp in mesh.loops])
+    uvs = np.array([tuple(d.uv) for d in mesh.uv_layers["UVMap"].data])
+    affine, *_ = np.linalg.lstsq(np.c_[corners[:, :2], np.ones(len(corners))], uvs, rcond=None)
+    cam, depsgraph = scene.camera, bpy.context.evaluated_depsgraph_get()
+    h, w = picture.shape
+    seen_map, seen_png = [], []
+    for x in np.linspace(-1.5, 1.5, 61):
+        for y in np.linspace(-1.5, 1.5, 61):
+            point = Vector((x, y, 0.0))
+            ndc = world_to_camera_view(scene, cam, point)
+            if not (0.0 < ndc.x < 1.0 and 0.0 < ndc.y < 1.0):
+                continue
+            ray = point - cam.location
+            hit, loc, _, _, obj, _ = scene.ray_cast(depsgraph, cam.location, ray.normalized(),
+                                                    distance=ray.length + 1e-3)
+            if not hit or obj.name != "Ground" or (loc - point).length > 1e-3:
+                continue            # Suzanne is in front of it
+            u, v = np.array([x, y, 1.0]) @ affine
+            seen_map.append(lightmap[min(int(v * 256), 255), min(int(u * 256), 255)])
+            seen_png.append(picture[min(int(ndc.y * h), h - 1), min(int(ndc.x * w), w - 1)])
+    seen_map, seen_png = np.array(seen_map), np.array(seen_png)
+    assert len(seen_map) > 1500
+    shadow = seen_map < 0.8 * np.median(seen_map)
+    print(f"demo floor: {len(seen_map)} points seen, {shadow.sum()} in the shadow, lightmap "
+          f"{seen_map.min() / np.median(seen_map):.2f} of its median at the darkest, "
+          f"{np.median(seen_map[shadow]) / np.median(seen_map):.2f} in the shadow, picture "
+          f"{np.median(seen_png[shadow]) / np.median(seen_png[~shadow]):.3f} in the shadow, rank "
+          f"correlation {spearmanr(seen_map, seen_png).statistic:.3f}")
+    assert shadow.sum() >= 20, "no shadow under Suzanne in the floor's lightmap"
+    # The PNG is display-encoded (view transform, sRGB), which compresses the
+    # contrast: measured 0.93 where the lightmap's shadowed points are at 0.7.
+    assert np.median(seen_png[shadow]) < 0.97 * np.median(seen_png[~shadow]), "demo.png shows no shadow"
+    assert spearmanr(seen_map, seen_png).statistic > 0.8
 
 
 @pytest.mark.slow
