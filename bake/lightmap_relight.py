@@ -15,9 +15,9 @@ import numpy as np
 from ..core import dilate, raster
 from ..core import relight as core_relight
 from ..core import sun as core_sun
-from ..blender import cache, lightmap_store, texel_target
+from ..blender import cache, lightmap_store, stored_meta, texel_target
+from . import stale as stale_bakes
 from . import suns as sun_shadows
-from .errors import BakeInputError
 
 _ENTRIES = cache.Cache("lightmap relights", max_bytes=1 << 30)
 
@@ -43,16 +43,27 @@ def baked(objects):
 
 
 def orders(objects):
-    """The SH orders the lightmaps of ``objects`` were baked at."""
-    return [int(lightmap_store.read_meta(o.data)["order"]) for o in objects]
+    """The SH orders the lightmaps of ``objects`` were baked at (live reads them on
+    every depsgraph update: the decoded metadata is cached; an unreadable one is
+    left out here and skipped as stale by entry)."""
+    out = []
+    for o in objects:
+        try:
+            out.append(int(stored_meta.read_lightmap_meta_shared(o.data)["order"]))
+        except (lightmap_store.LightmapStoreError, KeyError, TypeError, ValueError):
+            continue
+    return out
 
 
 def entry(obj, depsgraph, fresh_albedo=False):
-    """The Entry of a lightmap-baked object (BakeInputError when its UVs changed)."""
-    meta = lightmap_store.read_meta(obj.data)
+    """The Entry of a lightmap-baked object; stale.NeedsRebake when its UVs or faces
+    changed, or its stored lightmap is unreadable (the reason in an artist's words)."""
+    try:
+        meta = stored_meta.read_lightmap_meta_shared(obj.data)
+    except lightmap_store.LightmapStoreError:
+        raise stale_bakes.NeedsRebake(obj.name, "its lightmap metadata is unreadable") from None
     mesh = texel_target.evaluated_mesh(obj, depsgraph)
-    stale = BakeInputError(f"'{obj.name}': its UV map '{meta['uv_map']}' or its faces changed since "
-                           f"its lightmap was baked; bake it again")
+    stale = stale_bakes.NeedsRebake(obj.name, stale_bakes.lightmap_changed(meta['uv_map']))
     found = _ENTRIES.get(obj.data.as_pointer())
     if found is not None and found.bake_id == meta.get("bake_id") and found.bake_id is not None:
         if texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]), True) != meta.get("uv_digest"):
@@ -64,7 +75,11 @@ def entry(obj, depsgraph, fresh_albedo=False):
     texels = texel_target.read_texels(mesh, meta["uv_map"], int(meta["size"]))
     if texels.digest != meta.get("uv_digest") or len(texels.raster.pixels) != int(meta["elements"]):
         raise stale
-    values = lightmap_store.read_values(obj.data, meta)
+    try:
+        values = lightmap_store.read_values(obj.data, meta)
+    except lightmap_store.LightmapStoreError:
+        raise stale_bakes.NeedsRebake(obj.name, "its lightmap's stored transfer is missing or "
+                                                "damaged") from None
     source = dilate.source_map(raster.image_mask(texels.raster), int(meta.get("margin", 0)))
     made = Entry(meta, values, texels, texel_target.texel_albedo(obj, mesh, texels)[0],
                  dilate.pixel_elements(texels.raster.pixels, source))

@@ -166,8 +166,11 @@ def load_maps(loaded, objects, depsgraph=None, fresh_albedo=True):
     for obj in lightmap_relight.baked(objects):
         try:
             loaded.maps.append((obj, lightmap_relight.entry(obj, depsgraph, fresh_albedo)))
-        except BakeInputError as exc:
-            loaded.skip(obj, None, exc)
+        except stale_bakes.NeedsRebake as exc:      # the panel shows it (stale.lightmap_reason_for)
+            loaded.stale.append((obj.name, exc.reason))
+            stale_bakes.flag_lightmap(obj, exc.reason)
+            continue
+        stale_bakes.unflag_lightmap(obj)
 
 
 # --- relighting ---------------------------------------------------------------------

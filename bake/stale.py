@@ -11,18 +11,25 @@ still fits what the object shows, and skips the others, each with one reason:
 * a bake of the mesh itself, and the object now has modifiers that change the
   mesh (a Subdivision Surface, a Mirror, ...): the stored values are per vertex
   of the mesh without them, and its shadows were cast from it;
-* its PRT data is missing or unreadable.
+* its PRT data is missing or unreadable;
+* a lightmap (Bake to Image) whose UV map or faces changed since its bake (the
+  UVs' digest differs: UVs moved, faces added or deleted, a modifier that
+  changes the mesh), or whose stored transfer or metadata is missing or damaged.
 
 ``NeedsRebake`` carries the object and the reason; ``flag`` remembers it under
 the mesh and its bake id (so a re-bake clears it), ``reason_for(obj)`` is what
 the Object Data panel shows, and ``warning(stale)`` the one sentence a relight
-reports.
+reports.  A lightmap's are kept apart (``flag_lightmap``, ``lightmap_reason_for``,
+under the lightmap's own bake id), since an object can have both bakes.
 """
-from ..blender import cache, storage, targets
+from ..blender import cache, storage, stored_meta, targets
 from ..blender.evaluated import MODIFIER
+from ..blender.lightmap_store import LightmapStoreError, is_baked as has_lightmap
 
 #: mesh pointer -> (bake id, reason) of the objects the last relights skipped.
 _FLAGGED = cache.Cache("stale bakes", max_entries=100000)
+#: mesh pointer -> (lightmap bake id, reason) of the lightmaps the last relights skipped.
+_FLAGGED_MAPS = cache.Cache("stale lightmaps", max_entries=100000)
 
 EDITED = "its mesh was edited since the bake, with vertices, edges or faces added, deleted or merged"
 MODIFIERS_CHANGED = ("its modifiers now give another mesh than the one baked, as a modifier or the mesh "
@@ -87,6 +94,38 @@ def reason_for(obj, meta=None):
         except storage.StorageError:
             meta = None
     return found[1] if meta is not None and meta.get("bake_id") == found[0] else None
+
+
+def lightmap_changed(uv_map):
+    """Why a lightmap whose UVs' digest no longer matches needs a re-bake."""
+    return (f"its UV map '{uv_map}' or its faces changed since its lightmap was baked (UVs moved, "
+            f"faces added or deleted, or a modifier changes the mesh)")
+
+
+def _lightmap_meta(obj):
+    try:
+        return stored_meta.read_lightmap_meta_shared(obj.data)
+    except LightmapStoreError:
+        return None
+
+
+def flag_lightmap(obj, reason):
+    """Remember that a relight skipped ``obj``'s lightmap, under its bake id."""
+    _FLAGGED_MAPS.put(obj.data.as_pointer(), ((_lightmap_meta(obj) or {}).get("bake_id"), reason))
+
+
+def unflag_lightmap(obj):
+    _FLAGGED_MAPS.pop(obj.data.as_pointer(), None)
+
+
+def lightmap_reason_for(obj):
+    """Why the last relight skipped ``obj``'s lightmap (the same lightmap still
+    stored), or None; an unreadable lightmap says so."""
+    found = _FLAGGED_MAPS.get(obj.data.as_pointer())
+    if found is None or not has_lightmap(obj.data):
+        return None
+    meta = _lightmap_meta(obj)
+    return found[1] if meta is None or meta.get("bake_id") == found[0] else None
 
 
 def warning(stale):

@@ -166,16 +166,19 @@ def images(mesh, meta=None):
 
 def write_images(mesh, relit, irradiance, pack=True):
     """A relight's images (H, W, 3), made of checked texels (``check``): into the
-    stored images (made again if gone)."""
+    stored images (made again if gone; one resized since is scaled back, so the
+    materials that show it keep showing it)."""
     meta = read_meta(mesh)
     names = image_names(mesh)
     found = images(mesh, meta)
     for key, image, pixels, name in zip(("relit_image", "irradiance_image"), found, (relit, irradiance),
                                         names):
-        if image is None or tuple(image.size) != (pixels.shape[1], pixels.shape[0]):
+        if image is None:
             meta[key] = new_image(name, pixels).name
-        else:
-            set_pixels(image, pixels, pack)
+            continue
+        if tuple(image.size) != (pixels.shape[1], pixels.shape[0]):
+            image.scale(pixels.shape[1], pixels.shape[0])
+        set_pixels(image, pixels, pack)
     write_meta(mesh, meta)
 
 

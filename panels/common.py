@@ -3,7 +3,8 @@ import json
 
 from ..bake.settings import RAY_ENGINE_ITEMS, UI_NAMES
 from ..bake import stale
-from ..blender import storage, targets
+from ..blender import lightmap_store, storage, targets
+from .lightmap import draw_lightmap
 
 ENGINE_NAMES = {key: name for key, name, _ in RAY_ENGINE_ITEMS}
 
@@ -71,8 +72,12 @@ def draw_actions(layout, context):
 
 
 def draw_last_bake(layout, obj):
+    mapped = obj is not None and obj.type == 'MESH' and lightmap_store.is_baked(obj.data)
+    if mapped:
+        draw_lightmap(layout, obj)
     if obj is None or obj.type != 'MESH' or not storage.is_baked(obj.data):
-        layout.label(text="Not baked")
+        if not mapped:
+            layout.label(text="Not baked")
         return
     try:
         meta = storage.read_meta(obj.data)
