@@ -16,8 +16,12 @@ a UV triangle touches, at a point inside that triangle).
   normal; a hit on the texel's own triangle is stepped past (Cycles skips the
   primitive it bakes), every other triangle blocks.  Rays can meet the own
   triangle only where the shading normal is not the face's (smooth shading).
-* Contact rules 3-4 (pressed faces, origins moved out of a touching surface)
-  are not applied to texels: texel points lie strictly inside their faces.
+* **Contact** (rules 3-5 of contact.py, at the texel's point: texel_contact.py):
+  a texel lying on a surface that faces it (a cube's bottom face on the floor,
+  the floor under it) is blocked in every direction; one hovering within the
+  ray offset over a surface, or lying edge-on on one, has its origin moved in
+  front of it.  Found once, on first use, only for texels inside another
+  object's box.
 
 ``texel_target(geometry, obj, uv_map, size)`` builds one from the scene's tree.
 """
@@ -29,6 +33,7 @@ import numpy as np
 
 from ..core import raster
 from . import casting, lightmap_uv, materials, topology
+from .texel_contact import texel_contact
 from .geometry import GeometryError
 
 
@@ -89,8 +94,9 @@ class TexelTarget:
         self.evaluated_mesh = lambda: None
         self.cast_count = 0
         self.culled_count = 0
-        self.contact_count = 0
         self._lock = threading.Lock()
+        self._box = rec.box
+        self._pressed = self._pressed_tri = self._shifts = None
         self._world_tris = rec.positions[rec.triangles]                     # (T, 3, 3)
         corners = self._world_tris[self.triangle]
         self.positions = np.einsum("ek,ekc->ec", self.bary, corners)
@@ -99,8 +105,6 @@ class TexelTarget:
         self.offsets = scene.ray_offset(self.positions, self.normals, rec.box)
         self._tri_normals = np.cross(self._world_tris[:, 1] - self._world_tris[:, 0],
                                      self._world_tris[:, 2] - self._world_tris[:, 0])
-        self.pressed = np.zeros(self.vertex_count, dtype=bool)
-        self.pressed_triangles = np.zeros(self.vertex_count, dtype=np.int64)
         self.nudges = None
 
     def count_rays(self, cast=0, culled=0):
@@ -110,10 +114,39 @@ class TexelTarget:
 
     def ray_origins(self, ids, shifted=True):
         ids = np.asarray(ids, dtype=np.int64)
-        return self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
+        origins = self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
+        if shifted:
+            self._contact()
+            if self._shifts is not None:
+                origins += self._shifts[ids]
+        return origins
+
+    def _contact(self):
+        """Contact rules 3-5 on texels, found once (texel_contact.py; the scene's BVH)."""
+        if self._pressed is None:
+            self._pressed, self._pressed_tri, self._shifts = texel_contact(self, self._box)
+
+    @property
+    def pressed(self):
+        """(E,) bool: the texel lies on another surface facing it (rule 3)."""
+        self._contact()
+        return self._pressed
+
+    @property
+    def pressed_triangles(self):
+        """(E,) int64: the triangle each pressed texel lies on (0 elsewhere)."""
+        self._contact()
+        return self._pressed_tri
+
+    @property
+    def contact_count(self):
+        """Texels found pressed against another surface so far: 0 until tested."""
+        return 0 if self._pressed is None else int(self._pressed.sum())
 
     def pressed_rows(self, ids):
-        return None
+        """Which of these texels are pressed (rule 3), or None when none is."""
+        rows = self.pressed[ids]
+        return rows if rows.any() else None
 
     def owns(self, ids, local):
         """(n,) bool: whether triangle ``local[i]`` is texel ``ids[i]``'s own."""
