@@ -31,6 +31,7 @@ texels, as for POINT vertices.
 pressed texel (E,) int64, origin shifts (E, 3) or None).
 """
 import numpy as np
+from mathutils import Vector
 
 from .contact import EDGE_ON, FACE_TO_FACE, ON_SURFACE, REACH
 
@@ -65,38 +66,38 @@ def texel_contact(target, own_box):
     start, stop = target.triangle_range
     near = target.scene.bvh.find_nearest_range
     shifts = np.zeros((count, 3))
-    for i in ids.tolist():
-        n = target.normals[i]
-        off = float(target.offsets[i])
-        p = target.positions[i]
-        origin = p + n * off
+    reach_on, reach = ON_SURFACE, REACH
+    for i, n, p, off in zip(ids.tolist(), target.normals[ids].tolist(), target.positions[ids].tolist(),
+                            target.offsets[ids].tolist()):
+        n, p = Vector(n), Vector(p)
         surfaces = []               # (cosine with n, location, unit normal, triangle, distance)
-        for loc, normal, idx, dist in near(p.tolist(), REACH * off):
+        for loc, normal, idx, dist in near(p, reach * off):
             if idx == _SENTINEL or start <= idx < stop:
                 continue            # a miss, or this object's own triangles
-            d = float(np.dot(normal, n))
+            d = normal.dot(n)
             if d < ON_SURFACE:
-                surfaces.append((d, np.array(loc), np.array(normal), idx, dist))
+                surfaces.append((d, loc, normal, idx, dist))
         if not surfaces:
             continue
-        on = [s for s in surfaces if s[4] <= ON_SURFACE * off]
+        on = [s for s in surfaces if s[4] <= reach_on * off]
         touching = [s for s in on if s[0] < FACE_TO_FACE]
         if touching:                # rule 3
             pressed[i] = True
             facing_tri[i] = min(touching, key=lambda s: s[0])[3]
             continue
-        shift = np.zeros(3)
+        origin = p + n * off
+        shift = Vector((0.0, 0.0, 0.0))
         for d, loc, n_s, _, _ in on:            # rule 5: edge-on surfaces the point lies on
             if d < -EDGE_ON:
                 continue
-            height = float((origin + shift - loc) @ n_s)
+            height = (origin + shift - loc).dot(n_s)
             if -ON_SURFACE * off <= height < ON_SURFACE * off:
                 shift += (off - height) * n_s
         faced = [s for s in surfaces if s[0] < -EDGE_ON]
         if faced:                               # rule 4: in front of the most opposed one
             _, loc, n_s, _, _ = min(faced, key=lambda s: s[0])
-            if float((p - loc) @ n_s) >= -ON_SURFACE * off:
-                height = float((origin + shift - loc) @ n_s)
+            if (p - loc).dot(n_s) >= -ON_SURFACE * off:
+                height = (origin + shift - loc).dot(n_s)
                 if height < off:
                     shift += (off - height) * n_s
         shifts[i] = shift
