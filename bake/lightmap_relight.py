@@ -63,6 +63,9 @@ def entry(obj, depsgraph, fresh_albedo=False):
     except lightmap_store.LightmapStoreError:
         raise stale_bakes.NeedsRebake(obj.name, "its lightmap metadata is unreadable") from None
     mesh = texel_target.evaluated_mesh(obj, depsgraph)
+    if mesh.uv_layers.get(meta['uv_map']) is None:
+        raise stale_bakes.NeedsRebake(obj.name, f"its UV map '{meta['uv_map']}' is gone (renamed or "
+                                                f"deleted since its lightmap was baked)")
     stale = stale_bakes.NeedsRebake(obj.name, stale_bakes.lightmap_changed(meta['uv_map']))
     found = _ENTRIES.get(obj.data.as_pointer())
     if found is not None and found.bake_id == meta.get("bake_id") and found.bake_id is not None:

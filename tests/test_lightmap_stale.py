@@ -2,6 +2,8 @@
 longer fit it is skipped by Relight and Live with one clear line, and the panel
 says why (bake/stale.py); an image resized since its bake is written back at its
 baked size; live relighting decodes a lightmap's metadata once."""
+import re
+
 import numpy as np
 import pytest
 
@@ -84,18 +86,20 @@ def _remove_the_store(obj, M):
     ("face", "its UV map 'UVMap' or its faces changed since its lightmap was baked"),
     ("modifier", "its UV map 'UVMap' or its faces changed since its lightmap was baked"),
     ("store", "its lightmap's stored transfer is missing or damaged"),
+    ("rename", "its UV map 'UVMap' is gone (renamed or deleted since its lightmap was baked)"),
 ])
 def test_a_stale_lightmap_is_skipped_with_one_line_and_flagged(floor_and_ball, M, edit, reason):
     scene, floor, ball = floor_and_ball
     image = M.lightmap_store.images(floor.data)[0]
     before = pixels(image)
     {"uv": _move_a_uv, "face": _delete_a_face, "modifier": _subdivide,
-     "store": lambda o: _remove_the_store(o, M)}[edit](floor)
+     "store": lambda o: _remove_the_store(o, M),
+     "rename": lambda o: setattr(o.data.uv_layers["UVMap"], "name", "Renamed")}[edit](floor)
     strength(scene, 2.0)
     # alone: nothing to relight, one clear error, the image untouched
     with pytest.raises(M.relight_job.BakeInputError, match=r"Nothing was relit: 1 object kept its old colours "
                                                            r"and needs a re-bake: 'Grid' \("
-                                                           + reason.replace("(", r"\(")):
+                                                           + re.escape(reason)):
         M.relight_job.relight_objects(scene, [floor])
     np.testing.assert_array_equal(pixels(image), before)
     # the operator (the scene's baked objects): the ball relit, a warning names the floor
