@@ -85,8 +85,9 @@ def test_demo_writes_blend_png_and_report(tmp_path):
     out = tmp_path / "out"
     proc = run_cli(["demo", "--out", str(out)], tmp_path)
     check_ok(proc)
-    # Measured about 25 s on a quiet machine (Suzanne's vertex bake, the floor's
-    # 256 px lightmap of 18M rays, the 640x400 preview render without denoising);
+    # Measured 39-57 s at load 12-15 (Suzanne's vertex bake, the floor's 256 px
+    # lightmap of 18M rays, the 640x400 preview render without denoising; the old
+    # all-vertex demo took 56-64 s alongside it);
     # a demo slower than a minute is worth a look.
     print(f"demo: {proc.seconds:.1f} s")
     assert "demo: wrote" in proc.stdout
