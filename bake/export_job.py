@@ -13,6 +13,11 @@ transfer's first order² coefficients and the lighting at that order).
 
 Everything is checked before the folder is touched: one clear error each for
 nothing baked, a missing or unwritable folder, a bake the mesh no longer fits.
+
+Lightmap-baked objects (Bake to Image; an object with both goes as its lightmap,
+as Use in Material shows it) go through bake/lightmap_export.py: the transfer as
+half-float data textures in files beside scene.glb, the relit lightmap as an
+unlit base colour texture.
 """
 import os
 import shutil
@@ -20,6 +25,7 @@ import shutil
 import numpy as np
 
 from ..blender import files, gltf_export, storage, targets
+from . import lightmap_export
 from . import suns as sun_shadows
 from .errors import BakeInputError
 from .relight_job import SunRelight, cached_transfer, stored_channels
@@ -45,7 +51,8 @@ def check_folder(folder, what="the output folder"):
 
 
 def baked_objects(objects):
-    objs = [o for o in objects if o.type == 'MESH' and storage.is_baked(o.data)]
+    lightmapped = set(lightmap_export.baked(objects))
+    objs = [o for o in objects if o.type == 'MESH' and (storage.is_baked(o.data) or o in lightmapped)]
     if not objs:
         raise BakeInputError("No baked mesh in the scene: bake first (Bake PRT), then export")
     return objs
@@ -88,7 +95,8 @@ def export_scene(scene, folder, order=None, objects=None, viewer=True, dering=No
     fewer bands (default: each bake's own).  Returns a report dict."""
     check_folder(folder)
     objs = baked_objects(scene.objects if objects is None else objects)
-    metas = [storage.read_meta(o.data) for o in objs]
+    lightmapped = set(lightmap_export.baked(objs))
+    metas = [lightmap_export.read_meta(o) if o in lightmapped else storage.read_meta(o.data) for o in objs]
     baked = max(int(m.get("order") or 0) for m in metas)
     if order is not None and not 1 <= int(order) <= baked:
         raise BakeInputError(f"--order {order}: give 1 to {baked} (the highest baked order)")
@@ -100,9 +108,18 @@ def export_scene(scene, folder, order=None, objects=None, viewer=True, dering=No
     mode = modes.pop()
     sun_relight = SunRelight(scene, order, dering or scene.prt_lighting.dering)
     lighting, info = sun_relight.world(mode)
-    meshes, entries = [], []
+    meshes, entries, data = [], [], []
+    depsgraph = None
     for obj in objs:
-        mesh, entry = _export_mesh(obj, order, sun_relight)
+        if obj in lightmapped:
+            if depsgraph is None:
+                import bpy
+                depsgraph = bpy.context.evaluated_depsgraph_get()
+            mesh, entry, blocks = lightmap_export.export_mesh(obj, order, lighting, sun_relight, len(data),
+                                                              depsgraph)
+            data.append(blocks)
+        else:
+            mesh, entry = _export_mesh(obj, order, sun_relight)
         meshes.append(mesh)
         entries.append(entry)
     suns = sun_shadows.world_suns(info) if mode != 'OFF' else []
@@ -130,11 +147,12 @@ def export_scene(scene, folder, order=None, objects=None, viewer=True, dering=No
     }
     path = os.path.join(os.path.abspath(folder), GLB_NAME)
     gltf_export.write_glb(path, scene, meshes, extras, **exporter)
-    written = [path]
+    written = [path] + lightmap_export.write_data(os.path.abspath(folder), data)
     if viewer:
         written += copy_viewer(folder)
-    vertices = sum(len(m.transfer) for m in meshes)
+    vertices = sum(len(m.transfer) for m in meshes if m.transfer is not None)
     return {"glb": path, "bytes": os.path.getsize(path), "order": order, "objects": entries,
+            "lightmap_bytes": int(sum(b.nbytes for _, b in data)),
             "stored_items": int(vertices), "suns": len(suns), "files": written,
             "world": {"path": info.get("path"), "sun_mode": mode}}
 

@@ -17,6 +17,16 @@ attributes (names that start with "_"):
   ``_PRT_SUN_N`` the world normal the bake shaded them with (RGB, Blender's
   frame; sun-aware bakes only).
 
+A lightmap-baked object (``ExportMesh.lightmap``, a ``LightmapTexture``) has no
+PRT vertex attributes: its temporary mesh keeps only the lightmap's UV map
+(glTF ``TEXCOORD_0``) and gets a material whose Surface is an Image Texture of
+the relit lightmap (8-bit sRGB, Linear, Extend): Blender's exporter writes that as
+an unlit glTF material (KHR_materials_unlit) with the image as its
+``baseColorTexture``, so any engine shows the static lighting; the object's
+``extras`` (node extras, ``Object3D.userData`` in three.js) say where its
+relightable transfer lives (bake/lightmap_export.py writes those files).  Every
+other mesh's UV maps are dropped, as before.
+
 The scene's active camera goes along (a temporary object showing its camera
 data), and ``extras`` become the glTF scene's ``extras["prt"]`` (a temporary
 custom property of the scene, removed afterwards).  Whatever happens, the
@@ -43,15 +53,28 @@ class ExportError(PRTError):
     """An export that cannot be written (nothing baked, the exporter failed...)."""
 
 
+class LightmapTexture:
+    """A lightmap-baked object's texture: ``uv_map`` (the evaluated mesh's UV map
+    name), ``pixels`` (H, W, 3) display values 0..1 (sRGB-encoded, rows bottom-up
+    as Blender's images), ``extras`` (a dict of plain values: the node's extras)."""
+
+    def __init__(self, uv_map, pixels, extras):
+        self.uv_map, self.extras = uv_map, extras
+        self.pixels = np.asarray(pixels, dtype=np.float32)
+
+
 class ExportMesh:
     """One object's values to export: ``transfer`` (D, n) per stored item of
     ``domain``; ``albedo`` (A, 3) per item of ``albedo_domain``; ``sun`` None or
-    (visibility (D, S<=4), world normals (D, 3)) per stored item."""
+    (visibility (D, S<=4), world normals (D, 3)) per stored item.  With
+    ``lightmap`` (a LightmapTexture) there are no vertex values: transfer and
+    albedo are None."""
 
-    def __init__(self, obj, transfer, domain, albedo, albedo_domain, sun=None):
+    def __init__(self, obj, transfer, domain, albedo, albedo_domain, sun=None, lightmap=None):
         self.obj, self.domain, self.albedo_domain = obj, domain, albedo_domain
-        self.transfer = np.asarray(transfer, dtype=np.float32)
-        self.albedo = np.asarray(albedo, dtype=np.float32)
+        self.lightmap = lightmap
+        self.transfer = None if transfer is None else np.asarray(transfer, dtype=np.float32)
+        self.albedo = None if albedo is None else np.asarray(albedo, dtype=np.float32)
         self.sun = None if sun is None else tuple(np.asarray(a, dtype=np.float32) for a in sun)
 
 
@@ -89,9 +112,47 @@ def world_mesh(obj, depsgraph):
     return mesh
 
 
+def _keep_uv_map(mesh, keep=None):
+    """Remove every UV map of the temporary ``mesh`` but ``keep`` (a name)."""
+    for layer in [uv for uv in mesh.uv_layers if uv.name != keep]:
+        mesh.uv_layers.remove(layer)
+    if keep is not None and mesh.uv_layers.get(keep) is None:
+        raise ExportError(f"'{mesh.name[len(TEMP_PREFIX):]}': its lightmap's UV map '{keep}' is gone: "
+                          f"bake it again")
+
+
+def _lightmap_material(item, made_images, made_materials):
+    """A temporary unlit material showing ``item.lightmap``'s relit image."""
+    lm = item.lightmap
+    h, w = lm.pixels.shape[:2]
+    image = bpy.data.images.new(f"{TEMP_PREFIX}{item.obj.name}", w, h, alpha=False)
+    made_images.append(image)
+    rgba = np.ones((h, w, 4), dtype=np.float32)
+    rgba[..., :3] = np.clip(lm.pixels[..., :3], 0.0, 1.0)
+    image.pixels.foreach_set(rgba.ravel())
+    image.update()
+    mat = bpy.data.materials.new(f"{TEMP_PREFIX}{item.obj.name}")
+    made_materials.append(mat)
+    if hasattr(mat, "use_nodes") and not mat.use_nodes:     # always on in 5.x (deprecated)
+        mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    nodes.clear()
+    out = nodes.new('ShaderNodeOutputMaterial')
+    tex = nodes.new('ShaderNodeTexImage')
+    tex.image, tex.interpolation, tex.extension = image, 'Linear', 'EXTEND'
+    uv = nodes.new('ShaderNodeUVMap')
+    uv.uv_map = lm.uv_map
+    links.new(uv.outputs["UV"], tex.inputs["Vector"])
+    links.new(tex.outputs["Color"], out.inputs["Surface"])      # a colour straight out: unlit
+    return mat
+
+
 def _fill(item, mesh):
     """Write one ExportMesh's attributes onto its temporary mesh."""
     name = item.obj.name
+    _keep_uv_map(mesh, None if item.lightmap is None else item.lightmap.uv_map)
+    if item.lightmap is not None:
+        return
     for what, domain, rows in (("transfer", item.domain, len(item.transfer)),
                                ("albedo", item.albedo_domain, len(item.albedo))):
         if _count(mesh, domain) != rows:
@@ -109,9 +170,9 @@ def _fill(item, mesh):
 def exporter_options(path, **extra):
     """The exporter's arguments, those this Blender's exporter knows (4.2 .. 5.x)."""
     wanted = dict(filepath=path, export_format='GLB', export_attributes=True, export_extras=True,
-                  export_cameras=True, export_lights=False, export_materials='NONE',
+                  export_cameras=True, export_lights=False, export_materials='EXPORT',
                   export_vertex_color='NONE', export_colors=False, export_all_vertex_colors=False,
-                  export_texcoords=False, export_normals=True,
+                  export_texcoords=True, export_image_format='AUTO', export_normals=True,
                   export_yup=True, export_apply=False, use_active_collection=True,
                   use_active_collection_with_nested=False, use_selection=False, use_visible=False,
                   use_active_scene=True, export_animations=False, **extra)
@@ -125,7 +186,7 @@ def write_glb(path, scene, meshes, extras, view_layer=None, **options):
     ``options``: more exporter arguments (e.g. Draco compression)."""
     view_layer = view_layer or bpy.context.view_layer
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    made_meshes, made_objects = [], []
+    made_meshes, made_objects, made_images, made_materials = [], [], [], []
     collection = bpy.data.collections.new(TEMP_PREFIX.strip())
     layer_before = view_layer.active_layer_collection
     had_key = EXTRAS_KEY in scene.keys()
@@ -136,8 +197,12 @@ def write_glb(path, scene, meshes, extras, view_layer=None, **options):
             mesh = world_mesh(item.obj, depsgraph)
             made_meshes.append(mesh)
             _fill(item, mesh)
+            if item.lightmap is not None:
+                mesh.materials.append(_lightmap_material(item, made_images, made_materials))
             obj = bpy.data.objects.new(mesh.name, mesh)
             made_objects.append(obj)
+            if item.lightmap is not None:
+                obj[EXTRAS_KEY] = item.lightmap.extras
             collection.objects.link(obj)
         if scene.camera is not None and scene.camera.type == 'CAMERA':
             cam = bpy.data.objects.new(TEMP_PREFIX + scene.camera.name, scene.camera.data)
@@ -163,6 +228,10 @@ def write_glb(path, scene, meshes, extras, view_layer=None, **options):
             bpy.data.objects.remove(obj)
         for mesh in made_meshes:
             bpy.data.meshes.remove(mesh)
+        for mat in made_materials:
+            bpy.data.materials.remove(mat)
+        for image in made_images:
+            bpy.data.images.remove(image)
         bpy.data.collections.remove(collection)
     return path
 
