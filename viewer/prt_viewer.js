@@ -13,6 +13,13 @@
 // i.e. each band's (m, -m) pair rotated by -m a (SH rotation about Z), the suns'
 // directions by Rz(-a).  ?angle=DEG sets it; dragging changes it.
 // document.body.dataset.ready = "1" once a frame is drawn.
+//
+// A lightmap-baked object (its node's extras.prt.lightmap) is relit per texel in
+// the fragment shader instead: its transfer is in a file beside scene.glb
+// (RGBA half floats, `blocks` images of size x size, rows from the top: block k
+// coefficients 4k..4k+3, the last block the albedo), loaded as DataTextures
+// (RGBA16F, bilinear, clamped to the edge, as Blender's Image Texture with Linear
+// and Extend) on the mesh's TEXCOORD_0; the colour is albedo * max(T . L / pi, 0).
 import * as THREE from 'three';
 import { GLTFLoader } from './three/addons/loaders/GLTFLoader.js';
 
@@ -74,16 +81,88 @@ function vertexShader(blocks, suns) {
     }`;
 }
 
-const FRAGMENT = `
-  varying vec3 vColor;
+const SRGB = `
   vec3 srgb(vec3 c) {
     c = clamp(c, 0.0, 1.0);
     return mix(c * 12.92, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(vec3(0.0031308), c));
-  }
+  }`;
+
+const FRAGMENT = `
+  varying vec3 vColor;
+  ${SRGB}
   void main() { gl_FragColor = vec4(srgb(vColor), 1.0); }`;
 
+const LIGHTMAP_VERTEX = `
+  varying vec2 vUv;
+  void main() {
+    vUv = uv;
+    gl_Position = projectionMatrix * modelViewMatrix * vec4(position, 1.0);
+  }`;
+
+// Per texel: the transfer's blocks and the albedo sampled (bilinear) at the
+// fragment's lightmap UV, dotted with the lighting.
+function lightmapFragment(blocks) {
+  const decl = [], sum = [];
+  for (let k = 0; k < blocks; k++) {
+    decl.push(`uniform sampler2D uT${k};`);
+    sum.push(`t = texture2D(uT${k}, vUv); e += vec3(dot(t, uLr[${k}]), dot(t, uLg[${k}]), dot(t, uLb[${k}]));`);
+  }
+  return `
+    ${decl.join('\n    ')}
+    uniform sampler2D uAlbedo;
+    uniform vec4 uLr[${blocks}];
+    uniform vec4 uLg[${blocks}];
+    uniform vec4 uLb[${blocks}];
+    varying vec2 vUv;
+    ${SRGB}
+    void main() {
+      vec3 e = vec3(0.0);
+      vec4 t;
+      ${sum.join('\n      ')}
+      vec3 albedo = texture2D(uAlbedo, vUv).rgb;
+      gl_FragColor = vec4(srgb(albedo * max(e / 3.141592653589793, vec3(0.0))), 1.0);
+    }`;
+}
+
+// The DataTextures of one lightmap: `info` its extras (size, blocks), `buffer`
+// the file's bytes (blocks x size x size x 4 half floats).
+export function lightmapTextures(info, buffer) {
+  const n = info.size * info.size * 4;
+  const halves = new Uint16Array(buffer);
+  if (halves.length !== n * info.blocks) throw new Error(`${info.file}: ${halves.length} half floats, not ${n * info.blocks}`);
+  const out = [];
+  for (let k = 0; k < info.blocks; k++) {
+    const tex = new THREE.DataTexture(halves.subarray(k * n, (k + 1) * n), info.size, info.size,
+                                      THREE.RGBAFormat, THREE.HalfFloatType);
+    tex.magFilter = tex.minFilter = THREE.LinearFilter;
+    tex.wrapS = tex.wrapT = THREE.ClampToEdgeWrapping;
+    tex.flipY = false;
+    tex.generateMipmaps = false;
+    tex.colorSpace = THREE.NoColorSpace;
+    tex.needsUpdate = true;
+    out.push(tex);
+  }
+  return out;
+}
+
+// Fetch the lightmap files the scene's nodes name (extras.prt.lightmap.file,
+// beside the .glb): Map mesh -> DataTextures.
+async function loadLightmaps(scene, glbUrl) {
+  const found = [];
+  scene.traverse((o) => { if (o.isMesh && o.userData.prt && o.userData.prt.lightmap) found.push(o); });
+  const out = new Map();
+  await Promise.all(found.map(async (mesh) => {
+    const info = mesh.userData.prt.lightmap;
+    const response = await fetch(new URL(info.file, glbUrl));
+    if (!response.ok) throw new Error(`${info.file}: ${response.status} ${response.statusText}`);
+    out.set(mesh, lightmapTextures(info, await response.arrayBuffer()));
+  }));
+  return out;
+}
+
 class Viewer {
-  constructor(gltf, extras) {
+  constructor(gltf, extras, lightmaps = new Map()) {
+    this.lightmaps = lightmaps;
     this.extras = extras;
     this.order = Math.min(extras.order, MAX_ORDER);
     this.angle = 0;
@@ -103,7 +182,38 @@ class Viewer {
     this.listen();
   }
 
+  lightingUniforms(blocks) {
+    const uniforms = {
+      uLr: { value: [] }, uLg: { value: [] }, uLb: { value: [] },
+      uSunDir: { value: [] }, uSunPower: { value: [] },
+    };
+    for (let k = 0; k < blocks; k++) {
+      uniforms.uLr.value.push(new THREE.Vector4());
+      uniforms.uLg.value.push(new THREE.Vector4());
+      uniforms.uLb.value.push(new THREE.Vector4());
+    }
+    return uniforms;
+  }
+
+  // A lightmap-baked mesh: relit per texel (lightmapFragment).
+  prepareLightmap(mesh, textures) {
+    const info = mesh.userData.prt.lightmap;
+    const blocks = Math.min(info.blocks - 1, Math.ceil(this.order * this.order / 4));
+    const uniforms = this.lightingUniforms(blocks);
+    for (let k = 0; k < blocks; k++) uniforms[`uT${k}`] = { value: textures[k] };
+    uniforms.uAlbedo = { value: textures[info.blocks - 1] };
+    const material = new THREE.ShaderMaterial({
+      uniforms, vertexShader: LIGHTMAP_VERTEX, fragmentShader: lightmapFragment(blocks),
+      side: THREE.DoubleSide,
+    });
+    material.userData.blocks = blocks;
+    material.userData.loaded = mesh.material;       // the glTF's own (the relit lightmap, unlit)
+    mesh.material = material;
+    this.materials.push(material);
+  }
+
   prepare(mesh) {
+    if (this.lightmaps.has(mesh)) return this.prepareLightmap(mesh, this.lightmaps.get(mesh));
     const g = mesh.geometry;
     let blocks = 0;
     while (blocks < Math.ceil(this.order * this.order / 4) && g.getAttribute(`_prt_t${blocks}`)) {
@@ -117,15 +227,7 @@ class Viewer {
       g.setAttribute('prtSun', g.getAttribute('_prt_sun'));
       g.setAttribute('prtSunNormal', g.getAttribute('_prt_sun_n'));
     }
-    const uniforms = {
-      uLr: { value: [] }, uLg: { value: [] }, uLb: { value: [] },
-      uSunDir: { value: [] }, uSunPower: { value: [] },
-    };
-    for (let k = 0; k < blocks; k++) {
-      uniforms.uLr.value.push(new THREE.Vector4());
-      uniforms.uLg.value.push(new THREE.Vector4());
-      uniforms.uLb.value.push(new THREE.Vector4());
-    }
+    const uniforms = this.lightingUniforms(blocks);
     for (let s = 0; s < suns; s++) {
       uniforms.uSunDir.value.push(new THREE.Vector3());
       uniforms.uSunPower.value.push(new THREE.Vector3(...this.suns[s].power));
@@ -190,19 +292,28 @@ class Viewer {
     });
   }
 
+  // The baseline materials swapped in (plain): three's unlit MeshBasicMaterial,
+  // textured with the glTF's own relit lightmap on lightmap-baked meshes (what an
+  // engine without PRT draws).  Returns a function putting the PRT ones back.
+  usePlain() {
+    const swapped = [];
+    const basic = new THREE.MeshBasicMaterial({ color: 0xcccccc, side: THREE.DoubleSide });
+    this.scene.traverse((o) => {
+      if (!o.isMesh || !this.materials.includes(o.material)) return;
+      const loaded = o.material.userData.loaded;
+      const map = loaded && loaded.map;
+      swapped.push([o, o.material]);
+      o.material = map ? new THREE.MeshBasicMaterial({ map, side: THREE.DoubleSide }) : basic;
+    });
+    return () => { for (const [o, m] of swapped) o.material = m; };
+  }
+
   // Milliseconds per frame over `frames` frames, each with a new angle (the
   // lighting rotated and uploaded, the scene drawn, a pixel read back so the GPU finished).  With
-  // `plain`, the same meshes drawn with three's unlit MeshBasicMaterial instead
-  // (the baseline: what any viewer pays for the geometry).
+  // `plain`, the baseline materials instead (usePlain: what any viewer pays for the geometry).
   benchmark(frames = 60, plain = false) {
     const gl = this.renderer.getContext();
-    const swapped = [];
-    if (plain) {
-      const basic = new THREE.MeshBasicMaterial({ color: 0xcccccc, side: THREE.DoubleSide });
-      this.scene.traverse((o) => {
-        if (o.isMesh && this.materials.includes(o.material)) { swapped.push([o, o.material]); o.material = basic; }
-      });
-    }
+    const restore = plain ? this.usePlain() : () => {};
     const pixel = new Uint8Array(4);
     const wait = () => gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);   // the frame done
     this.draw();
@@ -214,8 +325,32 @@ class Viewer {
       wait();
     }
     const ms = (performance.now() - t0) / frames;
-    for (const [o, m] of swapped) o.material = m;
+    restore();
     return ms;
+  }
+
+  // The same as frames are shown: one frame per requestAnimationFrame, the
+  // lighting turned by 1 degree each, timed with performance.now() over `frames`
+  // frames after `warm` unmeasured ones (no read-back: the browser's own
+  // pipelining).  Resolves to milliseconds per frame.
+  animate(frames = 120, plain = false, warm = 10) {
+    const restore = plain ? this.usePlain() : () => {};
+    return new Promise((resolve) => {
+      let i = -warm, t0 = 0;
+      const step = () => {
+        if (i === 0) t0 = performance.now();
+        if (i === frames) {
+          restore();
+          resolve((performance.now() - t0) / frames);
+          return;
+        }
+        this.setAngle(this.angle + 1);
+        this.draw();
+        i++;
+        requestAnimationFrame(step);
+      };
+      requestAnimationFrame(step);
+    });
   }
 }
 
@@ -229,10 +364,12 @@ function status(text) {
 async function main() {
   const params = new URLSearchParams(window.location.search);
   hud = !params.has('nohud');
-  const gltf = await new GLTFLoader().loadAsync(params.get('file') || 'scene.glb');
+  const file = params.get('file') || 'scene.glb';
+  const gltf = await new GLTFLoader().loadAsync(file);
   const extras = (gltf.scene.userData || {}).prt || (gltf.userData || {}).prt;
   if (!extras || !extras.lighting) throw new Error('scene.glb has no PRT lighting (extras.prt): export it with PRT Lighting');
-  const viewer = new Viewer(gltf, extras);
+  const lightmaps = await loadLightmaps(gltf.scene, new URL(file, window.location.href));
+  const viewer = new Viewer(gltf, extras, lightmaps);
   viewer.setAngle(parseFloat(params.get('angle') || '0') || 0);
   viewer.draw();
   window.prt = { viewer, rotateLightingZ, rotateDirectionZ, extras };
