@@ -40,6 +40,7 @@ import numpy as np
 import bpy
 
 from ..core.errors import PRTError
+from . import compat
 
 TRANSFER_ATTR = "_PRT_T{}"
 ALBEDO_ATTR = "_PRT_ALBEDO"
@@ -133,9 +134,8 @@ def _lightmap_material(item, made_images, made_materials):
     image.update()
     mat = bpy.data.materials.new(f"{TEMP_PREFIX}{item.obj.name}")
     made_materials.append(mat)
-    if hasattr(mat, "use_nodes") and not mat.use_nodes:     # always on in 5.x (deprecated)
-        mat.use_nodes = True
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    tree = compat.ensure_node_tree(mat)
+    nodes, links = tree.nodes, tree.links
     nodes.clear()
     out = nodes.new('ShaderNodeOutputMaterial')
     tex = nodes.new('ShaderNodeTexImage')

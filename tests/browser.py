@@ -47,10 +47,10 @@ def srgb_to_linear(c):
 class Chromium:
     """One headless Chromium (one Playwright per thread: tests share it)."""
 
-    def __init__(self):
+    def __init__(self, extra_args=()):
         sync_api = require()
         self.playwright = sync_api.sync_playwright().start()
-        self.browser = self.playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        self.browser = self.playwright.chromium.launch(executable_path=CHROMIUM, args=ARGS + list(extra_args))
 
     def close(self):
         self.browser.close()
