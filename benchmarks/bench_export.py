@@ -83,9 +83,13 @@ def main():
                 frames.append((f"vertex, order {order}", frame_times(chromium, out, width, height, args)))
         if "lightmap" in sections:
             lm_out, lm_rep = lightmap_export(ext, blend, work, args)
+            lm_gltf, _ = read_glb(lm_rep["glb"])
+            png = sum(lm_gltf["bufferViews"][im["bufferView"]]["byteLength"] for im in lm_gltf.get("images", []))
+            px = args.lightmap_size ** 2
             print(f"lightmap: {args.lightmap_size} px, order {max(orders)}: data file "
-                  f"{lm_rep['lightmap_bytes']:,} bytes = {lm_rep['lightmap_bytes'] / args.lightmap_size ** 2:.0f} "
-                  f"bytes per pixel; .glb {lm_rep['bytes']:,} bytes")
+                  f"{lm_rep['lightmap_bytes']:,} bytes = {lm_rep['lightmap_bytes'] / px:.0f} bytes per pixel; "
+                  f"the relit PNG in the .glb {png:,} bytes = {png / px:.2f} bytes per pixel; "
+                  f".glb {lm_rep['bytes']:,} bytes")
             frames.append((f"floor lightmap {args.lightmap_size} px, order {max(orders)}",
                            frame_times(chromium, lm_out, width, height, args)))
     finally:

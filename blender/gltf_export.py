@@ -151,7 +151,8 @@ def _fill(item, mesh):
     """Write one ExportMesh's attributes onto its temporary mesh."""
     name = item.obj.name
     _keep_uv_map(mesh, None if item.lightmap is None else item.lightmap.uv_map)
-    if item.lightmap is not None:
+    if item.lightmap is not None:      # one material (the lightmap's) for every face
+        mesh.polygons.foreach_set("material_index", np.zeros(len(mesh.polygons), dtype=np.int32))
         return
     for what, domain, rows in (("transfer", item.domain, len(item.transfer)),
                                ("albedo", item.albedo_domain, len(item.albedo))):

@@ -196,3 +196,31 @@ def test_a_sun_aware_lightmap_is_refused(ext, m, capsys, tmp_path):
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == 1 and "'Ground' has a sun-aware lightmap" in err[0], err
     assert os.listdir(out) == []
+
+
+def test_a_lightmap_over_two_materials_is_one_primitive_with_both_albedos(ext, m, tmp_path):
+    """A cube with two materials: one glTF primitive (the lightmap's material on
+    every face), and the albedo block holds each material's colour."""
+    from blender_helpers import constant_world, diffuse_material
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    constant_world(scene, (0.5, 0.5, 0.5))
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.0, 0.0, 0.5))
+    cube = bpy.context.object
+    cube.name = "Box"
+    diffuse_material(cube, (0.8, 0.2, 0.1), "Red")
+    diffuse_material(cube, (0.1, 0.3, 0.9), "Blue")
+    cube.data.polygons.foreach_set("material_index", np.array([0, 1, 0, 1, 0, 1], dtype=np.int32))
+    blend = str(tmp_path / "s.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    baked = str(tmp_path / "baked.blend")
+    assert ext.cli.main(["bake", blend, "--objects", "Box", "--order", "2", "--rays", "8", "--suns", "OFF",
+                         "--target", "image", "--image-size", "32", "--output", baked]) == 0
+    assert ext.cli.main(["export", baked, "--out", str(tmp_path), "--no-viewer"]) == 0
+    gltf, _ = read_glb(str(tmp_path / "scene.glb"))
+    (mesh,) = gltf["meshes"]
+    assert len(mesh["primitives"]) == 1 and len(gltf["materials"]) == 1
+    info = next(n for n in gltf["nodes"] if "mesh" in n)["extras"]["prt"]["lightmap"]
+    albedo = _data(tmp_path / info["file"], info)[-1]
+    colours = {tuple(np.round(c[:3], 2)) for c in albedo.reshape(-1, 4) if c[3] == 1.0}
+    assert {(0.8, 0.2, 0.1), (0.1, 0.3, 0.9)} <= colours, colours

@@ -331,17 +331,26 @@ class Viewer {
 
   // The same as frames are shown: one frame per requestAnimationFrame, the
   // lighting turned by 1 degree each, timed with performance.now() over `frames`
-  // frames after `warm` unmeasured ones (no read-back: the browser's own
-  // pipelining).  Resolves to milliseconds per frame.
+  // frames after `warm` unmeasured ones; one pixel is read back after the last
+  // (and before the first), so the time includes every frame's GPU work, with
+  // one round trip spread over all of them.  Resolves to milliseconds per frame.
   animate(frames = 120, plain = false, warm = 10) {
     const restore = plain ? this.usePlain() : () => {};
+    const gl = this.renderer.getContext();
+    const pixel = new Uint8Array(4);
+    const wait = () => gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
     return new Promise((resolve) => {
       let i = -warm, t0 = 0;
       const step = () => {
-        if (i === 0) t0 = performance.now();
+        if (i === 0) {
+          wait();
+          t0 = performance.now();
+        }
         if (i === frames) {
+          wait();
+          const ms = (performance.now() - t0) / frames;
           restore();
-          resolve((performance.now() - t0) / frames);
+          resolve(ms);
           return;
         }
         this.setAngle(this.angle + 1);
