@@ -224,3 +224,12 @@ def test_a_lightmap_over_two_materials_is_one_primitive_with_both_albedos(ext, m
     albedo = _data(tmp_path / info["file"], info)[-1]
     colours = {tuple(np.round(c[:3], 2)) for c in albedo.reshape(-1, 4) if c[3] == 1.0}
     assert {(0.8, 0.2, 0.1), (0.1, 0.3, 0.9)} <= colours, colours
+
+
+def test_a_lightmap_whose_uvs_changed_is_refused(exported, tmp_path):
+    bpy.ops.wm.open_mainfile(filepath=exported["baked"])
+    uv = bpy.data.objects["Ground"].data.uv_layers.active.data
+    uv[0].uv = (uv[0].uv[0] + 0.01, uv[0].uv[1])
+    with pytest.raises(RuntimeError, match="'Ground': its UV map 'UVMap' or its faces changed since its lightmap"):
+        bpy.ops.prt.export(directory=str(tmp_path))
+    assert os.listdir(tmp_path) == []
