@@ -102,7 +102,14 @@ def threshold(targets, settings, cells=None):
         picked += pick.size
     energy = np.concatenate(energies)
     visible = np.concatenate(visibles)
-    tau, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
+    tau_trunc, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
+    # Either bound lets a vertex stop (core.stopping): the larger threshold.
+    tau_budget = stopping.budget_threshold(settings.rays)
+    tau = max(tau_trunc, tau_budget)
+    found = dict(found, tau=tau, tau_truncation=tau_trunc, tau_budget=tau_budget,
+                 budget_factor=stopping.BUDGET_FACTOR)
+    if tau_budget > tau_trunc:
+        found["binding"] = "budget"
     first = stopping.first_round(settings.rays, settings.first_rays)
     saving = 0.0
     if visible.size:

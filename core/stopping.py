@@ -68,12 +68,16 @@ from .adaptive import AdaptiveResult, calibrated_std
 from .sampling import directions_at, normalize_normals, vertex_seeds
 from .transfer import clamped_cosine_zonal, shadowed_transfer, unshadowed_transfer
 
-__all__ = ["KAPPA", "PREFIX_QUALITY", "rounds", "useful_rounds", "predicted_rays", "first_round",
-           "band_energy",
-           "unshadowed_band_energy", "threshold", "nested_transfer"]
+__all__ = ["KAPPA", "BUDGET_FACTOR", "PREFIX_QUALITY", "rounds", "useful_rounds", "predicted_rays",
+           "first_round", "band_energy",
+           "unshadowed_band_energy", "threshold", "budget_threshold", "nested_transfer"]
 
 #: Noise at most this fraction of the truncation, in every test world.
 KAPPA = 0.5
+#: The budget bound (``budget_threshold``): a stopped vertex's noise variance at
+#: most this many times the one the full budget leaves at its worst vertex (v =
+#: 1/2), so its standard error at most sqrt(BUDGET_FACTOR) = 2 times that.
+BUDGET_FACTOR = 4.0
 #: RMS transfer error of every s-th ray of an n-ray low-discrepancy set against a
 #: fresh set of the same size (n / s rays), by stride s, rounded up: measured on
 #: 150 random normals each under its own half-space occluder, order 5, 8 seeds,
@@ -176,6 +180,18 @@ def threshold(energy, order, spectra, kappa=KAPPA):
         best = (0.0, None)
     detail.update(tau=best[0], binding=best[1], truncation=detail["worlds"].get(best[1], 0.0))
     return best[0], detail
+
+
+def budget_threshold(rays, factor=BUDGET_FACTOR, sampler="low_discrepancy"):
+    """The budget bound on c(R)^2 v (1 - v) / (R - 1) (module docstring): ``factor``
+    times what the full budget B = ``rays`` leaves at a vertex half in shadow,
+    c(B)^2 (1/4) / (B - 1). World-free: under every world and rotation the relit
+    noise is this times the same |L|^2 / (4 pi) for every vertex."""
+    b = int(rays)
+    if b < 2:
+        return 0.0
+    c = float(calibrated_std(1.0, b, sampler))
+    return float(factor) * c * c * 0.25 / (b - 1)
 
 
 def _quality(stride):

@@ -72,6 +72,49 @@ def test_threshold_closed_form():
     assert stopping.threshold(energy, order, {"const": [1, 0, 0, 0]})[0] == 0.0
 
 
+def test_budget_bound_holds_under_every_world():
+    """The budget bound's safety (core.stopping): against the exact half-space
+    transfer, under worlds of very different spectra (flat, smooth, steep, a sun),
+    the fixed bake's half-shadowed vertices are at most as noisy as the closed form
+    c(B)^2 (1/4) / (B - 1) |L|^2 / (4 pi) says (within 25%), and the vertices the
+    bound stops are on average at most BUDGET_FACTOR times that."""
+    rng = np.random.default_rng(11)
+    k, budget = 240, 256
+    unit, _ = sampling.normalize_normals(rng.normal(size=(k, 3)))
+    h = np.concatenate([rng.uniform(-0.95, 0.95, k - 80), rng.uniform(-1, -0.9, 40), rng.uniform(0.9, 1, 40)])
+    ref = np.array([ref_halfspace(unit[i], h[i], 5) for i in range(k)])
+    tau = stopping.budget_threshold(budget)
+    assert tau == pytest.approx(stopping.BUDGET_FACTOR * stopping.budget_threshold(budget, 1.0))
+    runs = {"fixed": [], "early": []}
+    for seed in range(3):
+        for kind, t in (("fixed", 0.0), ("early", tau)):
+            runs[kind].append(stopping.nested_transfer(unit, 5, budget, _occluder(h), np.arange(k), seed, t,
+                                                       None, first=64))
+    stopped = np.stack([r.rays for r in runs["early"]]) < budget
+    assert 0.3 < stopped.mean() < 0.95, stopped.mean()
+    v = ref[:, 0] / (np.pi * 0.5 / np.sqrt(np.pi))
+    half = (v > 0.35) & (v < 0.65)
+    sun = np.zeros((25, 3))
+    sun[:, 0] = 50.0 * sh_eval_one(np.array([0.3, -0.5, 0.8]))
+    worlds = {"flat": rng.normal(size=(25, 3)), "sun": sun + 0.1}
+    for name, decay in (("smooth", 1.5), ("steep", 3.0)):
+        worlds[name] = rng.normal(size=(25, 3)) * np.repeat(np.arange(5) + 1.0, 2 * np.arange(5) + 1)[:, None] ** -decay
+    for name, lig in worlds.items():
+        sq = {kind: np.stack([(((r.transfer - ref) @ lig / np.pi) ** 2).sum(axis=1) for r in rs])
+              for kind, rs in runs.items()}
+        # The closed form (every channel together): what the full budget leaves at v = 1/2.
+        closed = stopping.budget_threshold(budget, 1.0) * (lig ** 2).sum() / (4 * np.pi)
+        worst = sq["fixed"][:, half].mean() / closed
+        got = sq["early"][stopped].mean() / closed
+        print(f"\n{name}: fixed half-shadowed {worst:.2f}, stopped {got:.2f} (x the closed form)")
+        assert worst <= 1.25, (name, worst)
+        assert got <= stopping.BUDGET_FACTOR, (name, got)
+
+
+def sh_eval_one(d):
+    return eval_sh(np.asarray(d, float)[None] / np.linalg.norm(d), 5)[0]
+
+
 def _occluder(h):
     return lambda rows: (lambda dirs: np.asarray(dirs)[..., 2] < h[rows, None])
 
@@ -113,8 +156,12 @@ def always(ext, monkeypatch):
     monkeypatch.setattr(module(ext, "early_stop"), "MIN_SAVING", 0.0)
 
 
-def test_the_gate_casts_every_ray_where_the_saving_is_small(ext, scene):
-    J, S = module(ext, "job"), module(ext, "settings")
+def test_the_gate_casts_every_ray_where_the_saving_is_small(ext, scene, monkeypatch):
+    """Where the pilot predicts less than MIN_SAVING (raised here above what this
+    scene saves: at order 5 it saves about 30-70% under the budget bound), every ray
+    is cast: the fixed bake, bit for bit."""
+    J, S, E = module(ext, "job"), module(ext, "settings"), module(ext, "early_stop")
+    monkeypatch.setattr(E, "MIN_SAVING", 0.95)
     context, objs = scene
     out = {}
     for early in (True, False):
@@ -123,7 +170,7 @@ def test_the_gate_casts_every_ray_where_the_saving_is_small(ext, scene):
         rep = job.run()
         out[early] = (np.concatenate([job.results[o.name].transfer for o in objs]), rep)
     stops = [o["early_stop"] for o in out[True][1]["objects"]]
-    assert all(not s["used"] and s["predicted_saving"] < 0.25 and "every ray" in s["reason"] for s in stops)
+    assert all(not s["used"] and 0.0 < s["predicted_saving"] < 0.95 and "every ray" in s["reason"] for s in stops)
     assert np.array_equal(out[True][0], out[False][0])       # the fixed bake, bit for bit
 
 
@@ -186,7 +233,9 @@ def test_shares_give_the_one_process_bake(ext, scene, always):
 
 def test_early_stop_keeps_the_error_under_other_worlds(ext, scene, always):
     """Against a dense reference, under worlds other than the bake's: the early stop
-    casts fewer rays and its error is within what the rule allows of the fixed bake's."""
+    casts fewer rays, and its stopped vertices are on average no noisier than the
+    budget bound lets them be (BUDGET_FACTOR times the fixed bake's half-shadowed
+    vertices, core.stopping), whatever the world."""
     import bpy
     J, S, W = module(ext, "job"), module(ext, "settings"), module(ext, "world")
     demo = module(ext, "demo_scene")
@@ -203,12 +252,26 @@ def test_early_stop_keeps_the_error_under_other_worlds(ext, scene, always):
     early, cast_early, rep = transfers(rays=256)
     assert cast_early < cast_fixed
     assert all("early_stop" in o and o["early_stop"]["tau"] > 0 for o in rep["objects"])
+    # The vertices the early stop changed (it stopped them), and the fixed bake's
+    # noisiest ones (visible fraction about 1/2: the budget bound's unit).
+    stopped = np.any(early != fixed, axis=1)
+    v = ref[:, 0] / (np.pi * 0.5 / np.sqrt(np.pi))
+    half = (v > 0.35) & (v < 0.65)
+    assert stopped.sum() > 0.1 * len(v) and half.sum() > 50, (stopped.sum(), half.sum())
     for name in ("sunset", "studio", "city"):
         demo.make_world(bpy.context.scene, demo.bundled_hdri(name), rotation=(0.3, 0.0, 1.1))
         lig = W.world_lighting(bpy.context.scene, 5, dering='NONE')[0]
         r = ref @ lig
-        err = {k: np.sqrt(np.mean((t @ lig - r) ** 2)) / np.sqrt(np.mean(r ** 2))
-               for k, t in (("fixed", fixed), ("early", early))}
-        # The rule lets a stopped vertex keep noise up to half the truncation of the
-        # smoothest test world: the total grows by at most sqrt(1 + 0.5^2) - 1 = 12%.
-        assert err["early"] <= 1.12 * err["fixed"] + 1e-4, (name, err)
+        sq = {k: np.mean((t @ lig - r) ** 2, axis=1) for k, t in (("fixed", fixed), ("early", early))}
+        worst = sq["fixed"][half].mean()
+        # (relit T . L here, not (T . L) / pi: pi^2 times core.stopping's closed form)
+        closed = np.pi ** 2 * stopping.budget_threshold(256, 1.0) * (lig ** 2).sum() / 3 / (4 * np.pi)
+        got = sq["early"][stopped].mean()
+        err = {k: np.sqrt(np.mean(e) / np.mean(r ** 2)) for k, e in sq.items()}
+        print(f"\n{name}: stopped {stopped.mean():.0%} of the vertices, their mean square noise "
+              f"{got / worst:.2f}x the fixed bake's half-shadowed ones', {got / closed:.2f}x the closed form "
+              f"(those {worst / closed:.2f}x); error {err['fixed']:.4f} -> {err['early']:.4f}")
+        assert got <= stopping.BUDGET_FACTOR * worst, (name, got / worst, got / closed)
+        # The whole object's noise: at most what the bound allows every stopped vertex.
+        allowed = np.where(stopped, np.maximum(sq["fixed"], stopping.BUDGET_FACTOR * worst), sq["fixed"])
+        assert np.mean(sq["early"]) <= np.mean(allowed), (name, err)
