@@ -10,7 +10,7 @@ cycles  Suzanne subdivided twice over a 60x60 ground, Blender's courtyard HDRI:
         counts, all against a high-sample Cycles reference
         (``--reference-samples``, default 1024). Cycles' time for PRT's error is
         interpolated in log-log between the two sample counts around it. Also
-        the same bake with the BVHTree engine, without the early stop, and with
+        the same bake with the BVHTree engine, without the early stop (``--all-rays``), and with
         ``--denoise`` (issue 25: half the rays and the filter, where its gate lets it).
 bunny   With ``--bunny-obj PATH``, the Stanford bunny (an OBJ file, not shipped
         here) resting on the stand-in's ground. Without it, a stand-in:
@@ -24,7 +24,8 @@ bunny   With ``--bunny-obj PATH``, the Stanford bunny (an OBJ file, not shipped
 paper   The seed paper's case (benchmarks/bench_bake.py: Suzanne subdivided twice
         over an 88x88 grid, forest, 15,879 vertices, order 5): the default bake
         against the bare 256-ray loop, and its error against Cycles
-        (``--reference-samples``).
+        (``--reference-samples``); bunny and paper also bake with ``--all-rays``
+        (the early stop's own effect) and on the BVHTree engine.
 relight Relighting a 250k-vertex grid (bench_bake.section_relight at 500x500)
         against one float32 matmul plus one foreach_set, in the same run.
 
@@ -281,6 +282,7 @@ def _against_loop(M, args, scene, objs, label, reference_samples):
         la = load_average()
         t_loop, us = bare_loop_seconds(M, objs, sample=args.loop_sample, seed=rep)
         t_prt, irr, report = prt_bake(M, objs)
+        t_all, irr_all, rep_all = prt_bake(M, objs, early_stop=False)
         t_old, irr_old, rep_old = prt_bake(M, objs, ray_engine='BVHTREE', early_stop=False)
         t_dn, irr_dn, rep_dn = prt_bake(M, objs, denoise=True)
         ratios.append(t_prt / t_loop)
@@ -288,6 +290,9 @@ def _against_loop(M, args, scene, objs, label, reference_samples):
               f"{t_loop:.1f} s ({us:.2f} us/ray)")
         print(f"    PRT default: {t_prt:.2f} s = {t_prt / t_loop:.3f}x the loop, {E.rel_rmse(irr, ref):.2%} "
               f"against Cycles ({describe(report)})")
+        print(f"    PRT --all-rays (no early stop): {t_all:.2f} s = {t_all / t_loop:.3f}x the loop, "
+              f"{E.rel_rmse(irr_all, ref):.2%} against Cycles ({describe(rep_all)}); default / --all-rays "
+              f"{t_prt / t_all:.2f}x")
         print(f"    PRT BVHTree, every ray: {t_old:.2f} s = {t_old / t_loop:.3f}x the loop, "
               f"{E.rel_rmse(irr_old, ref):.2%} against Cycles ({describe(rep_old)})")
         print(f"    PRT --denoise: {t_dn:.2f} s = {t_dn / t_loop:.3f}x the loop, "

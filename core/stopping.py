@@ -267,6 +267,10 @@ def nested_transfer(normals, order, rays, occluded_for, vertex_ids, seed, tau, l
         if not live.size:
             break
     lig = None if lighting is None else np.asarray(lighting, dtype=np.float64)
+    if lig is not None:
+        lk = np.zeros((n, 3))
+        m = min(n, len(lig))
+        lk[:m] = lig[:m]
     for j in np.unique(last):
         group = np.flatnonzero(last == j)
         rows = active[group]
@@ -274,21 +278,20 @@ def nested_transfer(normals, order, rays, occluded_for, vertex_ids, seed, tau, l
         # Back to the set's own order (for the budget: the fixed bake's, bit for bit).
         sort = np.argsort(order_cast[:r], kind="stable")
         cum = order_cast[:r][sort]
+        pick = (group[:, None], sort[None, :])          # one gather, not two
         res = shadowed_transfer(np.asarray(normals, dtype=np.float64)[rows],
                                 order, rays, None, seeds[rows], lig, sampler=sampler,
-                                ray_batch=ray_batch, indices=cum, known=occ[group][:, sort],
-                                directions=kept[group][:, sort])
+                                ray_batch=ray_batch, indices=cum, known=occ[pick],
+                                directions=kept[pick])
         s = plan[j][0]
+        if lig is not None:         # (``transfer`` still holds these rows' unshadowed transfer)
+            mu = np.abs(transfer[rows] @ lk) / np.pi
         transfer[rows] = res.transfer
         per_vertex[rows] = r
         if res.relit_std is not None:
             noise[rows] = calibrated_std(res.relit_std, r, sampler) * _quality(s)
         blocked = np.rint(res.occluded_fraction * r).astype(np.int64)
         if lig is not None:
-            lk = np.zeros((n, 3))
-            m = min(n, len(lig))
-            lk[:m] = lig[:m]
-            mu = np.abs(unshadowed_transfer(unit[rows], order) @ lk) / np.pi
             agree = (blocked == 0) | (blocked == r)
             miss[rows] = np.where(agree[:, None], mu / r, 0.0)
     return AdaptiveResult(transfer=transfer, noise=noise, rays=per_vertex, open=open_, valid=valid,

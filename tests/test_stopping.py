@@ -183,7 +183,7 @@ def test_the_shipped_gate_opens_and_its_saving_is_achieved(ext, scene):
     batch: predicted 0.602, achieved 0.549 and 0.708, over the batch about 0.61)."""
     J, S, E = module(ext, "job"), module(ext, "settings"), module(ext, "early_stop")
     context, objs = scene
-    assert E.MIN_SAVING == 0.25
+    assert E.MIN_SAVING == 0.4
     reps = {early: J.BakeJob(context, objs, S.BakeSettings(order=3, rays=256, suns='OFF', skip_unchanged=False,
                                                           early_stop=early)).run()
             for early in (True, False)}
