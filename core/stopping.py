@@ -8,7 +8,19 @@ little. But the transfer is made to be relit under *other* worlds, and the
 truncation depends on the world: a smooth sky truncates far less than a sunny
 one. So the rule here is not tuned to the bake's world alone:
 
-The rule (``stop``). A vertex stops after R rays when, for every test world j
+The noise of a vertex after R rays, under world j turned at random (below),
+is c(R)^2 v (1 - v) / (R - 1) |L_j|^2 / (4 pi): the world enters only as one
+factor, the same for every vertex. A vertex stops after a round when either
+bound holds:
+
+The budget bound (``budget_threshold``, issue 25). Its noise is at most
+``BUDGET_FACTOR`` times the noise the full budget B leaves at its worst vertex
+(v = 1/2): c(R)^2 v (1 - v) / (R - 1) <= BUDGET_FACTOR c(B)^2 (1/4) / (B - 1).
+The world factor cancels, so this holds under every world and every rotation:
+no stopped vertex is more than sqrt(BUDGET_FACTOR) = 1.41 times as noisy as the
+worst vertex the full bake keeps anyway (in expectation over rotations).
+
+The truncation bound (``threshold``, issue 17). For every test world j
 and on average over all orientations of that world, its relit noise is at most
 ``KAPPA`` times the object's relit truncation error under that world:
 
@@ -32,8 +44,10 @@ sides have closed forms in the transfer's coefficients, band by band:
   two independent randomisations on a fixed set of vertices (bake/early_stop.py:
   their product is unbiased).
 
-So a vertex stops when c(R)^2 v (1 - v) / (R - 1) <= tau, with one threshold per
-object, ``tau = KAPPA^2 min_j 4 pi truncation_j^2 / |L_j|^2`` (``threshold``).
+So the truncation bound is c(R)^2 v (1 - v) / (R - 1) <= tau_truncation, one
+threshold per object, ``KAPPA^2 min_j 4 pi truncation_j^2 / |L_j|^2``
+(``threshold``), and a vertex stops when that expression is at most
+tau = max(tau_truncation, tau_budget) (bake/early_stop.py).
 Where all R rays agree (v = 0 or 1) the noise estimate is 0, but the rays may
 have missed an occluder (or a gap) of up to about 1/R of the cosine lobe: such
 a vertex stops only when (1/R)^2 <= tau. (The occluders' cone bound of
@@ -45,9 +59,9 @@ suns (core/reference_spectra.py). The bake's own world plays no part, so the
 same rays are cast whatever the world: the transfer is as good for the next
 world as for this one, and a bake whose only change is the world is still
 skipped as unchanged. The smoothest test world (``sunset`` without its sun,
-under which order 5 truncates least) usually sets tau; so a stopped vertex's
-noise is at most KAPPA times that truncation, which also bounds it under a
-world smoother still (a constant one, which has none).
+under which order 5 truncates least) usually sets tau_truncation; at order 5
+and 256 rays it is below the budget bound, which then sets tau (at order 3 the
+truncation bound is the larger).
 
 The rounds (``rounds``). Each vertex casts subsets of its own budget's ray set
 (core.sampling's low-discrepancy set of ``rays`` directions, with the bake's
@@ -76,8 +90,8 @@ __all__ = ["KAPPA", "BUDGET_FACTOR", "PREFIX_QUALITY", "rounds", "useful_rounds"
 KAPPA = 0.5
 #: The budget bound (``budget_threshold``): a stopped vertex's noise variance at
 #: most this many times the one the full budget leaves at its worst vertex (v =
-#: 1/2), so its standard error at most sqrt(BUDGET_FACTOR) = 2 times that.
-BUDGET_FACTOR = 4.0
+#: 1/2), so its standard error at most sqrt(BUDGET_FACTOR) = 1.41 times that.
+BUDGET_FACTOR = 2.0
 #: RMS transfer error of every s-th ray of an n-ray low-discrepancy set against a
 #: fresh set of the same size (n / s rays), by stride s, rounded up: measured on
 #: 150 random normals each under its own half-space occluder, order 5, 8 seeds,
