@@ -22,9 +22,10 @@ PILOT_VERTICES = 32
 #: The early stop runs only where the pilot predicts it saves at least this share of
 #: the traced rays: its rounds cost more casts, copies and sums, and the rays it
 #: saves are the cheap ones (of nearly open vertices, mostly culled, and of nearly
-#: closed ones). Measured (process CPU time, early stop against every ray, the
-#: budget bound): Suzanne subdivided twice over a ground, 21-23% fewer rays,
-#: 1.08-1.10x; the grounds under it, 56-61% fewer rays, 0.88x. Break-even about 40%.
+#: closed ones). Measured (process CPU time of the object's bake, early stop
+#: against every ray, docs/speed.md): the seed paper's ground, 47% fewer rays,
+#: 0.79x; its Suzanne, 9% fewer, 1.20x (at BUDGET_FACTOR 4: 21-23% fewer, 1.08-1.10x;
+#: 56-61% fewer, 0.88x). Break-even about 40%.
 MIN_SAVING = 0.4
 #: Seeds of the pilot's two randomisations, apart from the bake's and the estimate's.
 PILOT_SALT = 0x57_0B_5EED

@@ -224,6 +224,11 @@ def section_memory(M, grid, sphere):
     peak = max(state["peak"].values())
     print(f"  bake {t_bake:.1f} s; peak RSS {peak / 2**20:.0f} MB, +{(peak - base) / 2**20:.0f} MB over the "
           f"meshes: {(peak - base) / nv:.0f} bytes per vertex")
+    for o in objs:                  # what each object cast, and what the early stop did
+        rep = job.results[o.name].report
+        stop = rep.get("early_stop") or {}
+        print(f"  {o.name}: {rep['rays_cast']:,} rays; early stop {'on' if stop.get('used') else 'off'} "
+              f"(predicted {stop.get('predicted_saving', 0):.0%} fewer rays, set by {stop.get('binding')})")
     for st, r in state["peak"].items():
         print(f"    {st:<28} peak +{(r - base) / 2**20:7.0f} MB  ({(r - base) / nv:6.0f} B/vertex)")
     tris = []

@@ -158,7 +158,7 @@ def always(ext, monkeypatch):
 
 def test_the_gate_casts_every_ray_where_the_saving_is_small(ext, scene, monkeypatch):
     """Where the pilot predicts less than MIN_SAVING (raised here above what this
-    scene saves: at order 5 it saves about 30-70% under the budget bound), every ray
+    scene saves: at order 5 the budget bound saves 7-52% on such objects), every ray
     is cast: the fixed bake, bit for bit."""
     J, S, E = module(ext, "job"), module(ext, "settings"), module(ext, "early_stop")
     monkeypatch.setattr(E, "MIN_SAVING", 0.95)
