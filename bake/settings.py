@@ -170,11 +170,12 @@ SETTINGS = (
             cli="--ray-engine", cli_type=str.upper, cli_metavar="AUTO|BVHTREE|EMBREE",
             cli_help="AUTO (Embree where its wheel is installed, else Blender's BVHTree), BVHTREE "
                      "or EMBREE; default AUTO"),
-    Setting("early_stop", True, bool, "Early Stop", "A vertex stops casting once more rays would not "
-            "change its error under any of the test worlds (Rays stays the cap)",
+    Setting("early_stop", True, bool, "Early Stop", "A vertex stops casting once its noise, under any "
+            "world, is within what the full Rays leave at a half-shadowed vertex (Rays stays the cap)",
             cli="--all-rays", cli_negate=True,
             cli_help="cast --rays at every vertex the bound test leaves (no early stop: by default "
-                     "a vertex stops once more rays would not change its error under any test world)"),
+                     "a vertex stops once its noise, under any world, is within twice what --rays "
+                     "leave at a half-shadowed vertex, in variance)"),
     # Fewer rays at equal error (issue 25; bake/denoised.py, core/denoise.py):
     Setting("denoise", False, bool, "Denoise", "Cast half the rays and filter the transfer across the "
             "surface, stopped at shadow edges, contact and creases; where the filter is predicted to "
