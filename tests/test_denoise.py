@@ -219,9 +219,10 @@ def test_denoised_bake_against_every_ray_under_other_worlds(ext, bake_scene):
     plain, plain_rep = bake(rays=256)
     dn, dn_rep = bake(rays=256, denoise=True)
     every, every_rep = bake(rays=256, denoise=True, early_stop=False)      # --all-rays: no filter
+    all_rays, all_rep = bake(rays=256, early_stop=False)    # (the default stops early: issue 25)
     for name in plain:
         assert "denoise" not in every_rep[name]
-        assert np.array_equal(every[name].transfer, plain[name].transfer)
+        assert np.array_equal(every[name].transfer, all_rays[name].transfer)
         assert dn[name].fingerprint not in (every[name].fingerprint, plain[name].fingerprint)
     used = {n: o["denoise"]["used"] for n, o in dn_rep.items()}
     assert set(used) == set(plain)
@@ -230,7 +231,7 @@ def test_denoised_bake_against_every_ray_under_other_worlds(ext, bake_scene):
             assert np.array_equal(dn[name].transfer, plain[name].transfer)
             continue
         d = dn_rep[name]["denoise"]
-        assert d["rays_cast_per_element"] == 128 and dn_rep[name]["rays_cast"] < plain_rep[name]["rays_cast"]
+        assert d["rays_cast_per_element"] == 128 and dn_rep[name]["rays_cast"] < all_rep[name]["rays_cast"]
         assert dn_rep[name]["rays"] == 256
     for world in ("sunset", "studio"):
         demo.make_world(bpy.context.scene, demo.bundled_hdri(world), rotation=(0.3, 0.0, 1.1))
