@@ -20,9 +20,13 @@ from ..core.reference_spectra import SPECTRA
 
 PILOT_VERTICES = 32
 #: The early stop runs only where the pilot predicts it saves at least this share of
-#: the traced rays: its rounds cost more casts, copies and sums (measured on Suzanne
-#: subdivided twice, 1.3x the CPU time of the plain loop for 2% fewer rays).
-MIN_SAVING = 0.25
+#: the traced rays: its rounds cost more casts, copies and sums, and the rays it
+#: saves are the cheap ones (of nearly open vertices, mostly culled, and of nearly
+#: closed ones). Measured (process CPU time of the object's bake, early stop
+#: against every ray, docs/speed.md): the seed paper's ground, 47% fewer rays,
+#: 0.79x; its Suzanne, 9% fewer, 1.20x (at BUDGET_FACTOR 4: 21-23% fewer, 1.08-1.10x;
+#: 56-61% fewer, 0.88x). Break-even about 40%.
+MIN_SAVING = 0.4
 #: Seeds of the pilot's two randomisations, apart from the bake's and the estimate's.
 PILOT_SALT = 0x57_0B_5EED
 #: Orders the test spectra reach: H = truncation_order(order) must be at most their bands.
@@ -102,7 +106,14 @@ def threshold(targets, settings, cells=None):
         picked += pick.size
     energy = np.concatenate(energies)
     visible = np.concatenate(visibles)
-    tau, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
+    tau_trunc, found = stopping.threshold(energy.mean(axis=0), order, SPECTRA)
+    # Either bound lets a vertex stop (core.stopping): the larger threshold.
+    tau_budget = stopping.budget_threshold(settings.rays)
+    tau = max(tau_trunc, tau_budget)
+    found = dict(found, tau=tau, tau_truncation=tau_trunc, tau_budget=tau_budget,
+                 budget_factor=stopping.BUDGET_FACTOR)
+    if tau_budget > tau_trunc:
+        found["binding"] = "budget"
     first = stopping.first_round(settings.rays, settings.first_rays)
     saving = 0.0
     if visible.size:

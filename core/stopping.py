@@ -8,7 +8,19 @@ little. But the transfer is made to be relit under *other* worlds, and the
 truncation depends on the world: a smooth sky truncates far less than a sunny
 one. So the rule here is not tuned to the bake's world alone:
 
-The rule (``stop``). A vertex stops after R rays when, for every test world j
+The noise of a vertex after R rays, under world j turned at random (below),
+is c(R)^2 v (1 - v) / (R - 1) |L_j|^2 / (4 pi): the world enters only as one
+factor, the same for every vertex. A vertex stops after a round when either
+bound holds:
+
+The budget bound (``budget_threshold``, issue 25). Its noise is at most
+``BUDGET_FACTOR`` times the noise the full budget B leaves at its worst vertex
+(v = 1/2): c(R)^2 v (1 - v) / (R - 1) <= BUDGET_FACTOR c(B)^2 (1/4) / (B - 1).
+The world factor cancels, so this holds under every world and every rotation:
+no stopped vertex is more than sqrt(BUDGET_FACTOR) = 1.41 times as noisy as the
+worst vertex the full bake keeps anyway (in expectation over rotations).
+
+The truncation bound (``threshold``, issue 17). For every test world j
 and on average over all orientations of that world, its relit noise is at most
 ``KAPPA`` times the object's relit truncation error under that world:
 
@@ -32,8 +44,10 @@ sides have closed forms in the transfer's coefficients, band by band:
   two independent randomisations on a fixed set of vertices (bake/early_stop.py:
   their product is unbiased).
 
-So a vertex stops when c(R)^2 v (1 - v) / (R - 1) <= tau, with one threshold per
-object, ``tau = KAPPA^2 min_j 4 pi truncation_j^2 / |L_j|^2`` (``threshold``).
+So the truncation bound is c(R)^2 v (1 - v) / (R - 1) <= tau_truncation, one
+threshold per object, ``KAPPA^2 min_j 4 pi truncation_j^2 / |L_j|^2``
+(``threshold``), and a vertex stops when that expression is at most
+tau = max(tau_truncation, tau_budget) (bake/early_stop.py).
 Where all R rays agree (v = 0 or 1) the noise estimate is 0, but the rays may
 have missed an occluder (or a gap) of up to about 1/R of the cosine lobe: such
 a vertex stops only when (1/R)^2 <= tau. (The occluders' cone bound of
@@ -45,9 +59,9 @@ suns (core/reference_spectra.py). The bake's own world plays no part, so the
 same rays are cast whatever the world: the transfer is as good for the next
 world as for this one, and a bake whose only change is the world is still
 skipped as unchanged. The smoothest test world (``sunset`` without its sun,
-under which order 5 truncates least) usually sets tau; so a stopped vertex's
-noise is at most KAPPA times that truncation, which also bounds it under a
-world smoother still (a constant one, which has none).
+under which order 5 truncates least) usually sets tau_truncation; at order 5
+and 256 rays it is below the budget bound, which then sets tau (at order 3 the
+truncation bound is the larger).
 
 The rounds (``rounds``). Each vertex casts subsets of its own budget's ray set
 (core.sampling's low-discrepancy set of ``rays`` directions, with the bake's
@@ -68,12 +82,16 @@ from .adaptive import AdaptiveResult, calibrated_std
 from .sampling import directions_at, normalize_normals, vertex_seeds
 from .transfer import clamped_cosine_zonal, shadowed_transfer, unshadowed_transfer
 
-__all__ = ["KAPPA", "PREFIX_QUALITY", "rounds", "useful_rounds", "predicted_rays", "first_round",
-           "band_energy",
-           "unshadowed_band_energy", "threshold", "nested_transfer"]
+__all__ = ["KAPPA", "BUDGET_FACTOR", "PREFIX_QUALITY", "rounds", "useful_rounds", "predicted_rays",
+           "first_round", "band_energy",
+           "unshadowed_band_energy", "threshold", "budget_threshold", "nested_transfer"]
 
 #: Noise at most this fraction of the truncation, in every test world.
 KAPPA = 0.5
+#: The budget bound (``budget_threshold``): a stopped vertex's noise variance at
+#: most this many times the one the full budget leaves at its worst vertex (v =
+#: 1/2), so its standard error at most sqrt(BUDGET_FACTOR) = 1.41 times that.
+BUDGET_FACTOR = 2.0
 #: RMS transfer error of every s-th ray of an n-ray low-discrepancy set against a
 #: fresh set of the same size (n / s rays), by stride s, rounded up: measured on
 #: 150 random normals each under its own half-space occluder, order 5, 8 seeds,
@@ -178,6 +196,18 @@ def threshold(energy, order, spectra, kappa=KAPPA):
     return best[0], detail
 
 
+def budget_threshold(rays, factor=BUDGET_FACTOR, sampler="low_discrepancy"):
+    """The budget bound on c(R)^2 v (1 - v) / (R - 1) (module docstring): ``factor``
+    times what the full budget B = ``rays`` leaves at a vertex half in shadow,
+    c(B)^2 (1/4) / (B - 1). World-free: under every world and rotation the relit
+    noise is this times the same |L|^2 / (4 pi) for every vertex."""
+    b = int(rays)
+    if b < 2:
+        return 0.0
+    c = float(calibrated_std(1.0, b, sampler))
+    return float(factor) * c * c * 0.25 / (b - 1)
+
+
 def _quality(stride):
     return PREFIX_QUALITY.get(int(stride), PREFIX_QUALITY_DEFAULT)
 
@@ -251,6 +281,10 @@ def nested_transfer(normals, order, rays, occluded_for, vertex_ids, seed, tau, l
         if not live.size:
             break
     lig = None if lighting is None else np.asarray(lighting, dtype=np.float64)
+    if lig is not None:
+        lk = np.zeros((n, 3))
+        m = min(n, len(lig))
+        lk[:m] = lig[:m]
     for j in np.unique(last):
         group = np.flatnonzero(last == j)
         rows = active[group]
@@ -258,21 +292,20 @@ def nested_transfer(normals, order, rays, occluded_for, vertex_ids, seed, tau, l
         # Back to the set's own order (for the budget: the fixed bake's, bit for bit).
         sort = np.argsort(order_cast[:r], kind="stable")
         cum = order_cast[:r][sort]
+        pick = (group[:, None], sort[None, :])          # one gather, not two
         res = shadowed_transfer(np.asarray(normals, dtype=np.float64)[rows],
                                 order, rays, None, seeds[rows], lig, sampler=sampler,
-                                ray_batch=ray_batch, indices=cum, known=occ[group][:, sort],
-                                directions=kept[group][:, sort])
+                                ray_batch=ray_batch, indices=cum, known=occ[pick],
+                                directions=kept[pick])
         s = plan[j][0]
+        if lig is not None:         # (``transfer`` still holds these rows' unshadowed transfer)
+            mu = np.abs(transfer[rows] @ lk) / np.pi
         transfer[rows] = res.transfer
         per_vertex[rows] = r
         if res.relit_std is not None:
             noise[rows] = calibrated_std(res.relit_std, r, sampler) * _quality(s)
         blocked = np.rint(res.occluded_fraction * r).astype(np.int64)
         if lig is not None:
-            lk = np.zeros((n, 3))
-            m = min(n, len(lig))
-            lk[:m] = lig[:m]
-            mu = np.abs(unshadowed_transfer(unit[rows], order) @ lk) / np.pi
             agree = (blocked == 0) | (blocked == r)
             miss[rows] = np.where(agree[:, None], mu / r, 0.0)
     return AdaptiveResult(transfer=transfer, noise=noise, rays=per_vertex, open=open_, valid=valid,
