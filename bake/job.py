@@ -227,8 +227,7 @@ class BakeJob:
                 if res.name in staged:
                     storage.discard_staged(res.object.data)
             raise
-        for res in texels:
-            lightmap_job.finish(self, res, staged_maps[res.name], self._meta(res))
+        lightmap_job.finish_all(self, texels, staged_maps, self._meta)
         for res in results:
             t0 = time.perf_counter()
             if res.skipped:

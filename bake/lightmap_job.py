@@ -12,7 +12,8 @@ import numpy as np
 
 from ..core import dilate, raster
 from ..core import sun as core_sun
-from ..blender import lightmap_store, lightmap_uv, texel_target
+from ..blender import atlas_nodes, lightmap_atlas, lightmap_store, lightmap_uv, texel_target
+from . import lightmap_atlases
 from . import suns as sun_shadows
 from .errors import BakeInputError
 from .settings import megabytes
@@ -153,18 +154,34 @@ def images(target, res):
             dilate.fill(res.irradiance, target.raster.pixels, source))
 
 
+class Staged(dict):
+    """{name: (staged store and images, value count)} of a bake's lightmaps, and
+    ``plan`` (lightmap_atlases.Plan) with ``atlas_images`` its staged atlases."""
+    plan = None
+    atlas_images = ()
+
+
 def stage(job, results, targets_by_name):
-    """Stage every texel result's store and images; {name: staged}."""
-    staged = {}
+    """Stage every texel result's store and images (atlas members: their atlases'
+    images, lightmap_atlases.py); a Staged."""
+    staged = Staged()
+    sizes = {r.name: int(targets_by_name[r.name].size) for r in results}
+    staged.plan = lightmap_atlases.plan(job.settings, results, sizes, MARGIN // 2)
+    tiles = {}
     try:
         for res in results:
             target = targets_by_name[res.name]
             values = np.concatenate([res.transfer, sun_values(res, job.suns if res.sun else [])], axis=1)
             relit, irradiance = images(target, res)
-            staged[res.name] = (lightmap_store.stage(res.object.data, values, relit, irradiance), values.shape[1])
+            mesh = res.object.data
+            if res.name in staged.plan.where:       # into an atlas: no images of its own
+                lightmap_store.check(mesh, np.zeros((0, 3)), (relit, irradiance))
+                tiles[res.name] = (relit, irradiance)
+                relit = irradiance = None
+            staged[res.name] = (lightmap_store.stage(mesh, values, relit, irradiance), values.shape[1])
+        staged.atlas_images = lightmap_atlases.stage(staged.plan, tiles)
     except BaseException:
-        for made, _ in staged.values():
-            lightmap_store.discard(made)
+        discard(staged)
         raise
     return staged
 
@@ -172,15 +189,37 @@ def stage(job, results, targets_by_name):
 def discard(staged):
     for made, _ in staged.values():
         lightmap_store.discard(made)
+    lightmap_store.discard(getattr(staged, "atlas_images", ()))
 
 
-def finish(job, res, staged, meta):
-    """Swap one staged texel bake in (meta: the job's metadata of the bake)."""
+def finish_all(job, results, staged, meta_of):
+    """Swap every staged lightmap in: the atlases first, then each object
+    (``meta_of(res)``: the job's metadata of its bake)."""
+    names = lightmap_atlases.finish(staged.plan) if staged.plan is not None else {}
+    for res in results:
+        finish(job, res, staged[res.name], meta_of(res), staged.plan.where.get(res.name) if staged.plan
+               else None, names.get(res.name))
+
+
+def finish(job, res, staged, meta, at=None, atlas_names=None):
+    """Swap one staged texel bake in (meta: the job's metadata of the bake; ``at``
+    its atlas entry and ``atlas_names`` the atlas's images, None: its own images).
+    An object that left an atlas has its old rectangle there cleared."""
     target = job.texel_targets[res.name]
     made, values = staged
+    mesh = res.object.data
+    old = lightmap_store.read_meta(mesh) if lightmap_store.is_baked(mesh) else None
     stored_suns = sun_shadows.stored_suns(res.meta) if res.sun is not None else None
     meta = dict(meta, uv_map=target.uv_map, size=int(target.size), margin=MARGIN,
                 elements=int(target.vertex_count), values=int(values),
                 coefficients=int(res.transfer.shape[1]), sun_values=int(values - res.transfer.shape[1]),
                 uv_digest=target.texels.digest, stored_suns=len(stored_suns[2]) if stored_suns else 0)
-    lightmap_store.finish(res.object.data, made, meta)
+    if at is not None:
+        meta.update(atlas=at, relit_image=atlas_names[0], irradiance_image=atlas_names[1])
+    lightmap_store.finish(mesh, made, meta)
+    was = lightmap_atlas.placement(old)
+    if was is not None and (at is None or old.get("relit_image") != atlas_names[0]
+                            or (was["x"], was["y"]) != (at["x"], at["y"])):
+        lightmap_atlas.release(mesh, old)
+    lightmap_atlas.set_rectangle(mesh)
+    atlas_nodes.point_materials(res.object, *lightmap_store.images(mesh))

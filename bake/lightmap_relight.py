@@ -15,7 +15,7 @@ import numpy as np
 from ..core import dilate, raster
 from ..core import relight as core_relight
 from ..core import sun as core_sun
-from ..blender import cache, lightmap_store, texel_target
+from ..blender import cache, lightmap_atlas, lightmap_store, texel_target
 from . import suns as sun_shadows
 from .errors import BakeInputError
 
@@ -132,8 +132,21 @@ def relight(objects, depsgraph, sun_relight, fresh_albedo=True, pack=True, found
                     "mode": found.meta.get("mode"), "clamped_values": int(clamped),
                     "suns": {"visibility": how},
                     "seconds": {"relight": time.perf_counter() - t0}})
+    groups, shared = {}, []          # atlases: each image written once, with all its tiles
     for (obj, relit, irr), rep in zip(pending, out):
         t0 = time.perf_counter()
-        lightmap_store.write_images(obj.data, relit, irr, pack)
-        rep["seconds"]["image_writes"] = time.perf_counter() - t0
+        meta = lightmap_store.read_meta(obj.data)
+        at = lightmap_atlas.placement(meta)
+        if at is None:
+            lightmap_store.write_images(obj.data, relit, irr, pack)
+            rep["seconds"]["image_writes"] = time.perf_counter() - t0
+            continue
+        key = (meta["relit_image"], meta["irradiance_image"], int(at["side"]))
+        groups.setdefault(key, []).append((relit, irr, at))
+        rep["atlas"] = meta["relit_image"]
+        shared.append(rep)
+    t0 = time.perf_counter()
+    lightmap_atlas.write_tiles(groups, pack)
+    for rep in shared:          # the atlas writes' time shared out over their tiles
+        rep["seconds"]["image_writes"] = (time.perf_counter() - t0) / len(shared)
     return out

@@ -195,12 +195,16 @@ def _new_store(name, co, ints):
 
 def stage(mesh, values, relit, irradiance):
     """Write a bake under staging names: (store mesh, relit image, irradiance image).
-    ``values`` (E, k): the transfer, then the suns' weights."""
+    ``values`` (E, k): the transfer, then the suns' weights; ``relit`` None: the
+    lightmap goes into a shared atlas (blender/lightmap_atlas.py), no images of its
+    own (the two are then None)."""
     check(mesh, values, (relit, irradiance))
     co, ints = pack(values)
     made = []
     try:
         made.append(_new_store(f"{STAGE}store {mesh.name}", co, ints))
+        if relit is None:
+            return made + [None, None]
         made.append(new_image(f"{STAGE}relit {mesh.name}", relit))
         made.append(new_image(f"{STAGE}irradiance {mesh.name}", irradiance))
     except BaseException:
@@ -212,7 +216,7 @@ def stage(mesh, values, relit, irradiance):
 def discard(staged):
     """Remove what ``stage`` made."""
     import bpy
-    for idb in staged:
+    for idb in (i for i in staged if i is not None):
         collection = bpy.data.meshes if isinstance(idb, bpy.types.Mesh) else bpy.data.images
         collection.remove(idb)
 
@@ -224,6 +228,8 @@ def _remove_stored(mesh, meta):
     store = bpy.data.meshes.get(meta.get("store", ""))
     if store is not None and store is not mesh:
         bpy.data.meshes.remove(store)
+    if meta.get("atlas"):           # shared images: lightmap_atlas.release takes the tile out
+        return
     for image in images(mesh, meta):
         if image is not None:
             bpy.data.images.remove(image)
@@ -231,10 +237,17 @@ def _remove_stored(mesh, meta):
 
 def finish(mesh, staged, meta):
     """Swap a staged bake in: the old store and images go, the staged ones take
-    their names, the metadata is written."""
+    their names, the metadata is written.  Staged images None: an atlas member,
+    whose ``meta`` names the atlas's images (an old atlas's images are left to
+    lightmap_atlas.release)."""
     old = read_meta(mesh)
     store, relit, irradiance = staged
-    if old is not None:         # materials wired to the old images show the new ones
+    if relit is None:
+        _remove_stored(mesh, old)
+        store.name = f".PRT Lightmap {mesh.name}"
+        write_meta(mesh, dict(meta, format=FORMAT, store=store.name, display='RELIT'))
+        return
+    if old is not None and not old.get("atlas"):    # materials wired to the old images show the new ones
         for image, new in zip(images(mesh, old), (relit, irradiance)):
             if image is not None:
                 image.user_remap(new)

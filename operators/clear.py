@@ -1,7 +1,7 @@
 """prt.clear: remove exactly what bake and relight added."""
 import bpy
 
-from ..blender import lightmap_store, linked, storage
+from ..blender import lightmap_atlas, lightmap_store, linked, storage
 from .toggle import baked_objects
 
 
@@ -26,6 +26,9 @@ class PRT_OT_clear(bpy.types.Operator):
             objs = [o for o in objs if o not in kept]
         for obj in objs:
             storage.clear(obj.data)
+            if lightmap_store.is_baked(obj.data):   # an atlas member: only its rectangle is cleared
+                lightmap_atlas.release(obj.data)
+                lightmap_atlas.remove_rectangle(obj.data)
             lightmap_store.clear(obj.data)
         self.report({'INFO'}, f"Cleared PRT data from {len(objs)} mesh(es)")
         return {'FINISHED'}

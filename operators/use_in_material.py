@@ -31,8 +31,10 @@ back and deletes exactly the nodes it added (named "PRT Relit ...").
 
 A lightmap-baked object (Bake to Image, docs/lightmaps.md) is wired the same
 way, an Image Texture of its relit (or irradiance) image on the lightmap's UV
-map (Linear, EXTEND) in place of the Color Attribute; a material it shares with
-another object is left alone with a warning (it cannot show two images).
+map (Linear, EXTEND) in place of the Color Attribute, the UVs mapped into the
+object's rectangle of its atlas (blender/atlas_nodes.py); a material it shares
+with another object is left alone with a warning (it cannot show two images),
+unless every object using it is in the same atlas image.
 
 A material also used by an unbaked object is left alone with a warning (that
 object has no ``prt_relit`` and would render black); an empty slot gets a new
@@ -44,7 +46,7 @@ light their surroundings.
 import bpy
 from bpy.props import BoolProperty
 
-from ..blender import lightmap_store, linked, material_nodes, materials, storage
+from ..blender import atlas_nodes, lightmap_atlas, lightmap_store, linked, material_nodes, materials, storage
 from ..blender.world_nodes import input_socket
 from ..blender.compat import ensure_node_tree
 
@@ -117,8 +119,8 @@ def _source_node(nodes, lightmap):
         uv = nodes.get(UV_NODE) or nodes.new("ShaderNodeUVMap")
         uv.name = uv.label = UV_NODE
         uv.uv_map = lightmap[2]
-        uv.location = node.location.x - 200.0, node.location.y
-        nodes.id_data.links.new(uv.outputs["UV"], node.inputs["Vector"])
+        # its rectangle in an atlas (the identity for an image of its own)
+        atlas_nodes.add_transform(nodes.id_data, uv, node)
     return node
 
 
@@ -160,7 +162,7 @@ def wire(material, attribute=storage.RELIT, textured=True, lightmap=None):
         mul.location = (x - 560.0, y - 120.0)
     attr.location, emit.location = (x - 760.0, y - 260.0), (x - 360.0, y - 220.0)
     if lightmap is not None:
-        nodes[UV_NODE].location = (x - 1000.0, y - 260.0)
+        atlas_nodes.add_transform(tree, nodes[UV_NODE], attr)
     for out in outs:
         src = _surface_source(out)
         if src is not None and _ours(src.node):
@@ -216,7 +218,19 @@ def _lightmap(obj):
         return None
     meta = lightmap_store.read_meta(obj.data)
     relit, irradiance = lightmap_store.images(obj.data, meta)
+    if relit is not None:
+        lightmap_atlas.set_rectangle(obj.data, meta)     # a bake from before atlases has none
     return (relit, irradiance, meta["uv_map"]) if relit is not None else None
+
+
+def _one_image(material, users):
+    """Whether every lightmapped user of ``material`` shows the same atlas image on
+    the same UV map (then one material serves them all, each its own rectangle)."""
+    found = [_lightmap(o) for o in users]
+    if not all(found):
+        return False
+    metas = [lightmap_store.read_meta(o.data) for o in users]
+    return all(lightmap_atlas.placement(m) for m in metas) and len({(f[0].name, f[2]) for f in found}) == 1
 
 
 def _material_users(material):
@@ -275,7 +289,8 @@ class PRT_OT_use_in_material(bpy.types.Operator):
                 lightmap = _lightmap(obj)
                 if lightmap is not None or any(_lightmap(o) for o in _material_users(mat)):
                     sharing = [o.name for o in _material_users(mat) if o is not obj]
-                    if sharing:     # each lightmap is its object's own image
+                    if sharing and not _one_image(mat, _material_users(mat)):
+                        # an image of its own, or another atlas: the material shows one image
                         skipped.append(f"'{mat.name}' (its lightmap is '{obj.name}''s own image, and "
                                        f"{', '.join(sorted(sharing))} use the material too)")
                         continue

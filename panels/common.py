@@ -55,6 +55,7 @@ def draw_settings(layout, settings):
         row.prop(settings, "image_size", text="Size")
         row.prop(settings, "uv_map", text="UV")
         col.prop(settings, "texel_density", text="Texels per Metre")
+        col.prop(settings, "atlas", text="Atlas (small lightmaps share images)")
 
 
 def draw_actions(layout, context):

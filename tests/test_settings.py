@@ -51,7 +51,7 @@ def test_scene_and_operator_properties_are_the_table(S):
     scene, op = scene_rna(), operator_rna()
     assert {p.identifier for p in scene} - {"rna_type", "name", "live"} == set(S.UI_NAMES)
     assert {p.identifier for p in op} - {"rna_type"} == set(S.UI_NAMES)
-    assert len(S.UI_NAMES) == 18       # with ray_engine and early_stop (issue 17), the lightmap four (23), denoise (25)
+    assert len(S.UI_NAMES) == 19       # with ray_engine and early_stop (issue 17), the lightmap five (23: atlas), denoise (25)
     for name in S.UI_NAMES:
         s, a, b = S.BY_NAME[name], scene[name], op[name]
         assert a.type == b.type and a.name == b.name == s.label, name
