@@ -2,8 +2,9 @@
 (docs/lightmaps.md, Atlases; the packer is core/atlas.py, the .blend side
 blender/lightmap_atlas.py).
 
-* A lightmap goes into an atlas when ``atlas`` is on and its side is at most
-  half the Image Size (Texel Density makes small objects' lightmaps small).
+* A lightmap goes into an atlas when ``atlas`` is on and its side is at most a
+  quarter of the Image Size (``SMALL``; Texel Density makes small objects'
+  lightmaps small): so with the margins at least 9 share an image.
 * An object already in an atlas whose lightmap keeps its size is baked again
   **in place**: its rectangle in the same atlas, the other members untouched.
 * The other small lightmaps of the bake, when there are at least two, are packed
@@ -23,6 +24,9 @@ import numpy as np
 
 from ..core import atlas as core_atlas
 from ..blender import lightmap_atlas, lightmap_store
+
+#: A lightmap at most Image Size / SMALL a side goes into an atlas.
+SMALL = 4
 
 
 class Plan:
@@ -65,7 +69,7 @@ def plan(settings, results, sizes, gutter):
     out = Plan()
     if not settings.atlas:
         return out
-    small = [r for r in results if sizes[r.name] <= int(settings.image_size) // 2]
+    small = [r for r in results if sizes[r.name] <= int(settings.image_size) // SMALL]
     fresh, kept = [], {}
     for res in small:
         found = _in_place(res, sizes[res.name])

@@ -198,11 +198,11 @@ SETTINGS = (
             precision=1, accept=(0.0, 1e9), cli="--texel-density",
             cli_help="lightmap texels per metre for every object (--target image): each image the "
                      "power of two that gives it, at most --image-size; default 0 (off)"),
-    Setting("atlas", True, bool, "Atlas", "Lightmaps at most half the Image Size (Texel Density "
-            "makes small objects' small) share atlas images, each object in its own rectangle, "
+    Setting("atlas", True, bool, "Atlas", "Lightmaps at most a quarter of the Image Size (Texel "
+            "Density makes small objects' small) share atlas images, each object in its own rectangle, "
             "instead of an image each", cli="--no-atlas", cli_negate=True,
             cli_help="give every lightmap its own image (--target image): by default lightmaps at most "
-                     "half --image-size are packed into shared atlas images"),
+                     "a quarter of --image-size are packed into shared atlas images"),
     Setting("uv_map", "", str, "UV Map", "The UV map the lightmap uses (empty: the mesh's render UV "
             "map; none, or overlapping UVs: a new 'PRT Lightmap' UV map made with Lightmap Pack)",
             cli="--uv-map", cli_metavar="NAME",

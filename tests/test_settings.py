@@ -15,7 +15,8 @@ NON_DEFAULT = ["--mode", "UNSHADOWED", "--order", "auto", "--rays", "17", "--der
                "--seed", "3", "--bounces", "1", "--suns", "off", "--sun-rays", "3",
                "--tolerance", "0.1", "--noise-target", "0.004", "--first-rays", "8",
                "--no-leave-out", "--force", "--ray-engine", "bvhtree", "--all-rays", "--denoise",
-               "--target", "image", "--image-size", "256", "--uv-map", "Lights", "--texel-density", "64"]
+               "--target", "image", "--image-size", "256", "--uv-map", "Lights", "--texel-density", "64",
+               "--no-atlas"]
 
 
 @pytest.fixture(scope="module")
