@@ -149,3 +149,18 @@ def swap_in(staged, name):
         bpy.data.images.remove(old)
     staged.name = name
     return staged.name
+
+
+def own_pixels(mesh, which=0):
+    """(size, size, 3) float32: a lightmap's own texels (``which`` 0 relit, 1
+    irradiance), cut out of its atlas for a member; None without the image."""
+    meta = lightmap_store.read_meta(mesh)
+    found = lightmap_store.images(mesh, meta)[which]
+    if found is None:
+        return None
+    pixels = read_pixels(found)
+    at = placement(meta)
+    if at is None:
+        return pixels
+    s = int(meta["size"])
+    return pixels[at["y"]:at["y"] + s, at["x"]:at["x"] + s].copy()

@@ -48,13 +48,7 @@ def bake(objects, **kw):
 
 def tile(M, obj, which=0):
     """An atlas member's (or a lone lightmap's) own texels, (size, size, 3)."""
-    meta = M.lightmap_store.read_meta(obj.data)
-    img = image_pixels(M.lightmap_store.images(obj.data, meta)[which])
-    at = M.lightmap_atlas.placement(meta)
-    if at is None:
-        return img
-    s = int(meta["size"])
-    return img[at["y"]:at["y"] + s, at["x"]:at["x"] + s]
+    return M.lightmap_atlas.own_pixels(obj.data, which)
 
 
 def test_atlas_texels_equal_each_object_baked_alone(clean_scene, M):
@@ -250,3 +244,73 @@ def test_linked_duplicates_are_one_clear_error_and_change_nothing(clean_scene, M
         bake([ground, cubes[1], cubes[0], twin])
     assert not [i for i in bpy.data.images if i.name.startswith("PRT")]
     assert not any(M.lightmap_store.is_baked(o.data) for o in (ground, *cubes))
+
+
+def test_live_toggle_and_a_failed_write_on_atlas_members(clean_scene, ext, M, monkeypatch):
+    """Live relighting rewrites the atlas (three times the light: three times the
+    texels); Toggle switches an atlas member's material; a bake whose atlas image
+    fails to be made (as out of memory would) raises and changes nothing."""
+    import bpy
+    from blender_helpers import snapshot
+    ground, cubes = props_scene(clean_scene, count=3)
+    for o in cubes:
+        diffuse_material(o, (0.5, 0.5, 0.5), name=f"M {o.name}")
+    assert bake(cubes, mode='UNSHADOWED') == {'FINISHED'}
+    first = {o.name: tile(M, o).copy() for o in cubes}
+    live = module(ext, "live")
+    clean_scene.prt_lighting.live = True
+    try:
+        bg = next(n for n in clean_scene.world.node_tree.nodes if n.type == 'BACKGROUND')
+        bg.inputs["Strength"].default_value = 3.0
+        event = live.relight_scene(clean_scene, force=True)
+        assert all(o.name in event["objects"] for o in cubes)
+    finally:
+        clean_scene.prt_lighting.live = False
+    for o in cubes:
+        np.testing.assert_allclose(tile(M, o), 3.0 * first[o.name], rtol=1e-4, atol=1e-6)
+    select_only(bpy.context, cubes[:1])
+    assert bpy.ops.prt.use_in_material() == {'FINISHED'}
+    mix = cubes[0].material_slots[0].material.node_tree.nodes["PRT Relit Mix"]
+    assert bpy.ops.prt.toggle() == {'FINISHED'} and mix.inputs["Fac"].default_value == 0.0
+    assert bpy.ops.prt.toggle() == {'FINISHED'} and mix.inputs["Fac"].default_value == 1.0
+    # a failed atlas image: nothing changes, the old atlas stays as it was
+    before = ([snapshot(o.data) for o in cubes], sorted(i.name for i in bpy.data.images),
+              sorted(m.name for m in bpy.data.meshes), image_pixels(M.lightmap_store.images(cubes[0].data)[0]))
+    made, calls = M.lightmap_atlas.stage_image, []
+
+    def failing(label, pixels):
+        calls.append(label)
+        if len(calls) == 2:
+            raise MemoryError("out of memory")
+        return made(label, pixels)
+    monkeypatch.setattr(M.lightmap_atlas, "stage_image", failing)
+    with pytest.raises(RuntimeError, match="out of memory"):
+        bake(cubes + [ground], mode='UNSHADOWED', texel_density=8.0)
+    after = ([snapshot(o.data) for o in cubes], sorted(i.name for i in bpy.data.images),
+             sorted(m.name for m in bpy.data.meshes), image_pixels(M.lightmap_store.images(cubes[0].data)[0]))
+    assert len(calls) == 2 and after[:3] == before[:3]
+    np.testing.assert_array_equal(after[3], before[3])
+
+
+def test_chunks_merge_byte_identical_atlases(clean_scene, ext, M, tmp_path):
+    """Atlas members baked in two shares (bake --chunk) and merged: the very same
+    atlas images and stores as one process's."""
+    import bpy
+    ground, cubes = props_scene(clean_scene, count=3)
+    job_mod, settings, parts = (module(ext, n) for n in ("bake.job", "bake.settings", "bake.parts"))
+    s = settings.BakeSettings(target='IMAGE', image_size=256, texel_density=16.0, rays=16, suns='OFF',
+                              skip_unchanged=False, order=3)
+    paths = []
+    for i in range(2):
+        job = job_mod.BakeJob(bpy.context, cubes, s, share=(i, 2))
+        for _ in job.steps():
+            pass
+        paths.append(str(tmp_path / f"part{i}.npz"))
+        job.write_part(paths[-1])
+    job_mod.BakeJob(bpy.context, cubes, s, parts=[parts.read_part(p) for p in paths]).run()
+    assert all(M.lightmap_atlas.placement(M.lightmap_store.read_meta(o.data)) for o in cubes)
+    merged = [(tile(M, o, 0).copy(), M.lightmap_store.read_values(o.data).copy()) for o in cubes]
+    job_mod.BakeJob(bpy.context, cubes, s).run()
+    for o, (img, values) in zip(cubes, merged):
+        np.testing.assert_array_equal(tile(M, o, 0), img)
+        np.testing.assert_array_equal(M.lightmap_store.read_values(o.data), values)
