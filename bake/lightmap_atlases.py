@@ -40,10 +40,12 @@ class Plan:
 
 class Group:
     """One atlas the bake writes: ``name`` (the relit image's, None for a new atlas
-    until ``finish`` names it), ``side``, ``members`` [object name], ``staged``."""
+    until ``finish`` names it), ``width``, ``height``, ``members`` [object name],
+    ``staged``."""
 
-    def __init__(self, name, irradiance_name, side):
-        self.name, self.irradiance_name, self.side = name, irradiance_name, int(side)
+    def __init__(self, name, irradiance_name, width, height):
+        self.name, self.irradiance_name = name, irradiance_name
+        self.width, self.height = int(width), int(height)
         self.members = []
         self.staged = (None, None)
 
@@ -58,7 +60,7 @@ def _in_place(res, size):
         return None
     relit = lightmap_atlas.image(meta.get("relit_image"))
     irr = lightmap_atlas.image(meta.get("irradiance_image"))
-    if relit is None or irr is None or tuple(relit.size) != (at["side"], at["side"]):
+    if relit is None or irr is None or tuple(relit.size) != (at["width"], at["height"]):
         return None
     return meta["relit_image"], meta["irradiance_image"], at
 
@@ -78,19 +80,19 @@ def plan(settings, results, sizes, gutter):
             continue
         relit, irr, at = found
         if relit not in kept:
-            kept[relit] = Group(relit, irr, at["side"])
+            kept[relit] = Group(relit, irr, at["width"], at["height"])
             out.groups.append(kept[relit])
         kept[relit].members.append(res.name)
         out.where[res.name] = dict(at, gutter=int(at["gutter"]))
     if len(fresh) >= 2:
         packing = core_atlas.pack([sizes[r.name] for r in fresh], int(settings.image_size), 2 * int(gutter))
-        new = [Group(None, None, side) for side in packing.sides]
+        new = [Group(None, None, w, h) for w, h in zip(packing.widths, packing.heights)]
         out.groups += new
         for i, res in enumerate(fresh):
             group = new[int(packing.image[i])]
             group.members.append(res.name)
-            out.where[res.name] = {"x": int(packing.x[i]), "y": int(packing.y[i]), "side": group.side,
-                                   "gutter": int(gutter)}
+            out.where[res.name] = {"x": int(packing.x[i]), "y": int(packing.y[i]),
+                                   "width": group.width, "height": group.height, "gutter": int(gutter)}
     return out
 
 
@@ -104,7 +106,7 @@ def stage(plan_, tiles):
             for which, name in ((0, group.name), (1, group.irradiance_name)):
                 old = lightmap_atlas.image(name)
                 base = lightmap_atlas.read_pixels(old) if old is not None else \
-                    np.zeros((group.side, group.side, 3), dtype=np.float32)
+                    np.zeros((group.height, group.width, 3), dtype=np.float32)
                 lightmap_atlas.paste_tiles(base, [(tiles[m][which], plan_.where[m]) for m in group.members])
                 image = lightmap_atlas.stage_image(f"atlas {k} {which}", base)
                 made.append(image)

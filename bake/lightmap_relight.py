@@ -141,7 +141,7 @@ def relight(objects, depsgraph, sun_relight, fresh_albedo=True, pack=True, found
             lightmap_store.write_images(obj.data, relit, irr, pack)
             rep["seconds"]["image_writes"] = time.perf_counter() - t0
             continue
-        key = (meta["relit_image"], meta["irradiance_image"], int(at["side"]))
+        key = (meta["relit_image"], meta["irradiance_image"], int(at["width"]), int(at["height"]))
         groups.setdefault(key, []).append((relit, irr, at))
         rep["atlas"] = meta["relit_image"]
         shared.append(rep)

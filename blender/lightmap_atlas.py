@@ -3,11 +3,12 @@
 An atlas member keeps everything of its own lightmap (blender/lightmap_store.py:
 the store mesh, the metadata ``_prt_lightmap``, its UV map untouched); only its
 images are shared.  Its metadata names the atlas images (``relit_image``,
-``irradiance_image``) and its rectangle, ``atlas`` = {x, y, side, gutter}: the
-tile's lower-left texel in the atlas and the atlas's side (core/atlas.py).
+``irradiance_image``) and its rectangle, ``atlas`` = {x, y, width, height,
+gutter}: the tile's lower-left texel in the atlas and the atlas's size
+(core/atlas.py).
 
 The render finds the rectangle through two custom properties of the *mesh*,
-``_prt_atlas_scale`` (s, s, 1) and ``_prt_atlas_offset`` (u, v, 0), which an
+``_prt_atlas_scale`` (su, sv, 1) and ``_prt_atlas_offset`` (u, v, 0), which an
 Attribute node of type Object reads (Cycles and Eevee look an object's data's
 custom properties up too): the lightmap's own UVs, clamped to 0..1, times the
 scale plus the offset (blender/atlas_nodes.py).  A lightmap of its own has
@@ -38,10 +39,10 @@ def set_rectangle(mesh, meta=None):
     meta = lightmap_store.read_meta(mesh) if meta is None else meta
     at = placement(meta)
     if at is None:
-        scale, offset = 1.0, (0.0, 0.0)
+        scale, offset = (1.0, 1.0), (0.0, 0.0)
     else:
-        scale, offset = core_atlas.transform(int(meta["size"]), at["x"], at["y"], at["side"])
-    mesh[SCALE_KEY] = (float(scale), float(scale), 1.0)
+        scale, offset = core_atlas.transform(int(meta["size"]), at["x"], at["y"], at["width"], at["height"])
+    mesh[SCALE_KEY] = (float(scale[0]), float(scale[1]), 1.0)
     mesh[OFFSET_KEY] = (float(offset[0]), float(offset[1]), 0.0)
 
 
@@ -90,16 +91,16 @@ def paste_tiles(pixels, tiles):
 
 def write_tiles(groups, pack=True):
     """A relight's atlas writes, each atlas image once: ``groups`` {(relit name,
-    irradiance name, side): [(relit tile, irradiance tile, atlas entry)]}.  The
+    irradiance name, width, height): [(relit tile, irradiance tile, atlas entry)]}.  The
     other members' texels stay as they were."""
     import bpy
-    for (relit_name, irr_name, side), tiles in groups.items():
+    for (relit_name, irr_name, width, height), tiles in groups.items():
         for name, k in ((relit_name, 0), (irr_name, 1)):
             image = bpy.data.images.get(name)
-            if image is None or tuple(image.size) != (side, side):     # gone: made again, blank
+            if image is None or tuple(image.size) != (width, height):     # gone: made again, blank
                 if image is not None:
                     image.name = f"{name} (old)"
-                image = lightmap_store.new_image(name, np.zeros((side, side, 3), np.float32))
+                image = lightmap_store.new_image(name, np.zeros((height, width, 3), np.float32))
                 image.name = name
             pixels = paste_tiles(read_pixels(image), [(t[k], t[2]) for t in tiles])
             lightmap_store.set_pixels(image, pixels, pack)

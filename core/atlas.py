@@ -8,8 +8,9 @@ edge.  Tiles go biggest first (ties: the lower index first), left to right along
 a shelf as high as its first tile, a new shelf above when one is full, a new
 image when the shelves reach the top: deterministic, and for power-of-two sizes
 (what texel density gives) the shelves are filled without holes.  Each image is
-then shrunk to the smallest power of two its tiles still fit (one tile's, for a
-few small objects, not a whole ``atlas_size``).
+then shrunk to the least area its tiles still fit: a power-of-two width, and
+the height its shelves reach (a few small objects get a small image, not a
+whole ``atlas_size``).
 
 ``padded(tile, gutter)`` is a tile with its border texels repeated ``gutter``
 times outwards (what an Image Texture's EXTEND reads past a lone image's edge),
@@ -27,24 +28,25 @@ class AtlasError(ValueError):
 class Packing(NamedTuple):
     """``image`` (N,) the atlas image of each tile, ``x``, ``y`` (N,) the texel of the
     tile's lower-left corner in it (columns from the left, rows from v = 0),
-    ``sides`` (K,) each image's side."""
+    ``widths``, ``heights`` (K,) each image's size."""
     image: np.ndarray
     x: np.ndarray
     y: np.ndarray
-    sides: np.ndarray
+    widths: np.ndarray
+    heights: np.ndarray
 
 
-def _shelves(sizes, order, side, margin):
-    """Shelf-pack tiles ``order`` of ``sizes`` into images of ``side``: (image, x, y)."""
+def _shelves(sizes, order, width, height, margin):
+    """Shelf-pack tiles ``order`` of ``sizes`` into ``width`` x ``height`` images: (image, x, y)."""
     n = len(sizes)
     image, x, y = (np.zeros(n, dtype=np.int64) for _ in range(3))
     half = margin // 2
     k, cx, cy, shelf = 0, 0, 0, 0       # image, cursor, shelf bottom, shelf height
     for i in order:
         cell = int(sizes[i]) + margin
-        if cx + cell > side:            # the shelf is full: the next one above
+        if cx + cell > width:           # the shelf is full: the next one above
             cx, cy, shelf = 0, cy + shelf, 0
-        if cy + cell > side:            # the image is full: a new one
+        if cy + cell > height:          # the image is full: a new one
             k, cx, cy, shelf = k + 1, 0, 0, 0
         image[i], x[i], y[i] = k, cx + half, cy + half
         cx += cell
@@ -54,8 +56,12 @@ def _shelves(sizes, order, side, margin):
 
 def pack(sizes, atlas_size, margin, min_side=16):
     """Pack square tiles of ``sizes`` (N,) texels a side into atlas images of at
-    most ``atlas_size`` (Packing); ``margin`` (even) texels between tiles.  Raises
-    AtlasError when a tile with its margin is larger than ``atlas_size``."""
+    most ``atlas_size`` a side (Packing); ``margin`` (even) texels between tiles.
+    Raises AtlasError when a tile with its margin is larger than ``atlas_size``.
+
+    Each image is then made as small as its tiles allow: the power-of-two width
+    (at least ``min_side``) whose shelves give the least area (ties: the
+    squarer), and the height its shelves reach (a multiple of 4)."""
     sizes = np.asarray(sizes, dtype=np.int64).reshape(-1)
     atlas_size, margin = int(atlas_size), int(margin)
     if margin < 0 or margin % 2:
@@ -67,20 +73,30 @@ def pack(sizes, atlas_size, margin, min_side=16):
         raise AtlasError(f"A {int(sizes[big[0]])} px lightmap with its {margin} px margin does not "
                          f"fit a {atlas_size} px atlas image")
     order = sorted(range(len(sizes)), key=lambda i: (-int(sizes[i]), i))
-    image, x, y = _shelves(sizes, order, atlas_size, margin)
+    image, x, y = _shelves(sizes, order, atlas_size, atlas_size, margin)
     count = int(image.max()) + 1 if len(sizes) else 0
-    sides = np.full(count, atlas_size, dtype=np.int64)
+    widths = np.full(count, atlas_size, dtype=np.int64)
+    heights = np.full(count, atlas_size, dtype=np.int64)
+    half = margin // 2
     for k in range(count):          # each image as small as its tiles allow
         members = [i for i in order if image[i] == k]
-        side = max(int(min_side), 1)
-        while side < atlas_size:
-            sub_image, sub_x, sub_y = _shelves(sizes, members, side, margin)
-            if int(sizes[members].max()) + margin <= side and not sub_image[members].any():
-                x[members], y[members] = sub_x[members], sub_y[members]
+        best = None
+        width = max(int(min_side), 1)
+        while True:
+            width = min(width, atlas_size)
+            if int(sizes[members].max()) + margin <= width:
+                sub_image, sub_x, sub_y = _shelves(sizes, members, width, atlas_size, margin)
+                if not sub_image[members].any():
+                    top = int((sub_y[members] + sizes[members]).max()) + half
+                    height = min(max(-(-top // 4) * 4, int(min_side)), atlas_size)
+                    key = (width * height, max(width, height))      # ties: the squarer
+                    if best is None or key < best[0]:
+                        best = (key, width, height, sub_x[members], sub_y[members])
+            if width >= atlas_size:
                 break
-            side *= 2
-        sides[k] = min(side, atlas_size)
-    return Packing(image, x, y, sides)
+            width *= 2
+        _, widths[k], heights[k], x[members], y[members] = best
+    return Packing(image, x, y, widths, heights)
 
 
 def padded(tile, gutter):
@@ -104,8 +120,8 @@ def blank(atlas, size, x, y, gutter, value=0.0):
     atlas[y - g:y + size + g, x - g:x + size + g] = value
 
 
-def transform(size, x, y, atlas_side):
-    """(scale, (offset u, offset v)): a UV in 0..1 of a ``size`` tile at (x, y) in an
-    ``atlas_side`` image is ``uv * scale + offset`` in the atlas."""
-    a = float(atlas_side)
-    return size / a, (x / a, y / a)
+def transform(size, x, y, width, height):
+    """((scale u, scale v), (offset u, offset v)): a UV in 0..1 of a ``size`` tile at
+    (x, y) in a ``width`` x ``height`` image is ``uv * scale + offset`` there."""
+    w, h = float(width), float(height)
+    return (size / w, size / h), (x / w, y / h)

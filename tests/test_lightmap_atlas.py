@@ -74,7 +74,7 @@ def test_atlas_texels_equal_each_object_baked_alone(clean_scene, M):
     for o in objs:
         meta = M.lightmap_store.read_meta(o.data)
         at, s = meta["atlas"], meta["size"]
-        assert at["x"] >= 8 and at["y"] >= 8 and at["x"] + s + 8 <= at["side"] >= at["y"] + s + 8
+        assert at["x"] >= 8 and at["y"] >= 8 and at["x"] + s + 8 <= at["width"] and at["y"] + s + 8 <= at["height"]
         by_image.setdefault(meta["relit_image"], []).append((at["x"] - 8, at["y"] - 8, at["x"] + s + 8,
                                                              at["y"] + s + 8))
     for rects in by_image.values():
@@ -167,9 +167,9 @@ def test_a_bright_neighbour_never_bleeds_into_a_dark_one(clean_scene, M):
         uvs = lightmap_uv.triangle_uvs(o.data, meta["uv_map"])
         b = np.random.default_rng(2).dirichlet((0.3, 0.3, 0.3), (len(uvs), 500))
         pts = np.concatenate([np.einsum("tsk,tkc->tsc", b, uvs).reshape(-1, 2), uvs.reshape(-1, 2)])
-        scale, off = M.atlas.transform(meta["size"], meta["atlas"]["x"], meta["atlas"]["y"],
-                                       meta["atlas"]["side"])
-        assert bilinear_extend(atlas_img, np.clip(pts, 0, 1) * scale + np.array(off)).max() < 1e-6
+        at = meta["atlas"]
+        scale, off = M.atlas.transform(meta["size"], at["x"], at["y"], at["width"], at["height"])
+        assert bilinear_extend(atlas_img, np.clip(pts, 0, 1) * np.array(scale) + np.array(off)).max() < 1e-6
     select_only(bpy.context, tiles)
     assert bpy.ops.prt.use_in_material() == {'FINISHED'}
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
@@ -224,7 +224,10 @@ def test_clear_of_one_member_and_a_rebake_in_place_leave_the_others(clean_scene,
     bpy.ops.wm.open_mainfile(filepath=path)
     np.testing.assert_array_equal(image_pixels(bpy.data.images[relit_name]), after)
     cubes = [bpy.data.objects[o] for o in ("Cube", "Cube.001", "Cube.003")]
-    assert tuple(cubes[1].data["_prt_atlas_scale"]) == (0.25, 0.25, 1.0) or cubes[1].data["_prt_atlas_scale"][0] < 1
+    meta = M.lightmap_store.read_meta(cubes[1].data)
+    at = meta["atlas"]
+    assert tuple(cubes[1].data["_prt_atlas_scale"]) == pytest.approx(
+        (meta["size"] / at["width"], meta["size"] / at["height"], 1.0))
     select_only(bpy.context, cubes)
     assert bpy.ops.prt.relight() == {'FINISHED'}
     np.testing.assert_allclose(image_pixels(bpy.data.images[relit_name]), after, rtol=2e-3, atol=1e-5)
