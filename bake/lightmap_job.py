@@ -197,8 +197,10 @@ def finish_all(job, results, staged, meta_of):
     (``meta_of(res)``: the job's metadata of its bake)."""
     names = lightmap_atlases.finish(staged.plan) if staged.plan is not None else {}
     for res in results:
-        finish(job, res, staged[res.name], meta_of(res), staged.plan.where.get(res.name) if staged.plan
-               else None, names.get(res.name))
+        at = staged.plan.where.get(res.name) if staged.plan is not None else None
+        if at is not None and "lightmap" in res.report:     # the report names the atlas
+            res.report["lightmap"]["atlas"] = dict(at, image=names[res.name][0])
+        finish(job, res, staged[res.name], meta_of(res), at, names.get(res.name))
 
 
 def finish(job, res, staged, meta, at=None, atlas_names=None):

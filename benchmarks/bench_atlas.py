@@ -9,7 +9,7 @@ scattered on it (turned about Z, a white diffuse material each), the sunset HDRI
 and with them (the default), the same objects re-baked:
 
 * the number of images, the bake time, the relight time (best of --repeat,
-  the world turned each time) and the .blend size;
+  the world brighter each time) and the .blend size;
 * a top-down orthographic Cycles render (--render px) through Use in Material
   (Emission, --emit-spp) against Cycles' own Diffuse Direct pass of the same
   view (--spp), away from the silhouettes (the pixel filter's 1.5 px), and the
@@ -95,15 +95,17 @@ def one_case(ext, scene, objs, atlas, args):
     out["image_megapixels"] = sum(i.size[0] * i.size[1] for i in images) / 1e6
     store = mod(ext, "blender.lightmap_store")
     out["lightmaps_in_atlases"] = sum(bool(store.read_meta(o.data).get("atlas")) for o in objs)
-    mapping = next(n for n in scene.world.node_tree.nodes if n.type == 'MAPPING')
+    # relights under a brighter and brighter world (a turned world would also cast
+    # the moved sun's rays again, a bake's work, not a relight's)
+    bg = next(n for n in scene.world.node_tree.nodes if n.type == 'BACKGROUND')
     times = []
     for k in range(args.repeat):
-        mapping.inputs["Rotation"].default_value[2] = 0.2 * (k + 1)
+        bg.inputs["Strength"].default_value = 1.0 + 0.1 * (k + 1)
         select(objs)
         t0 = time.perf_counter()
         bpy.ops.prt.relight()
         times.append(time.perf_counter() - t0)
-    mapping.inputs["Rotation"].default_value[2] = 0.0
+    bg.inputs["Strength"].default_value = 1.0
     select(objs)
     bpy.ops.prt.relight()
     out["relight_seconds"] = min(times)

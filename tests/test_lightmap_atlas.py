@@ -67,6 +67,7 @@ def test_atlas_texels_equal_each_object_baked_alone(clean_scene, M):
     for o in objs:
         meta = M.lightmap_store.read_meta(o.data)
         assert meta["atlas"]["gutter"] * 2 == M.lightmap_job.MARGIN
+        assert meta["last_bake"]["lightmap"]["atlas"]["image"] == meta["relit_image"]
         for which in (0, 1):
             np.testing.assert_array_equal(tile(M, o, which), alone[o.name][which])
     # the rectangles: inside their images, never overlapping one another with their margins
