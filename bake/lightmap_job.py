@@ -98,8 +98,11 @@ def choose_uvs(job):
     try:
         for obj in job.objects:
             mesh = texel_target.evaluated_mesh(obj, job.context.evaluated_depsgraph_get())
-            check_memory(job, obj, mesh, s.uv_map or lightmap_uv.render_uv(mesh))
-            uv_map, note = lightmap_uv.choose(obj, s.uv_map, int(s.image_size), evaluated=mesh)
+            guess = s.uv_map or lightmap_uv.render_uv(mesh)
+            check_memory(job, obj, mesh, guess)
+            # overlaps looked for at the size the lightmap will have (texel density: a
+            # small prop's 32 px, not Image Size: 400 props' checks took minutes)
+            uv_map, note = lightmap_uv.choose(obj, s.uv_map, image_size(s, obj, mesh, guess), evaluated=mesh)
             mesh = texel_target.evaluated_mesh(obj, job.context.evaluated_depsgraph_get())
             size = image_size(s, obj, mesh, uv_map)
             check_memory(job, obj, mesh, uv_map, size)
