@@ -6,7 +6,7 @@ The scene: a one-quad ground (--ground m) and --props cubes of 0.15-0.4 m
 scattered on it (turned about Z, a white diffuse material each), the sunset HDRI
 (a sun taken out of the SH), order 5, --rays, --density texels per metre,
 --image-size.  Measured, each without atlases (--no-atlas: an image per object)
-and with them (the default), the same objects re-baked:
+and with them (the default), the same objects baked again from nothing:
 
 * the number of images, the bake time, the relight time (best of --repeat,
   the world brighter each time) and the .blend size;
@@ -86,6 +86,9 @@ def one_case(ext, scene, objs, atlas, args):
     import bpy
     out = {}
     select(objs)
+    if prt_images():        # each case bakes from nothing (no old images to replace)
+        bpy.ops.prt.clear()
+        select(objs)
     t0 = time.perf_counter()
     bpy.ops.prt.bake(target='IMAGE', image_size=args.image_size, texel_density=args.density, order=5,
                      rays=args.rays, atlas=atlas)
