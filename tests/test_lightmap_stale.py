@@ -157,7 +157,7 @@ def test_a_resized_image_is_written_back_at_its_baked_size(floor_and_ball, M):
     before = pixels(relit)
     relit.scale(8, 8)
     lines = panel_lines(M, floor)
-    assert f"Image '{relit.name}' is 8 x 8, baked at 16 px: Relight writes it back at 16 px" in lines, lines
+    assert f"Image '{relit.name}' is 8 x 8, baked at 16 x 16: Relight writes it back at that size" in lines, lines
     names = sorted(i.name for i in bpy.data.images)
     strength(scene, 3.0)
     assert bpy.ops.prt.relight() == {'FINISHED'}
