@@ -217,7 +217,7 @@ def test_clear_of_one_member_and_a_rebake_in_place_leave_the_others(clean_scene,
     assert bpy.ops.prt.clear() == {'FINISHED'}
     assert not M.lightmap_store.is_baked(cubes[2].data) and "_prt_atlas_scale" not in cubes[2].data
     after = image_pixels(bpy.data.images[relit_name])
-    assert (after[rect] == 0).all() and again[rect].min() > 0
+    assert (after[rect] == 0).all() and again[rect].max() > 0     # (its bottom face, pressed on the ground, is 0 already)
     np.testing.assert_array_equal(after[~rect], again[~rect])
     # saved and loaded again: the atlas and the members' rectangles; Relight agrees
     path = str(tmp_path / "atlas.blend")

@@ -106,8 +106,9 @@ def test_panel_ranges_are_what_the_bake_accepts(S):
 def test_command_line_is_the_table(ext, S):
     cli = module(ext, "cli")
     parser = cli.build_parser()
-    for command in ("bake", "demo"):
-        assert S.from_arguments(parser.parse_args([command])) == S.BakeSettings()
+    assert S.from_arguments(parser.parse_args(["bake"])) == S.BakeSettings()
+    demo_size = module(ext, "evaluation.demo_scene").DEMO_IMAGE_SIZE      # the demo floor's lightmap
+    assert S.from_arguments(parser.parse_args(["demo"])) == S.BakeSettings(image_size=demo_size)
     bake = parser._subparsers._group_actions[0].choices["bake"]
     actions = {a.dest: a for a in bake._actions}
     for s in S.SETTINGS:
