@@ -174,7 +174,27 @@ def rss_bytes():
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def section_memory(M, grid, sphere):
+def fast_grid(name, side, size):
+    """A flat grid of side x side vertices and (side - 1)^2 quads, ``size`` across,
+    built with foreach_set (Blender's primitive is slow at millions of vertices)."""
+    import bpy
+    t = np.linspace(-size / 2, size / 2, side, dtype=np.float32)
+    co = np.zeros((side, side, 3), np.float32)
+    co[..., 0], co[..., 1] = t[None, :], t[:, None]
+    vid = np.arange(side * side, dtype=np.int32).reshape(side, side)
+    quads = np.stack([vid[:-1, :-1], vid[:-1, 1:], vid[1:, 1:], vid[1:, :-1]], axis=-1).reshape(-1)
+    me = bpy.data.meshes.new(name)
+    me.vertices.add(side * side)
+    me.vertices.foreach_set("co", co.ravel())
+    me.loops.add(len(quads))
+    me.loops.foreach_set("vertex_index", quads)
+    me.polygons.add(len(quads) // 4)
+    me.polygons.foreach_set("loop_start", np.arange(0, len(quads), 4, dtype=np.int32))
+    me.update(calc_edges=True)
+    return me
+
+
+def section_memory(M, grid, sphere, bare=True):
     """A smooth UV sphere (``sphere`` segments and rings) over a grid x grid ground,
     default settings, order 5: the bake's wall time and the peak RSS above the
     process with the meshes built, per vertex, and per stage of the bake (the
@@ -191,8 +211,8 @@ def section_memory(M, grid, sphere):
     ball = bpy.data.objects.new("Sphere", fast_uv_sphere("Sphere", sphere, sphere))
     ball.location.z = 1.05
     scene.collection.objects.link(ball)
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=grid - 1, y_subdivisions=grid - 1, size=8.0)
-    ground = bpy.context.object
+    ground = bpy.data.objects.new("Grid", fast_grid("Grid", grid, 8.0))
+    scene.collection.objects.link(ground)
     objs = [ball, ground]
     nv = sum(len(o.data.vertices) for o in objs)
     bpy.context.view_layer.update()
@@ -226,6 +246,9 @@ def section_memory(M, grid, sphere):
           f"meshes: {(peak - base) / nv:.0f} bytes per vertex")
     for st, r in state["peak"].items():
         print(f"    {st:<28} peak +{(r - base) / 2**20:7.0f} MB  ({(r - base) / nv:6.0f} B/vertex)")
+    sys.stdout.flush()
+    if not bare:
+        return peak - base, t_bake, None
     tris = []
     for o in objs:
         me = o.data
@@ -300,6 +323,10 @@ def main():
                     help="rays of the bakes the relight section relights (the relight does not depend on them)")
     ap.add_argument("--grid", type=int, default=693, help="memory: the ground's vertices per side")
     ap.add_argument("--sphere", type=int, default=700, help="memory: the sphere's segments (and rings)")
+    ap.add_argument("--vertices", type=int, default=0,
+                    help="memory: about this many vertices, half in the sphere and half in the grid "
+                         "(overrides --grid and --sphere)")
+    ap.add_argument("--no-bare", action="store_true", help="memory: skip the bare embreex rays")
     ap.add_argument("--reuse", action="store_true", help="relight: the bakes of an earlier run, if there")
     args = ap.parse_args()
     M = load()
@@ -314,7 +341,10 @@ def main():
     if "bake" in sections:
         section_bake(M, [int(p) for p in args.bake_props.split(",")], args.repeat)
     if "memory" in sections:
-        section_memory(M, args.grid, args.sphere)
+        grid, sphere = args.grid, args.sphere
+        if args.vertices:
+            grid = sphere = int(round(np.sqrt(args.vertices / 2)))
+        section_memory(M, grid, sphere, bare=not args.no_bare)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 

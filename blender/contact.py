@@ -35,6 +35,8 @@ before, and the test costs nothing there.
 import numpy as np
 from mathutils import Vector
 
+from ..core.near_boxes import box_pairs, triangle_distance
+
 #: A point within this many ray offsets of a surface lies on it.
 ON_SURFACE = 0.25
 #: Normals at least this opposed (cosine) press face to face.
@@ -54,13 +56,18 @@ def contact_state(target, scene, own_box):
     ids = _candidates(target, scene, own_box)
     if not ids.size:
         return pressed, facing_tri, None
-    shifts = np.zeros((count, 3))
     per_vertex = target.layout.per_vertex
+    nudges = target.nudges
+    points = target.positions[ids] + (nudges[ids] if nudges is not None else 0.0)
+    near_rows = np.flatnonzero(_near_other(target, scene, ids, points))
+    if not near_rows.size:          # nothing within reach: no rule applies, no query is needed
+        target.count_rays(cast=len(ids))
+        return pressed, facing_tri, None
+    shifts = np.zeros((count, 3))
     vertex = target.layout.vertex
     start, stop = target.triangle_range
     around = vertex[target.own_triangles()]             # (T, 3) vertex ids of this object's triangles
     near = scene.bvh.find_nearest_range
-    nudges = target.nudges
     origins = target.ray_origins(ids, shifted=False)
 
     def facing(point, n, reach, i, below=-EDGE_ON):
@@ -77,10 +84,11 @@ def contact_state(target, scene, own_box):
                 out.append((d, loc, normal, idx))
         return out
 
-    for row, i in enumerate(ids.tolist()):
+    for row in near_rows.tolist():
+        i = int(ids[row])
         n = Vector(target.normals[i].tolist())
         off = float(target.offsets[i])
-        p = target.positions[i] + (nudges[i] if nudges is not None else 0.0)
+        p = points[row]
         around_p = facing(p.tolist(), n, REACH * off, i, below=ON_SURFACE)      # one query, rules 3-5
         found = [f for f in around_p if f[0] < -EDGE_ON]
         shift = _edge_on([f for f in around_p if (f[1] - Vector(p.tolist())).length <= ON_SURFACE * off],
@@ -108,6 +116,48 @@ def contact_state(target, scene, own_box):
             shifts[i] += (off - height) * n_s
     target.count_rays(cast=len(ids))
     return pressed, facing_tri, (shifts if shifts.any() else None)
+
+
+def _near_other(target, scene, ids, points):
+    """(len(ids),) bool: whether a triangle that ``facing`` would not skip may lie
+    within ``REACH`` offsets of each element's point (in float64, with a margin for
+    the tree's float32: a superset of what the tree finds), found for all elements
+    at once (core.near_boxes).  Elements without one have no surface in reach, so no rule
+    applies to them; only the others need the tree's per-element queries."""
+    radii = REACH * target.offsets[ids]
+    coords = float(np.abs(points).max()) if len(points) else 0.0
+    radii = radii * (1.0 + 1e-3) + 16.0 * float(np.spacing(np.float32(max(coords, 1.0))))
+    lows, highs = scene.boxes()
+    low, high = points.min(axis=0) - radii.max(), points.max(axis=0) + radii.max()
+    hit = np.flatnonzero(((lows <= high) & (highs >= low)).all(axis=1))
+    rows = [np.arange(scene.surfaces[b].tri_start, scene.surfaces[b].tri_stop) - 1 for b in hit]
+    rows = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    near = np.zeros(len(ids), dtype=bool)
+    if not rows.size:
+        return near
+    kept = []
+    for a in range(0, len(rows), 1 << 20):                  # blocks: a 10M-triangle ground is 720 MB
+        r = rows[a:a + (1 << 20)]
+        corners = scene.points[scene.triangles[r]]          # (T, 3, 3) world corners
+        b_low, b_high = corners.min(axis=1), corners.max(axis=1)
+        inside = ((b_low <= high) & (b_high >= low)).all(axis=1)
+        kept.append((r[inside], b_low[inside], b_high[inside]))
+    rows, tri_low, tri_high = (np.concatenate(x) for x in zip(*kept))
+    element, k = box_pairs(points, radii, tri_low, tri_high)
+    close = triangle_distance(points[element], scene.points[scene.triangles[rows[k]]]) <= radii[element]
+    element, k = element[close], k[close]
+    tri = rows[k] + 1                                       # the tree's index (0 is the sentinel)
+    start, stop = target.triangle_range
+    own = (tri >= start) & (tri < stop)
+    if target.layout.per_vertex:
+        skip = own
+    else:
+        vertex = target.layout.vertex
+        around = vertex[target.own_triangles()]
+        at = around[np.where(own, tri - start, 0)]
+        skip = own & (at == vertex[ids[element]][:, None]).any(axis=1)
+    near[element[~skip]] = True
+    return near
 
 
 def _edge_on(surfaces, origin, off):

@@ -221,3 +221,53 @@ def test_exact_reference_at_contact_against_cycles(M, split):
     err = M.error.rel_rmse(exact, ref)
     print(f"\nexact reference, resting cube ({domain}), against Cycles: {err:.2%}")
     assert err < 0.04
+
+
+# --- the elements in reach, found at once (core.near_boxes) ----------------------------
+
+def contact_of(M, obj):
+    tgt = target(M, obj)
+    after = tgt.ray_origins(np.arange(tgt.vertex_count))
+    return tgt.pressed.copy(), tgt.pressed_triangles.copy(), after
+
+
+@pytest.mark.parametrize("height,split,shading,size", [
+    (0.0, True, "FLAT", (1.0, 1.0, 1.0)),        # rules 3 and 5 per vertex
+    (0.0, False, "FLAT", (1.0, 1.0, 1.0)),       # rule 3 per corner
+    (0.0, False, "SMOOTH", (1.0, 1.0, 1.0)),     # rule 4
+    (-0.01, False, "SMOOTH", (1.0, 1.0, 1.0)),   # behind: left alone
+    (0.0, False, "FLAT", (4.0, 0.2, 0.05)),      # rule 5 per corner
+    (0.0, False, "FLAT", (0.02, 0.02, 0.02)),    # a tiny box: its own faces within reach
+])
+def test_elements_in_reach_found_at_once_bake_as_tested_one_by_one(M, monkeypatch, height, split, shading,
+                                                                    size):
+    """contact_state asks the tree element by element only for the elements a
+    triangle (other than the ones ``facing`` skips) may lie within reach of, found
+    for all at once from the triangles' boxes.  Its answer is bit for bit the one
+    where every element is asked, as before, on every rule's scene; and the
+    elements far from any other surface (the cube's top) are not asked."""
+    import importlib
+    contact = importlib.import_module(M.geometry.__name__.rsplit(".", 1)[0] + ".contact")
+    _, cube = ground_and_cube(M, height, split=split, shading=shading, size=size)
+    asked = []
+    real = contact._near_other
+
+    def spy(tgt, scene, ids, points):
+        near = real(tgt, scene, ids, points)
+        asked.append((len(ids), int(near.sum())))
+        return near
+    monkeypatch.setattr(contact, "_near_other", spy)
+    got = contact_of(M, cube)
+    monkeypatch.setattr(contact, "_near_other", lambda tgt, scene, ids, points: np.ones(len(ids), dtype=bool))
+    want = contact_of(M, cube)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    if height < 0:                                       # nothing inside the ground's box: nothing asked
+        assert asked == [] and not got[0].any()
+        return
+    tested, near = asked[0]
+    assert 0 < near <= tested                            # resting: the bottom is in reach
+    tgt = target(M, cube)
+    if not tgt.layout.per_vertex:                        # CORNER: every element is a candidate
+        top = tgt.positions[:, 2] > height + 0.9 * size[2]
+        assert top.sum() == 12 and near <= tested - 12   # the top is out of reach
