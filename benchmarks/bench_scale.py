@@ -11,6 +11,8 @@ relight  The 400-prop scene: ``--props`` icospheres (subdivisions 3, 162 vertice
          (live.relight_scene with force) the same way.
 relight_cost  One grid of 250k vertices (issue 26): relight_objects against one matmul
          plus one RGBA fill and one foreach_set, interleaved, best of 15.
+contact  (not in the default) Contact rules 3-5 for the ``--contact-props`` (100) scene:
+         the elements in reach found at once against each asked one by one.
 bake     The props scene for each count of ``--bake-props`` (default 100,400) baked
          (default settings: shadowed, suns Auto, early stop, Embree) in batches
          (bake/batches.py), the same with every object alone (no batches: the bake
@@ -283,6 +285,47 @@ def section_memory(M, grid, sphere, bare=True):
     return peak - base, t_bake, t_bare
 
 
+def section_contact(M, props, repeat):
+    """Contact rules 3-5 (blender/contact.py) for every object of the props scene,
+    each on a fresh scene geometry: as shipped (the elements in reach found at once,
+    core/near_boxes.py, and only those asked of the BVHTree one by one) against
+    every candidate asked one by one (the loop before), interleaved, best of
+    ``repeat``; with the props 5 cm above the ground (touching nothing) and resting
+    on it (their bottom vertex on the ground).  The two must agree bit for bit."""
+    import bpy
+    contact = importlib.import_module(M["job"].__name__.rsplit(".", 2)[0] + ".blender.contact")
+    geometry = importlib.import_module(M["job"].__name__.rsplit(".", 2)[0] + ".blender.geometry")
+    real = contact._near_other
+    every = lambda tgt, scene, ids, points: np.ones(len(ids), dtype=bool)   # noqa: E731
+    for lift, name in ((0.45, "5 cm above the ground"), (0.4, "resting on the ground")):
+        objs = props_scene(M, props, False)
+        for o in objs[1:]:
+            o.location.z = lift
+        bpy.context.view_layer.update()
+        print(f"\n== contact: {props} props of 162 vertices (flat: per corner), {name} ==")
+        best, states = {}, {}
+        for _ in range(repeat):
+            for case, fn in (("at once", real), ("one by one", every)):
+                contact._near_other = fn
+                try:
+                    geo = geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+                    targets = [geo.target(o) for o in objs]
+                    t0 = time.perf_counter()
+                    out = [(tgt.pressed.copy(), tgt.ray_origins(np.arange(tgt.vertex_count)))
+                           for tgt in targets]
+                    t = time.perf_counter() - t0
+                finally:
+                    contact._near_other = real
+                best[case] = min(best.get(case, 1e9), t)
+                states[case] = out
+        same = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+                   for a, b in zip(states["at once"], states["one by one"]))
+        pressed = sum(int(p.sum()) for p, _ in states["at once"])
+        print(f"  contact for {len(objs)} objects: at once {best['at once']:.2f} s, one by one "
+              f"{best['one by one']:.2f} s: {best['one by one'] / best['at once']:.1f}x faster; "
+              f"bit for bit the same: {same}; {pressed} elements pressed")
+
+
 def section_bake(M, props, repeat):
     """``props`` (a list of counts): each count's props bake in batches (bake/batches.py),
     the same without batches (every object alone: the bake before issue 24's
@@ -323,6 +366,7 @@ def main():
                     help="rays of the bakes the relight section relights (the relight does not depend on them)")
     ap.add_argument("--grid", type=int, default=693, help="memory: the ground's vertices per side")
     ap.add_argument("--sphere", type=int, default=700, help="memory: the sphere's segments (and rings)")
+    ap.add_argument("--contact-props", type=int, default=100, help="contact: the prop count")
     ap.add_argument("--vertices", type=int, default=0,
                     help="memory: about this many vertices, half in the sphere and half in the grid "
                          "(overrides --grid and --sphere)")
@@ -338,6 +382,8 @@ def main():
         section_relight(M, args.props, args.repeat, args.relight_rays, args.reuse)
     if "relight_cost" in sections:
         section_relight_cost(M)
+    if "contact" in sections:
+        section_contact(M, args.contact_props, args.repeat)
     if "bake" in sections:
         section_bake(M, [int(p) for p in args.bake_props.split(",")], args.repeat)
     if "memory" in sections:

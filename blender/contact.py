@@ -32,6 +32,8 @@ mesh).  POINT elements (smooth meshes) are tested only where they lie inside
 another object's box, so a smooth mesh that touches nothing bakes bit for bit as
 before, and the test costs nothing there.
 """
+import weakref
+
 import numpy as np
 from mathutils import Vector
 
@@ -129,23 +131,16 @@ def _near_other(target, scene, ids, points):
     radii = radii * (1.0 + 1e-3) + 16.0 * float(np.spacing(np.float32(max(coords, 1.0))))
     lows, highs = scene.boxes()
     low, high = points.min(axis=0) - radii.max(), points.max(axis=0) + radii.max()
-    hit = np.flatnonzero(((lows <= high) & (highs >= low)).all(axis=1))
-    rows = [np.arange(scene.surfaces[b].tri_start, scene.surfaces[b].tri_stop) - 1 for b in hit]
-    rows = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
     near = np.zeros(len(ids), dtype=bool)
-    if not rows.size:
-        return near
     kept = []
-    for a in range(0, len(rows), 1 << 20):                  # blocks: a 10M-triangle ground is 720 MB
-        r = rows[a:a + (1 << 20)]
-        corners = scene.points[scene.triangles[r]]          # (T, 3, 3) world corners
-        b_low, b_high = corners.min(axis=1), corners.max(axis=1)
-        inside = ((b_low <= high) & (b_high >= low)).all(axis=1)
-        kept.append((r[inside], b_low[inside], b_high[inside]))
+    for b in np.flatnonzero(((lows <= high) & (highs >= low)).all(axis=1)).tolist():
+        b_low, b_high = _triangle_boxes(scene, b)
+        inside = np.flatnonzero(((b_low <= high) & (b_high >= low)).all(axis=1))
+        kept.append((inside + scene.surfaces[b].tri_start - 1, b_low[inside], b_high[inside]))
+    if not kept:
+        return near
     rows, tri_low, tri_high = (np.concatenate(x) for x in zip(*kept))
     element, k = box_pairs(points, radii, tri_low, tri_high)
-    close = triangle_distance(points[element], scene.points[scene.triangles[rows[k]]]) <= radii[element]
-    element, k = element[close], k[close]
     tri = rows[k] + 1                                       # the tree's index (0 is the sentinel)
     start, stop = target.triangle_range
     own = (tri >= start) & (tri < stop)
@@ -156,8 +151,32 @@ def _near_other(target, scene, ids, points):
         around = vertex[target.own_triangles()]
         at = around[np.where(own, tri - start, 0)]
         skip = own & (at == vertex[ids[element]][:, None]).any(axis=1)
+    element, k = element[~skip], k[~skip]
+    skip = triangle_distance(points[element], scene.points[scene.triangles[rows[k]]]) > radii[element]
     near[element[~skip]] = True
     return near
+
+
+def _triangle_boxes(scene, b):
+    """(lows, highs) (T, 3) float32, rounded outwards, of the triangles of the
+    scene's surface ``b``: found once per scene geometry and surface, in blocks
+    (a 10M-triangle ground's corners would be 720 MB at once)."""
+    held = _BOXES.setdefault(scene, {})
+    if b not in held:
+        surface = scene.surfaces[b]
+        lo, hi = [], []
+        for a in range(surface.tri_start - 1, surface.tri_stop - 1, 1 << 20):
+            corners = scene.points[scene.triangles[a:min(a + (1 << 20), surface.tri_stop - 1)]]
+            for out, value, way in ((lo, corners.min(axis=1), -np.inf), (hi, corners.max(axis=1), np.inf)):
+                v32 = value.astype(np.float32)
+                out.append(np.where((v32 > value) if way < 0 else (v32 < value), np.nextafter(v32, np.float32(way)),
+                                    v32))
+        held[b] = (np.concatenate(lo), np.concatenate(hi))
+    return held[b]
+
+
+#: scene geometry -> {surface index: its triangles' boxes}, while the geometry lives.
+_BOXES = weakref.WeakKeyDictionary()
 
 
 def _edge_on(surfaces, origin, off):
