@@ -52,9 +52,10 @@ def remember_transfer(mesh, bake_id, transfer_values):
                         size=t32.nbytes)
 
 
-def load(obj, depsgraph=None):
+def load(obj, depsgraph=None, signature=None):
     """(Baked, meta, cache hit) of a baked object; stale.NeedsRebake when its bake
-    no longer fits it (bake/stale.py says why, in an artist's words).
+    no longer fits it (bake/stale.py says why, in an artist's words).  ``signature``:
+    its mesh's topology.corner_signature, if made (load_objects makes all at once).
 
     The metadata is decoded once while its stored string is unchanged, the
     transfer read from the mesh once (storage.read_transfer, which checks the
@@ -81,7 +82,7 @@ def load(obj, depsgraph=None):
             raise stale_bakes.NeedsRebake(obj.name, stale_bakes.MODIFIERS_CHANGED) from exc
     elif len(obj.modifiers):
         stale_bakes.check_modifiers(obj, meta, depsgraph)
-    signature = topology.corner_signature(mesh)
+    signature = topology.corner_signature(mesh) if signature is None else signature
     entry = _TRANSFER_CACHE.get(mesh.as_pointer())
     bake_id = meta.get("bake_id")
     if (entry is not None and bake_id is not None and entry.bake_id == bake_id
@@ -141,11 +142,10 @@ def load_objects(objects, depsgraph=None, fresh_albedo=True, maps=True):
     """Loaded: every baked mesh object of ``objects``, each loaded once (load), and
     with ``maps`` every lightmap-baked one (load_maps)."""
     out = Loaded()
-    for obj in objects:
-        if obj.type != 'MESH' or not storage.is_baked(obj.data):
-            continue
+    baked = [obj for obj in objects if obj.type == 'MESH' and storage.is_baked(obj.data)]
+    for obj, signature in zip(baked, topology.corner_signatures([obj.data for obj in baked])):
         try:
-            entry, meta, hit = load(obj, depsgraph)
+            entry, meta, hit = load(obj, depsgraph, signature)
         except storage.StorageError as exc:
             try:
                 meta = stored_meta.read_meta_shared(obj.data)

@@ -6,11 +6,11 @@ import hashlib
 import numpy as np
 
 
-def _int_array(mesh, attribute, count, collection, prop):
+def _int_array(mesh, attribute, count, collection, prop, out=None):
     """An int32 array of the mesh's topology: the internal attribute (``.corner_vert``,
     ``.edge_verts``: a plain copy, ~50x faster at 1M corners) where there is one,
-    else the element collection's property."""
-    out = np.empty(count, dtype=np.int32)
+    else the element collection's property (into ``out``, (count,) int32, if given)."""
+    out = np.empty(count, dtype=np.int32) if out is None else out
     attr = mesh.attributes.get(attribute) if hasattr(mesh, "attributes") else None
     if attr is not None and attr.data_type in ('INT', 'INT32_2D') and len(attr.data) * (
             2 if attr.data_type == 'INT32_2D' else 1) == count:
@@ -58,6 +58,27 @@ def corner_signature(mesh):
     nl = len(mesh.loops)
     corner = _check_value(_int_array(mesh, ".corner_vert", nl, mesh.loops, "vertex_index")) if nl else 0
     return (len(mesh.vertices), len(mesh.edges), nl, len(mesh.polygons), corner)
+
+
+def corner_signatures(meshes):
+    """corner_signature of each of ``meshes``, the same values, with the corner
+    vertices of all read into one buffer and their check values made at once (a
+    relight of 400 props makes 400: the per-mesh numpy calls were half its cost)."""
+    counts = np.array([len(m.loops) for m in meshes], dtype=np.int64)
+    words = (counts + 1) // 2                           # each padded to whole words, as _check_value
+    starts = np.concatenate([[0], np.cumsum(words)[:-1]]).astype(np.int64)
+    buf = np.full(2 * int(words.sum()), -1, dtype=np.int32)
+    for m, a, n in zip(meshes, starts.tolist(), counts.tolist()):
+        if n:
+            _int_array(m, ".corner_vert", n, m.loops, "vertex_index", out=buf[2 * a:2 * a + n])
+    values = np.zeros(len(meshes), dtype=np.uint64)
+    full = np.flatnonzero(words)
+    if len(full):
+        w = buf.view(np.uint64)
+        pos = np.arange(len(w)) - np.repeat(starts, words)
+        values[full] = np.add.reduceat(w * _weights(int(words.max()))[pos], starts[full])   # wraps mod 2**64
+    return [(len(m.vertices), len(m.edges), int(n), len(m.polygons), int(v) if n else 0)
+            for m, n, v in zip(meshes, counts.tolist(), values.tolist())]
 
 
 def _check_value(values):

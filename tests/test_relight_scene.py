@@ -218,3 +218,28 @@ def test_ringing_is_clamped_and_counted_per_object(R, tmp_path):
         np.testing.assert_allclose(relit_colors(o.data), np.maximum(raw, 0.0) * rgb, rtol=2e-5, atol=1e-5)
         total += counts[o.name]
     assert total > 0 and len(set(counts.values())) > 1, counts
+
+
+def test_corner_signatures_made_at_once_are_each_meshs_own(R):
+    """topology.corner_signatures (a relight's, all meshes at once) gives what
+    corner_signature gives mesh by mesh: meshes with odd and even corner counts,
+    one without faces, and one whose corners were rotated in place (the same
+    counts, other corner vertices), which changes its value and no other's."""
+    topo = module(R.ext, "blender.topology")
+    bpy.ops.mesh.primitive_monkey_add()
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1)        # 60 corners
+    bpy.ops.mesh.primitive_cone_add(vertices=5)                  # 5 x 4 + 5 + 5 = 30 corners
+    tri = bpy.data.meshes.new("Tri")
+    tri.from_pydata([(0, 0, 0), (1, 0, 0), (0, 1, 0)], [], [(0, 1, 2)])    # 3 corners: odd
+    empty = bpy.data.meshes.new("Empty")
+    empty.from_pydata([(0, 0, 0)], [], [])
+    meshes = [o.data for o in bpy.context.scene.objects] + [tri, empty]
+    got = topo.corner_signatures(meshes)
+    assert got == [topo.corner_signature(m) for m in meshes]
+    assert len({g[4] for g in got[:4]}) == 4 and got[4][4] == 0 and got[3][2] == 3
+    cv = np.empty(len(tri.loops), dtype=np.int32)
+    tri.loops.foreach_get("vertex_index", cv)
+    tri.polygons[0].vertices = [int(v) for v in np.roll(cv, 1)]
+    again = topo.corner_signatures(meshes)
+    assert again[3] != got[3] and again[3] == topo.corner_signature(tri) and again[:3] == got[:3]
+    assert topo.corner_signatures([]) == []
