@@ -17,6 +17,9 @@ MAX_CELLS = 64
 BLOCK = 65536
 #: Cells per axis at most (the cell keys stay within int64).
 MAX_SIDE = 1 << 20
+#: Up to this many (point, triangle) pairs in all, every pair is tested (no grid):
+#: fewer numpy calls for a few dozen points or triangles.
+ALL_PAIRS = 1 << 14
 
 
 def box_pairs(points, radii, lows, highs):
@@ -31,6 +34,10 @@ def box_pairs(points, radii, lows, highs):
     empty = np.zeros(0, dtype=np.int64)
     if not len(points) or not len(lows):
         return empty, empty
+    if len(points) * len(lows) <= ALL_PAIRS:
+        gap = np.maximum(np.maximum(lows[None] - points[:, None], points[:, None] - highs[None]), 0.0)
+        rows, tris = np.nonzero((gap * gap).sum(axis=2) <= (radii * radii)[:, None])
+        return rows.astype(np.int64), tris.astype(np.int64)
     grow = float(radii.max())
     origin = np.minimum(points.min(axis=0), lows.min(axis=0)) - grow
     span = float((np.maximum(points.max(axis=0), highs.max(axis=0)) + grow - origin).max())
@@ -91,11 +98,11 @@ def triangle_distance(points, corners):
     (a degenerate triangle: to its edges)."""
     p = np.asarray(points, dtype=np.float64)
     a, b, c = (np.asarray(corners[:, k], dtype=np.float64) for k in range(3))
-    n = np.cross(b - a, c - a)
+    n = _cross(b - a, c - a)
     nn = (n * n).sum(axis=1)
     inside = nn > 0
     for u, v in ((a, b), (b, c), (c, a)):
-        inside &= (np.cross(v - u, p - u) * n).sum(axis=1) >= 0
+        inside &= (_cross(v - u, p - u) * n).sum(axis=1) >= 0
     plane = np.abs(((p - a) * n).sum(axis=1)) / np.sqrt(np.where(nn > 0, nn, 1.0))
     edge = np.full(len(p), np.inf)
     for u, v in ((a, b), (b, c), (c, a)):
@@ -105,3 +112,10 @@ def triangle_distance(points, corners):
         q = u + t[:, None] * e - p
         edge = np.minimum(edge, np.sqrt((q * q).sum(axis=1)))
     return np.where(inside, plane, edge)
+
+
+def _cross(u, v):
+    """Row-wise cross products (K, 3) (np.cross's axis handling costs more than the
+    products at a few hundred rows)."""
+    return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                     u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)

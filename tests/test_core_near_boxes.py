@@ -3,6 +3,7 @@ box is found, once, and no other, against brute force over all pairs."""
 import numpy as np
 import pytest
 
+from core import near_boxes
 from core.near_boxes import box_pairs
 
 
@@ -11,10 +12,12 @@ def brute(points, radii, lows, highs):
     return set(zip(*np.nonzero((gap ** 2).sum(axis=2) <= radii[:, None] ** 2)))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_pairs_are_exactly_the_brute_force_ones(seed):
+@pytest.mark.parametrize("seed,grid", [(0, True), (1, True), (2, True), (0, False)])
+def test_pairs_are_exactly_the_brute_force_ones(seed, grid, monkeypatch):
     """Small triangles over a ground of two huge ones (which go to coarser grids),
-    points near and on them with radii of several sizes."""
+    points near and on them with radii of several sizes; through the grid, and
+    with every pair tested (few pairs)."""
+    monkeypatch.setattr(near_boxes, "ALL_PAIRS", 0 if grid else 1 << 30)
     rng = np.random.default_rng(seed)
     small = rng.uniform(-3, 3, (400, 1, 3)) + rng.normal(scale=0.05, size=(400, 3, 3))
     ground = np.array([[[-50, -50, 0], [50, -50, 0], [50, 50, 0]], [[-50, -50, 0], [50, 50, 0], [-50, 50, 0]]])
