@@ -22,6 +22,8 @@ memory   (not in the default) A smooth UV sphere over a grid (default 961k verti
          all: ``--sphere 700``, ``--grid 693``), default settings, order 5: bake time,
          peak RSS above the process with the meshes built, per vertex and per stage;
          against the bare cost of 256 embreex rays per vertex in 2 threads.
+         ``--vertices N``: about N vertices, half in each (the 10M case: 10000000);
+         ``--no-bare``: no bare rays; ``--share I/N``: one farm share's bake instead.
 
 Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,relight_cost,bake] [--props 400]
      [--reuse: the relight section relights the bakes of an earlier run]
@@ -196,7 +198,7 @@ def fast_grid(name, side, size):
     return me
 
 
-def section_memory(M, grid, sphere, bare=True):
+def section_memory(M, grid, sphere, bare=True, share=None):
     """A smooth UV sphere (``sphere`` segments and rings) over a grid x grid ground,
     default settings, order 5: the bake's wall time and the peak RSS above the
     process with the meshes built, per vertex, and per stage of the bake (the
@@ -219,7 +221,7 @@ def section_memory(M, grid, sphere, bare=True):
     nv = sum(len(o.data.vertices) for o in objs)
     bpy.context.view_layer.update()
     base = rss_bytes()
-    print(f"\n== memory: {nv:,} vertices (sphere {len(ball.data.vertices):,}, ground "
+    print(f"\n== memory{'' if share is None else f' of share {share[0]}/{share[1]}'}: {nv:,} vertices (sphere {len(ball.data.vertices):,}, ground "
           f"{len(ground.data.vertices):,}), default settings, order 5 ==")
     print(f"  RSS with the meshes built: {base / 2**20:.0f} MB")
     state = {"stage": "start", "peak": {}, "stop": False}
@@ -233,11 +235,15 @@ def section_memory(M, grid, sphere, bare=True):
     th = threading.Thread(target=sample, daemon=True)
     th.start()
     t0 = time.perf_counter()
-    job = M["job"].BakeJob(bpy.context, objs, settings(M))
+    job = M["job"].BakeJob(bpy.context, objs, settings(M), share=share)
     for _, text in job.steps():
         state["stage"] = text
-    state["stage"] = "commit (writes)"
-    job.commit()
+    if share is None:
+        state["stage"] = "commit (writes)"
+        job.commit()
+    else:                                   # a farm share: its part file, as `bake --chunk` writes it
+        state["stage"] = "write_part"
+        job.write_part(os.path.join(tempfile.mkdtemp(prefix="prt_share_"), "part.npz"))
     t_bake = time.perf_counter() - t0
     state["stage"] = "after"
     time.sleep(0.05)
@@ -370,6 +376,7 @@ def main():
     ap.add_argument("--vertices", type=int, default=0,
                     help="memory: about this many vertices, half in the sphere and half in the grid "
                          "(overrides --grid and --sphere)")
+    ap.add_argument("--share", default=None, help="memory: bake only this share I/N (as `bake --chunk I/N`)")
     ap.add_argument("--no-bare", action="store_true", help="memory: skip the bare embreex rays")
     ap.add_argument("--reuse", action="store_true", help="relight: the bakes of an earlier run, if there")
     args = ap.parse_args()
@@ -390,7 +397,8 @@ def main():
         grid, sphere = args.grid, args.sphere
         if args.vertices:
             grid = sphere = int(round(np.sqrt(args.vertices / 2)))
-        section_memory(M, grid, sphere, bare=not args.no_bare)
+        share = None if args.share is None else tuple(int(x) for x in args.share.split("/"))
+        section_memory(M, grid, sphere, bare=not args.no_bare, share=share)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
