@@ -11,6 +11,8 @@ relight  The 400-prop scene: ``--props`` icospheres (subdivisions 3, 162 vertice
          (live.relight_scene with force) the same way.
 relight_cost  One grid of 250k vertices (issue 26): relight_objects against one matmul
          plus one RGBA fill and one foreach_set, interleaved, best of 15.
+contact  (not in the default) Contact rules 3-5 for the ``--contact-props`` (100) scene:
+         the elements in reach found at once against each asked one by one.
 bake     The props scene for each count of ``--bake-props`` (default 100,400) baked
          (default settings: shadowed, suns Auto, early stop, Embree) in batches
          (bake/batches.py), the same with every object alone (no batches: the bake
@@ -20,6 +22,8 @@ memory   (not in the default) A smooth UV sphere over a grid (default 961k verti
          all: ``--sphere 700``, ``--grid 693``), default settings, order 5: bake time,
          peak RSS above the process with the meshes built, per vertex and per stage;
          against the bare cost of 256 embreex rays per vertex in 2 threads.
+         ``--vertices N``: about N vertices, half in each (the 10M case: 10000000);
+         ``--no-bare``: no bare rays; ``--share I/N``: one farm share's bake instead.
 
 Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,relight_cost,bake] [--props 400]
      [--reuse: the relight section relights the bakes of an earlier run]
@@ -174,7 +178,27 @@ def rss_bytes():
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def section_memory(M, grid, sphere):
+def fast_grid(name, side, size):
+    """A flat grid of side x side vertices and (side - 1)^2 quads, ``size`` across,
+    built with foreach_set (Blender's primitive is slow at millions of vertices)."""
+    import bpy
+    t = np.linspace(-size / 2, size / 2, side, dtype=np.float32)
+    co = np.zeros((side, side, 3), np.float32)
+    co[..., 0], co[..., 1] = t[None, :], t[:, None]
+    vid = np.arange(side * side, dtype=np.int32).reshape(side, side)
+    quads = np.stack([vid[:-1, :-1], vid[:-1, 1:], vid[1:, 1:], vid[1:, :-1]], axis=-1).reshape(-1)
+    me = bpy.data.meshes.new(name)
+    me.vertices.add(side * side)
+    me.vertices.foreach_set("co", co.ravel())
+    me.loops.add(len(quads))
+    me.loops.foreach_set("vertex_index", quads)
+    me.polygons.add(len(quads) // 4)
+    me.polygons.foreach_set("loop_start", np.arange(0, len(quads), 4, dtype=np.int32))
+    me.update(calc_edges=True)
+    return me
+
+
+def section_memory(M, grid, sphere, bare=True, share=None):
     """A smooth UV sphere (``sphere`` segments and rings) over a grid x grid ground,
     default settings, order 5: the bake's wall time and the peak RSS above the
     process with the meshes built, per vertex, and per stage of the bake (the
@@ -191,13 +215,13 @@ def section_memory(M, grid, sphere):
     ball = bpy.data.objects.new("Sphere", fast_uv_sphere("Sphere", sphere, sphere))
     ball.location.z = 1.05
     scene.collection.objects.link(ball)
-    bpy.ops.mesh.primitive_grid_add(x_subdivisions=grid - 1, y_subdivisions=grid - 1, size=8.0)
-    ground = bpy.context.object
+    ground = bpy.data.objects.new("Grid", fast_grid("Grid", grid, 8.0))
+    scene.collection.objects.link(ground)
     objs = [ball, ground]
     nv = sum(len(o.data.vertices) for o in objs)
     bpy.context.view_layer.update()
     base = rss_bytes()
-    print(f"\n== memory: {nv:,} vertices (sphere {len(ball.data.vertices):,}, ground "
+    print(f"\n== memory{'' if share is None else f' of share {share[0]}/{share[1]}'}: {nv:,} vertices (sphere {len(ball.data.vertices):,}, ground "
           f"{len(ground.data.vertices):,}), default settings, order 5 ==")
     print(f"  RSS with the meshes built: {base / 2**20:.0f} MB")
     state = {"stage": "start", "peak": {}, "stop": False}
@@ -211,11 +235,15 @@ def section_memory(M, grid, sphere):
     th = threading.Thread(target=sample, daemon=True)
     th.start()
     t0 = time.perf_counter()
-    job = M["job"].BakeJob(bpy.context, objs, settings(M))
+    job = M["job"].BakeJob(bpy.context, objs, settings(M), share=share)
     for _, text in job.steps():
         state["stage"] = text
-    state["stage"] = "commit (writes)"
-    job.commit()
+    if share is None:
+        state["stage"] = "commit (writes)"
+        job.commit()
+    else:                                   # a farm share: its part file, as `bake --chunk` writes it
+        state["stage"] = "write_part"
+        job.write_part(os.path.join(tempfile.mkdtemp(prefix="prt_share_"), "part.npz"))
     t_bake = time.perf_counter() - t0
     state["stage"] = "after"
     time.sleep(0.05)
@@ -231,6 +259,9 @@ def section_memory(M, grid, sphere):
               f"(predicted {stop.get('predicted_saving', 0):.0%} fewer rays, set by {stop.get('binding')})")
     for st, r in state["peak"].items():
         print(f"    {st:<28} peak +{(r - base) / 2**20:7.0f} MB  ({(r - base) / nv:6.0f} B/vertex)")
+    sys.stdout.flush()
+    if not bare:
+        return peak - base, t_bake, None
     tris = []
     for o in objs:
         me = o.data
@@ -263,6 +294,47 @@ def section_memory(M, grid, sphere):
     t_bare = time.perf_counter() - t0
     print(f"  bare embreex, {per} rays per vertex in 2 threads: {t_bare:.1f} s; bake / bare {t_bake / t_bare:.2f}x")
     return peak - base, t_bake, t_bare
+
+
+def section_contact(M, props, repeat):
+    """Contact rules 3-5 (blender/contact.py) for every object of the props scene,
+    each on a fresh scene geometry: as shipped (the elements in reach found at once,
+    core/near_boxes.py, and only those asked of the BVHTree one by one) against
+    every candidate asked one by one (the loop before), interleaved, best of
+    ``repeat``; with the props 5 cm above the ground (touching nothing) and resting
+    on it (their bottom vertex on the ground).  The two must agree bit for bit."""
+    import bpy
+    contact = importlib.import_module(M["job"].__name__.rsplit(".", 2)[0] + ".blender.contact")
+    geometry = importlib.import_module(M["job"].__name__.rsplit(".", 2)[0] + ".blender.geometry")
+    real = contact._near_other
+    every = lambda tgt, scene, ids, points: np.ones(len(ids), dtype=bool)   # noqa: E731
+    for lift, name in ((0.45, "5 cm above the ground"), (0.4, "resting on the ground")):
+        objs = props_scene(M, props, False)
+        for o in objs[1:]:
+            o.location.z = lift
+        bpy.context.view_layer.update()
+        print(f"\n== contact: {props} props of 162 vertices (flat: per corner), {name} ==")
+        best, states = {}, {}
+        for _ in range(repeat):
+            for case, fn in (("at once", real), ("one by one", every)):
+                contact._near_other = fn
+                try:
+                    geo = geometry.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+                    targets = [geo.target(o) for o in objs]
+                    t0 = time.perf_counter()
+                    out = [(tgt.pressed.copy(), tgt.ray_origins(np.arange(tgt.vertex_count)))
+                           for tgt in targets]
+                    t = time.perf_counter() - t0
+                finally:
+                    contact._near_other = real
+                best[case] = min(best.get(case, 1e9), t)
+                states[case] = out
+        same = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+                   for a, b in zip(states["at once"], states["one by one"]))
+        pressed = sum(int(p.sum()) for p, _ in states["at once"])
+        print(f"  contact for {len(objs)} objects: at once {best['at once']:.2f} s, one by one "
+              f"{best['one by one']:.2f} s: {best['one by one'] / best['at once']:.1f}x faster; "
+              f"bit for bit the same: {same}; {pressed} elements pressed")
 
 
 def section_bake(M, props, repeat):
@@ -305,6 +377,12 @@ def main():
                     help="rays of the bakes the relight section relights (the relight does not depend on them)")
     ap.add_argument("--grid", type=int, default=693, help="memory: the ground's vertices per side")
     ap.add_argument("--sphere", type=int, default=700, help="memory: the sphere's segments (and rings)")
+    ap.add_argument("--contact-props", type=int, default=100, help="contact: the prop count")
+    ap.add_argument("--vertices", type=int, default=0,
+                    help="memory: about this many vertices, half in the sphere and half in the grid "
+                         "(overrides --grid and --sphere)")
+    ap.add_argument("--share", default=None, help="memory: bake only this share I/N (as `bake --chunk I/N`)")
+    ap.add_argument("--no-bare", action="store_true", help="memory: skip the bare embreex rays")
     ap.add_argument("--reuse", action="store_true", help="relight: the bakes of an earlier run, if there")
     args = ap.parse_args()
     M = load()
@@ -316,10 +394,16 @@ def main():
         section_relight(M, args.props, args.repeat, args.relight_rays, args.reuse)
     if "relight_cost" in sections:
         section_relight_cost(M)
+    if "contact" in sections:
+        section_contact(M, args.contact_props, args.repeat)
     if "bake" in sections:
         section_bake(M, [int(p) for p in args.bake_props.split(",")], args.repeat)
     if "memory" in sections:
-        section_memory(M, args.grid, args.sphere)
+        grid, sphere = args.grid, args.sphere
+        if args.vertices:
+            grid = sphere = int(round(np.sqrt(args.vertices / 2)))
+        share = None if args.share is None else tuple(int(x) for x in args.share.split("/"))
+        section_memory(M, grid, sphere, bare=not args.no_bare, share=share)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
