@@ -25,7 +25,9 @@ UV_NODE = "PRT Relit UV"
 MULTIPLY_NODE = "PRT Relit Multiply"
 
 
-def _node(nodes, name, kind):
+def ensure_node(nodes, name, kind):
+    """The node ``name`` of type ``kind`` in ``nodes``: the one there (replaced if
+    it is of another type) or a new one, named and labelled ``name``."""
     node = nodes.get(name)
     if node is not None and node.bl_idname != kind:
         nodes.remove(node)
@@ -38,17 +40,17 @@ def _node(nodes, name, kind):
 def add_transform(tree, uv_node, image_node):
     """Put the rectangle's mapping between ``uv_node`` and ``image_node`` (idempotent)."""
     nodes, links = tree.nodes, tree.links
-    scale = _node(nodes, SCALE_NODE, "ShaderNodeAttribute")
-    offset = _node(nodes, OFFSET_NODE, "ShaderNodeAttribute")
+    scale = ensure_node(nodes, SCALE_NODE, "ShaderNodeAttribute")
+    offset = ensure_node(nodes, OFFSET_NODE, "ShaderNodeAttribute")
     for node, key in ((scale, lightmap_atlas.SCALE_KEY), (offset, lightmap_atlas.OFFSET_KEY)):
         node.attribute_type, node.attribute_name = 'OBJECT', key
-    low = _node(nodes, LOW_NODE, "ShaderNodeVectorMath")
+    low = ensure_node(nodes, LOW_NODE, "ShaderNodeVectorMath")
     low.operation = 'MAXIMUM'
     low.inputs[1].default_value = (0.0, 0.0, 0.0)
-    high = _node(nodes, HIGH_NODE, "ShaderNodeVectorMath")
+    high = ensure_node(nodes, HIGH_NODE, "ShaderNodeVectorMath")
     high.operation = 'MINIMUM'
     high.inputs[1].default_value = (1.0, 1.0, 1.0)
-    place = _node(nodes, PLACE_NODE, "ShaderNodeVectorMath")
+    place = ensure_node(nodes, PLACE_NODE, "ShaderNodeVectorMath")
     place.operation = 'MULTIPLY_ADD'
     links.new(uv_node.outputs["UV"], low.inputs[0])
     links.new(low.outputs["Vector"], high.inputs[0])

@@ -16,10 +16,10 @@ import numpy as np
 
 from ..core import corners
 from . import casting, targets
-from .contact import contact_state
+from .contact import ContactElements, contact_state
 
 
-class BakeTarget:
+class BakeTarget(ContactElements):
     """Per-element world positions, normals and occlusion queries of one mesh object.
 
     An element is what one value is baked for (core.corners): a vertex (the POINT
@@ -64,7 +64,6 @@ class BakeTarget:
         self._nudges = None if layout.per_vertex else corners.contact_nudges(
             self.positions, self.normals, tri, self.offsets)
         self._box = rec.box
-        self._pressed = self._pressed_tri = self._shifts = None
 
     def count_rays(self, cast=0, culled=0):
         with self._lock:
@@ -128,37 +127,12 @@ class BakeTarget:
         if self._nudges is not None:
             origins += self._nudges[ids]
         if shifted:
-            self._contact()
-            if self._shifts is not None:
-                origins += self._shifts[ids]
+            self.shift_origins(origins, ids)
         return origins
 
-    def _contact(self):
-        """Rules 3-5, found once (blender/contact.py; needs the scene's BVH)."""
-        if self._pressed is None:
-            self._pressed, self._pressed_tri, self._shifts = contact_state(self, self.scene, self._box)
-
-    @property
-    def pressed(self):
-        """Rule 3 (E,) bool: the element lies on another surface facing it."""
-        self._contact()
-        return self._pressed
-
-    @property
-    def pressed_triangles(self):
-        """Rule 3 (E,) int64: the triangle each pressed element lies on (0 elsewhere)."""
-        self._contact()
-        return self._pressed_tri
-
-    @property
-    def contact_count(self):
-        """Elements found pressed against another surface (rule 3) so far: 0 until tested."""
-        return 0 if self._pressed is None else int(self._pressed.sum())
-
-    def pressed_rows(self, ids):
-        """Which of these elements are pressed (rule 3), or None when none is."""
-        rows = self.pressed[ids]
-        return rows if rows.any() else None
+    def find_contact(self):
+        """Rules 3-5 (blender/contact.py; needs the scene's BVH): ContactElements."""
+        return contact_state(self, self.scene, self._box)
 
     def may_hit_own_faces(self):
         """(V,) bool: whether a ray of the vertex can hit one of its own triangles.

@@ -214,9 +214,15 @@ def _samples(target, i, off):
 def _candidates(target, scene, own_box):
     """The elements to test: every one with a normal in the CORNER layout; in the
     POINT layout those inside another object's box grown by the reach."""
-    has_normal = (target.normals * target.normals).sum(axis=1) > 0
     if not target.layout.per_vertex:
-        return np.flatnonzero(has_normal)
+        return np.flatnonzero((target.normals * target.normals).sum(axis=1) > 0)
+    return near_other_objects(target, scene, own_box)
+
+
+def near_other_objects(target, scene, own_box):
+    """The elements (with a normal) inside another object's box of ``scene``
+    grown by (REACH + 1) ray offsets: the only ones a contact rule can touch."""
+    has_normal = (target.normals * target.normals).sum(axis=1) > 0
     lows, highs = scene.boxes()
     if len(lows) <= 1:
         return np.zeros(0, dtype=np.int64)
@@ -227,3 +233,44 @@ def _candidates(target, scene, own_box):
         if b != own_box:
             inside |= ((p >= lows[b] - grow) & (p <= highs[b] + grow)).all(axis=1)
     return np.flatnonzero(inside & has_normal)
+
+
+class ContactElements:
+    """What a bake target (bake_target.BakeTarget, texel_target.TexelTarget) says
+    of its elements' contact, rules 3-5: found once, on first use, by the
+    target's ``find_contact()`` -> (pressed, pressed triangles, shifts or None)."""
+
+    _pressed = _pressed_tri = _shifts = None
+
+    def _contact(self):
+        if self._pressed is None:
+            self._pressed, self._pressed_tri, self._shifts = self.find_contact()
+
+    @property
+    def pressed(self):
+        """(E,) bool: the element lies on another surface facing it (rule 3)."""
+        self._contact()
+        return self._pressed
+
+    @property
+    def pressed_triangles(self):
+        """(E,) int64: the triangle each pressed element lies on (0 elsewhere)."""
+        self._contact()
+        return self._pressed_tri
+
+    @property
+    def contact_count(self):
+        """Elements found pressed against another surface so far: 0 until tested."""
+        return 0 if self._pressed is None else int(self._pressed.sum())
+
+    def pressed_rows(self, ids):
+        """Which of these elements are pressed (rule 3), or None when none is."""
+        rows = self.pressed[ids]
+        return rows if rows.any() else None
+
+    def shift_origins(self, origins, ids):
+        """``origins`` of elements ``ids`` moved in front of the surface they sit on or under (rules 4, 5); in place."""
+        self._contact()
+        if self._shifts is not None:
+            origins += self._shifts[ids]
+        return origins

@@ -33,26 +33,10 @@ pressed texel (E,) int64, origin shifts (E, 3) or None).
 import numpy as np
 from mathutils import Vector
 
-from .contact import EDGE_ON, FACE_TO_FACE, ON_SURFACE, REACH
+from .contact import EDGE_ON, FACE_TO_FACE, ON_SURFACE, REACH, near_other_objects
 
 #: The triangle index a miss has (geometry.SENTINEL): never a surface.
 _SENTINEL = 0
-
-
-def candidates(target, own_box):
-    """The texels inside another object's box grown by (REACH + 1) offsets, with a
-    normal: the only ones a contact rule can touch."""
-    lows, highs = target.scene.boxes()
-    has_normal = (target.normals * target.normals).sum(axis=1) > 0
-    if len(lows) <= 1:
-        return np.zeros(0, dtype=np.int64)
-    grow = (REACH + 1.0) * target.offsets[:, None]
-    p = target.positions
-    inside = np.zeros(len(p), dtype=bool)
-    for b in range(len(lows)):
-        if b != own_box:
-            inside |= ((p >= lows[b] - grow) & (p <= highs[b] + grow)).all(axis=1)
-    return np.flatnonzero(inside & has_normal)
 
 
 def texel_contact(target, own_box):
@@ -60,7 +44,7 @@ def texel_contact(target, own_box):
     count = target.vertex_count
     pressed = np.zeros(count, dtype=bool)
     facing_tri = np.zeros(count, dtype=np.int64)
-    ids = candidates(target, own_box)
+    ids = near_other_objects(target, target.scene, own_box)
     if not ids.size:
         return pressed, facing_tri, None
     start, stop = target.triangle_range

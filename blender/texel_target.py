@@ -33,6 +33,7 @@ import numpy as np
 
 from ..core import raster
 from . import casting, lightmap_uv, materials, topology
+from .contact import ContactElements
 from .texel_contact import texel_contact
 from .geometry import GeometryError
 
@@ -69,7 +70,7 @@ class TexelPlacement:
         return values
 
 
-class TexelTarget:
+class TexelTarget(ContactElements):
     """The texels of one object's lightmap as bake elements (see the module doc).
 
     ``pixels`` (E,) the texel of each element in the ``size`` x ``size`` image (row
@@ -96,7 +97,6 @@ class TexelTarget:
         self.culled_count = 0
         self._lock = threading.Lock()
         self._box = rec.box
-        self._pressed = self._pressed_tri = self._shifts = None
         self._world_tris = rec.positions[rec.triangles]                     # (T, 3, 3)
         corners = self._world_tris[self.triangle]
         self.positions = np.einsum("ek,ekc->ec", self.bary, corners)
@@ -116,37 +116,12 @@ class TexelTarget:
         ids = np.asarray(ids, dtype=np.int64)
         origins = self.positions[ids] + self.normals[ids] * self.offsets[ids, None]
         if shifted:
-            self._contact()
-            if self._shifts is not None:
-                origins += self._shifts[ids]
+            self.shift_origins(origins, ids)
         return origins
 
-    def _contact(self):
-        """Contact rules 3-5 on texels, found once (texel_contact.py; the scene's BVH)."""
-        if self._pressed is None:
-            self._pressed, self._pressed_tri, self._shifts = texel_contact(self, self._box)
-
-    @property
-    def pressed(self):
-        """(E,) bool: the texel lies on another surface facing it (rule 3)."""
-        self._contact()
-        return self._pressed
-
-    @property
-    def pressed_triangles(self):
-        """(E,) int64: the triangle each pressed texel lies on (0 elsewhere)."""
-        self._contact()
-        return self._pressed_tri
-
-    @property
-    def contact_count(self):
-        """Texels found pressed against another surface so far: 0 until tested."""
-        return 0 if self._pressed is None else int(self._pressed.sum())
-
-    def pressed_rows(self, ids):
-        """Which of these texels are pressed (rule 3), or None when none is."""
-        rows = self.pressed[ids]
-        return rows if rows.any() else None
+    def find_contact(self):
+        """Contact rules 3-5 on texels (texel_contact.py; the scene's BVH): ContactElements."""
+        return texel_contact(self, self._box)
 
     def owns(self, ids, local):
         """(n,) bool: whether triangle ``local[i]`` is texel ``ids[i]``'s own."""

@@ -108,12 +108,7 @@ def _source_node(nodes, lightmap):
     (relit image, irradiance image, UV map) an Image Texture (linear, EXTEND: the
     border texels beyond the image) on the lightmap's UV map."""
     kind = "ShaderNodeVertexColor" if lightmap is None else "ShaderNodeTexImage"
-    node = nodes.get(ATTRIBUTE_NODE)
-    if node is not None and node.bl_idname != kind:
-        nodes.remove(node)
-        node = None
-    node = node or nodes.new(kind)
-    node.name = node.label = ATTRIBUTE_NODE
+    node = atlas_nodes.ensure_node(nodes, ATTRIBUTE_NODE, kind)
     if lightmap is not None:
         node.interpolation, node.extension = 'Linear', 'EXTEND'
         uv = nodes.get(UV_NODE) or nodes.new("ShaderNodeUVMap")
