@@ -68,12 +68,7 @@ def props_scene(ext, props, ground_size, seed=0):
         obj = bpy.context.object
         obj.data.materials.append(lm.white_diffuse(f"Prop {k}"))
         out.append(obj)
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    scene.collection.objects.link(cam)
-    cam.data.type = 'ORTHO'
-    cam.data.ortho_scale = ground_size
-    cam.location = (0.0, 0.0, 5.0)
-    scene.camera = cam
+    lm.top_down_camera(scene, ground_size)
     return scene, ground, out
 
 

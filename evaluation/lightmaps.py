@@ -50,13 +50,20 @@ def floor_scene(hdri="sunset", subdivisions=2, occluder="SUZANNE", floor_size=6.
     floor = bpy.context.object
     floor.name = "Floor"
     floor.data.materials.append(white_diffuse("Floor"))
+    top_down_camera(scene, floor_size)
+    return scene, occ, floor
+
+
+def top_down_camera(scene, width):
+    """The scene's camera: orthographic, ``width`` metres across, looking down at
+    the origin from 5 m."""
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
     scene.collection.objects.link(cam)
     cam.data.type = 'ORTHO'
-    cam.data.ortho_scale = floor_size
+    cam.data.ortho_scale = width
     cam.location = (0.0, 0.0, 5.0)
     scene.camera = cam
-    return scene, occ, floor
+    return cam
 
 
 def angle_camera(scene, target=(0.0, 0.0, 0.3)):
