@@ -72,6 +72,7 @@ import numpy as np
 from . import transfer as _transfer
 from .relight import relight
 from .sampling import normalize_normals, vertex_seeds
+from .support_points import certainly_above, support_points
 from .transfer import LD_STD_CALIBRATION, unshadowed_transfer
 
 __all__ = [
@@ -126,6 +127,7 @@ class OccluderCells:
         if pad:                     # repeat the last point: a duplicate changes no answer
             pts = np.concatenate([pts, np.repeat(pts[-1:], pad, axis=0)])
         self.points = pts
+        self.support = support_points(pts[:self.count])
         grid = pts.reshape(total_leaves, self.leaf, 3)
         los, his = [grid.min(axis=1)], [grid.max(axis=1)]
         while len(los[-1]) > 1:
@@ -157,6 +159,11 @@ class OccluderCells:
         thr = 0.5 * np.broadcast_to(np.asarray(lift, dtype=np.float64), (k,)) - self.margin
         open_ = valid & (thr > 0)
         idx = np.flatnonzero(open_)
+        # A support point above the plane settles it at once (the walk would find
+        # it, or another); only the rest walk the tree.
+        above = certainly_above(self.support, unit[idx], np.einsum("ij,ij->i", unit[idx], p[idx]) + thr[idx])
+        open_[idx[above]] = False
+        idx = idx[~above]
         for b0 in range(0, len(idx), block):
             sel = idx[b0:b0 + block]
             open_[sel] = ~self._blocked(unit[sel], np.einsum("ij,ij->i", unit[sel], p[sel]) + thr[sel], p[sel])
