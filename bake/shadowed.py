@@ -91,9 +91,9 @@ def engine_threads(job):
     return int(getattr(job.geometry.rays, "threads", 1))
 
 
-def chunk_threads(job, target):
-    """How many threads bake ``target``'s chunks: the engine's. What the chunks
-    share and build on first use is built here first."""
+def cast_threads(job, target):
+    """How many threads cast ``target``'s rays: the engine's. What the casts share
+    and build on first use is built here first (the sun pass's casts too)."""
     threads = engine_threads(job)
     if threads > 1:
         job.geometry.cull
@@ -101,6 +101,13 @@ def chunk_threads(job, target):
         target.may_hit_own_faces()
         if job.settings.leave_out:
             job.occluder_cells()
+    return threads
+
+
+def chunk_threads(job, target):
+    """How many threads bake ``target``'s chunks (``cast_threads``), its early-stop
+    threshold found first."""
+    threads = cast_threads(job, target)
     stop_threshold(job, target)
     return threads
 

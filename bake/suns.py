@@ -26,11 +26,12 @@ import time
 import numpy as np
 
 from ..core import relight as core_relight
-from ..core import sampling, transfer
+from ..core import parallel, sampling, transfer
 from ..core import sun as core_sun
 from ..core.error import truncation_order
 from ..blender import storage
 from ..blender import targets as mesh_targets
+from . import shadowed as shadowed_pass
 from .settings import SUN_RAYS
 
 #: Salt that separates the sun rays' per-vertex seeds from the transfer's.
@@ -51,10 +52,12 @@ def seeds_for(seed, sun_index, vertex_ids):
     return sampling.vertex_seeds((int(seed) ^ SUN_SEED_SALT) + 7919 * int(sun_index), vertex_ids)
 
 
-def cast_visibility(target, suns, rays, seed=0, chunk=CHUNK):
+def cast_visibility(target, suns, rays, seed=0, chunk=CHUNK, workers=1):
     """Generator of progress fractions in [0, 1]; returns (V (nv, S) float64,
     rays cast).  V is the visible fraction of each sun's disc per vertex, 0
-    where the sun is below the vertex's horizon (or the vertex has no normal)."""
+    where the sun is below the vertex's horizon (or the vertex has no normal).
+    Chunks run in ``workers`` threads (core.parallel: the same values as one
+    thread's; what the casts share must be built before: shadowed.cast_threads)."""
     nv = target.vertex_count
     normals = np.asarray(target.normals, dtype=np.float64)
     vis = np.zeros((nv, len(suns)))
@@ -65,15 +68,20 @@ def cast_visibility(target, suns, rays, seed=0, chunk=CHUNK):
         d = np.asarray(sun.direction, dtype=np.float64)
         up = (normals @ d) > 0.0
         seeds = seeds_for(seed, j, np.arange(nv))
-        for start in range(0, nv, chunk):
+
+        def one(start):
             ids = np.arange(start, min(nv, start + chunk))
             up_c = up[ids]
-            if up_c.any():
-                dirs = core_sun.disc_directions(d, sun.radius, rays, seeds[ids])
-                dirs[~up_c] = np.nan               # not cast (geometry skips non-finite rows)
-                blocked = np.asarray(target.occlusion(ids)(dirs), dtype=bool)
-                vis[ids, j] = np.where(up_c, 1.0 - blocked.mean(axis=1), 0.0)
-                cast += int(up_c.sum()) * int(rays)
+            if not up_c.any():
+                return ids, None
+            dirs = core_sun.disc_directions(d, sun.radius, rays, seeds[ids])
+            dirs[~up_c] = np.nan               # not cast (geometry skips non-finite rows)
+            blocked = np.asarray(target.occlusion(ids)(dirs), dtype=bool)
+            return ids, (np.where(up_c, 1.0 - blocked.mean(axis=1), 0.0), int(up_c.sum()) * int(rays))
+        for ids, got in parallel.ordered_map(one, range(0, nv, chunk), workers):
+            if got is not None:
+                vis[ids, j] = got[0]
+                cast += got[1]
             step += 1
             yield step / steps
     return vis, cast
@@ -238,7 +246,8 @@ def sun_pass(job, obj, target, res, span):
     if vis is None:
         if shadowed:
             vis, cast = yield from relabel(
-                cast_visibility(target, job.suns, s.sun_rays, s.seed),
+                cast_visibility(target, job.suns, s.sun_rays, s.seed,
+                                workers=shadowed_pass.cast_threads(job, target)),
                 lambda f: (span.at(f), f"sun shadows on '{obj.name}'"))
         else:
             vis = unshadowed_visibility(target, job.suns)

@@ -184,3 +184,31 @@ def test_cli_ray_engine_option(ext, tmp_path):
     rep = json.loads(report.read_text())
     assert rep["ray_engine"]["engine"] == "BVHTREE"
     assert "BVHTree" in proc.stdout, proc.stdout
+
+
+def test_sun_rays_in_threads_are_one_threads(ext, R):
+    """The sun pass casts its chunks in the engine's threads (bake/suns.py,
+    core.parallel): the visibility is one thread's bit for bit, and real (some
+    vertices lit, some in Suzanne's shadow on the ground)."""
+    suns, core_sun = module(ext, "suns"), module(ext, "core.sun")
+    demo, G = module(ext, "demo_scene"), module(ext, "geometry")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    _, ground = demo.suzanne_over_plane(1, grid=40)
+    geo = G.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get(), 'EMBREE')
+    tgt = geo.target(ground)
+    tgt.pressed, tgt.may_hit_own_faces()          # built before the threads (shadowed.cast_threads)
+    sky = [core_sun.Sun(direction=tuple(np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])),
+                        radius=0.02, power=(1.0, 1.0, 1.0), share=0.5, texels=1, peak=1.0, spread=0.0),
+           core_sun.Sun(direction=(0.0, 0.6, 0.8), radius=0.05, power=(1.0, 1.0, 1.0), share=0.2,
+                        texels=1, peak=1.0, spread=0.0)]
+
+    def run(workers):
+        gen = suns.cast_visibility(tgt, sky, 8, seed=5, chunk=97, workers=workers)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return stop.value
+    (v1, c1), (v2, c2) = run(1), run(2)
+    assert np.array_equal(v1, v2) and c1 == c2 == tgt.vertex_count * 2 * 8
+    assert (v1 == 1.0).mean() > 0.5 and (v1 == 0.0).any()
