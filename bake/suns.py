@@ -192,24 +192,28 @@ def rms(x):
 TRUNCATION_BLOCK = 16384
 
 
-def truncation_rms(normals, albedo, order, lighting, lighting_high, block=TRUNCATION_BLOCK):
+def truncation_rms(normals, albedo, order, lighting, lighting_high, block=TRUNCATION_BLOCK, workers=1):
     """RMS over vertices and channels of the unshadowed relit colours at the
     reference order (core.error.truncation_order) minus those at ``order``: plain
     SH's truncation.  Done ``block`` vertices at a time, so the order-H transfer
-    (100 float64 per vertex at order 5) never exists for the whole object at once."""
+    (100 float64 per vertex at order 5) never exists for the whole object at once;
+    the blocks in ``workers`` threads, summed in order (one thread's figure)."""
     normals = np.asarray(normals)
     nv = normals.shape[0]
     if nv == 0:
         return 0.0
     high = truncation_order(order)
     per_vertex = np.ndim(albedo) == 2 and np.shape(albedo)[0] == nv
-    total = 0.0
-    for a in range(0, nv, block):
+
+    def squares(a):
         nb = normals[a:a + block]
         alb = albedo[a:a + block] if per_vertex else albedo
         full = core_relight.relight(transfer.unshadowed_transfer(nb, high), lighting_high, alb)
         cut = core_relight.relight(transfer.unshadowed_transfer(nb, order), lighting, alb)
-        total += float(np.square(np.asarray(full - cut, dtype=np.float64)).sum())
+        return float(np.square(np.asarray(full - cut, dtype=np.float64)).sum())
+    total = 0.0
+    for part in parallel.ordered_map(squares, range(0, nv, block), workers):
+        total += part
     return float(np.sqrt(total / (nv * 3)))
 
 
@@ -267,7 +271,8 @@ def sun_pass(job, obj, target, res, span):
     plain = np.maximum(core_relight.relight(res.transfer, job.plain_lighting, albedo), 0.0)
     scale = level if level > 0 else 1.0
     band = rms(plain - relit) / scale
-    trunc = truncation_rms(normals, albedo, s.order, job.plain_lighting, job.plain_high) / scale
+    trunc = truncation_rms(normals, albedo, s.order, job.plain_lighting, job.plain_high,
+                           workers=shadowed_pass.engine_threads(job)) / scale
     sh_noise = sh_only.get("noise") if isinstance(sh_only, dict) else None
     rep["error_estimate_without_suns"] = {
         "noise": sh_noise, "truncation": float(np.hypot(trunc, band)), "sun_band_limit": band,

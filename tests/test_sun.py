@@ -490,3 +490,24 @@ def test_settings_and_cli(mods, ext):
     args = cli.build_parser().parse_args(["bake", "--suns", "off", "--sun-rays", "3"])
     assert (args.suns, args.sun_rays) == ("OFF", 3)
     assert cli.build_parser().parse_args(["bake"]).suns == "AUTO"
+
+
+def test_truncation_rms_in_blocks_and_threads(ext):
+    """bake/suns.truncation_rms (the report's plain-SH truncation): in blocks and in
+    threads it is the whole-object figure (two threads: one thread's, bit for bit)."""
+    suns = module(ext, "suns")
+    from core import relight, transfer
+    from core.error import truncation_order
+    rng = np.random.default_rng(7)
+    normals = rng.normal(size=(5000, 3))
+    albedo = rng.uniform(0.2, 0.9, (5000, 3))
+    high = truncation_order(5)
+    lig_high = rng.normal(size=(high * high, 3))
+    lig = lig_high[:25]
+    diff = (relight.relight(transfer.unshadowed_transfer(normals, high), lig_high, albedo)
+            - relight.relight(transfer.unshadowed_transfer(normals, 5), lig, albedo))
+    want = np.sqrt(np.mean(np.square(diff.astype(np.float64))))
+    one = suns.truncation_rms(normals, albedo, 5, lig, lig_high, block=700)
+    two = suns.truncation_rms(normals, albedo, 5, lig, lig_high, block=700, workers=2)
+    assert one == two and want > 1e-3
+    np.testing.assert_allclose(one, want, rtol=1e-9)
