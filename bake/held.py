@@ -11,6 +11,16 @@ one it was) and the relit colours in float32 (only reports and tools read them;
 the stored colours are made from the irradiance, kept in float64 so that they
 too are unchanged).
 
+The sun normals too are cut to float32 (storage writes them as float32), but not
+in Bake to Image, whose texel weights are made from them at the commit.
+
+The bake targets (blender/bake_target.py: normals, offsets, adjacency, contact
+state) are let go as soon as no later pass reads them (``let_go``): those of a
+batch once its last object is done, so the next objects' passes do not hold
+them (about 55 MB for a 489k-vertex sphere); and once every pass is done the
+job lets go of the scene's geometry and ray tree before the commit
+(``BakeJob.release_scene``).
+
 Kept as they are: a share of a chunked bake (its part file holds the float64
 transfer that the merge relights), an INTERREFLECTED bake (the bounce pass works
 on every object's float64 transfer), an unchanged object (only relit), and a
@@ -47,5 +57,30 @@ def keep_for_commit(job, res):
         vis, normals = res.sun
         vis = np.asarray(vis)
         if storable(vis):
-            res.sun = (_as_float32(vis), normals)
+            vis = _as_float32(vis)
+        if normals is not None and job.texel_targets is None and storable(np.asarray(normals)):
+            normals = _as_float32(normals)
+        res.sun = (vis, normals)
     return res
+
+
+def let_go(job, targets, k):
+    """After the passes of object ``k`` (of ``job.objects``): drop the bake targets no
+    later pass reads, in ``targets`` (the job's list, in place) and ``job.batches``:
+    those of ``k``'s batch once ``k`` is its last object (a batch's next objects
+    read its earlier members' normals).  Every target is kept for an INTERREFLECTED
+    bake (the bounce pass reads them all) and for Bake to Image (its commit reads
+    the texel targets)."""
+    if job.settings.mode == 'INTERREFLECTED' or job.texel_targets is not None:
+        return
+    name = targets[k].object_name
+    batches = job.batches
+    group = batches.of.get(name, [name]) if batches is not None else [name]
+    if name != group[-1]:
+        return
+    for i in range(k + 1):
+        if targets[i] is not None and targets[i].object_name in group:
+            targets[i] = None
+    if batches is not None:
+        for n in group:
+            batches.by_name.pop(n, None)

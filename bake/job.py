@@ -156,7 +156,7 @@ class BakeJob:
         whole = progress.Range()
         total = sum(t.vertex_count for t in targets) or 1
         done = 0
-        for obj, target in zip(self.objects, targets):      # each object its share of the job
+        for k, (obj, target) in enumerate(zip(self.objects, targets)):   # each object its share of the job
             with whole.range(done / total, (done + target.vertex_count) / total) as span:
                 yield span.at(0.0), f"baking '{obj.name}'"
                 res = None
@@ -168,9 +168,24 @@ class BakeJob:
                     res.report["lightmap"] = lightmap_job.report_entry(target)
             self.results[obj.name] = held.keep_for_commit(self, res)   # float32 until the commit
             done += target.vertex_count
+            target = res = None
+            held.let_go(self, targets, k)       # the targets no later pass reads
         for run_pass in SCENE_PASSES:
             yield from run_pass(self, targets)
+        targets = None
+        self.release_scene()
         yield 1.0, "done"
+
+    def release_scene(self):
+        """Every pass done: let go of what only the passes read (the ray engine, the
+        occluder cells, the scene's geometry and the bake targets; issue 24: about
+        400 MB at 961k vertices), so the commit does not hold it beside the
+        attributes it stages.  The report's figures of it stay.  Bake to Image
+        keeps it: its commit reads the texel targets."""
+        if self.texel_targets is not None or self.geometry is None:
+            return
+        self._occluders = None
+        self.geometry.release()
 
     def all_unchanged(self):
         """True when every object's stored bake has the fingerprint a bake now would
@@ -272,9 +287,8 @@ class BakeJob:
 
     def engine_info(self):
         """The report's "ray_engine": the setting, the engine that ran and its threads."""
-        engine = self.geometry.built_engine if self.geometry is not None else None
         return {"setting": str(self.settings.ray_engine).upper(), "engine": self.ray_engine,
-                "threads": int(getattr(engine, "threads", 1)) if engine is not None else None}
+                "threads": self.geometry.engine_threads if self.geometry is not None else None}
 
     # -- chunks (bake --chunk I/N --chunk-out PART) ------------------------------
     def write_part(self, path):

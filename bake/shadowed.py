@@ -233,6 +233,10 @@ def transfer_pass(job, obj, target, res, span):
                             report={"name": obj.name, "vertices": nv, "order": s.order, "mode": s.mode,
                                     "share_vertices": int(len(ids_all)), **stats})
 
+    # What the relight and the estimate below do not read, let go (issue 24: 58 bytes
+    # a vertex of the object).
+    noisy = noise.max(axis=1) > 0
+    noise = miss = per_vertex = open_ = valid = None
     t0 = time.perf_counter()
     irradiance, clamped = core_relight.clamp_negative(
         core_relight.relight(coeffs, job.lighting, 1.0).astype(np.float64))
@@ -242,7 +246,7 @@ def transfer_pass(job, obj, target, res, span):
     estimate, estimate_detail = error_estimate.estimate_error(
         bake_estimator(job, target, tol) if s.mode in RAY_MODES else None, normals, albedo,
         relit, job.lighting, estimate_lighting(job, s.order), noise_std, seed=s.seed,
-        noisy=noise.max(axis=1) > 0, vertices=estimate_vertices(job, target),
+        noisy=noisy, vertices=estimate_vertices(job, target),
         draws=None if job.parts is None else bake_parts.estimate_draws(job.parts, obj.name),
         workers=engine_threads(job) if s.mode in RAY_MODES and job.parts is None else 1)
     if s.mode == 'INTERREFLECTED':

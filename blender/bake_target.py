@@ -19,6 +19,11 @@ from . import casting, targets
 from .contact import ContactElements, contact_state
 
 
+#: Triangles per block of ``BakeTarget.may_hit_own_faces`` (about 500 bytes of
+#: temporaries a triangle: 33 MB a block).
+OWN_FACE_BLOCK = 1 << 16
+
+
 class BakeTarget(ContactElements):
     """Per-element world positions, normals and occlusion queries of one mesh object.
 
@@ -148,15 +153,19 @@ class BakeTarget(ContactElements):
         """
         if self._ring_up is None:
             tri = self._triangles
-            corner = self.positions[tri]                                  # (T, 3, 3)
-            owner = tri.ravel()                                           # each corner's vertex
-            # Height of every corner of every triangle above each of its three vertices' planes.
-            p = self.positions[owner].reshape(-1, 3, 3)
-            n = self.normals[owner].reshape(-1, 3, 3)
-            height = np.einsum("tvc,tuc->tvu", n, corner) - np.einsum("tvc,tvc->tv", n, p)[:, :, None]
-            reach = height.max(axis=2).ravel()                            # per (triangle, vertex)
             top = np.full(self.vertex_count, -np.inf)
-            np.maximum.at(top, owner, reach)
+            # In blocks of triangles: the temporaries of a whole object are about 500
+            # bytes a triangle (370 MB for a 480k-vertex grid, issue 24); every row's
+            # arithmetic is the same, and a maximum does not depend on the order.
+            for a in range(0, len(tri), OWN_FACE_BLOCK):
+                block = tri[a:a + OWN_FACE_BLOCK]
+                corner = self.positions[block]                            # (t, 3, 3)
+                owner = block.ravel()                                     # each corner's vertex
+                # Height of every corner of every triangle above each of its three vertices' planes.
+                p = self.positions[owner].reshape(-1, 3, 3)
+                n = self.normals[owner].reshape(-1, 3, 3)
+                height = np.einsum("tvc,tuc->tvu", n, corner) - np.einsum("tvc,tvc->tv", n, p)[:, :, None]
+                np.maximum.at(top, owner, height.max(axis=2).ravel())     # per (triangle, vertex)
             big = float(np.abs(self.positions).max()) if len(self.positions) else 0.0
             margin = math.sqrt(3.0) * float(np.spacing(np.float32(big)))
             ids = np.arange(self.vertex_count)

@@ -144,7 +144,7 @@ class _Record:
         self.triangles = triangles
         self.normals_local = normals_local
         self.vertex_count = len(positions)
-        self.local = local          # evaluated local coordinates (V, 3)
+        self.local = local          # evaluated local coordinates (V, 3), kept only when modifiers are on
         self.corners = corners      # targets.read_corners of the evaluated mesh (None: smooth)
         self.signature = signature  # topology.topology_signature of it, when modifiers are on
         self.box = None             # its index in the scene's boxes (SceneGeometry.boxes)
@@ -178,6 +178,7 @@ class SceneGeometry:
         self._body_sizes = {}       # box index -> its body's diagonal (body_sizes), as asked for
         self._cull = None
         self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
+        self._released_threads = None
 
     @classmethod
     def from_depsgraph(cls, depsgraph, ray_engine='AUTO'):
@@ -190,6 +191,7 @@ class SceneGeometry:
         records = {}
         left_out = {}       # object name -> vertices and triangles left out (core.nonfinite)
         verts, tris = [], []
+        in_tree = []        # (record, its first row in the tree's vertices)
         lows, highs = [], []
         nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
         surfaces, smooth = [], [np.zeros(1, dtype=bool)]      # see ``surfaces`` below
@@ -221,9 +223,11 @@ class SceneGeometry:
                 modified = bool(_enabled_modifiers(original, depsgraph.mode))
                 rec = records[_object_key(original)] = _Record(
                     original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
-                    _edge_pairs(mesh) if modified else None, co, targets.read_corners(mesh),
-                    topology.topology_signature(mesh) if modified else None)
+                    _edge_pairs(mesh) if modified else None, co if modified else None,
+                    targets.read_corners(mesh), topology.topology_signature(mesh) if modified else None)
                 rec.box = len(lows)
+                if len(tri):        # its world vertices become rows of ``points`` below
+                    in_tree.append((rec, nvert))
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
                 lows.append(faced.min(axis=0))
@@ -237,15 +241,17 @@ class SceneGeometry:
                 nvert += len(world)
                 ntri += len(tri)
         if verts:
-            all_verts = np.concatenate(verts)
             bbox_min, bbox_max = np.min(lows, axis=0), np.max(highs, axis=0)
         else:
-            all_verts = np.zeros((0, 3))
             bbox_min = bbox_max = np.zeros(3)
         # The sentinel: a triangle collapsed to one point (a bbox corner, so the
         # tree's bounds do not grow), which no ray can hit, takes index 0.
-        all_verts = np.concatenate([all_verts, bbox_min[None]])
+        all_verts = np.concatenate(verts + [np.asarray(bbox_min, dtype=np.float64)[None]])
+        del verts
         all_tris = np.concatenate([np.full((1, 3), nvert, dtype=np.int64)] + tris)
+        del tris
+        for rec, start in in_tree:      # the same values, held once (issue 24)
+            rec.positions = all_verts[start:start + rec.vertex_count]
         # The engine is built on first use (``rays``): an UNSHADOWED bake casts no ray and
         # never pays for it (1M vertices: about 3 s and 0.5 GB of Python lists).
         geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
@@ -284,6 +290,28 @@ class SceneGeometry:
     def built_engine(self):
         """The ray engine if a bake has built it (``rays``), else None."""
         return self._rays
+
+    @property
+    def engine_threads(self):
+        """The threads of the engine a bake built (after ``release`` too), or None."""
+        if self._rays is not None:
+            return int(getattr(self._rays, "threads", 1))
+        return self._released_threads
+
+    def release(self):
+        """Let go of the ray engine and of the arrays only a bake's passes read (the
+        triangles, the objects' records), once they are done (bake/job.py,
+        issue 24); what the report reads stays (``left_out``, ``seconds``,
+        ``engine_threads``).  Nothing can be cast or targeted after it."""
+        if self._rays is not None:
+            self._released_threads = int(getattr(self._rays, "threads", 1))
+            self._rays.close()
+        self._rays = self._bvh = self._cull = None
+        self._engine_source = self._box_source = None
+        self.points = self.triangles = self.smooth = None
+        self._records = {}
+        self.surfaces = []
+        self._body_sizes = {}
 
     @property
     def bvh(self):

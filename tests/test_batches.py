@@ -67,9 +67,12 @@ def test_a_batch_shares_one_pilot_and_shares_out_the_estimate(ext, props, monkey
     one = _bake(J, S, context, [objs[-1]])
     assert "batch_objects" not in one.results[objs[-1].name].report["early_stop"]
     assert one.results[objs[-1].name].report["error_estimate_detail"]["vertices"] == 64
-    sampling = module(ext, "core.sampling")
-    valid = [int(np.count_nonzero(sampling.normalize_normals(t.normals)[1]))
-             for t in job.batches.members(objs[0].name)]
+    sampling, geometry = module(ext, "core.sampling"), module(ext, "blender.geometry")
+    # The job let go of its targets once the batch was done (bake/held.py): the
+    # valid vertices from the scene's geometry read anew.
+    assert not job.batches.by_name
+    geo = geometry.SceneGeometry.from_depsgraph(context.evaluated_depsgraph_get())
+    valid = [int(np.count_nonzero(sampling.normalize_normals(geo.target(o).normals)[1])) for o in objs]
     want = module(ext, "bake.batches").estimate_vertices(valid, 64)
     got = [job.results[o.name].report["error_estimate_detail"]["vertices"] for o in objs]
     assert got == want and sum(got) == 64
