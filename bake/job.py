@@ -185,7 +185,7 @@ class BakeJob:
         if self.texel_targets is not None or self.geometry is None:
             return
         self._occluders = None
-        self.geometry.release()
+        geometry.release(self.geometry)
 
     def all_unchanged(self):
         """True when every object's stored bake has the fingerprint a bake now would

@@ -131,7 +131,7 @@ def _object_key(obj):
 class _Record:
     """What the scene build keeps of one original (non-instanced) mesh object."""
     __slots__ = ("name", "start", "stop", "matrix", "positions", "triangles",
-                 "normals_local", "vertex_count", "edges", "local", "corners", "signature", "box")
+                 "normals_local", "vertex_count", "edges", "local", "corners", "signature", "box", "row")
 
     def __init__(self, name, start, stop, matrix, positions, triangles, normals_local, edges=None,
                  local=None, corners=None, signature=None):
@@ -148,6 +148,7 @@ class _Record:
         self.corners = corners      # targets.read_corners of the evaluated mesh (None: smooth)
         self.signature = signature  # topology.topology_signature of it, when modifiers are on
         self.box = None             # its index in the scene's boxes (SceneGeometry.boxes)
+        self.row = 0                # its first vertex's row in the tree's (SceneGeometry.points)
 
 
 class SceneGeometry:
@@ -178,7 +179,6 @@ class SceneGeometry:
         self._body_sizes = {}       # box index -> its body's diagonal (body_sizes), as asked for
         self._cull = None
         self.left_out = {}          # from_depsgraph: NaN or infinite vertices left out, per object
-        self._released_threads = None
 
     @classmethod
     def from_depsgraph(cls, depsgraph, ray_engine='AUTO'):
@@ -191,7 +191,6 @@ class SceneGeometry:
         records = {}
         left_out = {}       # object name -> vertices and triangles left out (core.nonfinite)
         verts, tris = [], []
-        in_tree = []        # (record, its first row in the tree's vertices)
         lows, highs = [], []
         nvert, ntri = 0, 1          # BVH index 0 is the sentinel (see SENTINEL)
         surfaces, smooth = [], [np.zeros(1, dtype=bool)]      # see ``surfaces`` below
@@ -225,9 +224,7 @@ class SceneGeometry:
                     original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
                     _edge_pairs(mesh) if modified else None, co if modified else None,
                     targets.read_corners(mesh), topology.topology_signature(mesh) if modified else None)
-                rec.box = len(lows)
-                if len(tri):        # its world vertices become rows of ``points`` below
-                    in_tree.append((rec, nvert))
+                rec.box, rec.row = len(lows), nvert
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
                 lows.append(faced.min(axis=0))
@@ -247,11 +244,10 @@ class SceneGeometry:
         # The sentinel: a triangle collapsed to one point (a bbox corner, so the
         # tree's bounds do not grow), which no ray can hit, takes index 0.
         all_verts = np.concatenate(verts + [np.asarray(bbox_min, dtype=np.float64)[None]])
-        del verts
         all_tris = np.concatenate([np.full((1, 3), nvert, dtype=np.int64)] + tris)
-        del tris
-        for rec, start in in_tree:      # the same values, held once (issue 24)
-            rec.positions = all_verts[start:start + rec.vertex_count]
+        for rec in records.values():    # its world vertices as rows of the tree's: held once (issue 24)
+            if rec.stop > rec.start:
+                rec.positions = all_verts[rec.row:rec.row + rec.vertex_count]
         # The engine is built on first use (``rays``): an UNSHADOWED bake casts no ray and
         # never pays for it (1M vertices: about 3 s and 0.5 GB of Python lists).
         geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
@@ -294,24 +290,9 @@ class SceneGeometry:
     @property
     def engine_threads(self):
         """The threads of the engine a bake built (after ``release`` too), or None."""
-        if self._rays is not None:
-            return int(getattr(self._rays, "threads", 1))
-        return self._released_threads
+        engine = self._rays
+        return int(getattr(engine, "threads", 1)) if engine is not None else getattr(self, "_released_threads", None)
 
-    def release(self):
-        """Let go of the ray engine and of the arrays only a bake's passes read (the
-        triangles, the objects' records), once they are done (bake/job.py,
-        issue 24); what the report reads stays (``left_out``, ``seconds``,
-        ``engine_threads``).  Nothing can be cast or targeted after it."""
-        if self._rays is not None:
-            self._released_threads = int(getattr(self._rays, "threads", 1))
-            self._rays.close()
-        self._rays = self._bvh = self._cull = None
-        self._engine_source = self._box_source = None
-        self.points = self.triangles = self.smooth = None
-        self._records = {}
-        self.surfaces = []
-        self._body_sizes = {}
 
     @property
     def bvh(self):
@@ -419,6 +400,23 @@ class SceneGeometry:
         if has_zero_scale(rec.matrix):
             raise GeometryError(f"'{name}' has a zero scale on some axis; give it a real size before baking")
         return rec
+
+
+def release(geo):
+    """Let go of ``geo``'s ray engine and of the arrays only a bake's passes read
+    (the triangles, the objects' records), once they are done (bake/job.py,
+    issue 24); what the report reads stays (``left_out``, ``seconds``,
+    ``engine_threads``).  Nothing can be cast or targeted after it."""
+    if geo._rays is not None:
+        geo._released_threads = int(getattr(geo._rays, "threads", 1))
+        geo._rays.close()
+    geo._rays = geo._bvh = geo._cull = None
+    geo._engine_source = geo._box_source = None
+    geo.points = geo.triangles = geo.smooth = None
+    geo._records = {}
+    geo.surfaces = []
+    geo._body_sizes = {}
+
 
 def _vertex_target(geometry, rec, original):
     """The per-vertex (or per-corner) BakeTarget of a checked record."""

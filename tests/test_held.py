@@ -45,3 +45,79 @@ def test_only_values_float32_holds_unchanged_in_kind_are_cut(ext):
     assert H.storable(np.array([[1.0, -3e38]])) and not H.storable(np.array([[1.0, 1e39]]))
     assert not H.storable(np.array([np.nan])) and not H.storable(np.array([-np.inf]))
     assert H.storable(np.zeros((0, 4)))
+
+
+def _stored_colours(mesh):
+    """Every PRT colour attribute of ``mesh`` (transfer, colours, suns), as float32 arrays."""
+    out = {}
+    for attr in mesh.color_attributes:
+        if attr.name.startswith(("prt", ".prt")):
+            buf = np.empty(len(attr.data) * 4, dtype=np.float32)
+            attr.data.foreach_get("color", buf)
+            out[attr.name] = buf
+    return out
+
+
+def test_what_is_let_go_changes_no_stored_value(ext, monkeypatch):
+    """The targets let go once their batch is done, the scene's geometry and ray tree
+    before the commit, the own-face test in blocks of triangles (issue 24): the
+    stored bake is bit for bit the one of a job that holds everything to the end
+    and tests own faces over the whole object at once."""
+    import weakref
+    J, S, H, BT, G = (module(ext, n) for n in ("job", "settings", "bake.held", "blender.bake_target",
+                                                "blender.geometry"))
+    context, objs = suzanne_scene(ext, grid=12, hdri="sunset")
+    settings = S.BakeSettings(order=3, rays=64, skip_unchanged=False, suns='AUTO')
+    stored, reports, refs = {}, {}, []
+    for case in ("held to the end", "let go"):
+        with monkeypatch.context() as m:
+            if case == "held to the end":
+                m.setattr(H, "let_go", lambda job, targets, k: None)
+                m.setattr(J.BakeJob, "release_scene", lambda self: None)
+                m.setattr(BT, "OWN_FACE_BLOCK", 1 << 40)
+            else:
+                m.setattr(BT, "OWN_FACE_BLOCK", 7)          # many blocks, one not full
+                made = G.SceneGeometry.target
+
+                def target(self, obj):
+                    t = made(self, obj)
+                    refs.append(weakref.ref(t))
+                    return t
+                m.setattr(G.SceneGeometry, "target", target)
+            job = J.BakeJob(context, objs, settings)
+            for _ in job.steps():
+                pass
+            if case == "let go":
+                # No target outlives the passes, freed by reference counts alone (no
+                # collection of cycles needed, which would come at no set time).
+                assert refs and all(r() is None for r in refs)
+                assert job.geometry.built_engine is None and job.geometry.points is None
+                assert all(r.sun is None or r.sun[1].dtype == np.float32 for r in job.results.values())
+            reports[case] = job.commit()
+            stored[case] = {o.name: _stored_colours(o.data) for o in objs}
+    for o in objs:
+        a, b = stored["held to the end"][o.name], stored["let go"][o.name]
+        # three transfer blocks at order 3, the relit colours and irradiance, the sun and its normals
+        assert a.keys() == b.keys() and len(a) == 7 and ".prt_sun_normal" in a, sorted(a)
+        for name in a:
+            assert np.array_equal(a[name].view(np.int32), b[name].view(np.int32)), (o.name, name)
+    for case in reports:
+        assert reports[case]["ray_engine"]["threads"] == reports["held to the end"]["ray_engine"]["threads"]
+        assert [r["rays_cast"] for r in reports[case]["objects"]] == \
+            [r["rays_cast"] for r in reports["held to the end"]["objects"]]
+
+
+def test_the_own_face_test_in_blocks_is_the_whole_objects(ext, scene, monkeypatch):
+    """BakeTarget.may_hit_own_faces over blocks of triangles gives the very same
+    answer as over every triangle at once."""
+    BT, G = module(ext, "blender.bake_target"), module(ext, "blender.geometry")
+    import bpy
+    context, objs = scene
+    answers = []
+    for block in (1 << 40, 1000, 3):
+        monkeypatch.setattr(BT, "OWN_FACE_BLOCK", block)
+        geo = G.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get())
+        answers.append([geo.target(o).may_hit_own_faces() for o in objs])
+    assert 0 < sum(int(a.sum()) for a in answers[0]) < sum(len(a) for a in answers[0])
+    for got in answers[1:]:
+        assert all(np.array_equal(a, b) for a, b in zip(answers[0], got))
