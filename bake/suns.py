@@ -246,14 +246,18 @@ def sun_pass(job, obj, target, res, span):
     job.add_seconds("sun_rays", t0, obj)
     t0 = time.perf_counter()
     albedo, _ = mesh_targets.element_albedo(obj, target)
+    # The estimate so far is relative to the SH part's level (its detail's, else the RMS);
+    # then the transfer pass's colours are let go before these are made (issue 24).
+    old_level = (rep.get("error_estimate_detail") or {}).get("level") or rms(res.relit)
+    res.relit = res.irradiance = None
     sh_part = core_relight.relight(res.transfer, job.lighting, 1.0).astype(np.float64)
-    irradiance, clamped = core_relight.clamp_negative(sh_part + sun_part(normals, job.suns, vis))
+    sh_part += sun_part(normals, job.suns, vis)
+    irradiance, clamped = core_relight.clamp_negative(sh_part)
+    del sh_part
     relit = irradiance * albedo
     job.add_seconds("relight", t0, obj)
     level = rms(relit)
     noise = rms(sun_noise(normals, job.suns, vis, s.sun_rays if shadowed else 1, albedo))
-    # The estimate so far is relative to the SH part's level (its detail's, else the RMS).
-    old_level = (rep.get("error_estimate_detail") or {}).get("level") or rms(res.relit)
     sh_only = rescale_estimate(rep.get("error_estimate"), old_level, level, 0.0)
     plain = np.maximum(core_relight.relight(res.transfer, job.plain_lighting, albedo), 0.0)
     scale = level if level > 0 else 1.0
