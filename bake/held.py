@@ -17,7 +17,7 @@ in Bake to Image, whose texel weights are made from them at the commit.
 The bake targets (blender/bake_target.py: normals, offsets, adjacency, contact
 state) are let go as soon as no later pass reads them (``let_go``): those of a
 batch once its last object is done, so the next objects' passes do not hold
-them (about 55 MB for a 489k-vertex sphere); and once every pass is done the
+them (53 MB for a 489k-vertex sphere); and once every pass is done the
 job lets go of the scene's geometry and ray tree before the commit
 (``BakeJob.release_scene``).
 

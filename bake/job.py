@@ -178,9 +178,9 @@ class BakeJob:
 
     def release_scene(self):
         """Every pass done: let go of what only the passes read (the ray engine, the
-        occluder cells, the scene's geometry and the bake targets; issue 24: about
-        400 MB at 961k vertices), so the commit does not hold it beside the
-        attributes it stages.  The report's figures of it stay.  Bake to Image
+        occluder cells, the scene's geometry and the bake targets; issue 24: at 961k
+        vertices the commit's peak fell from 1,122 to 676 MB over the meshes), so the
+        commit does not hold it beside the attributes it stages.  The report's figures of it stay.  Bake to Image
         keeps it: its commit reads the texel targets."""
         if self.texel_targets is not None or self.geometry is None:
             return

@@ -19,8 +19,8 @@ from . import casting, targets
 from .contact import ContactElements, contact_state
 
 
-#: Triangles per block of ``BakeTarget.may_hit_own_faces`` (about 500 bytes of
-#: temporaries a triangle: 33 MB a block).
+#: Triangles per block of ``BakeTarget.may_hit_own_faces`` (about 370 bytes of
+#: temporaries a triangle: 24 MB a block).
 OWN_FACE_BLOCK = 1 << 16
 
 
@@ -154,8 +154,8 @@ class BakeTarget(ContactElements):
         if self._ring_up is None:
             tri = self._triangles
             top = np.full(self.vertex_count, -np.inf)
-            # In blocks of triangles: the temporaries of a whole object are about 500
-            # bytes a triangle (370 MB for a 480k-vertex grid, issue 24); every row's
+            # In blocks of triangles: the temporaries of a whole object are about 370
+            # bytes a triangle (355 MB for a 480k-vertex grid, issue 24); every row's
             # arithmetic is the same, and a maximum does not depend on the order.
             for a in range(0, len(tri), OWN_FACE_BLOCK):
                 block = tri[a:a + OWN_FACE_BLOCK]
