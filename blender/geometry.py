@@ -131,7 +131,7 @@ def _object_key(obj):
 class _Record:
     """What the scene build keeps of one original (non-instanced) mesh object."""
     __slots__ = ("name", "start", "stop", "matrix", "positions", "triangles",
-                 "normals_local", "vertex_count", "edges", "local", "corners", "signature", "box")
+                 "normals_local", "vertex_count", "edges", "local", "corners", "signature", "box", "row")
 
     def __init__(self, name, start, stop, matrix, positions, triangles, normals_local, edges=None,
                  local=None, corners=None, signature=None):
@@ -144,10 +144,11 @@ class _Record:
         self.triangles = triangles
         self.normals_local = normals_local
         self.vertex_count = len(positions)
-        self.local = local          # evaluated local coordinates (V, 3)
+        self.local = local          # evaluated local coordinates (V, 3), kept only when modifiers are on
         self.corners = corners      # targets.read_corners of the evaluated mesh (None: smooth)
         self.signature = signature  # topology.topology_signature of it, when modifiers are on
         self.box = None             # its index in the scene's boxes (SceneGeometry.boxes)
+        self.row = 0                # its first vertex's row in the tree's (SceneGeometry.points)
 
 
 class SceneGeometry:
@@ -221,9 +222,9 @@ class SceneGeometry:
                 modified = bool(_enabled_modifiers(original, depsgraph.mode))
                 rec = records[_object_key(original)] = _Record(
                     original.name, ntri, ntri + len(tri), matrix, world, tri, normals,
-                    _edge_pairs(mesh) if modified else None, co, targets.read_corners(mesh),
-                    topology.topology_signature(mesh) if modified else None)
-                rec.box = len(lows)
+                    _edge_pairs(mesh) if modified else None, co if modified else None,
+                    targets.read_corners(mesh), topology.topology_signature(mesh) if modified else None)
+                rec.box, rec.row = len(lows), nvert
             if len(tri):
                 faced = world if used is None else world[used]   # loose vertices don't count
                 lows.append(faced.min(axis=0))
@@ -237,15 +238,16 @@ class SceneGeometry:
                 nvert += len(world)
                 ntri += len(tri)
         if verts:
-            all_verts = np.concatenate(verts)
             bbox_min, bbox_max = np.min(lows, axis=0), np.max(highs, axis=0)
         else:
-            all_verts = np.zeros((0, 3))
             bbox_min = bbox_max = np.zeros(3)
         # The sentinel: a triangle collapsed to one point (a bbox corner, so the
         # tree's bounds do not grow), which no ray can hit, takes index 0.
-        all_verts = np.concatenate([all_verts, bbox_min[None]])
+        all_verts = np.concatenate(verts + [np.asarray(bbox_min, dtype=np.float64)[None]])
         all_tris = np.concatenate([np.full((1, 3), nvert, dtype=np.int64)] + tris)
+        for rec in records.values():    # its world vertices as rows of the tree's: held once (issue 24)
+            if rec.stop > rec.start:
+                rec.positions = all_verts[rec.row:rec.row + rec.vertex_count]
         # The engine is built on first use (``rays``): an UNSHADOWED bake casts no ray and
         # never pays for it (1M vertices: about 3 s and 0.5 GB of Python lists).
         geo = cls(None, ntri - 1, bbox_min, bbox_max, records, depsgraph.mode,
@@ -284,6 +286,13 @@ class SceneGeometry:
     def built_engine(self):
         """The ray engine if a bake has built it (``rays``), else None."""
         return self._rays
+
+    @property
+    def engine_threads(self):
+        """The threads of the engine a bake built (after ``release`` too), or None."""
+        engine = self._rays
+        return int(getattr(engine, "threads", 1)) if engine is not None else getattr(self, "_released_threads", None)
+
 
     @property
     def bvh(self):
@@ -391,6 +400,23 @@ class SceneGeometry:
         if has_zero_scale(rec.matrix):
             raise GeometryError(f"'{name}' has a zero scale on some axis; give it a real size before baking")
         return rec
+
+
+def release(geo):
+    """Let go of ``geo``'s ray engine and of the arrays only a bake's passes read
+    (the triangles, the objects' records), once they are done (bake/job.py,
+    issue 24); what the report reads stays (``left_out``, ``seconds``,
+    ``engine_threads``).  Nothing can be cast or targeted after it."""
+    if geo._rays is not None:
+        geo._released_threads = int(getattr(geo._rays, "threads", 1))
+        geo._rays.close()
+    geo._rays = geo._bvh = geo._cull = None
+    geo._engine_source = geo._box_source = None
+    geo.points = geo.triangles = geo.smooth = None
+    geo._records = {}
+    geo.surfaces = []
+    geo._body_sizes = {}
+
 
 def _vertex_target(geometry, rec, original):
     """The per-vertex (or per-corner) BakeTarget of a checked record."""
