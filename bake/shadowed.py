@@ -19,6 +19,7 @@ from . import shared_chunks
 from .lighting import estimate_lighting
 from .results import ObjectResult, ShareArrays
 from .settings import AUTO, RAY_MODES
+from .threads import cast_threads, engine_threads
 
 #: Rays per step of the shadowed loop, at most (about 0.1-0.2 s of casting).
 STEP_RAYS = 65536
@@ -84,24 +85,6 @@ def estimate_vertices(job, target):
         target.object_name,
         lambda n: int(np.count_nonzero(sampling.normalize_normals(job.batches.by_name[n].normals)[1])),
         error_estimate.ESTIMATE_VERTICES)
-
-
-def engine_threads(job):
-    """The ray engine's threads (1 for the BVHTree, which holds the GIL)."""
-    return int(getattr(job.geometry.rays, "threads", 1))
-
-
-def cast_threads(job, target):
-    """How many threads cast ``target``'s rays: the engine's. What the casts share
-    and build on first use is built here first (the sun pass's casts too)."""
-    threads = engine_threads(job)
-    if threads > 1:
-        job.geometry.cull
-        target.pressed              # contact rules 3-4 (and the BVH they search)
-        target.may_hit_own_faces()
-        if job.settings.leave_out:
-            job.occluder_cells()
-    return threads
 
 
 def chunk_threads(job, target):

@@ -31,7 +31,7 @@ from ..core import sun as core_sun
 from ..core.error import truncation_order
 from ..blender import storage
 from ..blender import targets as mesh_targets
-from . import shadowed as shadowed_pass
+from . import threads as ray_threads
 from .settings import SUN_RAYS
 
 #: Salt that separates the sun rays' per-vertex seeds from the transfer's.
@@ -57,7 +57,7 @@ def cast_visibility(target, suns, rays, seed=0, chunk=CHUNK, workers=1):
     rays cast).  V is the visible fraction of each sun's disc per vertex, 0
     where the sun is below the vertex's horizon (or the vertex has no normal).
     Chunks run in ``workers`` threads (core.parallel: the same values as one
-    thread's; what the casts share must be built before: shadowed.cast_threads)."""
+    thread's; what the casts share must be built before: threads.cast_threads)."""
     nv = target.vertex_count
     normals = np.asarray(target.normals, dtype=np.float64)
     vis = np.zeros((nv, len(suns)))
@@ -251,7 +251,7 @@ def sun_pass(job, obj, target, res, span):
         if shadowed:
             vis, cast = yield from relabel(
                 cast_visibility(target, job.suns, s.sun_rays, s.seed,
-                                workers=shadowed_pass.cast_threads(job, target)),
+                                workers=ray_threads.cast_threads(job, target)),
                 lambda f: (span.at(f), f"sun shadows on '{obj.name}'"))
         else:
             vis = unshadowed_visibility(target, job.suns)
@@ -276,7 +276,7 @@ def sun_pass(job, obj, target, res, span):
     scale = level if level > 0 else 1.0
     band = rms(plain - relit) / scale
     trunc = truncation_rms(normals, albedo, s.order, job.plain_lighting, job.plain_high,
-                           workers=shadowed_pass.engine_threads(job)) / scale
+                           workers=ray_threads.engine_threads(job)) / scale
     sh_noise = sh_only.get("noise") if isinstance(sh_only, dict) else None
     rep["error_estimate_without_suns"] = {
         "noise": sh_noise, "truncation": float(np.hypot(trunc, band)), "sun_band_limit": band,

@@ -196,7 +196,7 @@ def test_sun_rays_in_threads_are_one_threads(ext, R):
     _, ground = demo.suzanne_over_plane(1, grid=40)
     geo = G.SceneGeometry.from_depsgraph(bpy.context.evaluated_depsgraph_get(), 'EMBREE')
     tgt = geo.target(ground)
-    tgt.pressed, tgt.may_hit_own_faces()          # built before the threads (shadowed.cast_threads)
+    tgt.pressed, tgt.may_hit_own_faces()          # built before the threads (bake/threads.cast_threads)
     sky = [core_sun.Sun(direction=tuple(np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])),
                         radius=0.02, power=(1.0, 1.0, 1.0), share=0.5, texels=1, peak=1.0, spread=0.0),
            core_sun.Sun(direction=(0.0, 0.6, 0.8), radius=0.05, power=(1.0, 1.0, 1.0), share=0.2,
