@@ -276,7 +276,7 @@ def sun_pass(job, obj, target, res, span):
     scale = level if level > 0 else 1.0
     band = rms(plain - relit) / scale
     trunc = truncation_rms(normals, albedo, s.order, job.plain_lighting, job.plain_high,
-                           workers=ray_threads.engine_threads(job)) / scale
+                           workers=ray_threads.engine_threads(job) if shadowed else 1) / scale
     sh_noise = sh_only.get("noise") if isinstance(sh_only, dict) else None
     rep["error_estimate_without_suns"] = {
         "noise": sh_noise, "truncation": float(np.hypot(trunc, band)), "sun_band_limit": band,

@@ -212,3 +212,16 @@ def test_sun_rays_in_threads_are_one_threads(ext, R):
     (v1, c1), (v2, c2) = run(1), run(2)
     assert np.array_equal(v1, v2) and c1 == c2 == tgt.vertex_count * 2 * 8
     assert (v1 == 1.0).mean() > 0.5 and (v1 == 0.0).any()
+
+
+def test_unshadowed_bake_with_suns_builds_no_engine(ext):
+    """An UNSHADOWED bake casts no ray, so it never builds the ray engine, suns or
+    not (the sun pass's threads are asked of the engine only when it casts)."""
+    J, S, demo = module(ext, "job"), module(ext, "settings"), module(ext, "demo_scene")
+    objs = sphere_over_ground()
+    demo.make_world(bpy.context.scene, demo.bundled_hdri("sunset"))
+    job = J.BakeJob(bpy.context, objs, S.BakeSettings(mode='UNSHADOWED', order=3, skip_unchanged=False))
+    for _ in job.steps():
+        pass
+    assert job.suns and job.results["Ball"].report["suns"]
+    assert job.engine_info()["threads"] is None
