@@ -293,7 +293,6 @@ class SceneGeometry:
         engine = self._rays
         return int(getattr(engine, "threads", 1)) if engine is not None else getattr(self, "_released_threads", None)
 
-
     @property
     def bvh(self):
         """A BVHTree of the scene (the BVHTree engine's own; for the benchmarks' bare

@@ -159,14 +159,15 @@ class OccluderCells:
         thr = 0.5 * np.broadcast_to(np.asarray(lift, dtype=np.float64), (k,)) - self.margin
         open_ = valid & (thr > 0)
         idx = np.flatnonzero(open_)
+        base = np.einsum("ij,ij->i", unit[idx], p[idx]) + thr[idx]      # each row's ray plane
         # A support point above the plane settles it at once (the walk would find
         # it, or another); only the rest walk the tree.
-        above = certainly_above(self.support, unit[idx], np.einsum("ij,ij->i", unit[idx], p[idx]) + thr[idx])
+        above = certainly_above(self.support, unit[idx], base)
         open_[idx[above]] = False
-        idx = idx[~above]
+        idx, base = idx[~above], base[~above]
         for b0 in range(0, len(idx), block):
             sel = idx[b0:b0 + block]
-            open_[sel] = ~self._blocked(unit[sel], np.einsum("ij,ij->i", unit[sel], p[sel]) + thr[sel], p[sel])
+            open_[sel] = ~self._blocked(unit[sel], base[b0:b0 + block], p[sel])
         return open_
 
     def _near_leaves(self, p, width=1):
