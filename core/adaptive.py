@@ -71,6 +71,7 @@ import numpy as np
 
 from . import transfer as _transfer
 from .relight import relight
+from .node_slabs import node_slabs
 from .sampling import normalize_normals, vertex_seeds
 from .support_points import certainly_above, support_points
 from .transfer import LD_STD_CALIBRATION, unshadowed_transfer
@@ -109,6 +110,7 @@ class OccluderCells:
         self.count = len(pts)
         self.leaf = int(leaf)
         self.levels = []           # (lo, hi) per level, root first
+        self.slabs = []            # core.node_slabs, per level
         if not self.count:
             self.points = pts
             self.margin = 0.0
@@ -139,6 +141,11 @@ class OccluderCells:
         # float32 rounding of any stored corner, along any unit normal.
         big = float(np.abs(pts).max())
         self.margin = float(np.sqrt(3.0) * np.spacing(np.float32(big)))
+        # The nodes' slabs (core.node_slabs) leave out of the walk nodes the plane
+        # only cuts by their box; the slack is above the rounding of either bound
+        # and of the points' products, so the answers are the boxes' alone.
+        self.slabs = node_slabs(pts, self.levels, self.leaf)
+        self._slack = 64.0 * np.finfo(np.float64).eps * np.sqrt(3.0) * big
 
     @property
     def cells(self):
@@ -206,6 +213,9 @@ class OccluderCells:
             if whole.any():
                 blocked[v[whole]] = True
             keep = ((mid + reach) > b) & ~blocked[v]
+            if self.slabs[depth] is not None and keep.any():      # the box's cut, by the slab
+                k = np.flatnonzero(keep)
+                keep[k] = self.slabs[depth].upper(nv[k], center[node[k]], node[k], self._slack) > b[k]
             v, node = v[keep], node[keep]
             if depth + 1 < len(self.levels):
                 v = np.repeat(v, 2)
