@@ -24,6 +24,15 @@ memory   (not in the default) A smooth UV sphere over a grid (default 961k verti
          against the bare cost of 256 embreex rays per vertex in 2 threads.
          ``--vertices N``: about N vertices, half in each (the 10M case: 10000000);
          ``--no-bare``: no bare rays; ``--share I/N``: one farm share's bake instead.
+floor    (not in the default) The memory section's scene (``--sphere``, ``--grid``,
+         ``--vertices``), no bake: what the estimator's own per-ray work costs at 256
+         rays from every vertex, against the memory section's bare loop, all in 2
+         threads in one run: Embree alone on the bake's own directions (made
+         beforehand), then with their directions made (core.sampling), then with the
+         SH basis and its two sums at every ray (core.sh, as core.transfer makes them);
+         and the bare loop's own rays through Embree alone. The least work of a bake
+         that casts every ray and sums the basis at each: how near "no worse than the
+         bare cost" can come without changing the values.
 
 Run: .venv/bin/python benchmarks/bench_scale.py [--sections relight,relight_cost,bake] [--props 400]
      [--reuse: the relight section relights the bakes of an earlier run]
@@ -47,7 +56,7 @@ def load():
     import cli
     ext = cli.load_checkout_as_extension()
     names = {"job": "bake", "settings": "bake", "relight_job": "bake", "demo_scene": "evaluation",
-             "storage": "blender", "rays": "blender", "batches": "bake"}
+             "storage": "blender", "rays": "blender", "batches": "bake", "sampling": "core", "sh": "core"}
     M = {n: importlib.import_module(f"{ext.__name__}.{pkg}.{n}") for n, pkg in names.items()}
     M["live"] = importlib.import_module(f"{ext.__name__}.live")
     return M
@@ -198,14 +207,9 @@ def fast_grid(name, side, size):
     return me
 
 
-def section_memory(M, grid, sphere, bare=True, share=None):
-    """A smooth UV sphere (``sphere`` segments and rings) over a grid x grid ground,
-    default settings, order 5: the bake's wall time and the peak RSS above the
-    process with the meshes built, per vertex, and per stage of the bake (the
-    progress text the job yields; the commit apart), sampled every 5 ms; then the
-    bare cost of the same number of rays (256 per vertex, random directions from
-    each vertex, Embree occlusion in 2 threads) over the same triangles."""
-    import threading
+def sphere_scene(M, grid, sphere):
+    """The memory section's scene: a smooth UV sphere (``sphere`` segments and rings)
+    over a grid x grid ground, 8 across, forest HDRI. Returns [sphere, ground]."""
     import bpy
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from blender_helpers import fast_uv_sphere
@@ -217,9 +221,137 @@ def section_memory(M, grid, sphere, bare=True, share=None):
     scene.collection.objects.link(ball)
     ground = bpy.data.objects.new("Grid", fast_grid("Grid", grid, 8.0))
     scene.collection.objects.link(ground)
-    objs = [ball, ground]
-    nv = sum(len(o.data.vertices) for o in objs)
     bpy.context.view_layer.update()
+    return [ball, ground]
+
+
+#: Rays per vertex of the bare loop and the floor section (the bake's default).
+BARE_RAYS = 256
+
+
+def embree_scene(objs):
+    """An embreex scene of ``objs``' world triangles; with each object's world vertex
+    positions and normals (float64, stacked), and one random corner per vertex (the
+    bare loop's origins)."""
+    from embreex import mesh_construction, rtcore_scene
+    tris, pos, nrm = [], [], []
+    for o in objs:
+        me = o.data
+        me.calc_loop_triangles()
+        co = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("co", co)
+        no = np.empty(len(me.vertices) * 3, np.float32)
+        me.vertices.foreach_get("normal", no)
+        mw = np.asarray(o.matrix_world, dtype=np.float32)
+        co = co.reshape(-1, 3) @ mw[:3, :3].T + mw[:3, 3]
+        lt = np.empty(len(me.loop_triangles) * 3, np.int32)
+        me.loop_triangles.foreach_get("vertices", lt)
+        tris.append(co[lt.reshape(-1, 3)])
+        pos.append(co)
+        nrm.append(no.reshape(-1, 3) @ mw[:3, :3].T)
+    tris = np.concatenate(tris).astype(np.float32)
+    emb = rtcore_scene.EmbreeScene()
+    mesh_construction.TriangleMesh(emb, tris)
+    pos = np.concatenate(pos).astype(np.float64)
+    pts = tris.reshape(-1, 3)[np.random.default_rng(0).integers(0, tris.shape[0] * 3, len(pos))]
+    return emb, pos, np.concatenate(nrm).astype(np.float64), pts
+
+
+def bare_batch(pts, a, chunk):
+    """The bare loop's rays of origins a..a+chunk: BARE_RAYS random directions (the
+    whole sphere) from each random corner, nudged off it: (origins, directions) float32."""
+    o = np.repeat(pts[a:a + chunk], BARE_RAYS, axis=0) + np.float32(1e-3)
+    d = np.random.default_rng(a).normal(size=o.shape).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return o, d
+
+
+def bare_rays(emb, pts, a, chunk, pre=None):
+    """The bare loop's Embree occlusion of ``bare_batch``, made here or taken from
+    ``pre`` (made beforehand). Returns how many rays were occluded."""
+    o, d = bare_batch(pts, a, chunk) if pre is None else pre[a]
+    return int((emb.run(o, d, query='OCCLUDED') >= 0).sum())
+
+
+def section_floor(M, grid, sphere):
+    """What the estimator's own per-ray work costs against the bare loop (see the
+    module docstring): chunks of 256 vertices, 2 threads, one run."""
+    from concurrent.futures import ThreadPoolExecutor
+    objs = sphere_scene(M, grid, sphere)
+    emb, pos, nrm, pts = embree_scene(objs)
+    smp, shm = M["sampling"], M["sh"]
+    nv, order, chunk = len(pos), 5, 256
+    n = order * order
+    unit, _ = smp.normalize_normals(nrm)
+    seeds = smp.vertex_seeds(0, np.arange(nv))
+    ids = np.arange(BARE_RAYS, dtype=np.float64)
+    starts = range(0, nv, chunk)
+    print(f"\n== floor: {nv:,} vertices, {nv * BARE_RAYS / 1e6:.1f}M rays ({BARE_RAYS} a vertex), order 5, "
+          f"2 threads, load {os.getloadavg()[0]:.2f} ==")
+
+    def dirs(a):
+        return smp.directions_at("low_discrepancy", BARE_RAYS, ids, unit[a:a + chunk], seeds[a:a + chunk])
+
+    def cast(a, d):
+        o = np.repeat((pos[a:a + chunk] + 1e-4 * unit[a:a + chunk]).astype(np.float32), BARE_RAYS, axis=0)
+        return emb.run(o, np.ascontiguousarray(d.reshape(-1, 3), dtype=np.float32), query='OCCLUDED') == 0
+
+    def with_basis(a):          # core.transfer's pass 2, blocks of 20 vertices
+        d = dirs(a)
+        occ = cast(a, d).reshape(-1, BARE_RAYS)
+        s_all, s_vis = np.zeros((len(d), n)), np.zeros((len(d), n))
+        for r0 in range(0, len(d), 20):
+            comp = np.moveaxis(d[r0:r0 + 20], 2, 0)
+            y = shm.eval_sh_components(comp[0], comp[1], comp[2], order).reshape(n, -1, BARE_RAYS)
+            vis = (~occ[r0:r0 + 20]).astype(np.float64)
+            s_all[r0:r0 + 20] = y.sum(axis=2).T
+            s_vis[r0:r0 + 20] = np.einsum("nkb,kb->kn", y, vis)
+        return float(s_vis.sum() + s_all.sum())
+
+    bare_starts = range(0, nv, 4096)        # the memory section's bare chunks
+
+    def timed(fn, over=starts):
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(2) as pool:
+            list(pool.map(fn, over))
+        return time.perf_counter() - t0
+
+    def timed_bare(pre=None):
+        return timed(lambda a: bare_rays(emb, pts, a, 4096, pre), bare_starts)
+    made = {a: dirs(a) for a in starts}
+    t_bare = timed_bare()
+    label = "bare loop (the memory section's)"
+    print(f"  {label:<52} {t_bare:6.1f} s")
+    rows = [("Embree alone, the bake's own directions", lambda a: int(cast(a, made[a]).sum())),
+            ("+ their directions (core.sampling)", lambda a: int(cast(a, dirs(a)).sum())),
+            ("+ the SH basis and its two sums at every ray", with_basis)]
+    made_bare = {}
+    for name, fn in rows:
+        t = timed(fn)
+        print(f"  {name:<52} {t:6.1f} s  {t / t_bare:.2f}x bare")
+    made.clear()
+    for a in bare_starts:
+        made_bare[a] = bare_batch(pts, a, 4096)
+    t = timed_bare(made_bare)
+    label = "the bare loop's own rays, Embree alone"
+    print(f"  {label:<52} {t:6.1f} s  {t / t_bare:.2f}x bare")
+    made_bare.clear()
+    t2 = timed_bare()
+    print(f"  {'bare loop again':<52} {t2:6.1f} s")
+
+
+def section_memory(M, grid, sphere, bare=True, share=None):
+    """A smooth UV sphere (``sphere`` segments and rings) over a grid x grid ground,
+    default settings, order 5: the bake's wall time and the peak RSS above the
+    process with the meshes built, per vertex, and per stage of the bake (the
+    progress text the job yields; the commit apart), sampled every 5 ms; then the
+    bare cost of the same number of rays (256 per vertex, random directions from
+    each vertex, Embree occlusion in 2 threads) over the same triangles."""
+    import threading
+    import bpy
+    objs = sphere_scene(M, grid, sphere)
+    ball, ground = objs
+    nv = sum(len(o.data.vertices) for o in objs)
     base = rss_bytes()
     print(f"\n== memory{'' if share is None else f' of share {share[0]}/{share[1]}'}: {nv:,} vertices (sphere {len(ball.data.vertices):,}, ground "
           f"{len(ground.data.vertices):,}), default settings, order 5 ==")
@@ -262,37 +394,13 @@ def section_memory(M, grid, sphere, bare=True, share=None):
     sys.stdout.flush()
     if not bare:
         return peak - base, t_bake, None
-    tris = []
-    for o in objs:
-        me = o.data
-        me.calc_loop_triangles()
-        co = np.empty(len(me.vertices) * 3, np.float32)
-        me.vertices.foreach_get("co", co)
-        co = co.reshape(-1, 3) @ np.asarray(o.matrix_world, dtype=np.float32)[:3, :3].T \
-            + np.asarray(o.matrix_world, dtype=np.float32)[:3, 3]
-        lt = np.empty(len(me.loop_triangles) * 3, np.int32)
-        me.loop_triangles.foreach_get("vertices", lt)
-        tris.append(co[lt.reshape(-1, 3)])
-    tris = np.concatenate(tris).astype(np.float32)
-    from embreex import mesh_construction, rtcore_scene
     from concurrent.futures import ThreadPoolExecutor
-    emb = rtcore_scene.EmbreeScene()
-    mesh_construction.TriangleMesh(emb, tris)
-    rng = np.random.default_rng(0)
-    pts = tris.reshape(-1, 3)[rng.integers(0, tris.shape[0] * 3, nv)]
-    per = 256
-    chunk = 4096
-
-    def cast(a):
-        o = np.repeat(pts[a:a + chunk], per, axis=0) + np.float32(1e-3)
-        d = rng.normal(size=o.shape).astype(np.float32)
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        return int((emb.run(o, d, query='OCCLUDED') >= 0).sum())
+    emb, _, _, pts = embree_scene(objs)
     t0 = time.perf_counter()
     with ThreadPoolExecutor(2) as pool:
-        list(pool.map(cast, range(0, nv, chunk)))
+        list(pool.map(lambda a: bare_rays(emb, pts, a, 4096), range(0, nv, 4096)))
     t_bare = time.perf_counter() - t0
-    print(f"  bare embreex, {per} rays per vertex in 2 threads: {t_bare:.1f} s; bake / bare {t_bake / t_bare:.2f}x")
+    print(f"  bare embreex, {BARE_RAYS} rays per vertex in 2 threads: {t_bare:.1f} s; bake / bare {t_bake / t_bare:.2f}x")
     return peak - base, t_bake, t_bare
 
 
@@ -398,12 +506,14 @@ def main():
         section_contact(M, args.contact_props, args.repeat)
     if "bake" in sections:
         section_bake(M, [int(p) for p in args.bake_props.split(",")], args.repeat)
+    grid, sphere = args.grid, args.sphere
+    if args.vertices:
+        grid = sphere = int(round(np.sqrt(args.vertices / 2)))
     if "memory" in sections:
-        grid, sphere = args.grid, args.sphere
-        if args.vertices:
-            grid = sphere = int(round(np.sqrt(args.vertices / 2)))
         share = None if args.share is None else tuple(int(x) for x in args.share.split("/"))
         section_memory(M, grid, sphere, bare=not args.no_bare, share=share)
+    if "floor" in sections:
+        section_floor(M, grid, sphere)
     print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
 
 
