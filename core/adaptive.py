@@ -70,8 +70,8 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import transfer as _transfer
-from .relight import relight
 from .node_slabs import node_slabs
+from .relight import relight
 from .sampling import normalize_normals, vertex_seeds
 from .support_points import certainly_above, support_points
 from .transfer import LD_STD_CALIBRATION, unshadowed_transfer
