@@ -325,13 +325,11 @@ def section_floor(M, grid, sphere):
     rows = [("Embree alone, the bake's own directions", lambda a: int(cast(a, made[a]).sum())),
             ("+ their directions (core.sampling)", lambda a: int(cast(a, dirs(a)).sum())),
             ("+ the SH basis and its two sums at every ray", with_basis)]
-    made_bare = {}
     for name, fn in rows:
         t = timed(fn)
         print(f"  {name:<52} {t:6.1f} s  {t / t_bare:.2f}x bare")
     made.clear()
-    for a in bare_starts:
-        made_bare[a] = bare_batch(pts, a, 4096)
+    made_bare = {a: bare_batch(pts, a, 4096) for a in bare_starts}
     t = timed_bare(made_bare)
     label = "the bare loop's own rays, Embree alone"
     print(f"  {label:<52} {t:6.1f} s  {t / t_bare:.2f}x bare")

@@ -215,7 +215,7 @@ class OccluderCells:
             keep = ((mid + reach) > b) & ~blocked[v]
             if self.slabs[depth] is not None and keep.any():      # the box's cut, by the slab
                 k = np.flatnonzero(keep)
-                keep[k] = self.slabs[depth].upper(nv[k], center[node[k]], node[k], self._slack) > b[k]
+                keep[k] = self.slabs[depth].upper(nv[k], mid[k], node[k], self._slack) > b[k]
             v, node = v[keep], node[keep]
             if depth + 1 < len(self.levels):
                 v = np.repeat(v, 2)

@@ -35,21 +35,22 @@ _BLOCK = 1 << 18
 
 
 class NodeSlabs:
-    """The slabs of one level's nodes: per node (axis (3), w_lo, w_hi, r), float64,
-    in one (N, 6) array (one gather a walk step)."""
+    """The slabs of one level's nodes: ``table`` (N, 6) float64, per node its axis
+    (3), w_lo, w_hi and r (one gather a walk step)."""
 
-    def __init__(self, axis, w_lo, w_hi, r):
-        self.table = np.concatenate([axis, w_lo[:, None], w_hi[:, None], r[:, None]], axis=1)
+    def __init__(self, table):
+        self.table = table
 
-    def upper(self, n, center, node, slack):
-        """(M,) upper bounds of n[i].q over the points q of node[i] (centre center[i])."""
+    def upper(self, n, height, node, slack):
+        """(M,) upper bounds of n[i].q over the points q of node[i], given
+        height[i] = n[i].c of the node's centre (the walk has it already)."""
         t = self.table[node]
         a = t[:, :3]
         s = np.einsum("ij,ij->i", n, a)
         perp = n - s[:, None] * a
         tilt = np.sqrt(np.einsum("ij,ij->i", perp, perp))
         along = np.maximum(s * t[:, 3], s * t[:, 4])
-        return np.einsum("ij,ij->i", n, center) + tilt * t[:, 5] + along + slack
+        return height + tilt * t[:, 5] + along + slack
 
 
 def _axes(d):
@@ -70,7 +71,7 @@ def node_slabs(points, levels, leaf):
             break
         center = levels[li][0]
         nodes = len(center)
-        axis, w_lo, w_hi, r = np.empty((nodes, 3)), np.empty(nodes), np.empty(nodes), np.empty(nodes)
+        table = np.empty((nodes, 6))
         step = max(1, _BLOCK // per)
         for a in range(0, nodes, step):
             b = min(nodes, a + step)
@@ -78,8 +79,8 @@ def node_slabs(points, levels, leaf):
             ax = _axes(d)
             w = np.einsum("nmj,nj->nm", d, ax)
             u = d - w[..., None] * ax[:, None]
-            axis[a:b], w_lo[a:b], w_hi[a:b] = ax, w.min(axis=1), w.max(axis=1)
-            r[a:b] = np.sqrt(np.einsum("nmj,nmj->nm", u, u).max(axis=1))
-        out[li] = NodeSlabs(axis, w_lo, w_hi, r)
+            table[a:b, :3], table[a:b, 3], table[a:b, 4] = ax, w.min(axis=1), w.max(axis=1)
+            table[a:b, 5] = np.sqrt(np.einsum("nmj,nmj->nm", u, u).max(axis=1))
+        out[li] = NodeSlabs(table)
         per *= 2
     return out

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from core import adaptive as A
-from core import node_slabs as NS
 
 
 def _uv_sphere(rings, center=(0.0, 0.0, 1.05)):
@@ -38,7 +37,7 @@ def test_slab_bound_holds_for_every_node_and_normal(seed):
         node = rng.integers(0, nodes, 4000)
         n = rng.normal(size=(4000, 3))
         n /= np.linalg.norm(n, axis=1)[:, None]
-        up = slab.upper(n, center[node], node, 0.0)
+        up = slab.upper(n, np.einsum("ij,ij->i", n, center[node]), node, 0.0)
         q = cells.points.reshape(nodes, per, 3)[node]
         best = np.einsum("rlj,rj->rl", q, n).max(axis=1)
         assert np.all(up >= best - 1e-9), li
@@ -59,7 +58,7 @@ def test_slab_is_tight_on_a_flat_patch_and_beats_the_box():
     center, half = cells.levels[li]
     node = np.arange(len(center))
     n = np.repeat(normal[None], len(node), axis=0)
-    up = cells.slabs[li].upper(n, center, node, 0.0)
+    up = cells.slabs[li].upper(n, center @ normal, node, 0.0)
     exact = np.einsum("rlj,j->rl", cells.points.reshape(len(center), cells.leaf, 3), normal).max(axis=1)
     box = center @ normal + np.abs(normal) @ half.T
     assert np.allclose(up, exact, atol=1e-12)
@@ -95,4 +94,9 @@ def test_slabs_of_a_tiny_or_empty_set():
     one = A.OccluderCells(np.array([[1.0, 2.0, 3.0]]))
     assert one.open_hemisphere(np.array([[1.0, 2.0, 3.5]]), np.array([[0.0, 0.0, 1.0]]), 1e-3)[0]
     assert not one.open_hemisphere(np.array([[1.0, 2.0, 2.5]]), np.array([[0.0, 0.0, 1.0]]), 1e-3)[0]
-    assert NS.MAX_NODE_POINTS >= 16
+    # Its one slab bounds n.q by the point's own height along any normal.
+    n = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    c = one.levels[-1][0][[0, 0]]
+    up = one.slabs[-1].upper(n, np.einsum("ij,ij->i", n, c), np.array([0, 0]), 0.0)
+    assert np.allclose(up, n @ np.array([1.0, 2.0, 3.0]), atol=1e-12)
+    assert len(one.slabs) == len(one.levels)
